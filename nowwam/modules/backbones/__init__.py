@@ -1,0 +1,36 @@
+"""Generative backbones behind one interface (see :mod:`nowwam.modules.backbones.base`)."""
+from __future__ import annotations
+
+from nowwam.modules.backbones.base import BackboneOutput, GenerativeBackbone, insert_state_token
+from nowwam.modules.backbones.flux2 import Flux2Backbone, prune_flux2
+from nowwam.modules.backbones.recording import KVRecorder, LayerRecord
+
+__all__ = [
+    "BackboneOutput",
+    "GenerativeBackbone",
+    "Flux2Backbone",
+    "KVRecorder",
+    "LayerRecord",
+    "BACKBONES",
+    "make_backbone",
+    "insert_state_token",
+    "prune_flux2",
+]
+
+#: name -> backbone class; a new backbone registers itself here.
+BACKBONES: dict[str, type[GenerativeBackbone]] = {"flux2": Flux2Backbone}
+
+
+def make_backbone(name: str, pretrained: str | None = None, **kwargs) -> GenerativeBackbone:
+    """Build a backbone by family name: tiny random when ``pretrained`` is None.
+
+    Examples:
+        >>> make_backbone("flux2").family
+        'flux2'
+    """
+    if name not in BACKBONES:
+        raise ValueError(f"unknown backbone {name!r}; available: {sorted(BACKBONES)}.")
+    cls = BACKBONES[name]
+    if pretrained is None:
+        return cls.tiny(**kwargs)
+    return cls.from_pretrained(pretrained, **kwargs)

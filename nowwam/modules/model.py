@@ -1,0 +1,123 @@
+"""The NowWAM network: a generative backbone plus a depth-matched action expert."""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+from torch import nn
+
+from nowwam.modules.action_expert import ActionExpert, ActionExpertConfig
+from nowwam.modules.action_heads import ActionHead, make_action_head
+from nowwam.modules.backbones import BackboneOutput, GenerativeBackbone, make_backbone
+
+__all__ = ["NowWAM", "NowWAMOutput"]
+
+
+@dataclass
+class NowWAMOutput:
+    """Training-time outputs of :meth:`NowWAM.forward`."""
+
+    velocity: torch.Tensor | None
+    action_prediction: torch.Tensor
+    action_target: torch.Tensor
+    backbone: BackboneOutput
+
+
+class NowWAM(nn.Module):
+    """Backbone + action expert + action head.
+
+    Args:
+        backbone: any :class:`~nowwam.modules.backbones.GenerativeBackbone`.
+        head: ``"regression"`` (LIBERO), ``"flow"`` (RoboCasa) or an ActionHead.
+        expert_width: the action DiT's hidden size (authors: 1024 / 1280).
+        action_dim, chunk_size: the action chunk's shape (default 16 x 7).
+        head_kwargs: options of the head (``num_steps``, ``shift`` for flow).
+
+    Examples:
+        >>> model = NowWAM.tiny()
+        >>> lat, txt = torch.randn(2, 128, 2, 4), torch.randn(2, 6, 48)
+        >>> mask, state = torch.ones(2, 6, dtype=torch.bool), torch.randn(2, 8)
+        >>> model.act(lat, txt, mask, state).shape
+        torch.Size([2, 16, 7])
+    """
+
+    def __init__(
+        self,
+        backbone: GenerativeBackbone,
+        *,
+        head: str | ActionHead = "regression",
+        expert_width: int = 1024,
+        action_dim: int = 7,
+        chunk_size: int = 16,
+        head_kwargs: dict | None = None,
+    ) -> None:
+        super().__init__()
+        self.backbone = backbone
+        self.expert = ActionExpert(
+            ActionExpertConfig.for_backbone(backbone, width=expert_width, action_dim=action_dim, chunk_size=chunk_size)
+        )
+        self.head = make_action_head(head, **(head_kwargs or {}))
+
+    @classmethod
+    def tiny(cls, backbone: str = "flux2", state_dim: int | None = 8, expert_width: int = 32, **kwargs) -> "NowWAM":
+        """A small random model for tests and CPU runs; ``backbone`` picks the family."""
+        return cls(make_backbone(backbone, state_dim=state_dim), expert_width=expert_width, **kwargs)
+
+    @property
+    def action_dim(self) -> int:
+        return self.expert.cfg.action_dim
+
+    @property
+    def chunk_size(self) -> int:
+        return self.expert.cfg.chunk_size
+
+    def _predictor(self, ctx: BackboneOutput):
+        chunk = self.chunk_size
+        ids = self.backbone.action_position_ids(chunk, ctx.text_length, device=ctx.context_mask.device)
+        rope = self.backbone.rope(ids)
+
+        def predict(actions: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
+            return self.expert(actions, t, ctx.context, ctx.context_mask, rope)
+
+        return predict
+
+    def forward(
+        self,
+        latent: torch.Tensor,
+        text_embeds: torch.Tensor,
+        text_mask: torch.Tensor,
+        sigma: torch.Tensor,
+        state: torch.Tensor | None,
+        actions: torch.Tensor,
+        *,
+        target_latent: torch.Tensor | None = None,
+        compute_velocity: bool = True,
+        generator: torch.Generator | None = None,
+    ) -> NowWAMOutput:
+        """One joint training pass on a (noisy) visual stream and a clean action chunk."""
+        if actions.ndim != 3 or actions.shape[1:] != (self.chunk_size, self.action_dim):
+            raise ValueError(
+                f"NowWAM: action chunk must be [B, {self.chunk_size}, {self.action_dim}], got {tuple(actions.shape)}."
+            )
+        ctx = self.backbone(
+            latent, text_embeds, text_mask, sigma, state, target_latent=target_latent, compute_velocity=compute_velocity
+        )
+        x_in, t, target = self.head.training_example(actions, generator)
+        pred = self._predictor(ctx)(x_in, t)
+        return NowWAMOutput(ctx.velocity, pred, target, ctx)
+
+    def act(
+        self,
+        latent: torch.Tensor,
+        text_embeds: torch.Tensor,
+        text_mask: torch.Tensor,
+        state: torch.Tensor | None,
+        *,
+        generator: torch.Generator | None = None,
+    ) -> torch.Tensor:
+        """Inference: one clean backbone pass (sigma = 0), then the head's step(s)."""
+        b = latent.shape[0]
+        sigma = torch.zeros(b, device=latent.device, dtype=latent.dtype)
+        ctx = self.backbone(latent, text_embeds, text_mask, sigma, state, compute_velocity=False)
+        like = torch.empty(b, self.chunk_size, self.action_dim, device=latent.device, dtype=latent.dtype)
+        return self.head.sample(self._predictor(ctx), like, generator)

@@ -1,0 +1,141 @@
+"""NowWAM as a TorchRL policy: one clean backbone pass, then an action chunk.
+
+:class:`NowWAMActor` reads a latent, cached text features and the proprio
+state and writes an action chunk at ``("vla_action", "chunk")`` (and its first
+step at ``"action"``). Encoders that turn camera images / instructions into
+those inputs are separate TensorDict modules; :func:`make_nowwam_policy` chains
+them, and the result composes with
+:class:`~torchrl.modules.MultiStepActorWrapper` for chunk execution.
+"""
+from __future__ import annotations
+
+from typing import Protocol
+
+import torch
+from tensordict import TensorDictBase
+from tensordict.nn import TensorDictModuleBase, TensorDictSequential
+from tensordict.utils import NestedKey
+
+from nowwam.keys import ACTION_CHUNK_KEY, ACTION_KEY, LATENT_KEY, STATE_KEY, TEXT_EMBEDS_KEY, TEXT_MASK_KEY
+from nowwam.modules.model import NowWAM
+
+__all__ = ["NowWAMActor", "make_nowwam_policy"]
+
+
+class _Normalizer(Protocol):
+    def normalize(self, x: torch.Tensor) -> torch.Tensor: ...
+
+    def unnormalize(self, x: torch.Tensor) -> torch.Tensor: ...
+
+
+class NowWAMActor(TensorDictModuleBase):
+    """TensorDict actor around :meth:`NowWAM.act`.
+
+    Inputs are read at ``latent_key``, ``text_embeds_key``, ``text_mask_key`` and
+    ``state_key`` and may carry any batch shape (``[]`` for a single env). The
+    chunk ``[*B, T, A]`` is written at ``chunk_key`` and, unless ``action_key`` is
+    None, its first step ``[*B, A]`` at ``action_key``.
+
+    Args:
+        model: a trained :class:`~nowwam.modules.NowWAM`.
+        state_normalizer / action_normalizer: optional objects with
+            ``normalize`` / ``unnormalize`` (the training statistics), applied to
+            the state before and to the actions after the model.
+        generator: optional ``torch.Generator`` for the head's noise.
+        no_grad: run under ``torch.no_grad`` (default True).
+
+    Examples:
+        >>> import torch
+        >>> from tensordict import TensorDict
+        >>> actor = NowWAMActor(NowWAM.tiny())
+        >>> td = TensorDict({"observation": {
+        ...     "latent": torch.randn(128, 2, 4), "state": torch.randn(8),
+        ...     "text_embeds": torch.randn(5, 48), "text_mask": torch.ones(5, dtype=torch.bool)}}, [])
+        >>> actor(td)["vla_action", "chunk"].shape, td["action"].shape
+        (torch.Size([16, 7]), torch.Size([7]))
+    """
+
+    def __init__(
+        self,
+        model: NowWAM,
+        *,
+        latent_key: NestedKey = LATENT_KEY,
+        text_embeds_key: NestedKey = TEXT_EMBEDS_KEY,
+        text_mask_key: NestedKey = TEXT_MASK_KEY,
+        state_key: NestedKey | None = STATE_KEY,
+        chunk_key: NestedKey = ACTION_CHUNK_KEY,
+        action_key: NestedKey | None = ACTION_KEY,
+        state_normalizer: _Normalizer | None = None,
+        action_normalizer: _Normalizer | None = None,
+        generator: torch.Generator | None = None,
+        no_grad: bool = True,
+    ) -> None:
+        super().__init__()
+        self.model = model
+        self.latent_key, self.text_embeds_key, self.text_mask_key = latent_key, text_embeds_key, text_mask_key
+        self.state_key, self.chunk_key, self.action_key = state_key, chunk_key, action_key
+        self.in_keys = [latent_key, text_embeds_key, text_mask_key] + ([state_key] if state_key is not None else [])
+        self.out_keys = [chunk_key] + ([action_key] if action_key is not None else [])
+        self.state_normalizer = state_normalizer
+        self.action_normalizer = action_normalizer
+        self.generator = generator
+        self.no_grad = no_grad
+
+    def _read(self, td: TensorDictBase, key: NestedKey, trailing: int) -> torch.Tensor:
+        value = td.get(key, None)
+        if value is None:
+            raise KeyError(
+                f"NowWAMActor: missing input {key!r}; got keys {sorted(map(str, td.keys(True, True)))}. "
+                "Chain an encoder module (see make_nowwam_policy) or precompute it."
+            )
+        if value.ndim < trailing:
+            raise ValueError(f"NowWAMActor: {key!r} needs at least {trailing} dims, got shape {tuple(value.shape)}.")
+        return value
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        with torch.no_grad() if self.no_grad else torch.enable_grad():
+            return self._forward(tensordict)
+
+    def _forward(self, td: TensorDictBase) -> TensorDictBase:
+        latent = self._read(td, self.latent_key, 3)
+        batch = latent.shape[:-3]
+        flat = lambda x, k: x.reshape(-1, *x.shape[len(batch):]) if x.shape[: len(batch)] == batch else None  # noqa: E731
+        inputs = {}
+        for name, key, trailing in (("latent", self.latent_key, 3), ("text", self.text_embeds_key, 2),
+                                    ("mask", self.text_mask_key, 1), ("state", self.state_key, 1)):
+            if key is None:
+                inputs[name] = None
+                continue
+            value = flat(self._read(td, key, trailing), key)
+            if value is None:
+                raise ValueError(
+                    f"NowWAMActor: {key!r} of shape {tuple(td.get(key).shape)} does not share the batch "
+                    f"shape {tuple(batch)} of the latent."
+                )
+            inputs[name] = value
+        state = inputs["state"]
+        if state is not None:
+            state = state.float()
+            if self.state_normalizer is not None:
+                state = self.state_normalizer.normalize(state)
+        chunk = self.model.act(
+            inputs["latent"].float(), inputs["text"].float(), inputs["mask"].bool(), state, generator=self.generator
+        )
+        if self.action_normalizer is not None:
+            chunk = self.action_normalizer.unnormalize(chunk)
+        chunk = chunk.reshape(*batch, *chunk.shape[1:])
+        td.set(self.chunk_key, chunk)
+        if self.action_key is not None:
+            td.set(self.action_key, chunk[..., 0, :])
+        return td
+
+
+def make_nowwam_policy(actor: NowWAMActor, *encoders: TensorDictModuleBase) -> TensorDictSequential:
+    """Chain encoder modules (images -> latent, instruction -> text features) before the actor.
+
+    Examples:
+        >>> policy = make_nowwam_policy(NowWAMActor(NowWAM.tiny()))
+        >>> policy.out_keys[-2:]
+        [('vla_action', 'chunk'), 'action']
+    """
+    return TensorDictSequential(*encoders, actor)

@@ -1,0 +1,269 @@
+"""NowWAM's training objective and the paper's baselines/ablations as options."""
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Literal
+
+import torch
+from tensordict import TensorDict, TensorDictBase
+from tensordict.utils import NestedKey
+from torchrl.objectives import LossModule
+
+from nowwam.keys import (
+    ACTION_CHUNK_KEY,
+    ACTION_DIM_MASK_KEY,
+    ACTION_IS_PAD_KEY,
+    LATENT_KEY,
+    NOISER_NAMESPACE,
+    STATE_KEY,
+    TARGET_LATENT_KEY,
+    TEXT_EMBEDS_KEY,
+    TEXT_MASK_KEY,
+)
+from nowwam.modules.model import NowWAM
+from nowwam.modules.noiser import FlowNoiser
+from nowwam.objectives.functional import masked_action_mse, per_sample_mse
+
+__all__ = ["NowWAMLoss", "VisualTarget", "SigmaSampling"]
+
+VisualTarget = Literal["current", "future", "past", "separate_current"]
+SigmaSampling = Literal["shifted", "uniform", "clean"]
+_TARGETS = ("current", "future", "past", "separate_current")
+_SIGMAS = ("shifted", "uniform", "clean")
+
+
+def _as_tuple(key: NestedKey) -> tuple[str, ...]:
+    return (key,) if isinstance(key, str) else tuple(key)
+
+
+class NowWAMLoss(LossModule):
+    """Joint denoising + action loss ``lambda_vis * L_denoise + lambda_act * L_action``.
+
+    The default is NowWAM: the *current* latent is noised along the flow
+    (shifted sigma, ``s = 0.25``), the backbone predicts ``noise - latent`` and the
+    action expert reads the same (noisy) stream. The other options reproduce
+    the paper's controlled comparisons:
+
+    * ``visual_target="future" | "past"`` (with ``target_offset=k``): an
+      ImageWAM-style second stream, the latent ``k`` steps ahead/behind (read
+      from ``target_latent``), is noised and denoised while the clean current
+      stream conditions it; actions do not attend to the target.
+    * ``visual_target="separate_current"``: the same two-stream layout, with a
+      copy of the current latent as target.
+    * ``sigma_sampling="uniform"`` (``s = 1``) or ``"clean"`` (``sigma = 0``).
+    * ``visual_loss=False``: no denoising term; the noisy-current exposure of
+      the action expert is kept.
+
+    Args:
+        model: a :class:`~nowwam.modules.NowWAM`.
+        visual_target: see above. Defaults to ``"current"``.
+        target_offset: frame offset of the future/past target (required for
+            those, forbidden otherwise); recorded for data pipelines.
+        sigma_sampling: ``"shifted"`` (default), ``"uniform"`` or ``"clean"``.
+        shift: the shift ``s`` of ``"shifted"``. Defaults to 0.25.
+        visual_loss: include ``loss_denoise``. Defaults to True.
+        lambda_vis, lambda_act: term weights (buffers, so schedulers and
+            ``state_dict`` see them). Defaults 0.5 and 1.0.
+        apply_noiser: noise the stream here (default). If False the batch must
+            already carry the noiser outputs (e.g. a replay buffer with a
+            :class:`~nowwam.modules.FlowNoiser` transform) under ``noiser``.
+        generator: optional ``torch.Generator`` for the noise and action heads.
+
+    Returns (forward): a TensorDict with ``loss_action``, ``loss_denoise`` (when
+    ``visual_loss``), and diagnostics ``sigma_mean``, ``denoise_mse``,
+    ``action_mse``.
+
+    Examples:
+        >>> import torch
+        >>> from tensordict import TensorDict
+        >>> from nowwam.modules import NowWAM
+        >>> loss = NowWAMLoss(NowWAM.tiny(chunk_size=4))
+        >>> td = TensorDict({
+        ...     "observation": {"latent": torch.randn(2, 128, 2, 4), "state": torch.randn(2, 8),
+        ...                     "text_embeds": torch.randn(2, 5, 48), "text_mask": torch.ones(2, 5, dtype=torch.bool)},
+        ...     "vla_action": {"chunk": torch.randn(2, 4, 7)},
+        ...     "action_is_pad": torch.zeros(2, 4, dtype=torch.bool),
+        ... }, batch_size=[2])
+        >>> out = loss(td)
+        >>> sorted(k for k in out.keys() if k.startswith("loss_"))
+        ['loss_action', 'loss_denoise']
+        >>> total = sum(v for k, v in out.items() if k.startswith("loss_"))
+        >>> total.backward()
+    """
+
+    @dataclass
+    class _AcceptedKeys:
+        """Configurable input keys (defaults follow :mod:`nowwam.keys` / ``torchrl.data.vla``).
+
+        Attributes:
+            latent: clean current latent ``[B, C, H, W]``.
+            target_latent: future/past latent for the target-stream ablations.
+            text_embeds: ``[B, L, D]`` cached text features.
+            text_mask: ``bool [B, L]`` valid text tokens.
+            state: proprio ``[B, state_dim]`` (set to None for state-free models).
+            action: clean (normalised) action chunk ``[B, T, A]``.
+            action_is_pad: ``bool [B, T]``, True for padded steps (optional in the batch).
+            action_dim_mask: ``bool [A]`` / ``[B, A]`` valid dims (optional in the batch).
+            noiser: namespace of pre-computed noiser outputs (``apply_noiser=False``).
+        """
+
+        latent: NestedKey = LATENT_KEY
+        target_latent: NestedKey = TARGET_LATENT_KEY
+        text_embeds: NestedKey = TEXT_EMBEDS_KEY
+        text_mask: NestedKey = TEXT_MASK_KEY
+        state: NestedKey | None = STATE_KEY
+        action: NestedKey = ACTION_CHUNK_KEY
+        action_is_pad: NestedKey = ACTION_IS_PAD_KEY
+        action_dim_mask: NestedKey = ACTION_DIM_MASK_KEY
+        noiser: NestedKey = NOISER_NAMESPACE
+
+    default_keys = _AcceptedKeys
+    tensor_keys: _AcceptedKeys
+    out_keys = ["loss_action", "loss_denoise", "sigma_mean", "denoise_mse", "action_mse"]
+
+    def __init__(
+        self,
+        model: NowWAM,
+        *,
+        visual_target: VisualTarget = "current",
+        target_offset: int | None = None,
+        sigma_sampling: SigmaSampling = "shifted",
+        shift: float = 0.25,
+        visual_loss: bool = True,
+        lambda_vis: float = 0.5,
+        lambda_act: float = 1.0,
+        apply_noiser: bool = True,
+        generator: torch.Generator | None = None,
+    ) -> None:
+        self._check_options(visual_target, target_offset, sigma_sampling, shift, visual_loss, lambda_vis, lambda_act,
+                            apply_noiser)
+        super().__init__()
+        self.model = model
+        self.visual_target = visual_target
+        self.target_offset = target_offset
+        self.sigma_sampling = sigma_sampling
+        self.visual_loss = bool(visual_loss)
+        self.apply_noiser = bool(apply_noiser)
+        self.generator = generator
+        self.register_buffer("lambda_vis", torch.tensor(float(lambda_vis)))
+        self.register_buffer("lambda_act", torch.tensor(float(lambda_act)))
+        if sigma_sampling == "clean":
+            self.noiser = FlowNoiser(sigma=0.0, generator=generator)
+        else:
+            self.noiser = FlowNoiser(shift=shift if sigma_sampling == "shifted" else 1.0, generator=generator)
+
+    @staticmethod
+    def _check_options(visual_target, target_offset, sigma_sampling, shift, visual_loss, lambda_vis, lambda_act,
+                       apply_noiser) -> None:
+        if visual_target not in _TARGETS:
+            raise ValueError(f"NowWAMLoss: visual_target={visual_target!r}; expected one of {_TARGETS}.")
+        if sigma_sampling not in _SIGMAS:
+            raise ValueError(f"NowWAMLoss: sigma_sampling={sigma_sampling!r}; expected one of {_SIGMAS}.")
+        if visual_target in ("future", "past"):
+            if not isinstance(target_offset, int) or target_offset <= 0:
+                raise ValueError(
+                    f"NowWAMLoss: visual_target={visual_target!r} needs a positive int target_offset "
+                    f"(frames ahead/behind, e.g. 16), got {target_offset!r}."
+                )
+        elif target_offset is not None:
+            raise ValueError(f"NowWAMLoss: target_offset only applies to 'future'/'past', not {visual_target!r}.")
+        if sigma_sampling != "shifted" and shift != 0.25:
+            raise ValueError(f"NowWAMLoss: shift={shift} is only used with sigma_sampling='shifted'.")
+        if shift <= 0:
+            raise ValueError(f"NowWAMLoss: shift must be > 0, got {shift}.")
+        if not visual_loss and visual_target != "current":
+            raise ValueError(
+                f"NowWAMLoss: visual_target={visual_target!r} without a visual loss adds a stream nothing learns "
+                "from or attends to; use visual_loss=True or visual_target='current'."
+            )
+        if lambda_vis < 0 or lambda_act < 0:
+            raise ValueError(f"NowWAMLoss: loss weights must be >= 0, got lambda_vis={lambda_vis}, lambda_act={lambda_act}.")
+        if not apply_noiser and sigma_sampling != "shifted":
+            raise ValueError(
+                "NowWAMLoss: with apply_noiser=False the batch's noiser decides sigma; drop sigma_sampling."
+            )
+
+    @property
+    def two_stream(self) -> bool:
+        return self.visual_target != "current"
+
+    def _forward_value_estimator_keys(self, **kwargs) -> None:
+        pass
+
+    @property
+    def in_keys(self) -> list[NestedKey]:
+        k = self.tensor_keys
+        keys = [k.latent, k.text_embeds, k.text_mask, k.action]
+        if k.state is not None:
+            keys.append(k.state)
+        if self.visual_target in ("future", "past"):
+            keys.append(k.target_latent)
+        if not self.apply_noiser:
+            ns = _as_tuple(k.noiser)
+            keys += [ns + ("noisy",), ns + ("sigma",), ns + ("target",)]
+        return keys
+
+    # -- helpers ----------------------------------------------------------------------
+    def _get(self, td: TensorDictBase, key: NestedKey, what: str) -> torch.Tensor:
+        value = td.get(key, None)
+        if value is None:
+            raise KeyError(
+                f"NowWAMLoss: missing {what} at key {key!r} (change it with loss.set_keys({what}=...)); "
+                f"batch keys: {sorted(map(str, td.keys(True, True)))}."
+            )
+        if torch.is_floating_point(value) and not torch.isfinite(value).all():
+            raise ValueError(f"NowWAMLoss: {what} at key {key!r} contains NaN or inf values.")
+        return value
+
+    def _noisy_stream(self, td: TensorDictBase, stream: torch.Tensor) -> dict[str, torch.Tensor]:
+        if self.apply_noiser:
+            return self.noiser.noise_tensor(stream)
+        ns = _as_tuple(self.tensor_keys.noiser)
+        return {f: self._get(td, ns + (f,), f"noiser output {f!r}") for f in ("noisy", "sigma", "target")}
+
+    # -- forward ----------------------------------------------------------------------
+    def forward(self, tensordict: TensorDictBase) -> TensorDict:
+        td = tensordict.reshape(-1) if tensordict.batch_dims > 1 else tensordict
+        if td.batch_dims != 1:
+            raise ValueError(f"NowWAMLoss: expected a batched tensordict, got batch_size={tuple(tensordict.batch_size)}.")
+        k = self.tensor_keys
+        latent = self._get(td, k.latent, "latent")
+        text = self._get(td, k.text_embeds, "text_embeds")
+        text_mask = self._get(td, k.text_mask, "text_mask")
+        state = self._get(td, k.state, "state") if k.state is not None else None
+        actions = self._get(td, k.action, "action")
+        is_pad = td.get(k.action_is_pad, None)
+        dim_mask = td.get(k.action_dim_mask, None)
+        if dim_mask is not None and dim_mask.ndim == 2 and dim_mask.shape[0] == td.shape[0]:
+            pass
+        elif dim_mask is not None and dim_mask.ndim > 1:
+            raise ValueError(f"NowWAMLoss: action_dim_mask must be [A] or [B, A], got {tuple(dim_mask.shape)}.")
+
+        if self.visual_target == "current":
+            stream = latent
+        elif self.visual_target == "separate_current":
+            stream = latent.detach().clone()
+        else:
+            stream = self._get(td, k.target_latent, f"{self.visual_target} target latent")
+        noised = self._noisy_stream(td, stream)
+        if self.two_stream:
+            out = self.model(latent, text, text_mask, noised["sigma"], state, actions,
+                             target_latent=noised["noisy"], generator=self.generator)
+        else:
+            out = self.model(noised["noisy"], text, text_mask, noised["sigma"], state, actions,
+                             compute_velocity=self.visual_loss, generator=self.generator)
+
+        action_mse = masked_action_mse(out.action_prediction, out.action_target, is_pad, dim_mask)
+        result = TensorDict(
+            {
+                "loss_action": self.lambda_act * action_mse,
+                "sigma_mean": noised["sigma"].detach().float().mean(),
+                "action_mse": action_mse.detach(),
+            },
+            batch_size=[],
+        )
+        if self.visual_loss:
+            denoise_mse = per_sample_mse(out.velocity, noised["target"]).mean()
+            result["loss_denoise"] = self.lambda_vis * denoise_mse
+            result["denoise_mse"] = denoise_mse.detach()
+        return result
