@@ -10,7 +10,11 @@ from typing import Callable
 
 import torch
 
-from nowwam.modules.flow import euler_sigmas, interpolate, sample_sigma, velocity_target
+from tensordict.utils import NestedKey
+
+from nowwam.keys import ACTION_CHUNK_KEY
+from nowwam.modules.flow import euler_sigmas
+from nowwam.modules.noiser import FlowNoiser
 
 __all__ = ["ActionHead", "RegressionHead", "FlowMatchingHead", "make_action_head"]
 
@@ -25,14 +29,30 @@ def _randn(shape, like: torch.Tensor, generator: torch.Generator | None) -> torc
 
 
 class ActionHead:
-    """Interface: :meth:`training_example` and :meth:`sample`."""
+    """Interface: :meth:`make_noiser`, :meth:`expert_target` and :meth:`sample`.
+
+    Training noise for the actions is drawn by a :class:`FlowNoiser` (so it can
+    also be drawn ahead of time, e.g. in a replay buffer or once per global
+    batch); the head says how the expert's prediction is supervised.
+    """
 
     name: str = "base"
     num_steps: int = 1
 
+    def make_noiser(
+        self, in_key: NestedKey = ACTION_CHUNK_KEY, namespace: NestedKey = "action_noiser", generator=None
+    ) -> FlowNoiser:
+        """The noiser that produces the expert's input (``noisy``) and time (``sigma``)."""
+        raise NotImplementedError
+
+    def expert_target(self, clean: torch.Tensor, noised: dict[str, torch.Tensor]) -> torch.Tensor:
+        """What the expert's output is compared with."""
+        raise NotImplementedError
+
     def training_example(self, actions: torch.Tensor, generator: torch.Generator | None = None):
         """Return ``(expert_input, action_time, target)`` for a clean chunk ``[B, T, A]``."""
-        raise NotImplementedError
+        noised = self.make_noiser(generator=generator).noise_tensor(actions)
+        return noised["noisy"], noised["sigma"], self.expert_target(actions, noised)
 
     def sample(self, predict: Predictor, like: torch.Tensor, generator: torch.Generator | None = None) -> torch.Tensor:
         """Draw a chunk shaped like ``like`` ``[B, T, A]`` by calling ``predict``."""
@@ -51,10 +71,11 @@ class RegressionHead(ActionHead):
 
     name = "regression"
 
-    def training_example(self, actions, generator=None):
-        b = actions.shape[0]
-        noise = _randn(actions.shape, actions, generator)
-        return noise, torch.ones(b, device=actions.device, dtype=actions.dtype), actions
+    def make_noiser(self, in_key=ACTION_CHUNK_KEY, namespace="action_noiser", generator=None):
+        return FlowNoiser(in_key, namespace, sigma=1.0, generator=generator)
+
+    def expert_target(self, clean, noised):
+        return clean
 
     def sample(self, predict, like, generator=None):
         noise = _randn(like.shape, like, generator)
@@ -85,10 +106,11 @@ class FlowMatchingHead(ActionHead):
         self.num_steps = int(num_steps)
         self.shift = float(shift)
 
-    def training_example(self, actions, generator=None):
-        t = sample_sigma((actions.shape[0],), self.shift, generator=generator, device=actions.device, dtype=actions.dtype)
-        noise = _randn(actions.shape, actions, generator)
-        return interpolate(actions, noise, t), t, velocity_target(actions, noise)
+    def make_noiser(self, in_key=ACTION_CHUNK_KEY, namespace="action_noiser", generator=None):
+        return FlowNoiser(in_key, namespace, shift=self.shift, generator=generator)
+
+    def expert_target(self, clean, noised):
+        return noised["target"]
 
     def sample(self, predict, like, generator=None):
         x = _randn(like.shape, like, generator)

@@ -19,7 +19,6 @@ class NowWAMOutput:
 
     velocity: torch.Tensor | None
     action_prediction: torch.Tensor
-    action_target: torch.Tensor
     backbone: BackboneOutput
 
 
@@ -88,23 +87,31 @@ class NowWAM(nn.Module):
         text_mask: torch.Tensor,
         sigma: torch.Tensor,
         state: torch.Tensor | None,
-        actions: torch.Tensor,
+        action_input: torch.Tensor,
+        action_time: torch.Tensor,
         *,
         target_latent: torch.Tensor | None = None,
         compute_velocity: bool = True,
-        generator: torch.Generator | None = None,
     ) -> NowWAMOutput:
-        """One joint training pass on a (noisy) visual stream and a clean action chunk."""
-        if actions.ndim != 3 or actions.shape[1:] != (self.chunk_size, self.action_dim):
+        """One joint training pass.
+
+        Args:
+            latent, text_embeds, text_mask, sigma, state, target_latent: as in
+                :meth:`GenerativeBackbone.forward` (``latent`` is the noisy
+                current stream in NowWAM mode).
+            action_input: the expert's input chunk ``[B, T, A]`` (from the
+                head's noiser: pure noise for regression, ``x_t`` for flow).
+            action_time: ``[B]`` action time of ``action_input``.
+        """
+        if action_input.ndim != 3 or action_input.shape[1:] != (self.chunk_size, self.action_dim):
             raise ValueError(
-                f"NowWAM: action chunk must be [B, {self.chunk_size}, {self.action_dim}], got {tuple(actions.shape)}."
+                f"NowWAM: action chunk must be [B, {self.chunk_size}, {self.action_dim}], got {tuple(action_input.shape)}."
             )
         ctx = self.backbone(
             latent, text_embeds, text_mask, sigma, state, target_latent=target_latent, compute_velocity=compute_velocity
         )
-        x_in, t, target = self.head.training_example(actions, generator)
-        pred = self._predictor(ctx)(x_in, t)
-        return NowWAMOutput(ctx.velocity, pred, target, ctx)
+        pred = self._predictor(ctx)(action_input, action_time)
+        return NowWAMOutput(ctx.velocity, pred, ctx)
 
     def act(
         self,

@@ -64,9 +64,10 @@ class NowWAMLoss(LossModule):
         visual_loss: include ``loss_denoise``. Defaults to True.
         lambda_vis, lambda_act: term weights (buffers, so schedulers and
             ``state_dict`` see them). Defaults 0.5 and 1.0.
-        apply_noiser: noise the stream here (default). If False the batch must
-            already carry the noiser outputs (e.g. a replay buffer with a
-            :class:`~nowwam.modules.FlowNoiser` transform) under ``noiser``.
+        apply_noiser: draw the visual and action noise here (default). If
+            False the batch must already carry both noisers' outputs (e.g. from
+            ``loss.visual_noiser`` / ``loss.action_noiser`` used as replay-buffer
+            transforms, or applied once per global batch by the trainer).
         generator: optional ``torch.Generator`` for the noise and action heads.
 
     Returns (forward): a TensorDict with ``loss_action``, ``loss_denoise`` (when
@@ -104,7 +105,9 @@ class NowWAMLoss(LossModule):
             action: clean (normalised) action chunk ``[B, T, A]``.
             action_is_pad: ``bool [B, T]``, True for padded steps (optional in the batch).
             action_dim_mask: ``bool [A]`` / ``[B, A]`` valid dims (optional in the batch).
-            noiser: namespace of pre-computed noiser outputs (``apply_noiser=False``).
+            noiser: namespace of pre-computed visual noiser outputs (``apply_noiser=False``).
+            action_noiser: namespace of pre-computed action noiser outputs
+                (``apply_noiser=False``; see ``loss.action_noiser``).
         """
 
         latent: NestedKey = LATENT_KEY
@@ -116,6 +119,7 @@ class NowWAMLoss(LossModule):
         action_is_pad: NestedKey = ACTION_IS_PAD_KEY
         action_dim_mask: NestedKey = ACTION_DIM_MASK_KEY
         noiser: NestedKey = NOISER_NAMESPACE
+        action_noiser: NestedKey = "action_noiser"
 
     default_keys = _AcceptedKeys
     tensor_keys: _AcceptedKeys
@@ -147,10 +151,22 @@ class NowWAMLoss(LossModule):
         self.generator = generator
         self.register_buffer("lambda_vis", torch.tensor(float(lambda_vis)))
         self.register_buffer("lambda_act", torch.tensor(float(lambda_act)))
-        if sigma_sampling == "clean":
-            self.noiser = FlowNoiser(sigma=0.0, generator=generator)
-        else:
-            self.noiser = FlowNoiser(shift=shift if sigma_sampling == "shifted" else 1.0, generator=generator)
+        self._noise_level = (
+            {"sigma": 0.0} if sigma_sampling == "clean" else {"shift": shift if sigma_sampling == "shifted" else 1.0}
+        )
+        self._build_noisers()
+
+    def _build_noisers(self) -> None:
+        k = self.tensor_keys
+        stream_key = k.target_latent if self.visual_target in ("future", "past") else k.latent
+        #: draws the visual stream's noise; usable as a replay-buffer transform
+        self.visual_noiser = FlowNoiser(stream_key, k.noiser, generator=self.generator, **self._noise_level)
+        #: draws the action expert's input and time for the model's head
+        self.action_noiser = self.model.head.make_noiser(k.action, k.action_noiser, generator=self.generator)
+
+    def set_keys(self, **kwargs) -> None:
+        super().set_keys(**kwargs)
+        self._build_noisers()  # the noisers read and write the renamed keys
 
     @staticmethod
     def _check_options(visual_target, target_offset, sigma_sampling, shift, visual_loss, lambda_vis, lambda_act,
@@ -199,8 +215,8 @@ class NowWAMLoss(LossModule):
         if self.visual_target in ("future", "past"):
             keys.append(k.target_latent)
         if not self.apply_noiser:
-            ns = _as_tuple(k.noiser)
-            keys += [ns + ("noisy",), ns + ("sigma",), ns + ("target",)]
+            for ns in (_as_tuple(k.noiser), _as_tuple(k.action_noiser)):
+                keys += [ns + ("noisy",), ns + ("sigma",), ns + ("target",)]
         return keys
 
     # -- helpers ----------------------------------------------------------------------
@@ -215,11 +231,11 @@ class NowWAMLoss(LossModule):
             raise ValueError(f"NowWAMLoss: {what} at key {key!r} contains NaN or inf values.")
         return value
 
-    def _noisy_stream(self, td: TensorDictBase, stream: torch.Tensor) -> dict[str, torch.Tensor]:
+    def _noised(self, td: TensorDictBase, noiser: FlowNoiser, clean: torch.Tensor, namespace) -> dict[str, torch.Tensor]:
         if self.apply_noiser:
-            return self.noiser.noise_tensor(stream)
-        ns = _as_tuple(self.tensor_keys.noiser)
-        return {f: self._get(td, ns + (f,), f"noiser output {f!r}") for f in ("noisy", "sigma", "target")}
+            return noiser.noise_tensor(clean)
+        ns = _as_tuple(namespace)
+        return {f: self._get(td, ns + (f,), f"noiser output {ns + (f,)!r}") for f in ("noisy", "sigma", "target")}
 
     # -- forward ----------------------------------------------------------------------
     def forward(self, tensordict: TensorDictBase) -> TensorDict:
@@ -234,10 +250,6 @@ class NowWAMLoss(LossModule):
         actions = self._get(td, k.action, "action")
         is_pad = td.get(k.action_is_pad, None)
         dim_mask = td.get(k.action_dim_mask, None)
-        if dim_mask is not None and dim_mask.ndim == 2 and dim_mask.shape[0] == td.shape[0]:
-            pass
-        elif dim_mask is not None and dim_mask.ndim > 1:
-            raise ValueError(f"NowWAMLoss: action_dim_mask must be [A] or [B, A], got {tuple(dim_mask.shape)}.")
 
         if self.visual_target == "current":
             stream = latent
@@ -245,15 +257,16 @@ class NowWAMLoss(LossModule):
             stream = latent.detach().clone()
         else:
             stream = self._get(td, k.target_latent, f"{self.visual_target} target latent")
-        noised = self._noisy_stream(td, stream)
+        noised = self._noised(td, self.visual_noiser, stream, k.noiser)
+        act = self._noised(td, self.action_noiser, actions, k.action_noiser)
         if self.two_stream:
-            out = self.model(latent, text, text_mask, noised["sigma"], state, actions,
-                             target_latent=noised["noisy"], generator=self.generator)
+            out = self.model(latent, text, text_mask, noised["sigma"], state, act["noisy"], act["sigma"],
+                             target_latent=noised["noisy"])
         else:
-            out = self.model(noised["noisy"], text, text_mask, noised["sigma"], state, actions,
-                             compute_velocity=self.visual_loss, generator=self.generator)
-
-        action_mse = masked_action_mse(out.action_prediction, out.action_target, is_pad, dim_mask)
+            out = self.model(noised["noisy"], text, text_mask, noised["sigma"], state, act["noisy"], act["sigma"],
+                             compute_velocity=self.visual_loss)
+        action_target = self.model.head.expert_target(actions, act)
+        action_mse = masked_action_mse(out.action_prediction, action_target, is_pad, dim_mask)
         result = TensorDict(
             {
                 "loss_action": self.lambda_act * action_mse,

@@ -1,0 +1,219 @@
+"""Min/max normalisation to ``[-1, 1]`` that travels with the checkpoint.
+
+The authors normalise actions and proprio state per dimension with the
+dataset's min/max. Evaluation must un-normalise with *exactly* the training
+statistics, so :class:`MinMaxNormalize` keeps them in its ``state_dict``
+(as module "extra state", together with the keys): a bare
+``MinMaxNormalize()`` restored with ``load_state_dict`` is the same
+normaliser, without access to the dataset.
+
+A dimension with ``max == min`` (e.g. a gripper that never moves in a small
+dataset, or a padded action dim) maps to ``0`` and un-normalises back to
+``min``: no division by zero.
+"""
+from __future__ import annotations
+
+from collections.abc import Mapping, Sequence
+from typing import Any
+
+import torch
+from tensordict import TensorDictBase
+from tensordict.utils import NestedKey
+from torchrl.envs.transforms import Transform
+
+from nowwam.keys import ACTION_CHUNK_KEY, ACTION_KEY, STATE_KEY
+
+__all__ = ["MinMaxNormalize", "compute_min_max"]
+
+
+def _key_str(key: NestedKey) -> str:
+    return key if isinstance(key, str) else ".".join(key)
+
+
+def _as_key(key: NestedKey) -> NestedKey:
+    return key if isinstance(key, str) else tuple(key)
+
+
+def compute_min_max(td: TensorDictBase, keys: Sequence[NestedKey]) -> dict[NestedKey, tuple[torch.Tensor, torch.Tensor]]:
+    """Per-dimension min and max of ``keys`` over all leading dims of ``td``.
+
+    Args:
+        td: data holding the keys (e.g. a dataset's memmapped frames after a
+            :class:`~nowwam.data.chunking.DeltaActions` pass).
+        keys: keys to reduce. The last dim is kept, every other dim reduced.
+
+    Examples:
+        >>> from tensordict import TensorDict
+        >>> td = TensorDict({"action": torch.tensor([[0.0, 1.0], [2.0, 1.0]])}, [2])
+        >>> lo, hi = compute_min_max(td, ["action"])["action"]
+        >>> lo.tolist(), hi.tolist()
+        ([0.0, 1.0], [2.0, 1.0])
+    """
+    out = {}
+    for key in keys:
+        x = td.get(key, None)
+        if x is None:
+            raise KeyError(f"compute_min_max: key {key!r} not found; available: {sorted(map(str, td.keys(True, True)))}.")
+        x = x.reshape(-1, x.shape[-1]).float()
+        out[_as_key(key)] = (x.min(0).values, x.max(0).values)
+    return out
+
+
+class MinMaxNormalize(Transform):
+    """Map each key's values from ``[min, max]`` to ``[-1, 1]`` per last-dim entry.
+
+    ``forward`` normalises (data side: replay-buffer batches), ``inv``
+    un-normalises (policy side: the predicted chunk back to env actions), and
+    :meth:`normalize` / :meth:`unnormalize` do the same on bare tensors.
+
+    Args:
+        stats: ``{key: (min, max)}`` with 1-D tensors of the key's last dim.
+            May be empty when the normaliser will be restored with
+            ``load_state_dict``.
+        clip: clamp normalised values to ``[-1, 1]`` (for data outside the
+            training range at evaluation).
+        eps: ranges ``max - min <= eps`` count as constant.
+
+    Examples:
+        >>> from tensordict import TensorDict
+        >>> norm = MinMaxNormalize({"action": (torch.tensor([0.0, 5.0]), torch.tensor([2.0, 5.0]))})
+        >>> td = norm(TensorDict({"action": torch.tensor([[1.0, 5.0]])}, [1]))
+        >>> td["action"].tolist()                 # constant dim -> 0
+        [[0.0, 0.0]]
+        >>> norm.inv(td)["action"].tolist()
+        [[1.0, 5.0]]
+
+        Restore from a checkpoint without the dataset:
+
+        >>> fresh = MinMaxNormalize()
+        >>> _ = fresh.load_state_dict(norm.state_dict())
+        >>> fresh.unnormalize("action", torch.tensor([-1.0, 1.0])).tolist()
+        [0.0, 5.0]
+    """
+
+    def __init__(
+        self,
+        stats: Mapping[NestedKey, tuple[torch.Tensor, torch.Tensor]] | None = None,
+        *,
+        clip: bool = False,
+        eps: float = 1e-8,
+    ) -> None:
+        super().__init__(in_keys=[], out_keys=[])
+        self.clip = clip
+        self.eps = float(eps)
+        self._set_stats(stats or {})
+
+    # -- construction -----------------------------------------------------
+    @classmethod
+    def from_dataset(
+        cls,
+        dataset: Any,
+        keys: Mapping[NestedKey, NestedKey] | None = None,
+        **kwargs: Any,
+    ) -> "MinMaxNormalize":
+        """Build from a :class:`~nowwam.data.FrameDataset`'s recorded statistics.
+
+        Args:
+            dataset: a :class:`~nowwam.data.FrameDataset` (its ``stats``).
+            keys: ``{key to normalise: key whose statistics to use}``.
+                Defaults to the action chunk and the single action using the
+                action statistics, and the state using its own.
+        """
+        if keys is None:
+            keys = {ACTION_CHUNK_KEY: ACTION_KEY, ACTION_KEY: ACTION_KEY, STATE_KEY: STATE_KEY}
+        stats = {}
+        for key, source in keys.items():
+            entry = dataset.stats.get(_key_str(source))
+            if entry is None:
+                raise KeyError(f"MinMaxNormalize.from_dataset: no statistics for {source!r}; recorded: {sorted(dataset.stats)}.")
+            stats[key] = (torch.tensor(entry["min"]), torch.tensor(entry["max"]))
+        return cls(stats, **kwargs)
+
+    def _set_stats(self, stats: Mapping[NestedKey, tuple[torch.Tensor, torch.Tensor]]) -> None:
+        for name in [n for n, _ in self.named_buffers(recurse=False) if n.startswith(("low_", "high_"))]:
+            delattr(self, name)
+        self.keys: list[NestedKey] = []
+        for i, (key, (low, high)) in enumerate(stats.items()):
+            low = torch.as_tensor(low, dtype=torch.float32).reshape(-1)
+            high = torch.as_tensor(high, dtype=torch.float32).reshape(-1)
+            if low.shape != high.shape:
+                raise ValueError(f"MinMaxNormalize: min and max of {key!r} have shapes {tuple(low.shape)} and {tuple(high.shape)}.")
+            if not (torch.isfinite(low).all() and torch.isfinite(high).all()):
+                raise ValueError(f"MinMaxNormalize: statistics of {key!r} contain NaN or inf.")
+            if (high < low).any():
+                raise ValueError(f"MinMaxNormalize: max < min for {key!r} at dims {(high < low).nonzero().flatten().tolist()}.")
+            # non-persistent: the values travel through get/set_extra_state so a
+            # fresh, empty normaliser can load them.
+            self.register_buffer(f"low_{i}", low, persistent=False)
+            self.register_buffer(f"high_{i}", high, persistent=False)
+            self.keys.append(_as_key(key))
+        self.in_keys = list(self.keys)
+        self.out_keys = list(self.keys)
+        self.in_keys_inv = list(self.keys)
+        self.out_keys_inv = list(self.keys)
+
+    def get_extra_state(self) -> dict:
+        return {
+            "keys": [list(k) if isinstance(k, tuple) else k for k in self.keys],
+            "low": [getattr(self, f"low_{i}").cpu() for i in range(len(self.keys))],
+            "high": [getattr(self, f"high_{i}").cpu() for i in range(len(self.keys))],
+            "clip": self.clip,
+            "eps": self.eps,
+        }
+
+    def set_extra_state(self, state: dict) -> None:
+        keys = [tuple(k) if isinstance(k, list) else k for k in state["keys"]]
+        self.clip = bool(state["clip"])
+        self.eps = float(state["eps"])
+        self._set_stats({k: (lo, hi) for k, lo, hi in zip(keys, state["low"], state["high"])})
+
+    # -- tensors ----------------------------------------------------------
+    def _bounds(self, key: NestedKey, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        key = _as_key(key)
+        if key not in self.keys:
+            raise KeyError(f"MinMaxNormalize: no statistics for {key!r}; known keys: {self.keys}.")
+        i = self.keys.index(key)
+        low, high = getattr(self, f"low_{i}"), getattr(self, f"high_{i}")
+        if x.shape[-1] != low.shape[0]:
+            raise ValueError(f"MinMaxNormalize: {key!r} has last dim {x.shape[-1]}, statistics have {low.shape[0]}.")
+        return low.to(x.device, x.dtype), high.to(x.device, x.dtype)
+
+    def normalize(self, key: NestedKey, x: torch.Tensor) -> torch.Tensor:
+        """``2 (x - min) / (max - min) - 1``, and ``0`` on constant dims."""
+        low, high = self._bounds(key, x)
+        span = high - low
+        const = span <= self.eps
+        y = 2.0 * (x - low) / torch.where(const, torch.ones_like(span), span) - 1.0
+        y = torch.where(const, torch.zeros_like(y), y)
+        return y.clamp(-1.0, 1.0) if self.clip else y
+
+    def unnormalize(self, key: NestedKey, y: torch.Tensor) -> torch.Tensor:
+        """Inverse of :meth:`normalize` (constant dims return ``min``)."""
+        low, high = self._bounds(key, y)
+        return (y + 1.0) * 0.5 * (high - low) + low
+
+    # -- transform hooks ----------------------------------------------------
+    def _apply_all(self, tensordict: TensorDictBase, inverse: bool) -> TensorDictBase:
+        present = set(tensordict.keys(True, True))
+        for key in self.keys:
+            if key not in present:
+                if inverse:  # the policy side usually only carries the chunk
+                    continue
+                raise KeyError(f"MinMaxNormalize: key {key!r} missing from the batch; available: {sorted(map(str, present))}.")
+            x = tensordict.get(key)
+            if not torch.is_floating_point(x):
+                raise TypeError(f"MinMaxNormalize: {key!r} must be floating point, got {x.dtype}.")
+            tensordict.set(key, self.unnormalize(key, x) if inverse else self.normalize(key, x))
+        return tensordict
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        return self._apply_all(tensordict, inverse=False)
+
+    def _call(self, next_tensordict: TensorDictBase) -> TensorDictBase:
+        return self._apply_all(next_tensordict, inverse=False)
+
+    def _inv_call(self, tensordict: TensorDictBase) -> TensorDictBase:
+        return self._apply_all(tensordict, inverse=True)
+
+    def __repr__(self) -> str:
+        return f"{type(self).__name__}(keys={self.keys}, clip={self.clip})"

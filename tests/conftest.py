@@ -1,0 +1,46 @@
+"""Shared fixtures: tiny models and batches built locally (no downloads)."""
+from __future__ import annotations
+
+import pytest
+import torch
+from tensordict import TensorDict
+
+from nowwam.modules.backbones import BACKBONES
+
+
+@pytest.fixture(autouse=True)
+def _seed():
+    torch.manual_seed(0)
+
+
+@pytest.fixture(params=sorted(BACKBONES))
+def backbone_name(request) -> str:
+    """Every registered backbone family; generic tests run once per family."""
+    return request.param
+
+
+def latent_shape(backbone) -> tuple[int, int, int]:
+    """A small latent grid in the backbone's native layout."""
+    c = backbone.latent_channels
+    return (c, 2, 4) if backbone.family == "flux2" else (c, 4, 8)
+
+
+def make_batch(model, batch: int = 3, text_len: int = 6, valid=(3, 6, 4), with_target: bool = False) -> TensorDict:
+    bb = model.backbone
+    mask = torch.zeros(batch, text_len, dtype=torch.bool)
+    for i, n in enumerate(valid[:batch]):
+        mask[i, :n] = True
+    text = torch.randn(batch, text_len, bb.text_dim) * mask[..., None]
+    data = {
+        "observation": {
+            "latent": torch.randn(batch, *latent_shape(bb)),
+            "state": torch.randn(batch, bb.state_dim),
+            "text_embeds": text,
+            "text_mask": mask,
+        },
+        "vla_action": {"chunk": torch.rand(batch, model.chunk_size, model.action_dim) * 2 - 1},
+        "action_is_pad": torch.zeros(batch, model.chunk_size, dtype=torch.bool),
+    }
+    if with_target:
+        data["visual_target"] = {"latent": torch.randn(batch, *latent_shape(bb))}
+    return TensorDict(data, batch_size=[batch])

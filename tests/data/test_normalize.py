@@ -1,0 +1,60 @@
+"""Min/max normalisation: range, constant dims, checkpoint round trip."""
+from __future__ import annotations
+
+import pytest
+import torch
+from tensordict import TensorDict
+
+from nowwam.data import MinMaxNormalize, build_frame_dataset, compute_min_max
+from nowwam.keys import ACTION_CHUNK_KEY, ACTION_IS_PAD_KEY, ACTION_KEY, STATE_KEY
+
+
+def _dataset(tmp_path):
+    a = torch.randn(30, 7) * 3
+    a[:, 6] = 1.0  # a constant (never-moving) gripper dim
+    eps = [({ACTION_KEY: a[:20], STATE_KEY: torch.randn(20, 8)}, 0), ({ACTION_KEY: a[20:], STATE_KEY: torch.randn(10, 8)}, 0)]
+    return build_frame_dataset(eps, total_frames=30, out_dir=tmp_path / "ds", tasks=["t"], fingerprint="f")
+
+
+def test_normalised_batches_in_range_and_constant_dims(tmp_path):
+    ds = _dataset(tmp_path)
+    norm = MinMaxNormalize.from_dataset(ds)
+    rb = ds.replay_buffer(batch_size=30, transform=norm)
+    batch = rb.sample()
+    for key in (ACTION_KEY, STATE_KEY, ACTION_CHUNK_KEY):
+        assert batch[key].min() >= -1 - 1e-6 and batch[key].max() <= 1 + 1e-6 and torch.isfinite(batch[key]).all()
+    assert (batch[ACTION_KEY][:, 6] == 0).all()
+    full = norm(ds.data[:].to_tensordict())
+    assert full[ACTION_KEY][:, :6].min(0).values.allclose(torch.full((6,), -1.0))
+    assert full[ACTION_KEY][:, :6].max(0).values.allclose(torch.ones(6))
+    back = norm.inv(full.select(ACTION_CHUNK_KEY, ACTION_IS_PAD_KEY))
+    assert torch.allclose(back[ACTION_CHUNK_KEY], ds.data[ACTION_CHUNK_KEY].as_subclass(torch.Tensor), atol=1e-5)
+
+
+def test_state_dict_roundtrip_through_a_file(tmp_path):
+    ds = _dataset(tmp_path)
+    norm = MinMaxNormalize.from_dataset(ds, clip=True)
+    torch.save({"normalizer": norm.state_dict()}, tmp_path / "ckpt.pt")
+    fresh = MinMaxNormalize()
+    fresh.load_state_dict(torch.load(tmp_path / "ckpt.pt")["normalizer"])
+    assert fresh.keys == norm.keys and fresh.clip
+    y = torch.rand(5, 16, 7) * 2 - 1
+    assert torch.equal(fresh.unnormalize(ACTION_CHUNK_KEY, y), norm.unnormalize(ACTION_CHUNK_KEY, y))
+    assert (fresh.unnormalize(ACTION_CHUNK_KEY, y)[..., 6] == 1.0).all()  # constant dim -> its value
+
+
+def test_compute_min_max_and_errors():
+    td = TensorDict({"x": torch.tensor([[1.0, 2.0], [3.0, 2.0]])}, [2])
+    stats = compute_min_max(td, ["x"])
+    norm = MinMaxNormalize(stats)
+    assert norm(td.clone())["x"].tolist() == [[-1.0, 0.0], [1.0, 0.0]]
+    with pytest.raises(ValueError, match="max < min"):
+        MinMaxNormalize({"x": (torch.ones(2), torch.zeros(2))})
+    with pytest.raises(ValueError, match="NaN"):
+        MinMaxNormalize({"x": (torch.tensor([float("nan")]), torch.ones(1))})
+    with pytest.raises(KeyError, match="'x' missing"):
+        norm(TensorDict({"y": torch.zeros(2, 2)}, [2]))
+    with pytest.raises(ValueError, match="last dim 3"):
+        norm.normalize("x", torch.zeros(3))
+    with pytest.raises(KeyError, match="no statistics"):
+        MinMaxNormalize.from_dataset(type("D", (), {"stats": {}})(), {"x": "x"})
