@@ -1,0 +1,286 @@
+"""A small, replaceable trainer: replay buffer -> noisers -> NowWAMLoss -> AdamW.
+
+Every piece is a plain object the user can swap: the replay buffer (any TorchRL
+buffer whose ``sample()`` returns a TensorDict batch), the loss (any
+``LossModule`` returning ``loss_*`` terms), the logger (any TorchRL logger) and
+the evaluation hook (any callable).
+
+Randomness is a pure function of ``(seed, step)``: the batch comes from an
+:class:`~nowwam.training.EpochShuffleSampler` and the visual/action noise from a
+generator seeded per step. This makes resume exact and lets ``torchrun``
+processes draw the same global batch and noise, each training on its own
+slice, with gradients averaged across ranks.
+"""
+from __future__ import annotations
+
+import math
+import os
+import random
+import time
+from pathlib import Path
+from typing import Any, Callable
+
+import numpy as np
+import torch
+import torch.distributed as dist
+from tensordict import TensorDictBase
+from torch import nn
+from torch.optim.swa_utils import AveragedModel, get_ema_multi_avg_fn
+from tqdm.auto import tqdm
+
+from nowwam.training.checkpoint import latest_checkpoint, load_checkpoint, save_checkpoint
+from nowwam.training.config import ExperimentConfig
+
+__all__ = ["Trainer", "lr_lambda"]
+
+
+def lr_lambda(warmup_steps: int, total_steps: int, schedule: str, min_ratio: float = 0.0) -> Callable[[int], float]:
+    """Linear warm-up, then constant or cosine decay to ``min_ratio``.
+
+    Examples:
+        >>> f = lr_lambda(2, 10, "cosine")
+        >>> [round(f(s), 2) for s in (0, 1, 2, 6, 10)]
+        [0.5, 1.0, 1.0, 0.5, 0.0]
+    """
+    if schedule not in ("constant", "cosine"):
+        raise ValueError(f"unknown LR schedule {schedule!r}; expected 'constant' or 'cosine'")
+
+    def f(step: int) -> float:
+        if step < warmup_steps:
+            return (step + 1) / warmup_steps
+        if schedule == "constant":
+            return 1.0
+        progress = min(1.0, (step - warmup_steps) / max(1, total_steps - warmup_steps))
+        return min_ratio + (1 - min_ratio) * 0.5 * (1 + math.cos(math.pi * progress))
+
+    return f
+
+
+def _dist_info() -> tuple[int, int]:
+    if dist.is_available() and dist.is_initialized():
+        return dist.get_rank(), dist.get_world_size()
+    return int(os.environ.get("RANK", 0)), int(os.environ.get("WORLD_SIZE", 1))
+
+
+class Trainer:
+    """Train a NowWAM objective.
+
+    Args:
+        loss: the objective (``NowWAMLoss``); its ``model`` is optimised.
+        replay_buffer: yields the *global* batch on ``sample()``; give it an
+            :class:`EpochShuffleSampler` for exact resume.
+        cfg: the experiment config (``optim`` and ``train`` sections are used).
+        logger: optional TorchRL logger (``CSVLogger``, ``TensorboardLogger``,
+            ``WandbLogger``); rank 0 logs.
+        eval_fn: optional ``eval_fn(model, step) -> dict[str, float]`` called every
+            ``train.eval_every`` steps with the EMA weights (or the live ones).
+        batch_transform: optional callable applied to each sampled global
+            batch before noising (e.g. image augmentation).
+        extra_state: modules saved with every checkpoint (e.g. the action/state
+            normalisers, so evaluation un-normalises exactly as training did).
+    """
+
+    def __init__(
+        self,
+        loss: nn.Module,
+        replay_buffer,
+        cfg: ExperimentConfig,
+        *,
+        logger=None,
+        eval_fn: Callable[[nn.Module, int], dict[str, float]] | None = None,
+        batch_transform: Callable[[TensorDictBase], TensorDictBase] | None = None,
+        extra_state: dict[str, nn.Module] | None = None,
+    ) -> None:
+        self.cfg = cfg
+        self.rank, self.world_size = _dist_info()
+        if self.world_size > 1 and not dist.is_initialized():
+            dist.init_process_group("nccl" if torch.cuda.is_available() else "gloo")
+        tc = cfg.train
+        if tc.batch_size % (self.world_size * tc.grad_accum):
+            raise ValueError(
+                f"train.batch_size={tc.batch_size} must be divisible by world_size ({self.world_size}) x "
+                f"grad_accum ({tc.grad_accum})."
+            )
+        device = tc.device
+        if device == "auto":
+            device = "cuda" if torch.cuda.is_available() else "cpu"
+        if device == "cuda" and self.world_size > 1:
+            device = f"cuda:{int(os.environ.get('LOCAL_RANK', 0))}"
+        self.device = torch.device(device)
+        self.loss = loss.to(self.device)
+        self.model = loss.model
+        self.rb = replay_buffer
+        self.logger = logger if self.rank == 0 else None
+        self.eval_fn = eval_fn
+        self.batch_transform = batch_transform
+        self.extra_state = extra_state or {}
+        oc = cfg.optim
+        params = [p for p in self.model.parameters() if p.requires_grad]
+        self.optimizer = torch.optim.AdamW(params, lr=oc.lr, betas=tuple(oc.betas), weight_decay=oc.weight_decay)
+        self.scheduler = torch.optim.lr_scheduler.LambdaLR(
+            self.optimizer, lr_lambda(oc.warmup_steps, tc.steps, oc.schedule, oc.min_lr_ratio)
+        )
+        self.ema = None
+        if oc.ema_decay is not None:
+            self.ema = AveragedModel(self.model, multi_avg_fn=get_ema_multi_avg_fn(oc.ema_decay), use_buffers=True)
+        self.step = 0
+        self.out_dir = Path(tc.out_dir)
+        self.history: list[dict[str, float]] = []
+
+    # -- checkpointing -----------------------------------------------------------
+    def state_dict(self) -> dict[str, Any]:
+        sampler = getattr(self.rb, "sampler", None)
+        return {
+            "step": self.step,
+            "config": self.cfg.to_dict(),
+            "loss": self.loss.state_dict(),
+            "optimizer": self.optimizer.state_dict(),
+            "scheduler": self.scheduler.state_dict(),
+            "ema": self.ema.state_dict() if self.ema is not None else None,
+            "sampler": sampler.state_dict() if sampler is not None else None,
+            "extra": {k: m.state_dict() for k, m in self.extra_state.items()},
+            "rng": {
+                "torch": torch.get_rng_state(),
+                "numpy": np.random.get_state(),
+                "python": random.getstate(),
+                "cuda": torch.cuda.get_rng_state_all() if torch.cuda.is_available() else None,
+            },
+        }
+
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        self.loss.load_state_dict(state["loss"])
+        self.optimizer.load_state_dict(state["optimizer"])
+        self.scheduler.load_state_dict(state["scheduler"])
+        if self.ema is not None and state.get("ema") is not None:
+            self.ema.load_state_dict(state["ema"])
+        sampler = getattr(self.rb, "sampler", None)
+        if sampler is not None and state.get("sampler") is not None:
+            sampler.load_state_dict(state["sampler"])
+        for k, m in self.extra_state.items():
+            if k in state.get("extra", {}):
+                m.load_state_dict(state["extra"][k])
+        rng = state["rng"]
+        torch.set_rng_state(rng["torch"])
+        np.random.set_state(rng["numpy"])
+        random.setstate(rng["python"])
+        if rng.get("cuda") is not None and torch.cuda.is_available():
+            torch.cuda.set_rng_state_all(rng["cuda"])
+        self.step = int(state["step"])
+
+    def save(self) -> Path | None:
+        """Atomically write ``out_dir/checkpoints/step_<N>.pt`` (rank 0)."""
+        if self.rank != 0:
+            return None
+        return save_checkpoint(self.state_dict(), self.out_dir / "checkpoints", self.step, self.cfg.train.keep_last)
+
+    def maybe_resume(self) -> bool:
+        """Load the newest checkpoint in ``out_dir`` if there is one."""
+        path = latest_checkpoint(self.out_dir / "checkpoints")
+        if path is None:
+            return False
+        self.load_state_dict(load_checkpoint(path))
+        return True
+
+    @property
+    def eval_model(self) -> nn.Module:
+        """The weights to evaluate: the EMA copy when enabled."""
+        return self.ema.module if self.ema is not None else self.model
+
+    # -- one optimisation step -------------------------------------------------------
+    def _noised_global_batch(self) -> TensorDictBase:
+        batch = self.rb.sample(self.cfg.train.batch_size)
+        if self.batch_transform is not None:
+            batch = self.batch_transform(batch)
+        # noise drawn once for the global batch from a (seed, step) generator:
+        # identical on every rank and across resumes
+        gen = torch.Generator().manual_seed(self.cfg.train.seed * 1_000_003 + self.step)
+        for noiser in (self.loss.visual_noiser, self.loss.action_noiser):
+            noiser.generator = gen
+        if not self.loss.apply_noiser:
+            batch = self.loss.action_noiser(self.loss.visual_noiser(batch))
+        return batch
+
+    def train_step(self) -> dict[str, float]:
+        tc = self.cfg.train
+        batch = self._noised_global_batch()
+        local = batch.shape[0] // self.world_size
+        shard = batch[self.rank * local : (self.rank + 1) * local].to(self.device)
+        micro = local // tc.grad_accum
+        self.model.train()
+        self.optimizer.zero_grad(set_to_none=True)
+        totals: dict[str, float] = {}
+        use_bf16 = tc.bf16 and self.device.type == "cuda"
+        for i in range(tc.grad_accum):
+            part = shard[i * micro : (i + 1) * micro]
+            with torch.autocast("cuda", dtype=torch.bfloat16, enabled=use_bf16):
+                out = self.loss(part)
+            total = sum(v for k, v in out.items() if k.startswith("loss_"))
+            (total / tc.grad_accum).backward()
+            for k, v in out.items():
+                totals[k] = totals.get(k, 0.0) + float(v.detach()) / tc.grad_accum
+        if self.world_size > 1:
+            self._average_gradients(totals)
+        grad_norm = torch.nn.utils.clip_grad_norm_(self.model.parameters(), self.cfg.optim.grad_clip)
+        lr = self.optimizer.param_groups[0]["lr"]  # the rate this step used
+        self.optimizer.step()
+        self.scheduler.step()
+        if self.ema is not None:
+            self.ema.update_parameters(self.model)
+        self.step += 1
+        totals["loss"] = sum(v for k, v in totals.items() if k.startswith("loss_"))
+        totals["grad_norm"] = float(grad_norm)
+        totals["lr"] = lr
+        return totals
+
+    def _average_gradients(self, totals: dict[str, float]) -> None:
+        # plain data-parallel all-reduce; every rank holds every gradient (zeros if unused)
+        for p in self.model.parameters():
+            if p.requires_grad:
+                if p.grad is None:
+                    p.grad = torch.zeros_like(p)
+                dist.all_reduce(p.grad)
+                p.grad /= self.world_size
+        stats = torch.tensor(list(totals.values()), dtype=torch.float64)
+        dist.all_reduce(stats)
+        for k, v in zip(list(totals), (stats / self.world_size).tolist()):
+            totals[k] = v
+
+    # -- loop ---------------------------------------------------------------------------
+    def train(self) -> list[dict[str, float]]:
+        """Run until ``train.steps``; returns the per-step metrics of this call."""
+        tc = self.cfg.train
+        if tc.resume:
+            self.maybe_resume()
+        bar = tqdm(total=tc.steps, initial=self.step, disable=self.rank != 0, desc="train", dynamic_ncols=True)
+        t0, n0 = time.perf_counter(), self.step
+        run: list[dict[str, float]] = []
+        while self.step < tc.steps:
+            metrics = self.train_step()
+            metrics["step"] = self.step
+            run.append(metrics)
+            self.history.append(metrics)
+            rate = (self.step - n0) * tc.batch_size / max(time.perf_counter() - t0, 1e-9)
+            bar.update(1)
+            bar.set_postfix(loss=f"{metrics['loss']:.4f}", lr=f"{metrics['lr']:.2e}", samples_s=f"{rate:.1f}")
+            if self.logger is not None and (self.step % tc.log_every == 0 or self.step == tc.steps):
+                for k, v in metrics.items():
+                    if k != "step":
+                        self.logger.log_scalar(f"train/{k}", v, step=self.step)
+            if tc.ckpt_every and (self.step % tc.ckpt_every == 0 or self.step == tc.steps):
+                self.save()
+            if self.eval_fn is not None and tc.eval_every and self.step % tc.eval_every == 0:
+                self._evaluate()
+        bar.close()
+        return run
+
+    def _evaluate(self) -> None:
+        if self.rank != 0:
+            return
+        model = self.eval_model
+        was_training = model.training
+        model.eval()
+        results = self.eval_fn(model, self.step) or {}
+        model.train(was_training)
+        if self.logger is not None:
+            for k, v in results.items():
+                self.logger.log_scalar(f"eval/{k}", float(v), step=self.step)

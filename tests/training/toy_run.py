@@ -1,0 +1,65 @@
+"""A deterministic tiny training run used by the trainer tests (also under torchrun).
+
+Usage: python toy_run.py OUT_DIR STEPS [CKPT_EVERY] [SLEEP_S]
+Prints one JSON line per step: {"step": k, "loss": ...} (rank 0 only).
+"""
+from __future__ import annotations
+
+import json
+import sys
+import time
+
+import torch
+from tensordict import TensorDict
+from torchrl.data import LazyTensorStorage, ReplayBuffer
+
+from nowwam.training import EpochShuffleSampler, ExperimentConfig, Trainer, build_loss, build_model
+
+
+def toy_dataset(model, n: int = 16) -> TensorDict:
+    g = torch.Generator().manual_seed(123)
+    bb = model.backbone
+    mask = torch.ones(n, 6, dtype=torch.bool)
+    mask[::2, 4:] = False
+    return TensorDict(
+        {
+            "observation": {
+                "latent": torch.randn(n, bb.latent_channels, 2, 4, generator=g),
+                "state": torch.randn(n, bb.state_dim, generator=g),
+                "text_embeds": torch.randn(n, 6, bb.text_dim, generator=g) * mask[..., None],
+                "text_mask": mask,
+            },
+            "vla_action": {"chunk": torch.rand(n, model.chunk_size, model.action_dim, generator=g) * 2 - 1},
+            "action_is_pad": torch.zeros(n, model.chunk_size, dtype=torch.bool),
+        },
+        batch_size=[n],
+    )
+
+
+def make_trainer(out_dir: str, steps: int, ckpt_every: int = 0) -> Trainer:
+    cfg = ExperimentConfig()
+    cfg.model.chunk_size = 4
+    cfg.optim.lr, cfg.optim.warmup_steps, cfg.optim.ema_decay = 3e-3, 2, 0.9
+    cfg.train.steps, cfg.train.batch_size, cfg.train.ckpt_every = steps, 4, ckpt_every
+    cfg.train.out_dir, cfg.train.device, cfg.train.keep_last = out_dir, "cpu", 2
+    torch.manual_seed(0)  # model init, identical on every rank
+    model = build_model(cfg.model)
+    loss = build_loss(model, cfg.loss, apply_noiser=False)
+    rb = ReplayBuffer(storage=LazyTensorStorage(16), sampler=EpochShuffleSampler(seed=7), batch_size=4)
+    rb.extend(toy_dataset(model))
+    return Trainer(loss, rb, cfg)
+
+
+if __name__ == "__main__":
+    out, steps = sys.argv[1], int(sys.argv[2])
+    ckpt_every = int(sys.argv[3]) if len(sys.argv) > 3 else 0
+    sleep_s = float(sys.argv[4]) if len(sys.argv) > 4 else 0.0
+    trainer = make_trainer(out, steps, ckpt_every)
+    trainer.maybe_resume()
+    while trainer.step < steps:
+        m = trainer.train_step()
+        if ckpt_every and trainer.step % ckpt_every == 0:
+            trainer.save()
+        if trainer.rank == 0:
+            print(json.dumps({"step": trainer.step, "loss": m["loss"]}), flush=True)
+        time.sleep(sleep_s)
