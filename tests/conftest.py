@@ -7,6 +7,10 @@ from tensordict import TensorDict
 
 from nowwam.modules.backbones import BACKBONES
 
+# The test models are tiny: intra-op threading only adds synchronisation
+# overhead (10x slower on a loaded 2-core machine), so run them single-threaded.
+torch.set_num_threads(1)
+
 
 @pytest.fixture(autouse=True)
 def _seed():
