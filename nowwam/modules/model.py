@@ -28,7 +28,8 @@ class NowWAM(nn.Module):
     Args:
         backbone: any :class:`~nowwam.modules.backbones.GenerativeBackbone`.
         head: ``"regression"`` (LIBERO), ``"flow"`` (RoboCasa) or an ActionHead.
-        expert_width: the action DiT's hidden size (authors: 1024 / 1280).
+        expert_width: the action DiT's hidden size; None takes the backbone's
+            ``default_expert_width`` (the authors': 1024 for FLUX.2, 1280 for Z-Image).
         action_dim, chunk_size: the action chunk's shape (default 16 x 7).
         head_kwargs: options of the head (``num_steps``, ``shift`` for flow).
 
@@ -45,7 +46,7 @@ class NowWAM(nn.Module):
         backbone: GenerativeBackbone,
         *,
         head: str | ActionHead = "regression",
-        expert_width: int = 1024,
+        expert_width: int | None = None,
         action_dim: int = 7,
         chunk_size: int = 16,
         head_kwargs: dict | None = None,
@@ -53,7 +54,12 @@ class NowWAM(nn.Module):
         super().__init__()
         self.backbone = backbone
         self.expert = ActionExpert(
-            ActionExpertConfig.for_backbone(backbone, width=expert_width, action_dim=action_dim, chunk_size=chunk_size)
+            ActionExpertConfig.for_backbone(
+                backbone,
+                width=backbone.default_expert_width if expert_width is None else expert_width,
+                action_dim=action_dim,
+                chunk_size=chunk_size,
+            )
         )
         self.head = make_action_head(head, **(head_kwargs or {}))
 

@@ -4,6 +4,7 @@ from __future__ import annotations
 from nowwam.modules.backbones.base import BackboneOutput, GenerativeBackbone, insert_state_token
 from nowwam.modules.backbones.flux2 import Flux2Backbone, prune_flux2
 from nowwam.modules.backbones.recording import KVRecorder, LayerRecord
+from nowwam.modules.backbones.zimage import ZImageBackbone, prune_zimage
 
 __all__ = [
     "BackboneOutput",
@@ -15,18 +16,20 @@ __all__ = [
     "make_backbone",
     "insert_state_token",
     "prune_flux2",
+    "ZImageBackbone",
+    "prune_zimage",
 ]
 
 #: name -> backbone class; a new backbone registers itself here.
-BACKBONES: dict[str, type[GenerativeBackbone]] = {"flux2": Flux2Backbone}
+BACKBONES: dict[str, type[GenerativeBackbone]] = {"flux2": Flux2Backbone, "zimage": ZImageBackbone}
 
 
 def make_backbone(name: str, pretrained: str | None = None, **kwargs) -> GenerativeBackbone:
     """Build a backbone by family name: tiny random when ``pretrained`` is None.
 
     Examples:
-        >>> make_backbone("flux2").family
-        'flux2'
+        >>> make_backbone("flux2").family, make_backbone("zimage").family
+        ('flux2', 'zimage')
     """
     if name not in BACKBONES:
         raise ValueError(f"unknown backbone {name!r}; available: {sorted(BACKBONES)}.")

@@ -102,6 +102,8 @@ class GenerativeBackbone(nn.Module, ABC):
     state_dim: int | None
     #: short name used in configs and cache keys ("flux2", "zimage", ...)
     family: str = "generic"
+    #: the authors' action-expert width for this family (FLUX.2-klein: 1024, Z-Image: 1280)
+    default_expert_width: int = 1024
 
     def _init_state_projection(self, state_dim: int | None) -> None:
         self.state_dim = state_dim

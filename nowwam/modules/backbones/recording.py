@@ -6,7 +6,8 @@ forking the backbone, we install these processors with diffusers'
 ``set_attn_processor``: they run the exact same operations as the stock
 processors (so the backbone output is bit-identical) and additionally hand
 ``(key, value)`` to a :class:`KVRecorder` passed through
-``joint_attention_kwargs``.
+``joint_attention_kwargs`` (FLUX.2) or through a :class:`RecorderSlot` the
+processor holds (Z-Image, whose blocks do not forward extra attention kwargs).
 """
 from __future__ import annotations
 
@@ -20,12 +21,15 @@ from diffusers.models.transformers.transformer_flux2 import (
     Flux2ParallelSelfAttnProcessor,
     _get_qkv_projections,
 )
+from diffusers.models.transformers.transformer_z_image import ZSingleStreamAttnProcessor
 
 __all__ = [
     "KVRecorder",
     "LayerRecord",
     "RecordingFlux2AttnProcessor",
     "RecordingFlux2ParallelSelfAttnProcessor",
+    "RecorderSlot",
+    "RecordingZImageAttnProcessor",
 ]
 
 
@@ -179,3 +183,93 @@ class RecordingFlux2ParallelSelfAttnProcessor(Flux2ParallelSelfAttnProcessor):
         hidden_states = torch.cat([hidden_states, mlp_hidden_states], dim=-1)
         return attn.to_out(hidden_states)
 
+
+
+class RecorderSlot:
+    """Where a backbone puts the :class:`KVRecorder` of the pass in progress.
+
+    Z-Image's transformer blocks call their attention with a fixed set of
+    arguments, so a recorder cannot travel through attention kwargs. The
+    backbone owns one slot, hands it to every recording processor, fills it
+    for the duration of a pass and empties it afterwards (so a stock forward of
+    the transformer, or a gradient-checkpoint recomputation during backward,
+    records nothing).
+    """
+
+    def __init__(self) -> None:
+        self.recorder: KVRecorder | None = None
+
+
+class RecordingZImageAttnProcessor(ZSingleStreamAttnProcessor):
+    """Z-Image single-stream processor that records post-RoPE keys/values.
+
+    Mirrors :class:`diffusers.models.transformers.transformer_z_image.ZSingleStreamAttnProcessor`
+    line for line; only the ``recorder.record`` call is added. The recorder is
+    read from ``slot`` (see :class:`RecorderSlot`).
+    """
+
+    def __init__(self, layer_index: int, slot: RecorderSlot) -> None:
+        super().__init__()
+        self.layer_index = layer_index
+        self.slot = slot
+
+    def __call__(
+        self,
+        attn,
+        hidden_states: torch.Tensor,
+        encoder_hidden_states: torch.Tensor | None = None,
+        attention_mask: torch.Tensor | None = None,
+        freqs_cis: torch.Tensor | None = None,
+    ) -> torch.Tensor:
+        query = attn.to_q(hidden_states)
+        key = attn.to_k(hidden_states)
+        value = attn.to_v(hidden_states)
+
+        query = query.unflatten(-1, (attn.heads, -1))
+        key = key.unflatten(-1, (attn.heads, -1))
+        value = value.unflatten(-1, (attn.heads, -1))
+
+        if attn.norm_q is not None:
+            query = attn.norm_q(query)
+        if attn.norm_k is not None:
+            key = attn.norm_k(key)
+
+        def apply_rotary_emb(x_in: torch.Tensor, freqs_cis: torch.Tensor) -> torch.Tensor:
+            with torch.amp.autocast("cuda", enabled=False):
+                x = torch.view_as_complex(x_in.float().reshape(*x_in.shape[:-1], -1, 2))
+                freqs_cis = freqs_cis.unsqueeze(2)
+                x_out = torch.view_as_real(x * freqs_cis).flatten(3)
+                return x_out.type_as(x_in)
+
+        if freqs_cis is not None:
+            query = apply_rotary_emb(query, freqs_cis)
+            key = apply_rotary_emb(key, freqs_cis)
+
+        dtype = query.dtype
+        query, key = query.to(dtype), key.to(dtype)
+
+        if attention_mask is not None and attention_mask.ndim == 2:
+            attention_mask = attention_mask[:, None, None, :]
+
+        out = dispatch_attention_fn(
+            query,
+            key,
+            value,
+            attn_mask=attention_mask,
+            dropout_p=0.0,
+            is_causal=False,
+            backend=self._attention_backend,
+            parallel_config=self._parallel_config,
+        )
+        recorder = self.slot.recorder
+        if recorder is not None:
+            recorder.record(self.layer_index, query, key, value, out)
+
+        hidden_states = out.flatten(2, 3)
+        hidden_states = hidden_states.to(dtype)
+
+        output = attn.to_out[0](hidden_states)
+        if len(attn.to_out) > 1:  # dropout
+            output = attn.to_out[1](output)
+
+        return output
