@@ -23,9 +23,11 @@ __all__ = ["NowWAMActor", "make_nowwam_policy"]
 
 
 class _Normalizer(Protocol):
-    def normalize(self, x: torch.Tensor) -> torch.Tensor: ...
+    """Keyed statistics, e.g. :class:`nowwam.data.MinMaxNormalize`."""
 
-    def unnormalize(self, x: torch.Tensor) -> torch.Tensor: ...
+    def normalize(self, key: NestedKey, x: torch.Tensor) -> torch.Tensor: ...
+
+    def unnormalize(self, key: NestedKey, x: torch.Tensor) -> torch.Tensor: ...
 
 
 class NowWAMActor(TensorDictModuleBase):
@@ -38,9 +40,11 @@ class NowWAMActor(TensorDictModuleBase):
 
     Args:
         model: a trained :class:`~nowwam.modules.NowWAM`.
-        state_normalizer / action_normalizer: optional objects with
-            ``normalize`` / ``unnormalize`` (the training statistics), applied to
-            the state before and to the actions after the model.
+        normalizer: optional keyed normaliser with the training statistics
+            (``normalize(key, x)`` / ``unnormalize(key, x)``, e.g.
+            :class:`nowwam.data.MinMaxNormalize` restored from the checkpoint):
+            the state is normalised under ``state_key`` before the model and the
+            chunk un-normalised under ``chunk_key`` after it.
         generator: optional ``torch.Generator`` for the head's noise.
         no_grad: run under ``torch.no_grad`` (default True).
 
@@ -65,8 +69,7 @@ class NowWAMActor(TensorDictModuleBase):
         state_key: NestedKey | None = STATE_KEY,
         chunk_key: NestedKey = ACTION_CHUNK_KEY,
         action_key: NestedKey | None = ACTION_KEY,
-        state_normalizer: _Normalizer | None = None,
-        action_normalizer: _Normalizer | None = None,
+        normalizer: _Normalizer | None = None,
         generator: torch.Generator | None = None,
         no_grad: bool = True,
     ) -> None:
@@ -76,8 +79,7 @@ class NowWAMActor(TensorDictModuleBase):
         self.state_key, self.chunk_key, self.action_key = state_key, chunk_key, action_key
         self.in_keys = [latent_key, text_embeds_key, text_mask_key] + ([state_key] if state_key is not None else [])
         self.out_keys = [chunk_key] + ([action_key] if action_key is not None else [])
-        self.state_normalizer = state_normalizer
-        self.action_normalizer = action_normalizer
+        self.normalizer = normalizer
         self.generator = generator
         self.no_grad = no_grad
 
@@ -116,13 +118,13 @@ class NowWAMActor(TensorDictModuleBase):
         state = inputs["state"]
         if state is not None:
             state = state.float()
-            if self.state_normalizer is not None:
-                state = self.state_normalizer.normalize(state)
+            if self.normalizer is not None:
+                state = self.normalizer.normalize(self.state_key, state)
         chunk = self.model.act(
             inputs["latent"].float(), inputs["text"].float(), inputs["mask"].bool(), state, generator=self.generator
         )
-        if self.action_normalizer is not None:
-            chunk = self.action_normalizer.unnormalize(chunk)
+        if self.normalizer is not None:
+            chunk = self.normalizer.unnormalize(self.chunk_key, chunk)
         chunk = chunk.reshape(*batch, *chunk.shape[1:])
         td.set(self.chunk_key, chunk)
         if self.action_key is not None:

@@ -22,6 +22,7 @@ def build_model(cfg: ModelConfig, *, text_dim: int | None = None) -> NowWAM:
     """
     kwargs: dict = {"state_dim": cfg.state_dim}
     if cfg.pretrained is None:
+        kwargs.update(cfg.tiny_kwargs)
         if text_dim is not None:
             kwargs[{"flux2": "joint_attention_dim", "zimage": "cap_feat_dim"}.get(cfg.backbone, "text_dim")] = text_dim
     else:

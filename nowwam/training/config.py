@@ -26,6 +26,7 @@ class ModelConfig:
     keep_double: int | None = None  #: FLUX.2 pruning (authors: 5)
     keep_single: int | None = None  #: FLUX.2 pruning (authors: 10)
     keep_layers: int | None = None  #: Z-Image pruning
+    tiny_kwargs: dict = field(default_factory=dict)  #: config overrides of the tiny random backbone
     expert_width: int = 32
     head: str = "regression"  #: "regression" | "flow"
     flow_steps: int = 4

@@ -72,10 +72,12 @@ def test_chunk_execution_replans_every_12_steps(backbone_name):
 
 def test_actor_normalizers_and_errors():
     class Scale:
-        def normalize(self, x):
+        def normalize(self, key, x):
+            assert key == ("observation", "state")
             return x / 2
 
-        def unnormalize(self, x):
+        def unnormalize(self, key, x):
+            assert key == ("vla_action", "chunk")
             return x * 10
 
     model = NowWAM.tiny(chunk_size=4).eval()
@@ -87,7 +89,7 @@ def test_actor_normalizers_and_errors():
     }
     g = lambda: torch.Generator().manual_seed(0)  # noqa: E731
     plain = NowWAMActor(model, generator=g())(TensorDict({"observation": obs}, [2]))
-    scaled = NowWAMActor(model, action_normalizer=Scale(), generator=g())(TensorDict({"observation": obs}, [2]))
+    scaled = NowWAMActor(model, normalizer=Scale(), generator=g())(TensorDict({"observation": obs}, [2]))
     torch.testing.assert_close(scaled["vla_action", "chunk"], plain["vla_action", "chunk"] * 10)
     with pytest.raises(KeyError, match="text_embeds"):
         NowWAMActor(model)(TensorDict({"observation": {k: v for k, v in obs.items() if k != "text_embeds"}}, [2]))

@@ -1,0 +1,393 @@
+"""Generate scripted LIBERO demonstrations in the LeRobot v2.x layout.
+
+Each attempt resets the task to one of its benchmark init states, lets the
+scene settle (no-op steps, gripper open, not recorded), and runs
+:class:`~nowwam.demos.scripted_expert.PickPlaceExpert` until the env reports
+success or the step limit. Only successful episodes are written.
+
+Rendering dominates the cost on CPU (~0.1-0.2 s per camera frame against
+~15 ms per control step), so an attempt runs without cameras and saves the
+physics state of every stored step; only a successful attempt is rendered,
+by setting those states back one by one (no re-simulation, so nothing can
+diverge). ``frame_stride=k`` stores every k-th control step.
+
+Stored per frame (the LeRobot LIBERO schema, ``physical-intelligence/libero``):
+
+* ``image`` / ``wrist_image``: agent-view and wrist cameras, ``uint8 [H, W, 3]``,
+  rotated 180 degrees like the standard LIBERO loop and
+  :func:`nowwam.envs.make_libero_env` (``flip_image=True``);
+* ``state``: eef position (3) + axis-angle (3) + gripper qpos (2), ``float32``;
+* ``actions``: the expert's 7-dim OSC_POSE command at that step, ``float32``
+  (delta position 3, delta axis-angle 3, gripper -1 open / +1 close);
+* ``timestamp``, ``frame_index``, ``episode_index``, ``index``, ``task_index``
+  (written by :class:`nowwam.data.LeRobotWriter`).
+
+With ``frame_stride > 1`` the stored action is still the single-step command
+issued at the stored frame (the observation -> action mapping stays exact;
+consecutive stored actions are ``k`` control steps apart).
+
+CLI::
+
+    python -m nowwam.demos.generate --suite libero_object --tasks 0 1 --episodes 5 --out DIR
+
+A ``generation_report.json`` next to ``meta/`` records attempts and successes per task.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from nowwam.demos.scripted_expert import ExpertConfig, Phase, PickPlaceExpert
+
+__all__ = ["TaskSpec", "EpisodeResult", "GenerationReport", "LiberoTask", "run_episode", "generate_demos", "main"]
+
+#: LIBERO's control frequency (Hz): one action per 50 ms.
+CONTROL_FREQ = 20
+CAMERAS = {"image": "agentview", "wrist_image": "robot0_eye_in_hand"}
+_NOOP = np.array([0.0, 0.0, 0.0, 0.0, 0.0, 0.0, -1.0])
+
+
+@dataclass
+class TaskSpec:
+    """One LIBERO task: suite, index, instruction and init states."""
+
+    suite: str
+    task_id: int
+    instruction: str
+    bddl_file: str
+    init_states: np.ndarray
+
+
+@dataclass
+class EpisodeResult:
+    """Outcome of one expert rollout.
+
+    Attributes:
+        success: the env's ``_check_success()`` became true.
+        steps: control steps taken (settling excluded).
+        frames: stored features ``{name: [T, ...] array}`` (empty when not recording).
+        log: the expert's phase log.
+    """
+
+    success: bool
+    steps: int
+    frames: dict[str, np.ndarray] = field(default_factory=dict)
+    log: list[str] = field(default_factory=list)
+
+
+@dataclass
+class GenerationReport:
+    """Per-task attempts / successes of :func:`generate_demos`."""
+
+    tasks: list[dict] = field(default_factory=list)
+
+    def summary(self) -> str:
+        lines = [f"{'suite':15s} {'task':>4s} {'ok':>3s}/{'try':<3s} {'rate':>5s}  instruction"]
+        for t in self.tasks:
+            rate = t["successes"] / max(t["attempts"], 1)
+            lines.append(f"{t['suite']:15s} {t['task_id']:4d} {t['successes']:3d}/{t['attempts']:<3d} {rate:5.0%}  {t['instruction']}")
+        return "\n".join(lines)
+
+
+def _setup_libero() -> None:
+    from nowwam.envs._mujoco_gl import ensure_headless_gl
+    from nowwam.envs.paths import ASSETS_ENV_VAR, configure_libero_paths
+
+    ensure_headless_gl()
+    if os.environ.get(ASSETS_ENV_VAR):
+        configure_libero_paths(assets=os.environ[ASSETS_ENV_VAR])
+    from torchrl.envs.libs.libero import _ensure_libero_config
+
+    _ensure_libero_config()
+
+
+def task_spec(suite: str, task_id: int) -> TaskSpec:
+    """Look up a LIBERO task (instruction, BDDL file, init states)."""
+    _setup_libero()
+    from libero.libero import benchmark, get_libero_path
+
+    suites = benchmark.get_benchmark_dict()
+    if suite not in suites:
+        raise ValueError(f"unknown LIBERO suite {suite!r}; available: {sorted(suites)}")
+    bench = suites[suite]()
+    if not 0 <= int(task_id) < bench.n_tasks:
+        raise ValueError(f"task_id {task_id} out of range for {suite!r} ({bench.n_tasks} tasks)")
+    task = bench.get_task(int(task_id))
+    bddl = os.path.join(get_libero_path("bddl_files"), task.problem_folder, task.bddl_file)
+    if not os.path.isfile(bddl):
+        raise FileNotFoundError(f"BDDL file of {suite}/{task_id} not found: {bddl}")
+    # this distribution ships .npz init states; the benchmark loader reads both kinds
+    init_states = np.asarray(bench.get_task_init_states(int(task_id)))
+    return TaskSpec(suite, int(task_id), str(task.language), bddl, init_states)
+
+
+class LiberoTask:
+    """A LIBERO task env without camera observations (cameras are rendered on demand).
+
+    Args:
+        spec: the task.
+        max_steps: control-step limit per episode.
+        settle_steps: no-op steps after the init state (not recorded).
+        fast_render: turn reflections off (about half the render time; changes pixels).
+    """
+
+    def __init__(self, spec: TaskSpec, *, max_steps: int = 400, settle_steps: int = 10, fast_render: bool = False):
+        _setup_libero()
+        from libero.libero.envs import OffScreenRenderEnv
+
+        self.spec = spec
+        self.max_steps = int(max_steps)
+        self.settle_steps = int(settle_steps)
+        # no camera observables: physics steps stay ~15 ms; hard_reset=False
+        # keeps the compiled model between episodes (init states set everything)
+        self.env = OffScreenRenderEnv(
+            bddl_file_name=spec.bddl_file,
+            camera_heights=64,
+            camera_widths=64,
+            use_camera_obs=False,
+            hard_reset=False,
+            horizon=self.max_steps + self.settle_steps + 10,
+        )
+        self.fast_render = fast_render
+
+    def reset(self, init_index: int) -> dict:
+        """Reset to init state ``init_index`` (mod the number of states) and settle."""
+        self.env.reset()
+        obs = self.env.set_init_state(self.spec.init_states[init_index % len(self.spec.init_states)])
+        for _ in range(self.settle_steps):
+            obs, _, _, _ = self.env.step(_NOOP)
+        return obs
+
+    def render(self, camera: str, size: int) -> np.ndarray:
+        """``uint8 [size, size, 3]`` frame, rotated 180 degrees (LIBERO renders upside down)."""
+        sim = self.env.env.sim
+        if self.fast_render:
+            import mujoco
+
+            ctx = sim._render_context_offscreen
+            if ctx is not None:
+                ctx.scn.flags[mujoco.mjtRndFlag.mjRND_REFLECTION] = 0
+        img = sim.render(camera_name=camera, width=size, height=size)
+        return np.ascontiguousarray(img[::-1, ::-1])
+
+    def close(self) -> None:
+        self.env.close()
+
+
+def eef_state(obs: dict) -> np.ndarray:
+    """The 8-dim LeRobot LIBERO state from a robosuite observation dict.
+
+    Examples:
+        >>> obs = {"robot0_eef_pos": np.array([1.0, 2, 3]), "robot0_eef_quat": np.array([0.0, 0, 0, 1]),
+        ...        "robot0_gripper_qpos": np.array([0.04, -0.04])}
+        >>> eef_state(obs).tolist()
+        [1.0, 2.0, 3.0, 0.0, 0.0, 0.0, 0.03999999910593033, -0.03999999910593033]
+    """
+    import torch
+
+    from nowwam.envs.state import quat_xyzw_to_axis_angle
+
+    quat = torch.as_tensor(np.asarray(obs["robot0_eef_quat"], dtype=np.float64))
+    aa = quat_xyzw_to_axis_angle(quat).numpy()
+    return np.concatenate([obs["robot0_eef_pos"], aa, obs["robot0_gripper_qpos"]]).astype(np.float32)
+
+
+def run_episode(
+    task: LiberoTask,
+    init_index: int,
+    *,
+    expert_config: ExpertConfig | None = None,
+    record: bool = False,
+    image_size: int = 128,
+    frame_stride: int = 1,
+) -> EpisodeResult:
+    """Play the expert once from init state ``init_index``.
+
+    Args:
+        task: the task env.
+        init_index: benchmark init state.
+        expert_config: expert gains (its ``seed`` makes noisy rollouts replayable).
+        record: keep every ``frame_stride``-th frame; the cameras are rendered
+            after a successful episode from the saved physics states.
+        image_size: camera side when recording.
+        frame_stride: store every k-th control step.
+    """
+    if frame_stride < 1:
+        raise ValueError(f"frame_stride must be >= 1, got {frame_stride}")
+    obs = task.reset(init_index)
+    expert = PickPlaceExpert(task.env, expert_config)
+    expert.reset(obs)
+    sim = task.env.env.sim
+    states, eef, actions = [], [], []
+    success = False
+    steps = 0
+    for t in range(task.max_steps):
+        action = expert.act(obs)
+        if expert.phase is Phase.FAILED:
+            break
+        if record and t % frame_stride == 0:
+            # physics state only; frames are rendered afterwards, for successful episodes
+            states.append(sim.get_state().flatten())
+            eef.append(eef_state(obs))
+            actions.append(action.astype(np.float32))
+        obs, _, _, _ = task.env.step(action)
+        steps = t + 1
+        if task.env.check_success():
+            success = True
+            break
+    frames: dict[str, np.ndarray] = {}
+    if record and success and actions:
+        frames = {k: [] for k in CAMERAS}
+        for flat in states:
+            # the images of the recorded state: set it back and render (no stepping)
+            sim.set_state_from_flattened(flat)
+            sim.forward()
+            for feature, camera in CAMERAS.items():
+                frames[feature].append(task.render(camera, image_size))
+        frames = {k: np.stack(v) for k, v in frames.items()}
+        frames["state"] = np.stack(eef)
+        frames["actions"] = np.stack(actions)
+    return EpisodeResult(success, steps, frames, list(expert.log))
+
+
+def generate_demos(
+    suite: str,
+    task_ids: Sequence[int],
+    episodes: int,
+    out: str | os.PathLike,
+    *,
+    image_size: int = 128,
+    frame_stride: int = 1,
+    max_attempts: int | None = None,
+    init_offset: int = 0,
+    max_steps: int = 400,
+    settle_steps: int = 10,
+    video: bool = False,
+    mode: str = "create",
+    fps: float | None = None,
+    fast_render: bool = False,
+    noise: float = 0.0,
+    seed: int = 0,
+    verbose: bool = True,
+) -> GenerationReport:
+    """Write ``episodes`` successful demonstrations per task into a LeRobot dataset.
+
+    Args:
+        suite: LIBERO suite (``libero_object``, ``libero_spatial``, ...).
+        task_ids: task indices inside the suite.
+        episodes: successful episodes wanted per task.
+        out: dataset folder.
+        image_size: side of both camera images.
+        frame_stride: store every k-th control step.
+        max_attempts: attempts per task (default ``2 * episodes + 3``); each uses
+            the next init state.
+        init_offset: first init state.
+        max_steps: control-step limit per attempt.
+        settle_steps: no-op steps after the init state (not recorded).
+        video: store cameras as MP4 instead of PNG-in-parquet.
+        mode: :class:`~nowwam.data.LeRobotWriter` mode (``create`` / ``append`` / ``overwrite``).
+        fps: ``info.json`` fps. Default: the real rate, ``20 / frame_stride``.
+        fast_render: reflections off (faster; different pixels from the eval env).
+        noise: std of position-command noise (diverse demonstrations).
+        seed: base seed of the expert noise.
+        verbose: print one line per attempt.
+
+    Returns:
+        The per-task report (also written to ``out/generation_report.json``).
+    """
+    from nowwam.data.lerobot import LeRobotWriter
+
+    if episodes < 1:
+        raise ValueError(f"episodes must be >= 1, got {episodes}")
+    if image_size < 8:
+        raise ValueError(f"image_size must be >= 8, got {image_size}")
+    max_attempts = 2 * episodes + 3 if max_attempts is None else int(max_attempts)
+    fps = CONTROL_FREQ / frame_stride if fps is None else float(fps)
+    out = Path(out)
+    report = GenerationReport()
+    report_path = out / "generation_report.json"
+    if mode == "append" and report_path.exists():
+        report.tasks = json.loads(report_path.read_text()).get("tasks", [])
+    writer = LeRobotWriter(out, fps=fps, camera_features=list(CAMERAS), video=video, robot_type="panda", mode=mode)
+    settings = dict(image_size=image_size, frame_stride=frame_stride, max_steps=max_steps, settle_steps=settle_steps,
+                    noise=noise, fast_render=fast_render, fps=fps)
+    for task_id in task_ids:
+        spec = task_spec(suite, task_id)
+        task = LiberoTask(spec, max_steps=max_steps, settle_steps=settle_steps, fast_render=fast_render)
+        entry = {"suite": suite, "task_id": int(task_id), "instruction": spec.instruction, "attempts": 0, "successes": 0,
+                 "episode_indices": [], "init_states": [], "steps_per_episode": [],
+                 "settings": settings}
+        t0 = time.time()
+        try:
+            for attempt in range(max_attempts):
+                if entry["successes"] >= episodes:
+                    break
+                init = init_offset + attempt
+                cfg = ExpertConfig(noise=noise, seed=seed + 1000 * int(task_id) + init)
+                entry["attempts"] += 1
+                res = run_episode(task, init, expert_config=cfg, record=True, image_size=image_size, frame_stride=frame_stride)
+                if verbose:
+                    print(f"[{suite} {task_id}] init {init}: {'ok' if res.success else 'FAIL'} in {res.steps} steps "
+                          f"({res.log[-1] if res.log else ''})", flush=True)
+                if res.success:
+                    ep = writer.add_episode(res.frames, task=spec.instruction)
+                    entry["successes"] += 1
+                    entry["episode_indices"].append(ep)
+                    entry["init_states"].append(init % len(spec.init_states))
+                    entry["steps_per_episode"].append(res.steps)
+        finally:
+            task.close()
+        entry["seconds"] = round(time.time() - t0, 1)
+        report.tasks = [t for t in report.tasks if not (t["suite"] == suite and t["task_id"] == int(task_id) and mode != "append")]
+        report.tasks.append(entry)
+        out.mkdir(parents=True, exist_ok=True)
+        report_path.write_text(json.dumps({"tasks": report.tasks}, indent=1))
+    writer.close()
+    if verbose:
+        print(report.summary(), flush=True)
+    return report
+
+
+def _parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="python -m nowwam.demos.generate", description=__doc__.split("\n\n")[0])
+    p.add_argument("--suite", required=True, help="libero_object, libero_spatial, ...")
+    p.add_argument("--tasks", type=int, nargs="+", required=True, help="task indices inside the suite")
+    p.add_argument("--episodes", type=int, default=5, help="successful episodes per task")
+    p.add_argument("--out", required=True, help="dataset folder")
+    p.add_argument("--image-size", type=int, default=128)
+    p.add_argument("--frame-stride", type=int, default=1, help="store every k-th control step")
+    p.add_argument("--max-attempts", type=int, default=None)
+    p.add_argument("--init-offset", type=int, default=0)
+    p.add_argument("--max-steps", type=int, default=400)
+    p.add_argument("--settle-steps", type=int, default=10)
+    p.add_argument("--video", action="store_true", help="store cameras as MP4")
+    p.add_argument("--mode", choices=("create", "append", "overwrite"), default="create")
+    p.add_argument("--fps", type=float, default=None)
+    p.add_argument("--fast-render", action="store_true", help="reflections off (faster, different pixels)")
+    p.add_argument("--noise", type=float, default=0.0, help="std of position-command noise")
+    p.add_argument("--seed", type=int, default=0)
+    return p
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """CLI entry point; returns 0 when every task got all its episodes."""
+    args = _parser().parse_args(argv)
+    report = generate_demos(
+        args.suite, args.tasks, args.episodes, args.out, image_size=args.image_size, frame_stride=args.frame_stride,
+        max_attempts=args.max_attempts, init_offset=args.init_offset, max_steps=args.max_steps,
+        settle_steps=args.settle_steps, video=args.video, mode=args.mode, fps=args.fps,
+        fast_render=args.fast_render, noise=args.noise, seed=args.seed,
+    )
+    return 0 if all(t["successes"] >= args.episodes for t in report.tasks) else 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,255 @@
+"""Train NowWAM on LIBERO and evaluate it in the simulator.
+
+With no arguments this runs the *embedded default*, offline, on a CPU:
+
+1. scripted pick-and-place demonstrations of one LIBERO task are generated in the
+   real simulator (once; cached under ``--cache``),
+2. they are read back as a LeRobot dataset into a memory-mapped replay buffer,
+3. VAE latents and text features are precomputed once with tiny random
+   FLUX.2-shaped encoders (cached, verified),
+4. a tiny FLUX.2-shaped NowWAM is trained (current-frame denoising + action
+   regression, EMA),
+5. the EMA policy is evaluated for a few episodes in the simulator with chunk
+   execution (16 planned, 12 executed) and a success table is printed,
+
+and leaves a checkpoint, a loss-curve PNG, the evaluation records and a rollout
+video under ``--out``.
+
+With arguments it trains on your own data and weights, e.g.::
+
+    python tutorials/train_libero.py --dataset /data/libero_object_no_noops_lerobot \\
+        --preset libero_authors --pretrained /models/FLUX.2-klein-base-4B \\
+        --vae /models/FLUX.2-klein-base-4B --text-encoder /models/FLUX.2-klein-base-4B \\
+        --image-size 224 model.keep_double=5 model.keep_single=10
+
+    torchrun --nproc_per_node 8 tutorials/train_libero.py --dataset ... --preset libero_authors ...
+
+``--hdf5`` reads raw LIBERO HDF5 demos instead of a LeRobot folder;
+``--backbone zimage`` switches the backbone family (use a Z-Image VAE/text encoder).
+Any ``section.field=value`` argument overrides the config (see
+:mod:`nowwam.training.config`).
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import time
+from pathlib import Path
+
+import torch
+from tensordict import TensorDict
+from torchrl.envs.transforms import Compose
+from torchrl.record.loggers import CSVLogger
+
+from nowwam.data import MinMaxNormalize, build_cache, load_libero_hdf5, load_lerobot
+from nowwam.data.cache import GatherFromTable, frame_pixels
+from nowwam.keys import (
+    ACTION_CHUNK_KEY,
+    ACTION_DIM_MASK_KEY,
+    ACTION_IS_PAD_KEY,
+    ACTION_KEY,
+    STATE_KEY,
+    TEXT_EMBEDS_KEY,
+    TEXT_MASK_KEY,
+)
+from nowwam.modules.encoders import (
+    Flux2LatentEncoder,
+    LatentEncoderModule,
+    Qwen3TextEncoder,
+    TextEncoderModule,
+    ZImageLatentEncoder,
+)
+from nowwam.modules.policy import NowWAMActor, make_nowwam_policy
+from nowwam.training import PRESETS, EpochShuffleSampler, Trainer, apply_overrides, build_loss, build_model
+
+DEFAULT_CACHE = Path(os.environ.get("NOWWAM_CACHE", Path.home() / ".cache" / "nowwam"))
+
+
+def parse_args() -> tuple[argparse.Namespace, list[str]]:
+    p = argparse.ArgumentParser(description="Train NowWAM on LIBERO, then evaluate it in the simulator.")
+    src = p.add_argument_group("data (default: scripted demonstrations)")
+    src.add_argument("--dataset", help="local LeRobot v2.x LIBERO dataset folder")
+    src.add_argument("--hdf5", nargs="+", help="raw LIBERO HDF5 demo files or folders")
+    src.add_argument("--suite", default="libero_object")
+    src.add_argument("--tasks", type=int, nargs="+", default=[0], help="task ids (scripted demos and evaluation)")
+    src.add_argument("--demos", type=int, default=12, help="scripted demonstrations per task")
+    src.add_argument("--image-size", type=int, default=64, help="side of each camera image")
+    src.add_argument("--full-render", action="store_true",
+                     help="render reflections (about 2x slower on CPU); default: off, identically for demos and eval")
+    mdl = p.add_argument_group("model")
+    mdl.add_argument("--preset", default="cpu_default", choices=sorted(PRESETS))
+    mdl.add_argument("--backbone", choices=["flux2", "zimage"], help="backbone family (overrides the preset)")
+    mdl.add_argument("--pretrained", help="diffusers folder / hub id of the backbone (default: tiny random)")
+    mdl.add_argument("--vae", help="diffusers folder / hub id holding the VAE (default: tiny random)")
+    mdl.add_argument("--text-encoder", help="folder / hub id with text_encoder/ and tokenizer/ (default: tiny random)")
+    ev = p.add_argument_group("evaluation")
+    ev.add_argument("--eval-episodes", type=int, default=10, help="episodes per task (0 skips evaluation)")
+    ev.add_argument("--eval-workers", type=int, default=0)
+    ev.add_argument("--max-steps", default="standard", help="'standard', 'authors' or an int")
+    p.add_argument("--out", default="outputs/train_libero")
+    p.add_argument("--cache", default=str(DEFAULT_CACHE))
+    return p.parse_known_args()
+
+
+def make_config(args, overrides):
+    cfg = PRESETS[args.preset]()
+    if args.preset == "cpu_default":
+        # big enough to learn one pick-and-place task from ~20 demos, small enough for 2 CPU cores
+        cfg.model.tiny_kwargs = {"num_attention_heads": 4, "attention_head_dim": 16, "num_layers": 2,
+                                 "num_single_layers": 2}
+        cfg.model.expert_width = 64
+        cfg.train.steps, cfg.train.batch_size, cfg.train.ckpt_every = 3000, 16, 500
+    cfg.train.out_dir = args.out
+    if args.backbone:
+        cfg.model.backbone = args.backbone
+    if args.pretrained:
+        cfg.model.pretrained = args.pretrained
+    return apply_overrides(cfg, overrides)
+
+
+def scripted_dataset(args) -> Path:
+    """Generate (once) and return the folder of scripted LeRobot demonstrations."""
+    from nowwam.demos.generate import generate_demos
+
+    tag = f"{args.suite}_t{'-'.join(map(str, args.tasks))}_n{args.demos}_s{args.image_size}"
+    tag += "_full" if args.full_render else "_fast"
+    folder = Path(args.cache) / "demos" / tag
+    done = folder / "generation_report.json"
+    if done.exists() and (folder / "meta" / "info.json").exists():
+        print(f"[data] reusing scripted demonstrations in {folder}")
+        return folder
+    print(f"[data] generating {args.demos} scripted demonstrations per task of {args.suite} {args.tasks} -> {folder}")
+    report = generate_demos(args.suite, args.tasks, args.demos, folder, image_size=args.image_size,
+                            fast_render=not args.full_render, mode="overwrite", verbose=True)
+    print(report.summary())
+    return folder
+
+
+def encoders(args, backbone: str):
+    if backbone == "flux2":
+        image = Flux2LatentEncoder.from_pretrained(args.vae) if args.vae else Flux2LatentEncoder.tiny()
+        layers = (9, 18, 27) if args.text_encoder else (1, 2, 3)
+    else:
+        image = ZImageLatentEncoder.from_pretrained(args.vae) if args.vae else ZImageLatentEncoder.tiny()
+        layers = (-2,)
+    if args.text_encoder:
+        text = Qwen3TextEncoder.from_pretrained(args.text_encoder, hidden_layers=layers)
+    else:
+        text = Qwen3TextEncoder.tiny(hidden_size=16, head_dim=8, hidden_layers=layers, max_length=32)
+    return image, text
+
+
+def main() -> None:
+    args, overrides = parse_args()
+    t_start = time.perf_counter()
+    cfg = make_config(args, overrides)
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    torch.manual_seed(cfg.train.seed)
+
+    # 1-2. data -> memory-mapped frames (chunks of 16 with padding masks are built here)
+    frames_root = Path(args.cache) / "frames"
+    if args.dataset:
+        ds = load_lerobot(args.dataset, frames_root / Path(args.dataset).name, chunk_size=cfg.model.chunk_size)
+    elif args.hdf5:
+        ds = load_libero_hdf5(args.hdf5, frames_root / "hdf5", chunk_size=cfg.model.chunk_size)
+    else:
+        folder = scripted_dataset(args)
+        ds = load_lerobot(folder, frames_root / folder.name, chunk_size=cfg.model.chunk_size)
+    print(f"[data] {len(ds)} frames, {len(ds.tasks)} task(s): {ds.tasks}")
+
+    # 3. cached latents and text features (re-used on the next run, rebuilt if the encoder changes)
+    image_enc, text_enc = encoders(args, cfg.model.backbone)
+    size = args.image_size
+    enc_id = f"{type(image_enc).__name__}:{args.vae or 'tiny-seed0'}"
+    latents = build_cache(Path(args.cache) / "latents", frame_pixels(ds, size), image_enc.encode, cache_id=enc_id,
+                          dataset_fingerprint=ds.fingerprint, resolution=(size, 2 * size), num_items=len(ds))
+    embeds, mask = text_enc.encode(list(ds.tasks))
+    text_table = TensorDict({TEXT_EMBEDS_KEY: embeds, TEXT_MASK_KEY: mask}, [len(ds.tasks)])
+    normalizer = MinMaxNormalize.from_dataset(ds, {ACTION_CHUNK_KEY: ACTION_KEY, STATE_KEY: STATE_KEY})
+    rb = ds.replay_buffer(
+        cfg.train.batch_size,
+        sampler=EpochShuffleSampler(seed=cfg.train.seed),
+        keys=[STATE_KEY, ACTION_CHUNK_KEY, ACTION_IS_PAD_KEY, ACTION_DIM_MASK_KEY],
+        extra=latents.data,
+        transform=Compose(GatherFromTable(text_table), normalizer),
+        attach_instruction=False,
+    )
+
+    # 4. model + objective + trainer
+    model = build_model(cfg.model, text_dim=text_enc.embed_dim if cfg.model.pretrained is None else None)
+    loss = build_loss(model, cfg.loss, apply_noiser=False)
+    n_params = sum(p.numel() for p in model.parameters())
+    print(f"[model] {cfg.model.backbone} backbone ({model.backbone.num_layers} attention layers), "
+          f"{n_params / 1e6:.2f} M parameters, head={cfg.model.head}")
+    (out / "config.json").write_text(cfg.to_json())
+    logger = CSVLogger(exp_name="train", log_dir=str(out / "logs"))
+    trainer = Trainer(loss, rb, cfg, logger=logger, extra_state={"normalizer": normalizer})
+    trainer.train()
+    ckpt = trainer.save()
+    if trainer.rank != 0:
+        return
+    print(f"[train] done in {time.perf_counter() - t_start:.0f} s; checkpoint {ckpt}")
+    plot_losses(trainer.history, out / "loss_curve.png")
+
+    # 5. evaluation of the EMA weights in the simulator
+    if args.eval_episodes > 0:
+        evaluate_policy(args, trainer.eval_model, image_enc, text_enc, normalizer, out)
+    print(f"[done] total {time.perf_counter() - t_start:.0f} s; outputs in {out}")
+
+
+def plot_losses(history, path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    if not history:
+        return
+    steps = [m["step"] for m in history]
+    fig, ax = plt.subplots(figsize=(6, 3.5))
+    for key in ("action_mse", "denoise_mse"):
+        if key in history[0]:
+            ax.plot(steps, [m[key] for m in history], label=key, lw=1)
+    ax.set_yscale("log")
+    ax.set_xlabel("step")
+    ax.legend()
+    ax.set_title("NowWAM training losses")
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+    print(f"[train] loss curve {path}")
+
+
+def evaluate_policy(args, model, image_enc, text_enc, normalizer, out: Path) -> None:
+    from nowwam.envs.sim_hooks import RenderOptions
+    from nowwam.eval.runner import evaluate
+    from nowwam.eval.table import save_table
+    from nowwam.eval.tasks import libero_tasks
+
+    model.eval()
+    actor = NowWAMActor(model, normalizer=normalizer, generator=torch.Generator().manual_seed(0))
+    policy = make_nowwam_policy(actor, LatentEncoderModule(image_enc, size=args.image_size), TextEncoderModule(text_enc))
+    tasks = libero_tasks([args.suite], task_ids=args.tasks, episodes=args.eval_episodes, seed=1000)
+    max_steps = int(args.max_steps) if str(args.max_steps).isdigit() else args.max_steps
+    print(f"[eval] {len(tasks)} episodes of {args.suite} {args.tasks} in the simulator")
+    records = evaluate(
+        tasks,
+        out / "eval_records.jsonl",
+        policy=policy,
+        env_options={"image_size": args.image_size, "render_size": args.image_size, "max_steps": max_steps,
+                     "render": RenderOptions(reflections=args.full_render)},
+        chunk_size=model.chunk_size,
+        execute=12,
+        video_dir=out / "videos",
+        verbose=True,
+    )
+    save_table(records, out)
+    ok = sum(bool(r.get("success")) for r in records)
+    (out / "eval_summary.json").write_text(json.dumps({"episodes": len(records), "successes": ok}, indent=2))
+    print(f"[eval] success {ok}/{len(records)} = {ok / max(len(records), 1):.0%}")
+
+
+if __name__ == "__main__":
+    main()
