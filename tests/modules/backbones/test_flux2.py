@@ -144,3 +144,30 @@ def test_clear_errors():
         bb(nan, txt, mask, sig, st)
     with pytest.raises(TypeError, match="Flux2Transformer2DModel"):
         Flux2Backbone(torch.nn.Linear(2, 2))
+
+
+def test_gradient_checkpointing_keeps_outputs_and_gradients():
+    from nowwam.modules import NowWAM
+    from nowwam.objectives import NowWAMLoss
+    from tests.conftest import make_batch
+
+    torch.manual_seed(0)
+    model = NowWAM.tiny(chunk_size=4)
+    for p in model.expert.parameters():  # open the adaLN gates so the action loss reaches the backbone
+        torch.nn.init.normal_(p, std=0.1)
+    td = make_batch(model)
+
+    def grads(m):
+        m.zero_grad()
+        out = NowWAMLoss(m, generator=torch.Generator().manual_seed(1))(td.clone())
+        (out["loss_action"] + out["loss_denoise"]).backward()
+        return [p.grad.clone() for p in m.backbone.parameters() if p.grad is not None], out
+
+    ref, out_ref = grads(model)
+    ckpt = copy.deepcopy(model)
+    ckpt.backbone.transformer.enable_gradient_checkpointing()
+    got, out_ckpt = grads(ckpt)
+    torch.testing.assert_close(out_ckpt["loss_action"], out_ref["loss_action"])
+    assert len(got) == len(ref)
+    for a, b in zip(got, ref):
+        torch.testing.assert_close(a, b, atol=1e-6, rtol=1e-5)

@@ -1,0 +1,302 @@
+"""LIBERO tasks as TorchRL environments with the NowWAM observation pipeline.
+
+Built on :class:`torchrl.envs.LiberoEnv`. The observation pipeline matches the
+LeRobot LIBERO datasets the policy is trained on:
+
+* ``("observation", "image")`` / ``("observation", "wrist_image")``: agent-view
+  and wrist cameras, rendered at ``render_size`` (LIBERO's 256 by default),
+  rotated 180 degrees (LIBERO renders upside down), resized to ``image_size``;
+  ``uint8 [3, H, W]``;
+* ``("observation", "state")``: 8 dims, eef position (3) + axis-angle (3) +
+  gripper qpos (2);
+* ``language_instruction`` at the root, ``success`` / ``done`` flags.
+
+After every reset the init state is set and ``settle_steps`` no-op actions
+(zero delta, gripper -1) let objects come to rest (10 in the common harnesses,
+30 in the authors').
+"""
+from __future__ import annotations
+
+import os
+from collections.abc import Sequence
+
+from torchrl.envs import Compose, TransformedEnv
+from torchrl.envs.libs.libero import LiberoEnv
+from torchrl.envs.transforms import Transform
+
+from nowwam.envs._mujoco_gl import ensure_headless_gl
+from nowwam.envs.image import ResizeImages, SideBySideImages
+from nowwam.envs.paths import ASSETS_ENV_VAR, MissingAssetsError, configure_libero_paths, missing_file_from_error
+from nowwam.envs.sim_hooks import HookedSimEnv, RenderOptions, SimHook
+from nowwam.envs.state import EEFQuatToAxisAngle
+from nowwam.keys import IMAGE_KEY, WRIST_IMAGE_KEY
+
+__all__ = [
+    "LIBERO_SUITES",
+    "STEP_LIMITS",
+    "HookedLiberoEnv",
+    "make_libero_env",
+    "libero_task_count",
+    "step_limit",
+]
+
+LIBERO_SUITES = ("libero_spatial", "libero_object", "libero_goal", "libero_10", "libero_90")
+
+#: Per-suite episode step limits (policy steps, settle steps excluded).
+#: ``"standard"``: openpi / OpenVLA-OFT; ``"authors"``: NowWAM, Fast-WAM, ImageWAM.
+STEP_LIMITS: dict[str, dict[str, int]] = {
+    "standard": {"libero_spatial": 220, "libero_object": 280, "libero_goal": 300, "libero_10": 520, "libero_90": 400},
+    "authors": {"libero_spatial": 400, "libero_object": 400, "libero_goal": 400, "libero_10": 700, "libero_90": 400},
+}
+
+
+def step_limit(suite: str, protocol: str | int = "standard") -> int:
+    """Episode step limit of ``suite`` under ``protocol``.
+
+    Args:
+        suite: LIBERO suite name.
+        protocol: ``"standard"``, ``"authors"`` or an explicit int.
+
+    Examples:
+        >>> step_limit("libero_10"), step_limit("libero_10", "authors"), step_limit("libero_goal", 50)
+        (520, 700, 50)
+    """
+    if isinstance(protocol, int):
+        if protocol < 1:
+            raise ValueError(f"step limit must be >= 1, got {protocol}")
+        return protocol
+    if protocol not in STEP_LIMITS:
+        raise ValueError(f"unknown step-limit protocol {protocol!r}; use one of {sorted(STEP_LIMITS)} or an int")
+    if suite not in STEP_LIMITS[protocol]:
+        raise ValueError(f"unknown LIBERO suite {suite!r}; known: {sorted(STEP_LIMITS[protocol])}")
+    return STEP_LIMITS[protocol][suite]
+
+
+def _apply_asset_setting(assets: str | os.PathLike | None) -> None:
+    assets = assets if assets is not None else os.environ.get(ASSETS_ENV_VAR)
+    if assets is not None:
+        configure_libero_paths(assets=assets)
+
+
+def libero_task_count(suite: str) -> int:
+    """Number of tasks in a LIBERO suite (10, or 90 for ``libero_90``).
+
+    Examples:
+        >>> libero_task_count("libero_spatial")  # doctest: +SKIP
+        10
+    """
+    from torchrl.envs.libs.libero import _ensure_libero_config
+
+    _ensure_libero_config()
+    from libero.libero import benchmark
+
+    suites = benchmark.get_benchmark_dict()
+    if suite not in suites:
+        raise ValueError(f"unknown LIBERO suite {suite!r}; available: {sorted(suites)}")
+    return suites[suite]().n_tasks
+
+
+class HookedLiberoEnv(LiberoEnv):
+    """:class:`~torchrl.envs.LiberoEnv` whose simulator runs through :class:`HookedSimEnv`.
+
+    Keyword Args:
+        sim_hooks (sequence of SimHook): render options / simulator perturbations.
+        hook_seed (int, optional): seed of the hooks' parameter generator
+            (also reset by :meth:`set_seed`).
+        **kwargs: forwarded to :class:`~torchrl.envs.LiberoEnv`.
+    """
+
+    def __init__(
+        self,
+        task_suite=None,
+        task_id=None,
+        *,
+        sim_hooks: Sequence[SimHook] = (),
+        hook_seed: int | None = None,
+        bddl_file: str | os.PathLike | None = None,
+        **kwargs,
+    ):
+        self._sim_hooks = list(sim_hooks)
+        self._hook_seed = hook_seed
+        self._bddl_override = None if bddl_file is None else str(bddl_file)
+        super().__init__(task_suite, task_id, **kwargs)
+
+    def _build_env(self, task_suite, task_id, camera_height, camera_width, env_kwargs):  # type: ignore[override]
+        if self._bddl_override is None:
+            env = super()._build_env(task_suite, task_id, camera_height, camera_width, env_kwargs)
+        else:
+            # a rewritten task (e.g. with distractors): same task metadata, another BDDL file
+            from libero.libero import benchmark
+            from libero.libero.envs import OffScreenRenderEnv
+
+            task = benchmark.get_benchmark_dict()[task_suite]().get_task(task_id)
+            env = OffScreenRenderEnv(
+                bddl_file_name=self._bddl_override, camera_heights=camera_height, camera_widths=camera_width, **env_kwargs
+            )
+            if self.instruction is None:
+                self.instruction = str(task.language)
+            self.task_suite, self.task_id = task_suite, task_id
+        return HookedSimEnv(env, self._sim_hooks, seed=self._hook_seed)
+
+    @property
+    def sim_env(self) -> HookedSimEnv:
+        """The hooked LIBERO ``ControlEnv`` (``.inner`` is the raw one)."""
+        return self._env
+
+
+def make_libero_env(
+    suite: str,
+    task_id: int,
+    *,
+    image_size: int | None = 224,
+    render_size: int = 256,
+    wrist: bool = True,
+    side_by_side: bool = False,
+    settle_steps: int = 10,
+    max_steps: str | int = "standard",
+    init_state_mode: str = "cycle",
+    init_state_id: int = 0,
+    seed: int | None = None,
+    render: RenderOptions | None = None,
+    sim_hooks: Sequence[SimHook] = (),
+    pixel_transforms: Sequence[Transform] = (),
+    transforms: Sequence[Transform] = (),
+    assets: str | os.PathLike | None = None,
+    distractors=None,
+    env_kwargs: dict | None = None,
+    device=None,
+) -> TransformedEnv:
+    """Build one LIBERO task as a :class:`~torchrl.envs.TransformedEnv`.
+
+    Args:
+        suite: ``libero_spatial``, ``libero_object``, ``libero_goal``,
+            ``libero_10`` or ``libero_90``.
+        task_id: task index inside the suite.
+        image_size: side of the images the policy gets (``None``: keep
+            ``render_size``).
+        render_size: side of the rendered frames. 256 matches LIBERO and the
+            LeRobot datasets; rendering directly at ``image_size`` is faster.
+        wrist: also render the wrist camera (``robot0_eye_in_hand``).
+        side_by_side: also write ``("observation", "image_pair")`` =
+            ``[image | wrist_image]`` along width.
+        settle_steps: no-op steps after the init state (10 standard, 30 authors).
+        max_steps: ``"standard"`` (220/280/300/520), ``"authors"`` (400, 700
+            for ``libero_10``) or an int.
+        init_state_mode: ``"cycle"`` (init state ``k`` on the k-th reset),
+            ``"fixed"`` (always ``init_state_id``) or ``"random"``.
+        init_state_id: the init state used by ``"fixed"``; with ``"cycle"`` the
+            cycle starts there.
+        seed: env seed (controller noise, random init states, hook parameters).
+        render: :class:`RenderOptions` (reflections / shadows off for speed).
+        sim_hooks: simulator perturbations (see :mod:`nowwam.envs.perturbations`).
+        pixel_transforms: transforms applied to the rendered images *before*
+            the resize (e.g. sensor noise, which is defined at 256 x 256).
+        transforms: transforms appended after the standard pipeline.
+        assets: LIBERO asset root for other distributions (default: the
+            installed one, or ``$NOWWAM_LIBERO_ASSETS``).
+        distractors: a :class:`~nowwam.envs.perturbations.distractors.Distractors`
+            to add objects (placement then comes from LIBERO's seeded sampling,
+            since stored init states no longer fit).
+        env_kwargs: extra ``OffScreenRenderEnv`` kwargs.
+        device: output device.
+
+    Returns:
+        The transformed env. ``env.base_env.sim_env`` is the hooked LIBERO env.
+
+    Examples:
+        >>> env = make_libero_env("libero_spatial", 0, image_size=64, render_size=64)  # doctest: +SKIP
+        >>> env.reset()["observation", "state"].shape  # doctest: +SKIP
+        torch.Size([8])
+    """
+    ensure_headless_gl()
+    _apply_asset_setting(assets)
+    if suite not in LIBERO_SUITES:
+        raise ValueError(f"unknown LIBERO suite {suite!r}; use one of {LIBERO_SUITES}")
+    if settle_steps < 0:
+        raise ValueError(f"settle_steps must be >= 0, got {settle_steps}")
+    limit = step_limit(suite, max_steps)
+    from libero.libero import benchmark
+
+    bench = benchmark.get_benchmark_dict()[suite]()
+    if not 0 <= int(task_id) < bench.n_tasks:
+        raise ValueError(f"task_id {task_id} out of range for {suite!r} ({bench.n_tasks} tasks)")
+    # this distribution ships .npz init states; LiberoEnv's own loader expects
+    # torch-pickled .pruned_init files, so load them through the benchmark
+    init_states = bench.get_task_init_states(int(task_id))
+    if not 0 <= init_state_id < len(init_states):
+        raise ValueError(f"init_state_id {init_state_id} out of range ({len(init_states)} init states)")
+    if init_state_mode == "cycle" and init_state_id:
+        init_states = init_states[init_state_id:]
+    bddl_file = None
+    if distractors is not None:
+        bddl_file = distractors.write(bench.get_task_bddl_file_path(int(task_id)))
+        init_states, init_state_mode = None, "random"
+    env_kwargs = dict(env_kwargs or {})
+    # robosuite's own horizon would truncate before ours otherwise
+    env_kwargs.setdefault("horizon", max(1000, limit + settle_steps + 1))
+    hooks = list(sim_hooks)
+    if render is not None and not render.is_default():
+        hooks.insert(0, render)
+    try:
+        base = HookedLiberoEnv(
+            suite,
+            int(task_id),
+            camera_height=render_size,
+            camera_width=render_size,
+            wrist_camera="robot0_eye_in_hand" if wrist else None,
+            init_states=init_states,
+            init_state_mode=init_state_mode,
+            init_state_id=init_state_id if init_state_mode == "fixed" else 0,
+            bddl_file=bddl_file,
+            max_episode_steps=limit,
+            settle_steps=settle_steps,
+            flip_image=True,
+            sim_hooks=hooks,
+            hook_seed=seed,
+            env_kwargs=env_kwargs,
+            device=device,
+        )
+    except (FileNotFoundError, ValueError) as err:
+        missing = missing_file_from_error(err)
+        if missing is None:
+            raise
+        from libero.libero import get_libero_path
+
+        raise MissingAssetsError(
+            [missing], get_libero_path("assets"), f"make_libero_env(assets=...) / ${ASSETS_ENV_VAR}"
+        ) from err
+    return wrap_observation_pipeline(
+        base,
+        image_size=image_size,
+        wrist=wrist,
+        side_by_side=side_by_side,
+        pixel_transforms=pixel_transforms,
+        transforms=transforms,
+        seed=seed,
+    )
+
+
+def wrap_observation_pipeline(
+    base,
+    *,
+    image_size: int | None,
+    wrist: bool,
+    side_by_side: bool,
+    pixel_transforms: Sequence[Transform] = (),
+    transforms: Sequence[Transform] = (),
+    seed: int | None = None,
+) -> TransformedEnv:
+    """Add the NowWAM observation transforms to a LIBERO-schema env."""
+    image_keys = [IMAGE_KEY, WRIST_IMAGE_KEY] if wrist else [IMAGE_KEY]
+    chain: list[Transform] = [EEFQuatToAxisAngle(), *pixel_transforms]
+    if image_size is not None:
+        chain.append(ResizeImages(image_size, in_keys=image_keys))
+    if side_by_side:
+        if not wrist:
+            raise ValueError("side_by_side=True needs wrist=True")
+        chain.append(SideBySideImages())
+    chain.extend(transforms)
+    env = TransformedEnv(base, Compose(*chain))
+    if seed is not None:
+        env.set_seed(seed)
+    return env

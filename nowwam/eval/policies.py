@@ -1,0 +1,60 @@
+"""Trivial chunk policies for smoke tests and harness checks."""
+from __future__ import annotations
+
+import torch
+from tensordict import TensorDictBase
+from tensordict.nn import TensorDictModuleBase
+
+from nowwam.keys import ACTION_CHUNK_KEY, STATE_KEY
+
+__all__ = ["ConstantChunkPolicy", "RandomChunkPolicy"]
+
+
+class ConstantChunkPolicy(TensorDictModuleBase):
+    """Emits the same action for every step of a ``[*B, chunk, dim]`` chunk.
+
+    Default: zero motion, gripper open (-1) -- the LIBERO no-op.
+
+    Examples:
+        >>> from tensordict import TensorDict
+        >>> td = TensorDict({"observation": {"state": torch.zeros(1, 8)}}, [1])
+        >>> ConstantChunkPolicy(chunk_size=4)(td)["vla_action", "chunk"].shape
+        torch.Size([1, 4, 7])
+    """
+
+    def __init__(self, action: torch.Tensor | None = None, *, chunk_size: int = 16, action_dim: int = 7):
+        super().__init__()
+        if action is None:
+            action = torch.zeros(action_dim)
+            action[-1] = -1.0
+        self.register_buffer("action", torch.as_tensor(action, dtype=torch.float32))
+        self.chunk_size = int(chunk_size)
+        self.in_keys = [STATE_KEY]
+        self.out_keys = [ACTION_CHUNK_KEY]
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        lead = tensordict.get(STATE_KEY).shape[:-1]
+        chunk = self.action.expand(*lead, self.chunk_size, self.action.shape[-1]).clone()
+        tensordict.set(ACTION_CHUNK_KEY, chunk)
+        return tensordict
+
+
+class RandomChunkPolicy(ConstantChunkPolicy):
+    """Uniform random actions in ``[-scale, scale]`` (seeded by ``torch.manual_seed``).
+
+    Examples:
+        >>> from tensordict import TensorDict
+        >>> td = TensorDict({"observation": {"state": torch.zeros(2, 8)}}, [2])
+        >>> RandomChunkPolicy(chunk_size=3)(td)["vla_action", "chunk"].abs().max() <= 1
+        tensor(True)
+    """
+
+    def __init__(self, *, scale: float = 1.0, chunk_size: int = 16, action_dim: int = 7):
+        super().__init__(torch.zeros(action_dim), chunk_size=chunk_size, action_dim=action_dim)
+        self.scale = float(scale)
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        lead = tensordict.get(STATE_KEY).shape[:-1]
+        chunk = (torch.rand(*lead, self.chunk_size, self.action.shape[-1]) * 2 - 1) * self.scale
+        tensordict.set(ACTION_CHUNK_KEY, chunk)
+        return tensordict

@@ -1,0 +1,97 @@
+"""Crash-safe JSON-lines episode log.
+
+One line per finished episode. Each line is written with a single
+``os.write`` on an ``O_APPEND`` descriptor and ``fsync``-ed, so a crash leaves
+at most one partial *last* line; :class:`EpisodeLog` drops such a tail on
+open, which is what makes resuming safe after ``SIGKILL``.
+"""
+from __future__ import annotations
+
+import json
+import os
+from collections.abc import Iterator
+from pathlib import Path
+from typing import Any
+
+__all__ = ["EpisodeLog", "read_records"]
+
+REQUIRED_FIELDS = ("key", "suite", "task", "category", "seed", "success", "steps", "time_s", "error")
+
+
+def read_records(path: str | os.PathLike) -> list[dict[str, Any]]:
+    """All complete records of a log (a truncated last line is ignored).
+
+    Examples:
+        >>> read_records("/nonexistent.jsonl")
+        []
+    """
+    path = Path(path)
+    if not path.exists():
+        return []
+    out = []
+    with open(path, "rb") as stream:
+        data = stream.read()
+    lines = data.split(b"\n")
+    # everything after the last newline is an unfinished write
+    for number, line in enumerate(lines[:-1], 1):
+        if not line.strip():
+            continue
+        try:
+            out.append(json.loads(line))
+        except json.JSONDecodeError as err:
+            raise ValueError(f"{path}:{number}: corrupt record ({err}); fix or remove that line") from err
+    return out
+
+
+class EpisodeLog:
+    """Append-only JSONL log of episodes, resumable after a crash.
+
+    Args:
+        path: the ``.jsonl`` file (created with its parent folders).
+
+    Examples:
+        >>> import tempfile
+        >>> log = EpisodeLog(tempfile.mkdtemp() + "/r.jsonl")
+        >>> log.append({"key": "a", "suite": "s", "task": "t", "category": None, "seed": 0,
+        ...             "success": True, "steps": 3, "time_s": 0.1, "error": None})
+        >>> log.done_keys()
+        {'a'}
+    """
+
+    def __init__(self, path: str | os.PathLike):
+        self.path = Path(path)
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        self._drop_partial_tail()
+
+    def _drop_partial_tail(self) -> None:
+        if not self.path.exists():
+            return
+        with open(self.path, "rb+") as stream:
+            data = stream.read()
+            if data and not data.endswith(b"\n"):
+                # a write interrupted by a kill: drop it so the next append starts a fresh line
+                stream.truncate(data.rfind(b"\n") + 1)
+
+    def records(self) -> list[dict[str, Any]]:
+        return read_records(self.path)
+
+    def __iter__(self) -> Iterator[dict[str, Any]]:
+        return iter(self.records())
+
+    def done_keys(self, *, include_errors: bool = True) -> set[str]:
+        """Keys of the episodes already recorded (errors count unless ``include_errors=False``)."""
+        return {r["key"] for r in self.records() if include_errors or r.get("error") is None}
+
+    def append(self, record: dict[str, Any]) -> None:
+        missing = [f for f in REQUIRED_FIELDS if f not in record]
+        if missing:
+            raise KeyError(f"episode record lacks fields {missing}: {record}")
+        line = (json.dumps(record, sort_keys=True, default=str) + "\n").encode()
+        fd = os.open(self.path, os.O_WRONLY | os.O_APPEND | os.O_CREAT, 0o644)
+        try:
+            written = os.write(fd, line)
+            if written != len(line):
+                raise OSError(f"short write to {self.path} ({written}/{len(line)} bytes)")
+            os.fsync(fd)
+        finally:
+            os.close(fd)

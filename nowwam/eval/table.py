@@ -1,0 +1,118 @@
+"""Per-suite x per-category success table in the layout of the paper's Table 2."""
+from __future__ import annotations
+
+import json
+import os
+from collections.abc import Iterable
+from pathlib import Path
+from typing import Any
+
+__all__ = ["CATEGORY_COLUMNS", "SUITE_ROWS", "format_table", "save_table", "success_table"]
+
+#: (category label in records, column header) in the paper's order.
+CATEGORY_COLUMNS = (
+    ("camera", "Camera"),
+    ("robot", "Robot"),
+    ("language", "Lang."),
+    ("light", "Light"),
+    ("background", "Bkg."),
+    ("noise", "Noise"),
+    ("layout", "Layout"),
+)
+SUITE_ROWS = ("libero_spatial", "libero_object", "libero_goal", "libero_10", "libero_90")
+_CLEAN = "clean"
+
+
+def success_table(records: Iterable[dict[str, Any]], *, errors_as_failures: bool = True) -> dict[str, dict[str, Any]]:
+    """``{suite | "All": {column: {"n", "success", "sr"}}}`` from episode records.
+
+    Episodes without a category count in a ``Clean`` column. ``Overall`` is the
+    episode-weighted success rate of the row. Errors count as failures unless
+    ``errors_as_failures=False`` (then they are left out and counted in ``errors``).
+
+    Examples:
+        >>> recs = [{"suite": "libero_goal", "category": "camera", "success": True, "error": None},
+        ...         {"suite": "libero_goal", "category": "camera", "success": False, "error": None}]
+        >>> success_table(recs)["All"]["Camera"]["sr"]
+        50.0
+    """
+    known = {label for label, _ in CATEGORY_COLUMNS}
+    headers = dict(CATEGORY_COLUMNS)
+    table: dict[str, dict[str, Any]] = {}
+
+    def add(row: str, column: str, success: bool) -> None:
+        cell = table.setdefault(row, {}).setdefault(column, {"n": 0, "success": 0})
+        cell["n"] += 1
+        cell["success"] += int(success)
+
+    errors: dict[str, int] = {}
+    for record in records:
+        category = record.get("category") or _CLEAN
+        category = category.lower()
+        if category not in known and category != _CLEAN:
+            raise ValueError(f"unknown category {record.get('category')!r} in record {record.get('key')}; known: {sorted(known)}")
+        column = headers.get(category, "Clean")
+        if record.get("error"):
+            errors[record["suite"]] = errors.get(record["suite"], 0) + 1
+            errors["All"] = errors.get("All", 0) + 1
+            if not errors_as_failures:
+                continue
+        success = bool(record.get("success")) and not record.get("error")
+        for row in (record["suite"], "All"):
+            add(row, column, success)
+            add(row, "Overall", success)
+    for row, cells in table.items():
+        for cell in cells.values():
+            cell["sr"] = round(100.0 * cell["success"] / cell["n"], 1) if cell["n"] else None
+        cells["errors"] = errors.get(row, 0)
+    return table
+
+
+def _columns(table) -> list[str]:
+    columns = [header for _, header in CATEGORY_COLUMNS]
+    if any("Clean" in cells for cells in table.values()):
+        columns.append("Clean")
+    return columns + ["Overall"]
+
+
+def _row_order(table) -> list[str]:
+    rows = [s for s in SUITE_ROWS if s in table] + sorted(r for r in table if r not in SUITE_ROWS and r != "All")
+    return rows + (["All"] if "All" in table else [])
+
+
+def format_table(table: dict[str, dict[str, Any]], *, markdown: bool = False) -> str:
+    """Render :func:`success_table` as text (``-`` = no episodes; last column = episodes).
+
+    Examples:
+        >>> recs = [{"suite": "libero_goal", "category": None, "success": True, "error": None}]
+        >>> print(format_table(success_table(recs)).splitlines()[0].split())
+        ['Suite', 'Camera', 'Robot', 'Lang.', 'Light', 'Bkg.', 'Noise', 'Layout', 'Clean', 'Overall', 'n', 'errors']
+    """
+    columns = _columns(table)
+    header = ["Suite", *columns, "n", "errors"]
+    lines = []
+    for row in _row_order(table):
+        cells = table[row]
+        values = [f"{cells[c]['sr']:.1f}" if c in cells else "-" for c in columns]
+        lines.append([row, *values, str(cells.get("Overall", {}).get("n", 0)), str(cells.get("errors", 0))])
+    if markdown:
+        out = ["| " + " | ".join(header) + " |", "|" + "|".join(["---"] * len(header)) + "|"]
+        out += ["| " + " | ".join(line) + " |" for line in lines]
+        return "\n".join(out)
+    widths = [max(len(str(x)) for x in col) for col in zip(header, *lines)]
+    fmt = lambda line: "  ".join(str(x).rjust(w) if i else str(x).ljust(w) for i, (x, w) in enumerate(zip(line, widths)))  # noqa: E731
+    return "\n".join([fmt(header), *(fmt(line) for line in lines)])
+
+
+def save_table(records: Iterable[dict[str, Any]], out_dir: str | os.PathLike, *, name: str = "success_table") -> dict[str, Path]:
+    """Compute, print and save the table as ``.txt``, ``.md`` and ``.json``."""
+    table = success_table(records)
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    text = format_table(table)
+    paths = {"txt": out_dir / f"{name}.txt", "md": out_dir / f"{name}.md", "json": out_dir / f"{name}.json"}
+    paths["txt"].write_text(text + "\n")
+    paths["md"].write_text(format_table(table, markdown=True) + "\n")
+    paths["json"].write_text(json.dumps(table, indent=2, sort_keys=True) + "\n")
+    print(text)
+    return paths

@@ -1,0 +1,91 @@
+"""Real LIBERO-Plus tasks (slow): robot-init pitfall, sensor noise, assets."""
+import numpy as np
+import pytest
+import torch
+
+pytest.importorskip("liberoplus")
+
+from nowwam.envs.liberoplus import (  # noqa: E402
+    liberoplus_protocol,
+    make_liberoplus_env,
+    missing_assets,
+    runnable_tasks,
+    task_instruction,
+)
+from nowwam.envs.paths import MissingAssetsError  # noqa: E402
+
+pytestmark = pytest.mark.slow
+SMALL = dict(image_size=32, render_size=64, settle_steps=1, max_steps=3)
+
+
+def _first(category, suite="libero_spatial", **params):
+    for task in liberoplus_protocol([suite], [category]):
+        if all(task.params.get(k) == v for k, v in params.items()):
+            return task
+    raise LookupError(category)
+
+
+def test_robot_init_task_starts_perturbed():
+    task = _first("robot")
+    env = make_liberoplus_env(task.suite, task, **SMALL)
+    try:
+        td = env.reset()
+        assert td["language_instruction"] == task_instruction(task) and "initstate" not in td["language_instruction"]
+        inner = env.base_env.sim_env.inner
+        robot = inner.env.robots[0]
+        joints = inner.sim.data.qpos[robot._ref_joint_pos_indexes].copy()
+        perturbed = np.asarray(robot.init_qpos)
+        base_state = env.base_env.init_states[0]
+        base_joints = base_state[1:][robot._ref_joint_pos_indexes]
+        assert np.linalg.norm(perturbed - base_joints) > 0.09  # LIBERO-Plus perturbs by >= 0.1 rad
+        # the robot starts at the perturbed pose, not the base task's stored one
+        assert np.abs(joints - perturbed).max() < 0.02
+        assert np.linalg.norm(joints - base_joints) > 0.08
+        # the pitfall: the base init state alone puts the robot back to the unperturbed pose
+        inner.set_init_state(base_state)
+        np.testing.assert_allclose(inner.sim.data.qpos[robot._ref_joint_pos_indexes], base_joints)
+    finally:
+        env.close()
+
+
+def test_sensor_noise_hits_agent_view_only():
+    task = _first("noise", noise_type="gaussian_blur", severity=5)
+    env = make_liberoplus_env(task.suite, task, **{**SMALL, "settle_steps": 0})
+    try:
+        env.reset()
+        sim_env = env.base_env.sim_env
+        noisy = {k: v.copy() for k, v in sim_env.last_obs.items() if k.endswith("_image")}
+        sim_env.inner.noise = 0  # same state, noise off
+        clean = sim_env._observe()
+        assert np.array_equal(noisy["robot0_eye_in_hand_image"], clean["robot0_eye_in_hand_image"])
+        diff = np.abs(noisy["agentview_image"].astype(int) - clean["agentview_image"].astype(int))
+        assert diff.mean() > 1.0
+        # blur: less high-frequency energy than the clean frame
+        assert np.abs(np.diff(noisy["agentview_image"].astype(int), axis=0)).mean() < np.abs(
+            np.diff(clean["agentview_image"].astype(int), axis=0)).mean()
+    finally:
+        env.close()
+
+
+def test_fog_needs_256_render_then_resizes():
+    task = _first("noise", noise_type="fog", severity=3)
+    with pytest.raises(ValueError, match="render_size=256"):
+        make_liberoplus_env(task.suite, task, **SMALL)
+    env = make_liberoplus_env(task.suite, task, image_size=32, render_size=256, wrist=False, settle_steps=1, max_steps=2)
+    try:
+        td = env.reset()
+        assert td["observation", "image"].shape == (3, 32, 32) and td["observation", "image"].dtype == torch.uint8
+        assert env.base_env.sim_env.last_obs["agentview_image"].shape == (256, 256, 3)
+    finally:
+        env.close()
+
+
+def test_missing_assets_are_named_with_the_setting():
+    light = _first("light")
+    missing = missing_assets(light)
+    assert missing and all("scenes" in m or "textures" in m or "<" in m for m in missing)
+    with pytest.raises(MissingAssetsError) as info:
+        make_liberoplus_env(light.suite, light, **SMALL)
+    assert missing[0] in str(info.value) and "NOWWAM_LIBEROPLUS_ASSETS" in str(info.value)
+    ok, bad = runnable_tasks(liberoplus_protocol(["libero_spatial"], ["light", "camera"])[:: 40])
+    assert ok and bad and all(t.category == "camera" for t in ok) and all("light" in name for name in bad)

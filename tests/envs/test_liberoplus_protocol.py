@@ -1,0 +1,85 @@
+"""LIBERO-Plus protocol from the package's task files (fast: no simulator)."""
+import pytest
+
+pytest.importorskip("liberoplus")
+
+from nowwam.envs.liberoplus import (  # noqa: E402
+    CATEGORIES,
+    EXPECTED_CATEGORY_COUNTS,
+    EXPECTED_SUITE_COUNTS,
+    LIBEROPLUS_SUITES,
+    classify_task_name,
+    count_tasks,
+    liberoplus_protocol,
+    strip_instruction_suffix,
+    task_instruction,
+)
+
+
+@pytest.fixture(scope="module")
+def protocol():
+    return liberoplus_protocol()
+
+
+def test_counts_match_published_protocol(protocol):
+    counts = count_tasks(protocol)
+    assert len(protocol) == 10030
+    assert dict(counts["category"]) == EXPECTED_CATEGORY_COUNTS
+    assert dict(counts["suite"]) == EXPECTED_SUITE_COUNTS
+    # the published numbers (FACTS.md), spelled out
+    assert [counts["category"][c] for c in CATEGORIES] == [1599, 1550, 1537, 1142, 1076, 1601, 1525]
+    assert [counts["suite"][s] for s in LIBEROPLUS_SUITES] == [2402, 2518, 2591, 2519]
+
+
+def test_every_task_perturbs_one_of_the_ten_base_tasks(protocol):
+    for suite in LIBEROPLUS_SUITES:
+        bases = {t.base for t in protocol if t.suite == suite}
+        assert len(bases) == 10, (suite, sorted(bases))
+        assert all(t.base_bddl_file.exists() for t in protocol if t.suite == suite)
+
+
+def test_filtering(protocol):
+    sub = liberoplus_protocol(["libero_goal", "libero_10"], ["noise", "camera"])
+    assert {t.suite for t in sub} == {"libero_goal", "libero_10"} and {t.category for t in sub} == {"noise", "camera"}
+    assert len(sub) == sum(1 for t in protocol if t.suite in ("libero_goal", "libero_10") and t.category in ("noise", "camera"))
+    with pytest.raises(ValueError, match="category"):
+        liberoplus_protocol(categories=["weather"])
+    with pytest.raises(ValueError, match="suite"):
+        liberoplus_protocol(["libero_100"])
+
+
+def test_noise_levels_cover_five_types_times_ten_severities(protocol):
+    noise = [t for t in protocol if t.category == "noise"]
+    assert {t.params["noise_type"] for t in noise} == {"motion_blur", "gaussian_blur", "zoom_blur", "fog", "glass_blur"}
+    assert {t.level for t in noise} == set(range(1, 11))
+    assert {t.level for t in protocol if t.category == "layout" and t.params["kind"] == "moved"} == set(range(1, 6))
+
+
+def test_instruction_suffix_is_stripped_outside_language(protocol):
+    from nowwam.envs.liberoplus import _language_from_name
+
+    # the package's own language for non-language tasks is the file name, suffix included
+    name = "pick_up_the_black_bowl_on_the_stove_and_place_it_on_the_plate_view_319_15_100_0_0_initstate_0"
+    assert strip_instruction_suffix(" ".join(name.split("_"))) == "pick up the black bowl on the stove and place it on the plate"
+    for task in protocol:
+        if task.category == "language":
+            continue
+        raw = _language_from_name(task.name)  # what LIBERO-Plus would hand the policy
+        assert raw != task_instruction(task)
+        assert strip_instruction_suffix(raw) == task_instruction(task), task.name
+
+
+def test_language_tasks_use_rewritten_instruction(protocol):
+    lang = [t for t in protocol if t.category == "language" and t.suite == "libero_spatial"][:5]
+    base_texts = {task_instruction(t) for t in lang}
+    assert all(text and "view" not in text for text in base_texts)
+    assert " ".join(lang[0].base.split("_")) not in base_texts  # rewritten, not the base task
+
+
+def test_libero10_scene_prefix_dropped():
+    category, base, _ = classify_task_name("LIVING_ROOM_SCENE2_put_both_the_alphabet_soup_and_the_tomato_sauce_in_the_basket_light_3")
+    assert category == "light" and base.startswith("LIVING_ROOM_SCENE2")
+    from nowwam.envs.liberoplus import LiberoPlusTask
+
+    task = LiberoPlusTask("libero_10", 0, "x", category, base, {})
+    assert task_instruction(task) == "put both the alphabet soup and the tomato sauce in the basket"

@@ -1,0 +1,70 @@
+"""A tiny LIBERO-schema TorchRL env for harness tests (no simulator).
+
+Behaviour is driven by ``EvalTask.options``: ``succeed_at`` (step index of
+success), ``raise_at`` (raise in step), ``die_at`` (hard-kill the process in
+step, like a simulator segfault), ``sleep`` (seconds per step).
+"""
+import os
+import signal
+import time
+
+import torch
+from tensordict import TensorDict
+from torchrl.data import Bounded, Categorical, Composite, NonTensor, Unbounded
+from torchrl.envs import EnvBase
+
+POLICY_CALLS = []
+
+
+class FakeLiberoEnv(EnvBase):
+    def __init__(self, succeed_at=None, raise_at=None, die_at=None, sleep=0.0, max_episode_steps=30, instruction="do it"):
+        super().__init__()
+        self.succeed_at, self.raise_at, self.die_at, self.sleep = succeed_at, raise_at, die_at, sleep
+        self.max_episode_steps = max_episode_steps
+        self.instruction = instruction
+        self.observation_spec = Composite(
+            observation=Composite(state=Unbounded(shape=(8,))),
+            language_instruction=NonTensor(shape=(), example_data=instruction),
+            success=Categorical(2, dtype=torch.bool, shape=(1,)),
+        )
+        self.action_spec = Bounded(-1.0, 1.0, shape=(7,))
+        self.reward_spec = Unbounded(shape=(1,))
+        self._t = 0
+
+    def _obs(self, success):
+        return TensorDict({
+            "observation": {"state": torch.full((8,), float(self._t))},
+            "language_instruction": self.instruction,
+            "success": torch.tensor([success]),
+        }, [])
+
+    def _reset(self, td=None, **kwargs):
+        self._t = 0
+        out = self._obs(False)
+        out.update(self.full_done_spec.zero())
+        return out
+
+    def _step(self, td):
+        if td["action"].shape != (7,):
+            raise RuntimeError(f"bad action shape {tuple(td['action'].shape)}")
+        self._t += 1
+        time.sleep(self.sleep)
+        if self.raise_at is not None and self._t >= self.raise_at:
+            raise RuntimeError("simulated simulator failure")
+        if self.die_at is not None and self._t >= self.die_at:
+            os.kill(os.getpid(), signal.SIGKILL)
+        success = self.succeed_at is not None and self._t >= self.succeed_at
+        truncated = self._t >= self.max_episode_steps and not success
+        out = self._obs(success)
+        out["reward"] = torch.tensor([float(success)])
+        out["terminated"] = torch.tensor([success])
+        out["truncated"] = torch.tensor([truncated])
+        out["done"] = torch.tensor([success or truncated])
+        return out
+
+    def _set_seed(self, seed):
+        pass
+
+
+def fake_env_fn(task, **env_options):
+    return FakeLiberoEnv(**{**env_options, **task.options})
