@@ -53,15 +53,10 @@ from nowwam.keys import (
     TEXT_EMBEDS_KEY,
     TEXT_MASK_KEY,
 )
-from nowwam.modules.encoders import (
-    Flux2LatentEncoder,
-    LatentEncoderModule,
-    Qwen3TextEncoder,
-    TextEncoderModule,
-    ZImageLatentEncoder,
-)
+from nowwam.modules.encoders import LatentEncoderModule, TextEncoderModule
 from nowwam.modules.policy import NowWAMActor, make_nowwam_policy
 from nowwam.training import PRESETS, EpochShuffleSampler, Trainer, apply_overrides, build_loss, build_model
+from nowwam.training.bundle import EncoderSpec, write_policy_bundle
 
 DEFAULT_CACHE = Path(os.environ.get("NOWWAM_CACHE", Path.home() / ".cache" / "nowwam"))
 
@@ -126,18 +121,14 @@ def scripted_dataset(args) -> Path:
     return folder
 
 
-def encoders(args, backbone: str):
+def encoder_spec(args, backbone: str) -> EncoderSpec:
+    """FLUX.2: Qwen3 layers 9/18/27 (1/2/3 of the tiny one); Z-Image: the second-to-last layer."""
     if backbone == "flux2":
-        image = Flux2LatentEncoder.from_pretrained(args.vae) if args.vae else Flux2LatentEncoder.tiny()
         layers = (9, 18, 27) if args.text_encoder else (1, 2, 3)
     else:
-        image = ZImageLatentEncoder.from_pretrained(args.vae) if args.vae else ZImageLatentEncoder.tiny()
         layers = (-2,)
-    if args.text_encoder:
-        text = Qwen3TextEncoder.from_pretrained(args.text_encoder, hidden_layers=layers)
-    else:
-        text = Qwen3TextEncoder.tiny(hidden_size=16, head_dim=8, hidden_layers=layers, max_length=32)
-    return image, text
+    return EncoderSpec(backbone=backbone, image_size=args.image_size, vae=args.vae, text_encoder=args.text_encoder,
+                       text_hidden_layers=layers, tiny_text={"hidden_size": 16, "head_dim": 8, "max_length": 32})
 
 
 def main() -> None:
@@ -160,7 +151,8 @@ def main() -> None:
     print(f"[data] {len(ds)} frames, {len(ds.tasks)} task(s): {ds.tasks}")
 
     # 3. cached latents and text features (re-used on the next run, rebuilt if the encoder changes)
-    image_enc, text_enc = encoders(args, cfg.model.backbone)
+    spec = encoder_spec(args, cfg.model.backbone)
+    image_enc, text_enc = spec.build()
     size = args.image_size
     enc_id = f"{type(image_enc).__name__}:{args.vae or 'tiny-seed0'}"
     latents = build_cache(Path(args.cache) / "latents", frame_pixels(ds, size), image_enc.encode, cache_id=enc_id,
@@ -184,6 +176,7 @@ def main() -> None:
     print(f"[model] {cfg.model.backbone} backbone ({model.backbone.num_layers} attention layers), "
           f"{n_params / 1e6:.2f} M parameters, head={cfg.model.head}")
     (out / "config.json").write_text(cfg.to_json())
+    write_policy_bundle(out, cfg, spec)  # lets eval_libero_plus.py rebuild this exact policy
     logger = CSVLogger(exp_name="train", log_dir=str(out / "logs"))
     trainer = Trainer(loss, rb, cfg, logger=logger, extra_state={"normalizer": normalizer})
     trainer.train()

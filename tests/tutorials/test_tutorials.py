@@ -42,6 +42,10 @@ def test_train_libero_end_to_end_shortened(tmp_path):
     produced = {p.name for p in (tmp_path / "out").iterdir()}
     assert {"checkpoints", "loss_curve.png", "eval_records.jsonl", "success_table.txt", "config.json"} <= produced
     assert list((tmp_path / "out" / "videos").glob("*"))
+    # the LIBERO-Plus evaluation rebuilds the trained policy from the run folder
+    plus = run("eval_libero_plus.py", "--run", str(tmp_path / "out"), "--suites", "libero_object",
+               "--categories", "camera", "--per-category", "1", "--max-steps", "12")
+    assert "Camera" in plus and (tmp_path / "out" / "liberoplus_table.txt").exists()
     # a second run reuses the demonstrations and the latent cache
     again = run("train_libero.py", "--demos", "1", "--eval-episodes", "0", "--cache", str(tmp_path / "cache"),
                 "--out", str(tmp_path / "out2"), "train.steps=2")

@@ -1,0 +1,76 @@
+"""Evaluate a trained NowWAM run on the LIBERO-Plus protocol and write the Table-2 report.
+
+The full protocol is 10,030 episodes (one trial per task) over seven
+perturbation categories and four suites; pick a subset for a quick look::
+
+    python tutorials/eval_libero_plus.py --run outputs/train_libero --suites libero_object \\
+        --categories camera noise --per-category 5
+
+The run folder is what ``tutorials/train_libero.py --out`` wrote (``policy.json`` +
+``checkpoints/``); the EMA weights and the training normaliser are used. Records
+go to ``<out>/liberoplus_records.jsonl`` (rerunning resumes where it stopped) and
+the per-suite x per-category success table to ``<out>/liberoplus_table.{txt,md,json}``.
+Tasks whose assets are not installed (LIBERO-Plus's extra ``assets.zip``: most
+light and background tasks) are skipped with ``--runnable-only`` (the default)
+and reported.
+"""
+from __future__ import annotations
+
+import argparse
+import functools
+from pathlib import Path
+
+from nowwam.envs.liberoplus import CATEGORIES, LIBEROPLUS_SUITES, liberoplus_eval_tasks
+from nowwam.envs.sim_hooks import RenderOptions
+from nowwam.eval.runner import evaluate
+from nowwam.eval.table import save_table
+from nowwam.training.bundle import load_policy_bundle
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--run", required=True, help="training run folder (train_libero.py --out)")
+    p.add_argument("--suites", nargs="+", default=list(LIBEROPLUS_SUITES))
+    p.add_argument("--categories", nargs="+", default=list(CATEGORIES))
+    p.add_argument("--per-category", type=int, default=None, help="first N tasks of each category and suite")
+    p.add_argument("--all-tasks", action="store_true", help="also try tasks whose assets are missing (recorded as errors)")
+    p.add_argument("--workers", type=int, default=0, help="parallel simulator processes")
+    p.add_argument("--max-steps", default="standard", help="'standard', 'authors' or an int")
+    p.add_argument("--render-size", type=int, default=256, help="LIBERO-Plus noise (fog, glass blur) is defined at 256")
+    p.add_argument("--full-render", action="store_true", help="reflections on (use what the policy was trained with)")
+    p.add_argument("--out", default=None, help="default: the run folder")
+    p.add_argument("--videos", action="store_true")
+    args = p.parse_args()
+
+    out = Path(args.out or args.run)
+    _, info = load_policy_bundle(args.run)  # fail early, with a clear message, on a bad run folder
+    image_size = info["encoders"].image_size
+    tasks = []
+    for suite in args.suites:
+        for category in args.categories:
+            tasks += liberoplus_eval_tasks([suite], [category], runnable_only=not args.all_tasks,
+                                           limit=args.per_category, seed=len(tasks))
+    print(f"[eval] {len(tasks)} LIBERO-Plus episodes; checkpoint {info['checkpoint']}")
+    max_steps = int(args.max_steps) if str(args.max_steps).isdigit() else args.max_steps
+    policy_fn = functools.partial(_policy, str(args.run))  # picklable: each worker rebuilds the policy
+    records = evaluate(
+        tasks,
+        out / "liberoplus_records.jsonl",
+        **({"policy_fn": policy_fn} if args.workers else {"policy": policy_fn()}),
+        env_options={"image_size": image_size, "render_size": args.render_size, "max_steps": max_steps,
+                     "render": RenderOptions(reflections=args.full_render)},
+        num_workers=args.workers,
+        chunk_size=info["config"].model.chunk_size,
+        execute=12,
+        video_dir=out / "liberoplus_videos" if args.videos else None,
+        verbose=True,
+    )
+    save_table(records, out, name="liberoplus_table")
+
+
+def _policy(run: str):
+    return load_policy_bundle(run)[0]
+
+
+if __name__ == "__main__":
+    main()
