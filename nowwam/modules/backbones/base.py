@@ -29,7 +29,7 @@ from torch import nn
 
 from nowwam.modules.backbones.recording import KVRecorder, LayerRecord
 
-__all__ = ["BackboneOutput", "GenerativeBackbone", "insert_state_token"]
+__all__ = ["BackboneOutput", "GenerativeBackbone", "insert_state_token", "select_blocks"]
 
 
 @dataclass
@@ -86,6 +86,21 @@ def insert_state_token(
     out = torch.where(is_state[..., None], state_token[:, None, :].to(out.dtype), out)
     mask = pos <= valid[:, None]
     return out, mask
+
+
+def select_blocks(n: int, keep, what: str) -> list[int]:
+    """Sorted block indices to keep for pruning: None = all, an int = the first N, or explicit indices.
+
+    Examples:
+        >>> select_blocks(5, 2, "double"), select_blocks(5, [4, 0], "double")
+        ([0, 1], [0, 4])
+    """
+    if keep is None:
+        return list(range(n))
+    idx = list(range(keep)) if isinstance(keep, int) else [int(i) for i in keep]
+    if not idx or any(i < 0 or i >= n for i in idx) or len(set(idx)) != len(idx):
+        raise ValueError(f"keep_{what}={keep!r} must select distinct blocks among the model's {n} {what} blocks.")
+    return sorted(idx)
 
 
 class GenerativeBackbone(nn.Module, ABC):

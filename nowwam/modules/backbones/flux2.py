@@ -15,7 +15,7 @@ import torch
 from diffusers import Flux2Transformer2DModel
 from torch import nn
 
-from nowwam.modules.backbones.base import GenerativeBackbone
+from nowwam.modules.backbones.base import GenerativeBackbone, select_blocks
 from nowwam.modules.backbones.recording import (
     KVRecorder,
     RecordingFlux2AttnProcessor,
@@ -46,15 +46,6 @@ TINY_FLUX2_CONFIG = dict(
 _CONDITION_T = 10
 
 
-def _select(n: int, keep: int | Sequence[int] | None, what: str) -> list[int]:
-    if keep is None:
-        return list(range(n))
-    idx = list(range(keep)) if isinstance(keep, int) else [int(i) for i in keep]
-    if not idx or any(i < 0 or i >= n for i in idx) or len(set(idx)) != len(idx):
-        raise ValueError(f"keep_{what}={keep!r} must select distinct blocks among the model's {n} {what} blocks.")
-    return sorted(idx)
-
-
 def prune_flux2(
     model: Flux2Transformer2DModel,
     keep_double: int | Sequence[int] | None = None,
@@ -71,8 +62,8 @@ def prune_flux2(
         >>> len(m.transformer_blocks), len(m.single_transformer_blocks), m.config.num_single_layers
         (1, 1, 1)
     """
-    d = _select(len(model.transformer_blocks), keep_double, "double")
-    s = _select(len(model.single_transformer_blocks), keep_single, "single")
+    d = select_blocks(len(model.transformer_blocks), keep_double, "double")
+    s = select_blocks(len(model.single_transformer_blocks), keep_single, "single")
     model.transformer_blocks = nn.ModuleList([model.transformer_blocks[i] for i in d])
     model.single_transformer_blocks = nn.ModuleList([model.single_transformer_blocks[i] for i in s])
     model.register_to_config(num_layers=len(d), num_single_layers=len(s))

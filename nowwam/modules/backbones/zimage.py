@@ -38,7 +38,7 @@ from diffusers.models.attention_processor import Attention
 from diffusers.models.transformers.transformer_z_image import ZSingleStreamAttnProcessor
 from torch import nn
 
-from nowwam.modules.backbones.base import GenerativeBackbone
+from nowwam.modules.backbones.base import GenerativeBackbone, select_blocks
 from nowwam.modules.backbones.recording import KVRecorder, RecorderSlot, RecordingZImageAttnProcessor
 
 __all__ = ["ZImageBackbone", "prune_zimage", "attention_modules", "TINY_ZIMAGE_CONFIG", "SEQ_MULTIPLE"]
@@ -96,13 +96,10 @@ def prune_zimage(model: ZImageTransformer2DModel, keep_layers: int | Sequence[in
         >>> len(m.layers), m.config.n_layers, [b.layer_id for b in m.layers]
         (2, 2, [0, 1])
     """
-    n = len(model.layers)
     if keep_layers is None:
         return model
-    idx = list(range(keep_layers)) if isinstance(keep_layers, int) else [int(i) for i in keep_layers]
-    if not idx or any(i < 0 or i >= n for i in idx) or len(set(idx)) != len(idx):
-        raise ValueError(f"keep_layers={keep_layers!r} must select distinct layers among the model's {n} main layers.")
-    model.layers = nn.ModuleList([model.layers[i] for i in sorted(idx)])
+    idx = select_blocks(len(model.layers), keep_layers, "layers")
+    model.layers = nn.ModuleList([model.layers[i] for i in idx])
     for new_id, block in enumerate(model.layers):
         block.layer_id = new_id  # what a freshly loaded n_layers model would number them
     model.register_to_config(n_layers=len(idx))
