@@ -178,7 +178,13 @@ def main() -> None:
     (out / "config.json").write_text(cfg.to_json())
     write_policy_bundle(out, cfg, spec)  # lets eval_libero_plus.py rebuild this exact policy
     logger = CSVLogger(exp_name="train", log_dir=str(out / "logs"))
-    trainer = Trainer(loss, rb, cfg, logger=logger, extra_state={"normalizer": normalizer})
+    eval_fn = None
+    if cfg.train.eval_every:  # periodic check in the simulator during training (train.eval_every=N)
+        def eval_fn(ema_model, step):
+            records = evaluate_policy(args, ema_model, image_enc, text_enc, normalizer, out / f"eval_step{step:08d}",
+                                      episodes=2)
+            return {"success_rate": sum(bool(r.get("success")) for r in records) / max(len(records), 1)}
+    trainer = Trainer(loss, rb, cfg, logger=logger, eval_fn=eval_fn, extra_state={"normalizer": normalizer})
     trainer.train()
     ckpt = trainer.save()
     if trainer.rank != 0:
@@ -215,16 +221,17 @@ def plot_losses(history, path: Path) -> None:
     print(f"[train] loss curve {path}")
 
 
-def evaluate_policy(args, model, image_enc, text_enc, normalizer, out: Path) -> None:
+def evaluate_policy(args, model, image_enc, text_enc, normalizer, out: Path, episodes: int | None = None) -> list:
     from nowwam.envs.sim_hooks import RenderOptions
     from nowwam.eval.runner import evaluate
     from nowwam.eval.table import save_table
     from nowwam.eval.tasks import libero_tasks
 
+    out.mkdir(parents=True, exist_ok=True)
     model.eval()
     actor = NowWAMActor(model, normalizer=normalizer, generator=torch.Generator().manual_seed(0))
     policy = make_nowwam_policy(actor, LatentEncoderModule(image_enc, size=args.image_size), TextEncoderModule(text_enc))
-    tasks = libero_tasks([args.suite], task_ids=args.tasks, episodes=args.eval_episodes, seed=1000)
+    tasks = libero_tasks([args.suite], task_ids=args.tasks, episodes=episodes or args.eval_episodes, seed=1000)
     max_steps = int(args.max_steps) if str(args.max_steps).isdigit() else args.max_steps
     print(f"[eval] {len(tasks)} episodes of {args.suite} {args.tasks} in the simulator")
     records = evaluate(
@@ -242,6 +249,7 @@ def evaluate_policy(args, model, image_enc, text_enc, normalizer, out: Path) -> 
     ok = sum(bool(r.get("success")) for r in records)
     (out / "eval_summary.json").write_text(json.dumps({"episodes": len(records), "successes": ok}, indent=2))
     print(f"[eval] success {ok}/{len(records)} = {ok / max(len(records), 1):.0%}")
+    return records
 
 
 if __name__ == "__main__":
