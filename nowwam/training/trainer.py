@@ -16,6 +16,7 @@ from __future__ import annotations
 import math
 import os
 import random
+import sys
 import time
 from pathlib import Path
 from typing import Any, Callable
@@ -251,7 +252,10 @@ class Trainer:
         tc = self.cfg.train
         if tc.resume:
             self.maybe_resume()
-        bar = tqdm(total=tc.steps, initial=self.step, disable=self.rank != 0, desc="train", dynamic_ncols=True)
+        # in a log file (no TTY) refresh rarely instead of writing a line per step
+        interactive = sys.stderr.isatty()
+        bar = tqdm(total=tc.steps, initial=self.step, disable=self.rank != 0, desc="train", dynamic_ncols=True,
+                   mininterval=0.1 if interactive else 30.0)
         t0, n0 = time.perf_counter(), self.step
         run: list[dict[str, float]] = []
         while self.step < tc.steps:
