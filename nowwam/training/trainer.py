@@ -265,7 +265,8 @@ class Trainer:
             self.history.append(metrics)
             rate = (self.step - n0) * tc.batch_size / max(time.perf_counter() - t0, 1e-9)
             bar.update(1)
-            bar.set_postfix(loss=f"{metrics['loss']:.4f}", lr=f"{metrics['lr']:.2e}", samples_s=f"{rate:.1f}")
+            bar.set_postfix(loss=f"{metrics['loss']:.4f}", lr=f"{metrics['lr']:.2e}", samples_s=f"{rate:.1f}",
+                            refresh=False)
             if self.logger is not None and (self.step % tc.log_every == 0 or self.step == tc.steps):
                 for k, v in metrics.items():
                     if k != "step":
