@@ -83,7 +83,8 @@ class NowWAMActor(TensorDictModuleBase):
         self.generator = generator
         self.no_grad = no_grad
 
-    def _read(self, td: TensorDictBase, key: NestedKey, trailing: int) -> torch.Tensor:
+    def _read(self, td: TensorDictBase, key: NestedKey, batch: torch.Size | None, trailing: int) -> torch.Tensor:
+        """The input at ``key``, its leading (batch) dims flattened to one."""
         value = td.get(key, None)
         if value is None:
             raise KeyError(
@@ -92,37 +93,29 @@ class NowWAMActor(TensorDictModuleBase):
             )
         if value.ndim < trailing:
             raise ValueError(f"NowWAMActor: {key!r} needs at least {trailing} dims, got shape {tuple(value.shape)}.")
-        return value
+        lead = value.shape[: value.ndim - trailing]
+        if batch is not None and lead != batch:
+            raise ValueError(
+                f"NowWAMActor: {key!r} of shape {tuple(value.shape)} does not share the batch shape "
+                f"{tuple(batch)} of the latent."
+            )
+        return value.reshape(-1, *value.shape[value.ndim - trailing :])
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         with torch.no_grad() if self.no_grad else torch.enable_grad():
             return self._forward(tensordict)
 
     def _forward(self, td: TensorDictBase) -> TensorDictBase:
-        latent = self._read(td, self.latent_key, 3)
-        batch = latent.shape[:-3]
-        flat = lambda x, k: x.reshape(-1, *x.shape[len(batch):]) if x.shape[: len(batch)] == batch else None  # noqa: E731
-        inputs = {}
-        for name, key, trailing in (("latent", self.latent_key, 3), ("text", self.text_embeds_key, 2),
-                                    ("mask", self.text_mask_key, 1), ("state", self.state_key, 1)):
-            if key is None:
-                inputs[name] = None
-                continue
-            value = flat(self._read(td, key, trailing), key)
-            if value is None:
-                raise ValueError(
-                    f"NowWAMActor: {key!r} of shape {tuple(td.get(key).shape)} does not share the batch "
-                    f"shape {tuple(batch)} of the latent."
-                )
-            inputs[name] = value
-        state = inputs["state"]
-        if state is not None:
-            state = state.float()
+        latent = self._read(td, self.latent_key, None, 3).float()
+        batch = td.get(self.latent_key).shape[:-3]  # the latent defines the batch shape
+        text = self._read(td, self.text_embeds_key, batch, 2).float()
+        mask = self._read(td, self.text_mask_key, batch, 1).bool()
+        state = None
+        if self.state_key is not None:
+            state = self._read(td, self.state_key, batch, 1).float()
             if self.normalizer is not None:
                 state = self.normalizer.normalize(self.state_key, state)
-        chunk = self.model.act(
-            inputs["latent"].float(), inputs["text"].float(), inputs["mask"].bool(), state, generator=self.generator
-        )
+        chunk = self.model.act(latent, text, mask, state, generator=self.generator)
         if self.normalizer is not None:
             chunk = self.normalizer.unnormalize(self.chunk_key, chunk)
         chunk = chunk.reshape(*batch, *chunk.shape[1:])

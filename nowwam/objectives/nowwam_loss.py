@@ -251,10 +251,8 @@ class NowWAMLoss(LossModule):
         is_pad = td.get(k.action_is_pad, None)
         dim_mask = td.get(k.action_dim_mask, None)
 
-        if self.visual_target == "current":
-            stream = latent
-        elif self.visual_target == "separate_current":
-            stream = latent.detach().clone()
+        if self.visual_target in ("current", "separate_current"):
+            stream = latent  # separate_current: the same frame, as its own (target) stream
         else:
             stream = self._get(td, k.target_latent, f"{self.visual_target} target latent")
         noised = self._noised(td, self.visual_noiser, stream, k.noiser)

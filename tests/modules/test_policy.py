@@ -81,6 +81,8 @@ def test_actor_normalizers_and_errors():
             return x * 10
 
     model = NowWAM.tiny(chunk_size=4).eval()
+    for p in model.expert.parameters():  # open the adaLN gates: the chunk must depend on the state
+        torch.nn.init.normal_(p, std=0.2)
     obs = {
         "latent": torch.randn(2, 128, 2, 4),
         "state": torch.randn(2, 8),
@@ -88,9 +90,12 @@ def test_actor_normalizers_and_errors():
         "text_mask": torch.ones(2, 5, dtype=torch.bool),
     }
     g = lambda: torch.Generator().manual_seed(0)  # noqa: E731
-    plain = NowWAMActor(model, generator=g())(TensorDict({"observation": obs}, [2]))
     scaled = NowWAMActor(model, normalizer=Scale(), generator=g())(TensorDict({"observation": obs}, [2]))
-    torch.testing.assert_close(scaled["vla_action", "chunk"], plain["vla_action", "chunk"] * 10)
+    halved = dict(obs, state=obs["state"] / 2)  # what the model must have seen
+    manual = NowWAMActor(model, generator=g())(TensorDict({"observation": halved}, [2]))
+    torch.testing.assert_close(scaled["vla_action", "chunk"], manual["vla_action", "chunk"] * 10)
+    raw = NowWAMActor(model, generator=g())(TensorDict({"observation": obs}, [2]))
+    assert not torch.allclose(raw["vla_action", "chunk"], manual["vla_action", "chunk"])
     with pytest.raises(KeyError, match="text_embeds"):
         NowWAMActor(model)(TensorDict({"observation": {k: v for k, v in obs.items() if k != "text_embeds"}}, [2]))
     bad = dict(obs, state=torch.randn(3, 8))
