@@ -13,15 +13,21 @@ from nowwam.data.dataset import (
     DONE_KEY,
     EPISODE_KEY,
     FRAME_KEY,
+    SOURCE_EPISODE_KEY,
+    SOURCE_KEY,
     TASK_INDEX_KEY,
     DatasetMismatchError,
     FrameDataset,
     TaskToInstruction,
     build_frame_dataset,
     files_fingerprint,
+    remove_conversion,
 )
+from nowwam.data.gripper import GRIPPER_CONVENTIONS, GripperToEnv, gripper_to_env, infer_gripper_convention
+from nowwam.data.layouts import LAYOUTS, LEROBOT_LAYOUT, PHYSICAL_INTELLIGENCE_LAYOUT, parse_key_map
 from nowwam.data.lerobot import LIBERO_LEROBOT_KEY_MAP, LeRobotFormatError, LeRobotWriter, load_lerobot, read_lerobot_episode
-from nowwam.data.libero_hdf5 import LIBERO_HDF5_KEY_MAP, load_libero_hdf5
+from nowwam.data.libero_hdf5 import LIBERO_HDF5_KEY_MAP, load_libero_hdf5, resolve_hdf5_files
+from nowwam.data.sources import DatasetSpec, load_datasets, resolve_sources
 from nowwam.data.normalize import MinMaxNormalize, compute_min_max
 
 __all__ = [
@@ -36,11 +42,26 @@ __all__ = [
     "EPISODE_KEY",
     "FRAME_KEY",
     "TASK_INDEX_KEY",
+    "SOURCE_KEY",
+    "SOURCE_EPISODE_KEY",
     "DatasetMismatchError",
     "FrameDataset",
     "TaskToInstruction",
     "build_frame_dataset",
     "files_fingerprint",
+    "remove_conversion",
+    "GRIPPER_CONVENTIONS",
+    "GripperToEnv",
+    "gripper_to_env",
+    "infer_gripper_convention",
+    "LAYOUTS",
+    "LEROBOT_LAYOUT",
+    "PHYSICAL_INTELLIGENCE_LAYOUT",
+    "parse_key_map",
+    "DatasetSpec",
+    "load_datasets",
+    "resolve_sources",
+    "resolve_hdf5_files",
     "LIBERO_LEROBOT_KEY_MAP",
     "LeRobotFormatError",
     "LeRobotWriter",

@@ -19,6 +19,9 @@ the key map provides them):
   ``bool [N, C]`` (see :mod:`nowwam.data.chunking`)
 * ``"action_dim_is_valid"``: ``bool [N, A]``
 * ``"episode"``, ``"frame"``, ``"task_index"``: ``int64 [N]``
+* ``"source"``, ``"source_episode"``: ``int64 [N]``, the source (position in
+  the list of datasets of a multi-source run) and the episode's own index in
+  that source (LeRobot ``episode_index``; for HDF5 the demo number)
 * ``("next", "done")``: ``bool [N, 1]``, True on the last frame of an episode.
 
 The language instruction is not stored per frame: the buffer's transform
@@ -61,12 +64,15 @@ __all__ = [
     "EPISODE_KEY",
     "FRAME_KEY",
     "TASK_INDEX_KEY",
+    "SOURCE_KEY",
+    "SOURCE_EPISODE_KEY",
     "DONE_KEY",
     "FrameDataset",
     "TaskToInstruction",
     "DatasetMismatchError",
     "build_frame_dataset",
     "files_fingerprint",
+    "remove_conversion",
     "key_to_str",
     "verify_memmap",
     "memmap_file_sizes",
@@ -78,12 +84,16 @@ EPISODE_KEY: NestedKey = "episode"
 FRAME_KEY: NestedKey = "frame"
 #: Row of the task table ``int64 [N]``.
 TASK_INDEX_KEY: NestedKey = "task_index"
+#: Which source (dataset folder or HDF5 file set) of a multi-source run a frame comes from ``int64 [N]``.
+SOURCE_KEY: NestedKey = "source"
+#: The episode's index in its source (LeRobot ``episode_index``, or the demo's position) ``int64 [N]``.
+SOURCE_EPISODE_KEY: NestedKey = "source_episode"
 #: True on the last frame of each episode ``bool [N, 1]`` (TorchRL's TED layout).
 DONE_KEY: NestedKey = ("next", "done")
 
 _META_NAME = "nowwam_dataset.json"
 _DATA_DIR = "frames"
-_FORMAT_VERSION = 1
+_FORMAT_VERSION = 2  # 2: per-frame source / source_episode, named episodes
 
 
 class DatasetMismatchError(RuntimeError):
@@ -105,17 +115,51 @@ def _str_to_key(name: str) -> NestedKey:
     return parts[0] if len(parts) == 1 else parts
 
 
-def files_fingerprint(root: str | os.PathLike, files: Iterable[str | os.PathLike], extra: Any = None) -> str:
-    """Cheap, stable fingerprint of a set of files under ``root``.
+#: Bytes hashed at the start and at the end of a large file.
+_EDGE_BLOCK = 1 << 16
+#: Bytes hashed at each of the evenly spaced sample points inside a large file.
+_SAMPLE_BLOCK = 1 << 12
+#: Number of evenly spaced sample points inside a large file.
+_SAMPLES = 64
+#: Files smaller than this are hashed in full.
+_FULL_HASH_BELOW = 1 << 20
 
-    Hashes each file's path relative to ``root``, its size, and the full bytes
-    of small files (< 1 MiB: metadata such as ``info.json`` or
-    ``episodes.jsonl``); large payload files (parquet, mp4, hdf5) contribute
-    their size and their first and last 64 KiB, so fingerprinting a 100 GB
-    dataset stays fast while any re-rendering or truncation changes it. The
-    modification time is deliberately left out so that copying a dataset keeps
-    its fingerprint. ``extra`` (any JSON-serialisable value, e.g. the read
-    options) is hashed too.
+
+def _relative_to(path: Path, root: Path) -> Path:
+    """``path`` relative to ``root``.
+
+    An absolute ``path`` is taken as is; a relative one is read relative to
+    ``root`` if that file exists, else relative to the working directory (a
+    reader given the relative root ``"data/libero"`` passes
+    ``"data/libero/meta/info.json"``).
+    """
+    if not path.is_absolute() and (root / path).is_file():
+        return path
+    try:
+        return path.resolve().relative_to(root.resolve())
+    except ValueError as err:
+        raise ValueError(f"files_fingerprint: {path} is not under the dataset root {root}.") from err
+
+
+def files_fingerprint(root: str | os.PathLike, files: Iterable[str | os.PathLike], extra: Any = None) -> str:
+    """Fingerprint of a set of files under ``root``, to detect a stale conversion.
+
+    For every file, exactly this is hashed:
+
+    * its path relative to ``root`` (``root`` and the files may be given as
+      absolute paths or relative to the working directory),
+    * its size in bytes and its modification time ``st_mtime_ns``,
+    * its content: in full for a file under 1 MiB (metadata such as
+      ``info.json``); for a larger file (parquet, mp4, hdf5) the first and the
+      last 64 KiB plus 64 blocks of 4 KiB at evenly spaced offsets.
+
+    Any edit through the file system updates ``st_mtime_ns``, so an edit that
+    keeps the size is detected even where it falls between the sampled
+    blocks; the sampled blocks also catch edits whose writer restored the
+    modification time. A plain copy (``cp`` without ``-p``) changes the
+    modification time and therefore the fingerprint: the copy is converted
+    once more, which is slower but never serves stale frames. ``extra`` (any
+    JSON-serialisable value, e.g. the read options) is hashed too.
 
     Examples:
         >>> import tempfile, pathlib
@@ -128,23 +172,51 @@ def files_fingerprint(root: str | os.PathLike, files: Iterable[str | os.PathLike
     """
     root = Path(root)
     h = hashlib.sha256()
-    block = 1 << 16
-    for rel in sorted(str(Path(f).relative_to(root) if Path(f).is_absolute() else f) for f in files):
+    rels = sorted({str(_relative_to(Path(f), root)) for f in files})
+    for rel in rels:
         path = root / rel
         if not path.is_file():
             raise FileNotFoundError(f"files_fingerprint: missing file {path}.")
-        size = path.stat().st_size
-        h.update(f"{rel}\0{size}\0".encode())
+        st = path.stat()
+        size = st.st_size
+        h.update(f"{rel}\0{size}\0{st.st_mtime_ns}\0".encode())
         with open(path, "rb") as f:
-            if size < (1 << 20):
+            if size < _FULL_HASH_BELOW:
                 h.update(f.read())
-            else:
-                h.update(f.read(block))
-                f.seek(size - block)
-                h.update(f.read(block))
+                continue
+            h.update(f.read(_EDGE_BLOCK))
+            for i in range(_SAMPLES):
+                f.seek(_EDGE_BLOCK + (size - 2 * _EDGE_BLOCK - _SAMPLE_BLOCK) * i // max(_SAMPLES - 1, 1))
+                h.update(f.read(_SAMPLE_BLOCK))
+            f.seek(size - _EDGE_BLOCK)
+            h.update(f.read(_EDGE_BLOCK))
     if extra is not None:
         h.update(json.dumps(extra, sort_keys=True, default=str).encode())
     return h.hexdigest()[:20]
+
+
+def remove_conversion(out_dir: str | os.PathLike) -> None:
+    """Delete a conversion written by :func:`build_frame_dataset`, and nothing else.
+
+    Removes only ``frames/``, an interrupted ``frames.tmp/`` and the
+    ``nowwam_dataset.json`` sidecar, so an ``out_dir`` that also holds other
+    files (a cache, a user's notes) keeps them.
+
+    Examples:
+        >>> import tempfile, pathlib
+        >>> d = pathlib.Path(tempfile.mkdtemp())
+        >>> _ = (d / "notes.txt").write_text("keep me"); (d / "frames").mkdir()
+        >>> remove_conversion(d)
+        >>> sorted(p.name for p in d.iterdir())
+        ['notes.txt']
+    """
+    out_dir = Path(out_dir)
+    for name in (_DATA_DIR, f"{_DATA_DIR}.tmp"):
+        if (out_dir / name).is_dir():
+            shutil.rmtree(out_dir / name)
+    for name in (_META_NAME, _META_NAME + ".tmp"):
+        if (out_dir / name).exists():
+            (out_dir / name).unlink()
 
 
 def memmap_file_sizes(folder: str | os.PathLike) -> dict[str, int]:
@@ -203,30 +275,37 @@ def _episode_frames(
     *,
     episode_index: int,
     task_index: int,
+    name: str,
+    source_index: int = 0,
+    source_episode: int | None = None,
     chunk_size: int | None,
     pad: str,
     pad_action_dim: int | None,
     source: str,
 ) -> TensorDict:
-    """Turn one episode's mapped arrays into the frame layout."""
+    """Turn one episode's mapped arrays into the frame layout.
+
+    ``name`` says where the episode comes from (file, episode / demo) in error
+    messages.
+    """
     if ACTION_KEY not in episode:
-        raise KeyError(f"{source}: episode {episode_index} has no {ACTION_KEY!r} entry; got {list(episode)}.")
+        raise KeyError(f"{source}: {name} has no {ACTION_KEY!r} entry; got {list(episode)}.")
     lengths = {key_to_str(k): int(v.shape[0]) for k, v in episode.items()}
     if len(set(lengths.values())) != 1:
-        raise ValueError(f"{source}: episode {episode_index} has entries of different lengths: {lengths}.")
+        raise ValueError(f"{source}: {name} has entries of different lengths: {lengths}.")
     t = next(iter(lengths.values()))
     if t == 0:
-        raise ValueError(f"{source}: episode {episode_index} is empty.")
+        raise ValueError(f"{source}: {name} is empty (0 frames).")
     td = TensorDict({}, batch_size=[t])
     for key, value in episode.items():
         if torch.is_floating_point(value):
             value = value.float()
             if not torch.isfinite(value).all():
-                raise ValueError(f"{source}: episode {episode_index}, key {key!r} contains NaN or inf.")
+                raise ValueError(f"{source}: {name}, key {key!r} contains NaN or inf.")
         td.set(key, value)
     action = td.get(ACTION_KEY)
     if action.ndim != 2:
-        raise ValueError(f"{source}: actions must be [T, A], got shape {tuple(action.shape)} in episode {episode_index}.")
+        raise ValueError(f"{source}: actions must be [T, A], got shape {tuple(action.shape)} in {name}.")
     a = action.shape[-1]
     valid = torch.ones(t, a, dtype=torch.bool)
     if pad_action_dim is not None:
@@ -244,6 +323,8 @@ def _episode_frames(
     td.set(EPISODE_KEY, torch.full((t,), episode_index, dtype=torch.long))
     td.set(FRAME_KEY, torch.arange(t))
     td.set(TASK_INDEX_KEY, torch.full((t,), task_index, dtype=torch.long))
+    td.set(SOURCE_KEY, torch.full((t,), source_index, dtype=torch.long))
+    td.set(SOURCE_EPISODE_KEY, torch.full((t,), episode_index if source_episode is None else source_episode, dtype=torch.long))
     done = torch.zeros(t, 1, dtype=torch.bool)
     done[-1] = True
     td.set(DONE_KEY, done)
@@ -251,7 +332,7 @@ def _episode_frames(
 
 
 def build_frame_dataset(
-    episodes: Iterable[tuple[Mapping[NestedKey, torch.Tensor], int]],
+    episodes: Iterable[tuple],
     *,
     total_frames: int,
     out_dir: str | os.PathLike,
@@ -264,6 +345,7 @@ def build_frame_dataset(
     stats_keys: Sequence[NestedKey] | None = None,
     progress: bool = False,
     source: str = "dataset",
+    sources: Sequence[Mapping[str, Any]] | None = None,
 ) -> "FrameDataset":
     """Write episodes into a memory-mapped :class:`FrameDataset` folder.
 
@@ -272,9 +354,14 @@ def build_frame_dataset(
     interrupted conversion never leaves a folder that looks complete.
 
     Args:
-        episodes: iterable of ``(arrays, task_index)`` where ``arrays`` maps
-            nowwam keys to tensors with a leading time dim (images
-            ``uint8 [T, 3, H, W]``); they must include ``"action"``.
+        episodes: iterable of ``(arrays, task_index)`` or
+            ``(arrays, task_index, about)`` where ``arrays`` maps nowwam keys
+            to tensors with a leading time dim (images ``uint8 [T, 3, H, W]``;
+            they must include ``"action"``) and ``about`` is a dict with any of
+            ``"name"`` (where the episode comes from, for error messages, e.g.
+            ``"episode 2 (data/chunk-000/episode_000002.parquet)"``),
+            ``"source"`` (index into ``sources``) and ``"source_episode"``
+            (the episode's own index in its source).
         total_frames: the sum of the episode lengths (used to pre-allocate).
         out_dir: destination folder.
         tasks: the task table (instruction strings) indexed by ``task_index``.
@@ -288,6 +375,8 @@ def build_frame_dataset(
             Defaults to every floating-point key except the chunk.
         progress: show a tqdm bar.
         source: a name for error messages.
+        sources: one JSON-serialisable description per source of a
+            multi-source conversion (recorded in the sidecar).
 
     Returns:
         the opened :class:`FrameDataset`.
@@ -309,12 +398,16 @@ def build_frame_dataset(
         from tqdm.auto import tqdm
 
         it = tqdm(episodes, desc=f"converting {source}", unit="episode")
-    for ep_idx, (arrays, task_index) in enumerate(it):
+    for ep_idx, item in enumerate(it):
+        arrays, task_index = item[0], item[1]
+        about = dict(item[2]) if len(item) > 2 else {}
+        name = about.get("name", f"episode {ep_idx}")
         if not 0 <= int(task_index) < len(tasks):
-            raise ValueError(f"{source}: episode {ep_idx} has task_index {task_index} outside the task table of size {len(tasks)}.")
+            raise ValueError(f"{source}: {name} has task_index {task_index} outside the task table of size {len(tasks)}.")
         td = _episode_frames(
             arrays, episode_index=ep_idx, task_index=int(task_index), chunk_size=chunk_size,
-            pad=pad, pad_action_dim=pad_action_dim, source=source,
+            pad=pad, pad_action_dim=pad_action_dim, source=source, name=name,
+            source_index=int(about.get("source", 0)), source_episode=about.get("source_episode"),
         )
         t = td.shape[0]
         if data is None:
@@ -330,20 +423,22 @@ def build_frame_dataset(
             raise ValueError(f"{source}: episodes hold more frames than the declared total of {total_frames}.")
         for key, value in td.items(True, True):
             if key not in data.keys(True, True):
-                raise KeyError(f"{source}: episode {ep_idx} has key {key!r} that the first episode lacks.")
+                raise KeyError(f"{source}: {name} has key {key!r} that the first episode lacks.")
             target = data.get(key)
             if value.shape[1:] != target.shape[1:] or value.dtype != target.dtype:
                 raise ValueError(
-                    f"{source}: episode {ep_idx}, key {key!r} has shape {tuple(value.shape[1:])} / {value.dtype}, "
+                    f"{source}: {name}, key {key!r} has shape {tuple(value.shape[1:])} / {value.dtype}, "
                     f"but the first episode had {tuple(target.shape[1:])} / {target.dtype}."
                 )
         missing = set(data.keys(True, True)) - set(td.keys(True, True))
         if missing:
-            raise KeyError(f"{source}: episode {ep_idx} lacks keys {sorted(map(str, missing))}.")
+            raise KeyError(f"{source}: {name} lacks keys {sorted(map(str, missing))}.")
         data[cursor : cursor + t] = td
         for name in stats:
             stats[name] = _merge_stats(stats[name], _running_stats(td.get(_str_to_key(name))))
-        episode_rows.append({"episode": ep_idx, "start": cursor, "length": t, "task_index": int(task_index)})
+        episode_rows.append({"episode": ep_idx, "start": cursor, "length": t, "task_index": int(task_index),
+                             "source": int(about.get("source", 0)),
+                             "source_episode": int(about.get("source_episode", ep_idx)), "name": name})
         cursor += t
     if data is None:
         raise ValueError(f"{source}: no episodes to convert.")
@@ -367,6 +462,7 @@ def build_frame_dataset(
         "stats": {k: _finish_stats(v) for k, v in stats.items()},
         "files": memmap_file_sizes(final),
         "info": dict(info or {}),
+        "sources": [dict(x) for x in (sources or [])],
     }
     tmp_meta = meta_path.with_suffix(".json.tmp")
     tmp_meta.write_text(json.dumps(meta, indent=1))
@@ -431,7 +527,10 @@ class FrameDataset:
         stats: per-key ``{"min", "max", "mean", "std", "count"}`` lists,
             keyed by the dotted key name (``"observation.state"``).
         fingerprint: source fingerprint (used by :mod:`nowwam.data.cache`).
-        episodes: ``[{"episode", "start", "length", "task_index"}, ...]``.
+        episodes: ``[{"episode", "start", "length", "task_index", "source",
+            "source_episode", "name"}, ...]`` (conversions written before the
+            multi-source reader lack the last three).
+        sources: one description per source (``{"kind", "path", "gripper", ...}``).
         info: reader-specific metadata (fps, source statistics, ...).
 
     Examples:
@@ -478,6 +577,7 @@ class FrameDataset:
         self.fingerprint: str = self.meta["fingerprint"]
         self.episodes: list[dict] = self.meta["episodes"]
         self.info: dict = self.meta["info"]
+        self.sources: list[dict] = self.meta.get("sources", [])
 
     def __len__(self) -> int:
         return self.data.shape[0]
@@ -499,7 +599,7 @@ class FrameDataset:
         *,
         slice_len: int | None = None,
         num_slices: int | None = None,
-        strict_length: bool = False,
+        strict_length: bool = True,
         sampler: Sampler | None = None,
         transform: Transform | Callable | None = None,
         keys: Sequence[NestedKey] | None = None,
@@ -514,7 +614,11 @@ class FrameDataset:
             slice_len / num_slices: if given, a
                 :class:`~torchrl.data.SliceSampler` over ``"episode"`` returns
                 contiguous in-episode slices (flat ``[batch]`` layout).
-            strict_length: passed to the slice sampler.
+            strict_length: passed to the slice sampler. ``True`` (TorchRL's
+                default) samples only episodes of at least ``slice_len``
+                frames, so every batch has exactly ``batch_size`` frames;
+                ``False`` also samples shorter episodes, and a batch may then
+                come back smaller.
             sampler: a custom sampler (overrides the two above). Defaults to
                 uniform frame sampling with replacement.
             transform: applied to every sampled batch, after the instruction
@@ -528,7 +632,7 @@ class FrameDataset:
         """
         data = self.data
         if keys is not None:
-            always = [EPISODE_KEY, FRAME_KEY, TASK_INDEX_KEY, DONE_KEY]
+            always = [k for k in (EPISODE_KEY, FRAME_KEY, TASK_INDEX_KEY, SOURCE_KEY, SOURCE_EPISODE_KEY, DONE_KEY) if k in data.keys(True, True)]
             missing = [k for k in keys if k not in data.keys(True, True)]
             if missing:
                 raise KeyError(f"FrameDataset.replay_buffer: keys {missing} not in {self.path}; available: {sorted(map(str, data.keys(True, True)))}.")
@@ -560,13 +664,21 @@ class FrameDataset:
     def check_existing(out_dir: str | os.PathLike, fingerprint: str) -> "FrameDataset | None":
         """Open ``out_dir`` if it is a complete conversion of ``fingerprint``.
 
-        Returns ``None`` when nothing (complete) is there; raises
+        Returns ``None`` when nothing (complete) is there, or a conversion
+        written by an older nowwam (older ``format_version``); raises
         :class:`DatasetMismatchError` naming both fingerprints when a
         complete conversion of a *different* source or with different options
         is found (pass ``overwrite=True`` to the reader to replace it).
         """
         meta_path = Path(out_dir) / _META_NAME
         if not meta_path.is_file():
+            return None
+        try:
+            version = json.loads(meta_path.read_text()).get("format_version")
+        except json.JSONDecodeError:
+            version = None
+        if isinstance(version, int) and version < _FORMAT_VERSION:
+            # a conversion by an older nowwam: ours to replace (it holds no user data)
             return None
         ds = FrameDataset(out_dir)
         if ds.fingerprint != fingerprint:

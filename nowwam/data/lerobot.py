@@ -1,147 +1,71 @@
-"""Read and write datasets in the LeRobot v2.x on-disk layout, offline.
+"""Read local LeRobot datasets (v2.x and v3.0) offline into a :class:`~nowwam.data.FrameDataset`.
 
-Layout (``physical-intelligence/libero`` and the authors' re-rendered LIBERO
-sets use it)::
+Both on-disk layouts are described in :mod:`nowwam.data.lerobot_meta`. Each
+parquet row is one frame: numeric features as lists, ``image`` features as a
+``{"bytes", "path"}`` struct of PNG/JPEG bytes (or only a path, relative to
+the dataset root), plus ``timestamp``, ``frame_index``, ``episode_index``,
+``index`` and ``task_index``; ``video`` features live in mp4 files.
 
-    meta/info.json        fps, features (dtype / shape), data_path, video_path, totals
-    meta/episodes.jsonl   {"episode_index", "tasks", "length"} per line
-    meta/tasks.jsonl      {"task_index", "task"} per line
-    meta/stats.json       per-feature min / max / mean / std
-    data/chunk-{c:03d}/episode_{e:06d}.parquet
-    videos/chunk-{c:03d}/{feature}/episode_{e:06d}.mp4   (video features only)
-
-Each parquet row is one frame: numeric features as lists, ``image`` features
-as a ``{"bytes", "path"}`` struct of PNG/JPEG bytes, plus ``timestamp``,
-``frame_index``, ``episode_index``, ``index`` and ``task_index``.
+The reader sorts an episode's rows by ``frame_index`` and checks the
+bookkeeping: every row carries the episode's ``episode_index``, the frame
+indices are exactly ``0 .. length - 1`` and, in v3.0, the global ``index``
+values are the episode's ``dataset_from_index .. dataset_to_index - 1``.
 
 Why not :class:`torchrl.data.datasets.LeRobotExperienceReplay`: in torchrl
 0.15 it reads the on-disk format only through ``huggingface_hub.snapshot_download``
 (a hub repo id, no local folder) plus the ``datasets`` package, and decodes
-video only with ``torchcodec``, which has no build for this torch. Its
-``from_columns`` path needs the columns in memory and builds an in-memory
-storage. So :func:`load_lerobot` reads the files with ``pyarrow`` / Pillow /
-PyAV and writes a memory-mapped :class:`~nowwam.data.FrameDataset`, whose
-replay buffer has the same TorchRL sampling (``SliceSampler`` over episodes).
-
-:class:`LeRobotWriter` writes exactly this layout, one episode at a time, so a
-scripted expert can stream successful episodes into a dataset that
-:func:`load_lerobot` (or LeRobot itself) reads back.
+video only with ``torchcodec``, which has no build for this torch. So
+:func:`load_lerobot` reads the files with ``pyarrow`` / Pillow / PyAV and
+writes a memory-mapped :class:`~nowwam.data.FrameDataset`, whose replay
+buffer has the same TorchRL sampling (``SliceSampler`` over episodes).
+:class:`~nowwam.data.LeRobotWriter` writes the v2.x layout.
 """
 from __future__ import annotations
 
 import io
-import json
 import os
-import shutil
 from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 import torch
-from tensordict import TensorDictBase
 from tensordict.utils import NestedKey
 
-from nowwam.data.dataset import FrameDataset, build_frame_dataset, files_fingerprint, key_to_str
-from nowwam.data.video import VIDEO_CODECS, decode_video, encode_video
-from nowwam.keys import ACTION_KEY, IMAGE_KEY, STATE_KEY, WRIST_IMAGE_KEY
+from nowwam.data.convert import SourcePlan, convert_sources
+from nowwam.data.dataset import FrameDataset, key_to_str
+from nowwam.data.layouts import PHYSICAL_INTELLIGENCE_LAYOUT
+from nowwam.data.lerobot_meta import EpisodeRef, LeRobotFormatError, LeRobotMeta, _pq
+from nowwam.data.lerobot_writer import LeRobotWriter
+from nowwam.data.video import decode_video_at
+from nowwam.keys import ACTION_KEY
 
-__all__ = ["LIBERO_LEROBOT_KEY_MAP", "LeRobotWriter", "load_lerobot", "read_lerobot_episode", "LeRobotFormatError"]
+__all__ = [
+    "LIBERO_LEROBOT_KEY_MAP",
+    "LeRobotWriter",
+    "LeRobotFormatError",
+    "lerobot_plan",
+    "load_lerobot",
+    "read_lerobot_episode",
+]
 
-#: LeRobot feature name -> nowwam key for the LIBERO LeRobot datasets.
-LIBERO_LEROBOT_KEY_MAP: dict[str, NestedKey] = {
-    "image": IMAGE_KEY,
-    "wrist_image": WRIST_IMAGE_KEY,
-    "state": STATE_KEY,
-    "actions": ACTION_KEY,
-}
-
-_DATA_PATH = "data/chunk-{episode_chunk:03d}/episode_{episode_index:06d}.parquet"
-_VIDEO_PATH = "videos/chunk-{episode_chunk:03d}/{video_key}/episode_{episode_index:06d}.mp4"
-_BOOKKEEPING = ("timestamp", "frame_index", "episode_index", "index", "task_index")
-
-
-class LeRobotFormatError(ValueError):
-    """A LeRobot dataset file is missing, corrupted, or disagrees with ``meta/``."""
-
-
-def _pq():
-    try:
-        import pyarrow as pa
-        import pyarrow.parquet as pq
-    except ImportError as err:  # pragma: no cover
-        raise ImportError("nowwam.data.lerobot needs pyarrow: `pip install pyarrow`.") from err
-    return pa, pq
+#: LeRobot feature name -> nowwam key for the LIBERO LeRobot datasets
+#: (the physical-intelligence layout, see :mod:`nowwam.data.layouts`).
+LIBERO_LEROBOT_KEY_MAP: dict[str, NestedKey] = dict(PHYSICAL_INTELLIGENCE_LAYOUT)
 
 
-def _read_json(path: Path) -> Any:
-    if not path.is_file():
-        raise FileNotFoundError(f"LeRobot dataset: {path} not found.")
-    try:
-        return json.loads(path.read_text())
-    except json.JSONDecodeError as err:
-        raise LeRobotFormatError(f"LeRobot dataset: corrupted JSON in {path}: {err}.") from err
-
-
-def _read_jsonl(path: Path) -> list[dict]:
-    if not path.is_file():
-        raise FileNotFoundError(f"LeRobot dataset: {path} not found.")
-    rows = []
-    for lineno, line in enumerate(path.read_text().splitlines(), 1):
-        if line.strip():
-            try:
-                rows.append(json.loads(line))
-            except json.JSONDecodeError as err:
-                raise LeRobotFormatError(f"LeRobot dataset: corrupted line {lineno} of {path}: {err}.") from err
-    return rows
-
-
-def _write_atomic(path: Path, text: str) -> None:
-    tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text(text)
-    os.replace(tmp, path)
-
-
-class _Meta:
-    """Parsed ``meta/`` of a LeRobot v2.x dataset."""
-
-    def __init__(self, root: Path) -> None:
-        self.root = root
-        self.info = _read_json(root / "meta" / "info.json")
-        version = str(self.info.get("codebase_version", ""))
-        if not version.startswith("v2"):
-            raise LeRobotFormatError(
-                f"LeRobot dataset {root}: codebase_version {version!r} in meta/info.json is not supported; "
-                "nowwam reads the v2.x layout (per-episode parquet + episodes.jsonl)."
-            )
-        for field in ("fps", "features"):
-            if field not in self.info:
-                raise LeRobotFormatError(f"LeRobot dataset {root}: meta/info.json has no {field!r} field.")
-        self.fps = float(self.info["fps"])
-        self.features: dict[str, dict] = self.info["features"]
-        self.chunks_size = int(self.info.get("chunks_size", 1000))
-        self.data_path = self.info.get("data_path", _DATA_PATH)
-        self.video_path = self.info.get("video_path") or _VIDEO_PATH
-        self.episodes = sorted(_read_jsonl(root / "meta" / "episodes.jsonl"), key=lambda r: int(r["episode_index"]))
-        tasks = _read_jsonl(root / "meta" / "tasks.jsonl") if (root / "meta" / "tasks.jsonl").exists() else []
-        self.tasks = {int(r["task_index"]): str(r["task"]) for r in tasks}
-        stats_path = root / "meta" / "stats.json"
-        self.stats = _read_json(stats_path) if stats_path.exists() else {}
-
-    def parquet_file(self, episode: int) -> Path:
-        return self.root / self.data_path.format(episode_chunk=episode // self.chunks_size, episode_index=episode)
-
-    def video_file(self, feature: str, episode: int) -> Path:
-        return self.root / self.video_path.format(episode_chunk=episode // self.chunks_size, video_key=feature, episode_index=episode)
-
-
-def _decode_image(value: Any, where: str) -> np.ndarray:
+def _decode_image(value: Any, where: str, root: Path) -> np.ndarray:
     from PIL import Image
 
     if isinstance(value, dict):
         data = value.get("bytes")
         if data is None and value.get("path"):
-            data = Path(value["path"]).read_bytes()
+            # LeRobot / HF ``datasets`` image paths are relative to the dataset, not the working directory
+            path = Path(value["path"])
+            path = path if path.is_absolute() else root / path
+            if not path.is_file():
+                raise FileNotFoundError(f"LeRobot dataset: image file {path} (at {where}) not found.")
+            data = path.read_bytes()
     else:
         data = value
     if data is None:
@@ -151,6 +75,17 @@ def _decode_image(value: Any, where: str) -> np.ndarray:
             return np.asarray(img.convert("RGB"))
     except Exception as err:
         raise LeRobotFormatError(f"LeRobot dataset: cannot decode image at {where}: {type(err).__name__}: {err}") from err
+
+
+def _stack_frames(frames: list[np.ndarray], feature: str, where: str, shape: tuple[int, ...]) -> np.ndarray:
+    """Stack decoded frames, naming the first one whose size differs."""
+    want = tuple(shape) if len(shape) == 3 and shape[-1] == 3 else (
+        (shape[1], shape[2], shape[0]) if len(shape) == 3 else frames[0].shape)
+    for row, f in enumerate(frames):
+        if f.shape != want:
+            raise LeRobotFormatError(f"LeRobot dataset: {feature!r} at {where} row {row} is {f.shape[1]}x{f.shape[0]} "
+                                     f"(shape {f.shape}), the episode's frames are {want} (meta/info.json {list(shape)}).")
+    return np.stack(frames)
 
 
 def _column_to_tensor(column: Any, name: str, where: str) -> torch.Tensor:
@@ -168,79 +103,123 @@ def _column_to_tensor(column: Any, name: str, where: str) -> torch.Tensor:
     return torch.from_numpy(np.ascontiguousarray(arr))
 
 
+def _read_table(meta: LeRobotMeta, path: Path):
+    """Read a data parquet file, keeping the last one (v3.0 files hold many consecutive episodes)."""
+    cache = meta.__dict__.setdefault("_table_cache", {})
+    if path in cache:
+        return cache[path]
+    _, pq = _pq()
+    if not path.is_file():
+        raise FileNotFoundError(f"LeRobot dataset: parquet file {path} not found.")
+    try:
+        table = pq.read_table(path)
+    except Exception as err:
+        raise LeRobotFormatError(f"LeRobot dataset: cannot read parquet file {path}: {type(err).__name__}: {err}") from err
+    cache.clear()
+    cache[path] = table
+    return table
+
+
+def _episode_rows(meta: LeRobotMeta, ref: EpisodeRef, name: str):
+    """The episode's rows, sorted by ``frame_index``, with the bookkeeping checked."""
+    table = _read_table(meta, ref.data_file)
+    cols = table.column_names
+    if "episode_index" in cols:
+        ep = np.asarray(table.column("episode_index").to_numpy(zero_copy_only=False))
+        if ref.index_range is None:  # v2.x: the whole file is the episode
+            wrong = sorted(set(ep.tolist()) - {ref.index})
+            if wrong:
+                raise LeRobotFormatError(f"LeRobot dataset: {name}: rows carry episode_index {wrong[:5]}, "
+                                         f"but the file holds episode {ref.index}.")
+        else:
+            table = table.filter(ep == ref.index)
+    elif ref.index_range is not None:
+        if "index" not in cols:
+            raise LeRobotFormatError(f"LeRobot dataset: {ref.data_file} has neither 'episode_index' nor 'index' columns.")
+        idx = np.asarray(table.column("index").to_numpy(zero_copy_only=False))
+        table = table.filter((idx >= ref.index_range[0]) & (idx < ref.index_range[1]))
+    if table.num_rows != ref.length:
+        raise LeRobotFormatError(f"LeRobot dataset: {name} has {table.num_rows} rows but meta/ says episode "
+                                 f"{ref.index} has length {ref.length}.")
+    if "frame_index" in cols:
+        frame = np.asarray(table.column("frame_index").to_numpy(zero_copy_only=False))
+        order = np.argsort(frame, kind="stable")
+        if not np.array_equal(frame[order], np.arange(ref.length)):
+            dup = sorted({int(x) for x in frame if (frame == x).sum() > 1})
+            raise LeRobotFormatError(f"LeRobot dataset: {name}: frame_index is not 0..{ref.length - 1} "
+                                     f"(duplicates {dup[:5]}, range {int(frame.min())}..{int(frame.max())}).")
+        if not np.array_equal(order, np.arange(ref.length)):
+            table = table.take(order)
+    if ref.index_range is not None and "index" in cols:
+        idx = np.asarray(table.column("index").to_numpy(zero_copy_only=False))
+        if not np.array_equal(idx, np.arange(*ref.index_range)):
+            raise LeRobotFormatError(f"LeRobot dataset: {name}: the rows' index column is {int(idx.min())}..{int(idx.max())}, "
+                                     f"meta/episodes says dataset_from_index..to_index = {ref.index_range[0]}..{ref.index_range[1]}.")
+    return table
+
+
 def read_lerobot_episode(
     root: str | os.PathLike,
     episode_index: int,
     *,
     key_map: Mapping[str, NestedKey] = LIBERO_LEROBOT_KEY_MAP,
-    _meta: _Meta | None = None,
+    _meta: LeRobotMeta | None = None,
 ) -> tuple[dict[NestedKey, torch.Tensor], int]:
-    """Read one episode of a LeRobot v2.x dataset into nowwam keys.
+    """Read one episode of a LeRobot v2.x or v3.0 dataset into nowwam keys.
 
     Args:
         root: dataset folder (holding ``meta/`` and ``data/``).
-        episode_index: the episode to read.
+        episode_index: the episode's ``episode_index``.
         key_map: LeRobot feature name -> nowwam key. Only mapped features are
             read. Images (``image`` or ``video`` features) come back as
             ``uint8 [T, 3, H, W]``; numeric features keep their stored shape.
 
     Returns:
-        ``(arrays, task_index)``.
+        ``(arrays, task_index)``, rows in ``frame_index`` order.
+
+    Raises:
+        LeRobotFormatError: naming the episode and its file, for an empty
+            episode, a frame of another size, wrong bookkeeping columns, ...
     """
     root = Path(root)
-    meta = _meta or _Meta(root)
-    rows = {int(r["episode_index"]): r for r in meta.episodes}
-    if episode_index not in rows:
-        raise KeyError(f"LeRobot dataset {root}: episode {episode_index} not in meta/episodes.jsonl.")
-    length = int(rows[episode_index]["length"])
+    meta = _meta or LeRobotMeta(root)
+    if episode_index not in meta.episodes:
+        raise KeyError(f"LeRobot dataset {root}: episode {episode_index} not in meta/.")
+    ref = meta.episodes[episode_index]
+    name = ref.describe(root)
     missing = [f for f in key_map if f not in meta.features]
     if missing:
         raise KeyError(f"LeRobot dataset {root}: features {missing} of the key map are not in meta/info.json; available: {sorted(meta.features)}.")
-    _, pq = _pq()
-    path = meta.parquet_file(episode_index)
-    if not path.is_file():
-        raise FileNotFoundError(f"LeRobot dataset: episode {episode_index} parquet file {path} not found.")
-    parquet_cols = [f for f in key_map if meta.features[f].get("dtype") != "video"]
-    try:
-        table = pq.read_table(path)
-    except Exception as err:
-        raise LeRobotFormatError(f"LeRobot dataset: cannot read parquet file {path}: {type(err).__name__}: {err}") from err
-    needed = parquet_cols + ["task_index"] + [c for c in ("timestamp",) if any(meta.features[f].get("dtype") == "video" for f in key_map)]
+    if ref.length == 0:
+        raise LeRobotFormatError(f"LeRobot dataset: {name} is empty (length 0); leave it out with episodes=[...].")
+    table = _episode_rows(meta, ref, name)
+    has_video = any(meta.features[f].get("dtype") == "video" for f in key_map)
+    needed = [f for f in key_map if meta.features[f].get("dtype") != "video"] + ["task_index"] + (["timestamp"] if has_video else [])
     absent = [c for c in needed if c not in table.column_names]
     if absent:
-        raise LeRobotFormatError(f"LeRobot dataset: parquet file {path} lacks columns {absent}; it has {table.column_names}.")
-    if table.num_rows != length:
-        raise LeRobotFormatError(f"LeRobot dataset: parquet file {path} has {table.num_rows} rows but meta/episodes.jsonl says episode {episode_index} has length {length}.")
+        raise LeRobotFormatError(f"LeRobot dataset: {name} lacks columns {absent}; it has {table.column_names}.")
     out: dict[NestedKey, torch.Tensor] = {}
     for feature, key in key_map.items():
         spec = meta.features[feature]
         dtype = spec.get("dtype")
         shape = tuple(spec.get("shape", ()))
         if dtype == "video":
-            vpath = meta.video_file(feature, episode_index)
-            frames = decode_video(vpath)
-            ts = table.column("timestamp").to_numpy(zero_copy_only=False)
-            idx = np.rint(np.asarray(ts, dtype=np.float64) * meta.fps).astype(np.int64)
-            if idx.min() < 0 or idx.max() >= len(frames):
-                raise LeRobotFormatError(
-                    f"LeRobot dataset: video file {vpath} has {len(frames)} frames but the timestamps of {path} "
-                    f"reach frame {int(idx.max())} (fps {meta.fps})."
-                )
-            value = torch.from_numpy(frames[idx])
+            vpath, start = ref.videos[feature]
+            ts = np.asarray(table.column("timestamp").to_numpy(zero_copy_only=False), dtype=np.float64)
+            try:
+                frames = decode_video_at(vpath, start + ts, meta.fps, where=f"{name}, feature {feature!r}")
+            except ValueError as err:
+                raise LeRobotFormatError(f"LeRobot dataset: {err}") from err
+            value = torch.from_numpy(_stack_frames(list(frames), feature, str(vpath), shape))
         elif dtype == "image":
             col = table.column(feature).to_pylist()
-            value = torch.from_numpy(np.stack([_decode_image(v, f"{path} row {i} column {feature!r}") for i, v in enumerate(col)]))
+            decoded = [_decode_image(v, f"{name} row {i} column {feature!r}", root) for i, v in enumerate(col)]
+            value = torch.from_numpy(_stack_frames(decoded, feature, name, shape))
         else:
-            value = _column_to_tensor(table.column(feature), feature, str(path))
+            value = _column_to_tensor(table.column(feature), feature, name)
             if shape and tuple(value.shape[1:]) != shape and not (shape == (1,) and value.ndim == 1):
-                raise LeRobotFormatError(f"LeRobot dataset: column {feature!r} of {path} has per-frame shape {tuple(value.shape[1:])}, meta/info.json says {shape}.")
+                raise LeRobotFormatError(f"LeRobot dataset: column {feature!r} of {name} has per-frame shape {tuple(value.shape[1:])}, meta/info.json says {shape}.")
         if dtype in ("image", "video"):
-            if value.ndim != 4 or value.shape[-1] != 3:
-                raise LeRobotFormatError(f"LeRobot dataset: {feature!r} of episode {episode_index} decodes to shape {tuple(value.shape)}, expected [T, H, W, 3].")
-            if shape and len(shape) == 3:
-                hwc = shape if shape[-1] == 3 else (shape[1], shape[2], shape[0])
-                if tuple(value.shape[1:]) != tuple(hwc):
-                    raise LeRobotFormatError(f"LeRobot dataset: {feature!r} of episode {episode_index} has frames {tuple(value.shape[1:])}, meta/info.json says {shape}.")
             value = value.permute(0, 3, 1, 2).contiguous()
         if key in out:
             raise ValueError(f"LeRobot key map sends two features to {key!r}.")
@@ -248,8 +227,62 @@ def read_lerobot_episode(
     task_col = table.column("task_index").to_numpy(zero_copy_only=False)
     if len(set(task_col.tolist())) != 1:
         # nowwam keys tasks per episode; LIBERO episodes carry a single task
-        raise LeRobotFormatError(f"LeRobot dataset: episode {episode_index} ({path}) mixes task indices {sorted(set(task_col.tolist()))}.")
+        raise LeRobotFormatError(f"LeRobot dataset: {name} mixes task indices {sorted(set(task_col.tolist()))}.")
     return out, int(task_col[0])
+
+
+def lerobot_plan(
+    root: str | os.PathLike,
+    *,
+    key_map: Mapping[str, NestedKey] = LIBERO_LEROBOT_KEY_MAP,
+    episodes: Sequence[int] | None = None,
+    gripper: str | None = None,
+) -> SourcePlan:
+    """Describe a local LeRobot dataset for :func:`~nowwam.data.convert.convert_sources` (reads only ``meta/``)."""
+    root = Path(root)
+    meta = LeRobotMeta(root)
+    if ACTION_KEY not in key_map.values():
+        raise ValueError(f"load_lerobot: the key map must send a feature to {ACTION_KEY!r}; got {dict(key_map)}.")
+    missing = [f for f in key_map if f not in meta.features]
+    if missing:
+        raise KeyError(f"load_lerobot: features {missing} of the key map are not in {root / 'meta' / 'info.json'}; "
+                       f"available: {sorted(meta.features)}.")
+    known = list(meta.episodes)
+    chosen = known if episodes is None else [int(e) for e in episodes]
+    unknown = sorted(set(chosen) - set(known))
+    if unknown:
+        raise KeyError(f"load_lerobot: episodes {unknown[:10]} not in the episode metadata of {root / 'meta'}.")
+    files = list(meta.meta_files)
+    for e in chosen:
+        ref = meta.episodes[e]
+        files.append(ref.data_file)
+        files += [ref.videos[f][0] for f in key_map if meta.features[f].get("dtype") == "video"]
+    for f in files:
+        if not f.is_file():
+            raise FileNotFoundError(f"load_lerobot: {f} not found (needed by the episodes asked for).")
+    # dense task table in task_index order (indices may have gaps)
+    task_ids = sorted(meta.tasks)
+    remap = {t: i for i, t in enumerate(task_ids)}
+
+    def _read():
+        for e in chosen:
+            arrays, task = read_lerobot_episode(root, e, key_map=key_map, _meta=meta)
+            if task not in remap:
+                raise LeRobotFormatError(f"load_lerobot: {meta.episodes[e].describe(root)} has task_index {task}, "
+                                         f"not in the task table of {root / 'meta'}.")
+            yield arrays, remap[task]
+
+    key_map_str = {k: key_to_str(v) for k, v in key_map.items()}
+    return SourcePlan(
+        kind="lerobot", path=str(root), root=root, files=files,
+        options={"reader": "lerobot", "version": meta.version, "key_map": key_map_str, "episodes": chosen},
+        tasks=[meta.tasks[t] for t in task_ids],
+        episodes=[(meta.episodes[e].describe(root), e, meta.episodes[e].length) for e in chosen],
+        read=_read,
+        info={"fps": meta.fps, "codebase_version": meta.version, "source_root": str(root), "source_stats": meta.stats,
+              "key_map": key_map_str},
+        gripper=gripper,
+    )
 
 
 def load_lerobot(
@@ -261,24 +294,31 @@ def load_lerobot(
     chunk_size: int | None = 16,
     pad: str = "repeat",
     pad_action_dim: int | None = None,
+    gripper: str | None = None,
     overwrite: bool = False,
     progress: bool = True,
 ) -> FrameDataset:
-    """Convert a local LeRobot v2.x dataset into a memory-mapped :class:`FrameDataset`.
+    """Convert a local LeRobot v2.x or v3.0 dataset into a memory-mapped :class:`FrameDataset`.
 
     The conversion runs once: a second call with the same source files and
-    options reopens ``out_dir`` without reading the source again (the check
-    uses :func:`~nowwam.data.dataset.files_fingerprint`).
+    options reopens ``out_dir`` without reading the source again (see
+    :func:`~nowwam.data.dataset.files_fingerprint` for exactly what is
+    checked). Several datasets at once: :func:`nowwam.data.load_datasets`.
 
     Args:
-        root: the LeRobot dataset folder.
+        root: the LeRobot dataset folder (absolute or relative).
         out_dir: where the converted frames go.
         key_map: LeRobot feature name -> nowwam key (only mapped features are
-            read); must map something to ``"action"``.
-        episodes: subset of episode indices (default: all).
+            read); must map something to ``"action"``. See
+            :mod:`nowwam.data.layouts` for the common layouts.
+        episodes: subset of ``episode_index`` values (default: all); each
+            episode keeps its index as ``"source_episode"``.
         chunk_size / pad / pad_action_dim: see
             :func:`~nowwam.data.dataset.build_frame_dataset`.
-        overwrite: replace a conversion of another source / other options.
+        gripper: the gripper convention (``"pm1"``, ``"unit"``, ``"auto"`` to
+            infer it, see :mod:`nowwam.data.gripper`); ``None`` records none.
+        overwrite: replace a conversion of another source / other options
+            (only the conversion in ``out_dir`` is deleted).
         progress: show a tqdm bar.
 
     Examples:
@@ -293,354 +333,6 @@ def load_lerobot(
         >>> ds.data["observation", "image"].shape, ds.tasks
         (torch.Size([3, 3, 8, 8]), ['pick'])
     """
-    root = Path(root)
-    meta = _Meta(root)
-    if ACTION_KEY not in key_map.values():
-        raise ValueError(f"load_lerobot: the key map must send a feature to {ACTION_KEY!r}; got {dict(key_map)}.")
-    missing = [f for f in key_map if f not in meta.features]
-    if missing:
-        raise KeyError(f"load_lerobot: features {missing} of the key map are not in {root / 'meta' / 'info.json'}; available: {sorted(meta.features)}.")
-    known = [int(r["episode_index"]) for r in meta.episodes]
-    chosen = known if episodes is None else [int(e) for e in episodes]
-    unknown = sorted(set(chosen) - set(known))
-    if unknown:
-        raise KeyError(f"load_lerobot: episodes {unknown[:10]} not in {root / 'meta' / 'episodes.jsonl'}.")
-    lengths = {int(r["episode_index"]): int(r["length"]) for r in meta.episodes}
-    files = [root / "meta" / n for n in ("info.json", "episodes.jsonl", "tasks.jsonl", "stats.json") if (root / "meta" / n).exists()]
-    for e in chosen:
-        p = meta.parquet_file(e)
-        if not p.is_file():
-            raise FileNotFoundError(f"load_lerobot: episode {e} parquet file {p} not found.")
-        files.append(p)
-        files += [meta.video_file(f, e) for f in key_map if meta.features[f].get("dtype") == "video"]
-    for f in files:
-        if not f.is_file():
-            raise FileNotFoundError(f"load_lerobot: {f} not found.")
-    options = {
-        "reader": "lerobot", "key_map": {k: key_to_str(v) for k, v in key_map.items()}, "episodes": chosen,
-        "chunk_size": chunk_size, "pad": pad, "pad_action_dim": pad_action_dim,
-    }
-    fingerprint = files_fingerprint(root, files, extra=options)
-    if overwrite and (Path(out_dir) / "nowwam_dataset.json").exists():
-        shutil.rmtree(out_dir)
-    existing = FrameDataset.check_existing(out_dir, fingerprint)
-    if existing is not None:
-        return existing
-    # dense task table in task_index order (indices may have gaps)
-    task_ids = sorted(meta.tasks)
-    remap = {t: i for i, t in enumerate(task_ids)}
-
-    def _episodes():
-        for e in chosen:
-            arrays, task = read_lerobot_episode(root, e, key_map=key_map, _meta=meta)
-            if task not in remap:
-                raise LeRobotFormatError(f"load_lerobot: episode {e} has task_index {task} not in {root / 'meta' / 'tasks.jsonl'}.")
-            yield arrays, remap[task]
-
-    return build_frame_dataset(
-        _episodes(),
-        total_frames=sum(lengths[e] for e in chosen),
-        out_dir=out_dir,
-        tasks=[meta.tasks[t] for t in task_ids],
-        fingerprint=fingerprint,
-        info={"fps": meta.fps, "source_root": str(root), "source_stats": meta.stats, "key_map": options["key_map"]},
-        chunk_size=chunk_size,
-        pad=pad,
-        pad_action_dim=pad_action_dim,
-        progress=progress,
-        source=f"LeRobot dataset {root}",
-    )
-
-
-# -- writer ----------------------------------------------------------------------
-def _to_numpy(value: Any) -> np.ndarray:
-    if isinstance(value, torch.Tensor):
-        return value.detach().cpu().numpy()
-    return np.asarray(value)
-
-
-class LeRobotWriter:
-    """Write episodes in the LeRobot v2.x layout, one episode at a time.
-
-    After every :meth:`save_episode` the ``meta/`` files describe exactly the
-    episodes saved so far (written atomically), so a crash mid-episode leaves a
-    readable dataset without it. A scripted expert uses it like this::
-
-        with LeRobotWriter(root, fps=10, camera_features=["image", "wrist_image"]) as w:
-            for rollout in rollouts:
-                for step in rollout:
-                    w.add_frame({"image": ..., "wrist_image": ..., "state": ..., "actions": ...})
-                if success:
-                    w.save_episode(task=instruction)
-                else:
-                    w.clear_episode()
-
-    or hands whole episodes to :meth:`add_episode`, or TorchRL rollouts (nowwam
-    keys) to :meth:`add_episode_td`.
-
-    Args:
-        root: dataset folder (created).
-        fps: control frequency.
-        camera_features: feature names holding images (``uint8`` ``[H, W, 3]``
-            or ``[3, H, W]`` per frame).
-        video: store cameras as MP4 (``True``) or as PNG bytes in the parquet.
-        video_codec: one of :data:`~nowwam.data.video.VIDEO_CODECS`. The default
-            ``"libx264rgb"`` is lossless.
-        robot_type: recorded in ``info.json``.
-        chunks_size: episodes per ``chunk-XXX`` folder.
-        mode: ``"create"`` (the folder must not hold a dataset), ``"append"``
-            (continue an existing dataset with the same features), or
-            ``"overwrite"``.
-
-    Examples:
-        >>> import tempfile, torch
-        >>> root = tempfile.mkdtemp()
-        >>> with LeRobotWriter(root, fps=10, camera_features=["image"], video=True) as w:
-        ...     for t in range(4):
-        ...         w.add_frame({"image": torch.zeros(3, 16, 16, dtype=torch.uint8), "actions": torch.full((7,), t)})
-        ...     w.save_episode(task="open the drawer")
-        0
-        >>> sorted(p.name for p in (Path(root) / "meta").iterdir())
-        ['episodes.jsonl', 'info.json', 'stats.json', 'tasks.jsonl']
-    """
-
-    def __init__(
-        self,
-        root: str | os.PathLike,
-        *,
-        fps: float,
-        camera_features: Sequence[str] = ("image", "wrist_image"),
-        video: bool = False,
-        video_codec: str = "libx264rgb",
-        robot_type: str = "unknown",
-        chunks_size: int = 1000,
-        mode: str = "create",
-    ) -> None:
-        if mode not in ("create", "append", "overwrite"):
-            raise ValueError(f"LeRobotWriter: mode must be 'create', 'append' or 'overwrite', got {mode!r}.")
-        if video and video_codec not in VIDEO_CODECS:
-            raise ValueError(f"LeRobotWriter: unknown video codec {video_codec!r}; expected one of {sorted(VIDEO_CODECS)}.")
-        self.root = Path(root)
-        self.fps = float(fps)
-        self.camera_features = list(camera_features)
-        self.video = video
-        self.video_codec = video_codec
-        self.robot_type = robot_type
-        self.chunks_size = int(chunks_size)
-        self._frames: list[dict[str, np.ndarray]] = []
-        self.features: dict[str, dict] | None = None
-        self.tasks: dict[str, int] = {}
-        self.episodes: list[dict] = []
-        self._stats: dict[str, dict[str, np.ndarray]] = {}
-        self.total_frames = 0
-        info_path = self.root / "meta" / "info.json"
-        if info_path.exists():
-            if mode == "create":
-                raise FileExistsError(f"LeRobotWriter: {info_path} exists; pass mode='append' or mode='overwrite'.")
-            if mode == "overwrite":
-                for sub in ("meta", "data", "videos"):
-                    shutil.rmtree(self.root / sub, ignore_errors=True)
-            else:
-                self._load_existing()
-        (self.root / "meta").mkdir(parents=True, exist_ok=True)
-
-    # -- appending to an existing dataset -----------------------------------------
-    def _load_existing(self) -> None:
-        meta = _Meta(self.root)
-        self.features = {k: v for k, v in meta.features.items() if k not in _BOOKKEEPING}
-        video_feats = [k for k, v in self.features.items() if v.get("dtype") == "video"]
-        image_feats = [k for k, v in self.features.items() if v.get("dtype") in ("image", "video")]
-        if sorted(image_feats) != sorted(self.camera_features) or bool(video_feats) != self.video and image_feats:
-            raise ValueError(
-                f"LeRobotWriter: cannot append to {self.root}: it stores cameras {image_feats} "
-                f"({'video' if video_feats else 'image'}), this writer was given {self.camera_features} "
-                f"({'video' if self.video else 'image'})."
-            )
-        if abs(meta.fps - self.fps) > 1e-9:
-            raise ValueError(f"LeRobotWriter: cannot append to {self.root}: its fps is {meta.fps}, this writer's is {self.fps}.")
-        self.tasks = {v: k for k, v in meta.tasks.items()}
-        self.episodes = [dict(r) for r in meta.episodes]
-        self.total_frames = sum(int(r["length"]) for r in self.episodes)
-        for name, s in meta.stats.items():
-            if "count" not in s:
-                continue
-            n = np.asarray(s["count"], dtype=np.float64).reshape(-1)[0]
-            flat = {k: np.asarray(s[k], dtype=np.float64).reshape(-1) for k in ("min", "max", "mean", "std")}
-            mean, std = flat["mean"], flat["std"]
-            self._stats[name] = {"min": flat["min"], "max": flat["max"],
-                                 "sum": mean * n, "sumsq": (std**2 + mean**2) * n, "count": np.asarray(n)}
-
-    # -- frames ---------------------------------------------------------------------
-    def _prepare(self, name: str, value: Any) -> np.ndarray:
-        arr = _to_numpy(value)
-        if name in self.camera_features:
-            if arr.ndim != 3:
-                raise ValueError(f"LeRobotWriter: camera {name!r} must be [H, W, 3] or [3, H, W], got shape {arr.shape}.")
-            if arr.shape[0] == 3 and arr.shape[-1] != 3:
-                arr = arr.transpose(1, 2, 0)
-            if arr.shape[-1] != 3 or arr.dtype != np.uint8:
-                raise ValueError(f"LeRobotWriter: camera {name!r} must be uint8 with 3 channels, got {arr.dtype} {arr.shape}.")
-            return np.ascontiguousarray(arr)
-        if arr.dtype.kind == "f":
-            arr = arr.astype(np.float32)
-            if not np.isfinite(arr).all():
-                raise ValueError(f"LeRobotWriter: feature {name!r} contains NaN or inf.")
-        return arr
-
-    def add_frame(self, frame: Mapping[str, Any]) -> None:
-        """Buffer one frame (``{feature: value}``) of the current episode."""
-        if frame.keys() & set(_BOOKKEEPING):
-            raise ValueError(f"LeRobotWriter: {sorted(frame.keys() & set(_BOOKKEEPING))} are written by the writer itself.")
-        prepared = {k: self._prepare(k, v) for k, v in frame.items()}
-        if self._frames and prepared.keys() != self._frames[0].keys():
-            raise KeyError(f"LeRobotWriter: frame has features {sorted(prepared)}, the episode's first frame had {sorted(self._frames[0])}.")
-        for cam in self.camera_features:
-            if cam not in prepared:
-                raise KeyError(f"LeRobotWriter: frame lacks camera feature {cam!r}.")
-        self._frames.append(prepared)
-
-    def clear_episode(self) -> None:
-        """Drop the buffered frames (e.g. an unsuccessful scripted rollout)."""
-        self._frames = []
-
-    def add_episode(self, frames: Mapping[str, Any], task: str) -> int:
-        """Save a whole episode given as ``{feature: array [T, ...]}``; returns its index."""
-        lengths = {k: len(v) for k, v in frames.items()}
-        if len(set(lengths.values())) != 1:
-            raise ValueError(f"LeRobotWriter.add_episode: features have different lengths {lengths}.")
-        self.clear_episode()
-        for t in range(next(iter(lengths.values()))):
-            self.add_frame({k: v[t] for k, v in frames.items()})
-        return self.save_episode(task)
-
-    def add_episode_td(self, td: TensorDictBase, task: str, key_map: Mapping[str, NestedKey] = LIBERO_LEROBOT_KEY_MAP) -> int:
-        """Save an episode from a ``[T]`` TensorDict in nowwam keys (inverse of the key map)."""
-        frames = {}
-        for feature, key in key_map.items():
-            value = td.get(key, None)
-            if value is None:
-                raise KeyError(f"LeRobotWriter.add_episode_td: rollout lacks {key!r} (feature {feature!r}).")
-            frames[feature] = value
-        return self.add_episode(frames, task)
-
-    def _feature_spec(self, name: str, arr: np.ndarray) -> dict:
-        if name in self.camera_features:
-            spec = {"dtype": "video" if self.video else "image", "shape": list(arr.shape[1:]), "names": ["height", "width", "channel"]}
-            if self.video:
-                spec["info"] = {"video.fps": self.fps, "video.codec": self.video_codec, "video.pix_fmt": VIDEO_CODECS[self.video_codec][0],
-                                "video.height": int(arr.shape[1]), "video.width": int(arr.shape[2]), "video.channels": 3, "has_audio": False}
-            return spec
-        return {"dtype": str(arr.dtype), "shape": list(arr.shape[1:]) or [1], "names": None}
-
-    def save_episode(self, task: str) -> int:
-        """Write the buffered frames as the next episode; returns its index."""
-        if not self._frames:
-            raise ValueError("LeRobotWriter.save_episode: no frames buffered.")
-        pa, pq = _pq()
-        cols = {k: np.stack([f[k] for f in self._frames]) for k in self._frames[0]}
-        t = len(self._frames)
-        specs = {k: self._feature_spec(k, v) for k, v in cols.items()}
-        if self.features is None:
-            self.features = specs
-        elif {k: (v["dtype"], v["shape"]) for k, v in specs.items()} != {k: (v["dtype"], list(v["shape"])) for k, v in self.features.items()}:
-            raise ValueError(f"LeRobotWriter: episode features {specs} differ from the dataset's {self.features}.")
-        ep = len(self.episodes)
-        if task not in self.tasks:
-            self.tasks[task] = len(self.tasks)
-        chunk = ep // self.chunks_size
-        arrays = {}
-        for name, arr in cols.items():
-            if name in self.camera_features:
-                if self.video:
-                    encode_video(arr, self.root / _VIDEO_PATH.format(episode_chunk=chunk, video_key=name, episode_index=ep), self.fps, self.video_codec)
-                else:
-                    arrays[name] = pa.array([{"bytes": _png_bytes(img), "path": None} for img in arr],
-                                            type=pa.struct([("bytes", pa.binary()), ("path", pa.string())]))
-                self._update_stats(name, arr.transpose(0, 3, 1, 2).reshape(t, 3, -1).astype(np.float64) / 255.0, image=True)
-            else:
-                arrays[name] = pa.array(list(arr)) if arr.ndim > 1 else pa.array(arr)
-                self._update_stats(name, arr.reshape(t, -1).astype(np.float64))
-        arrays["timestamp"] = pa.array((np.arange(t) / self.fps).astype(np.float32))
-        arrays["frame_index"] = pa.array(np.arange(t, dtype=np.int64))
-        arrays["episode_index"] = pa.array(np.full(t, ep, dtype=np.int64))
-        arrays["index"] = pa.array(np.arange(self.total_frames, self.total_frames + t, dtype=np.int64))
-        arrays["task_index"] = pa.array(np.full(t, self.tasks[task], dtype=np.int64))
-        path = self.root / _DATA_PATH.format(episode_chunk=chunk, episode_index=ep)
-        path.parent.mkdir(parents=True, exist_ok=True)
-        tmp = path.with_name(path.name + ".tmp")
-        pq.write_table(pa.table(arrays), tmp)
-        os.replace(tmp, path)
-        self.episodes.append({"episode_index": ep, "tasks": [task], "length": t})
-        self.total_frames += t
-        self._frames = []
-        self._write_meta()
-        return ep
-
-    def _update_stats(self, name: str, x: np.ndarray, image: bool = False) -> None:
-        # images: per-channel statistics over all pixels, in [0, 1] (LeRobot's convention)
-        if image:
-            flat = x.transpose(1, 0, 2).reshape(3, -1).T
-        else:
-            flat = x
-        s = {"min": flat.min(0), "max": flat.max(0), "sum": flat.sum(0), "sumsq": (flat**2).sum(0), "count": np.asarray(float(flat.shape[0]))}
-        old = self._stats.get(name)
-        if old is not None:
-            s = {"min": np.minimum(old["min"], s["min"]), "max": np.maximum(old["max"], s["max"]), "sum": old["sum"] + s["sum"],
-                 "sumsq": old["sumsq"] + s["sumsq"], "count": old["count"] + s["count"]}
-        self._stats[name] = s
-
-    def _write_meta(self) -> None:
-        meta = self.root / "meta"
-        stats = {}
-        for name, s in self._stats.items():
-            n = float(s["count"])
-            mean = s["sum"] / n
-            std = np.sqrt(np.maximum(s["sumsq"] / n - mean**2, 0.0))
-            entry = {"min": s["min"], "max": s["max"], "mean": mean, "std": std}
-            if self.features[name]["dtype"] in ("image", "video"):
-                entry = {k: v.reshape(3, 1, 1) for k, v in entry.items()}
-            stats[name] = {k: v.tolist() for k, v in entry.items()} | {"count": [int(n)]}
-        features = dict(self.features)
-        features.update({
-            "timestamp": {"dtype": "float32", "shape": [1], "names": None},
-            "frame_index": {"dtype": "int64", "shape": [1], "names": None},
-            "episode_index": {"dtype": "int64", "shape": [1], "names": None},
-            "index": {"dtype": "int64", "shape": [1], "names": None},
-            "task_index": {"dtype": "int64", "shape": [1], "names": None},
-        })
-        n_ep = len(self.episodes)
-        n_video = sum(1 for v in self.features.values() if v["dtype"] == "video")
-        info = {
-            "codebase_version": "v2.0", "robot_type": self.robot_type, "total_episodes": n_ep,
-            "total_frames": self.total_frames, "total_tasks": len(self.tasks), "total_videos": n_video * n_ep,
-            "total_chunks": (n_ep - 1) // self.chunks_size + 1 if n_ep else 0, "chunks_size": self.chunks_size,
-            "fps": self.fps, "splits": {"train": f"0:{n_ep}"}, "data_path": _DATA_PATH,
-            "video_path": _VIDEO_PATH if n_video else None, "features": features,
-        }
-        _write_atomic(meta / "tasks.jsonl", "".join(json.dumps({"task_index": i, "task": t}) + "\n" for t, i in sorted(self.tasks.items(), key=lambda x: x[1])))
-        _write_atomic(meta / "episodes.jsonl", "".join(json.dumps(r) + "\n" for r in self.episodes))
-        _write_atomic(meta / "stats.json", json.dumps(stats, indent=1))
-        # info.json last: it is what readers open first
-        _write_atomic(meta / "info.json", json.dumps(info, indent=1))
-
-    def close(self) -> None:
-        """Finish; raises if frames of an unsaved episode are still buffered."""
-        if self._frames:
-            n = len(self._frames)
-            self._frames = []
-            raise RuntimeError(f"LeRobotWriter.close: {n} buffered frames were neither saved nor cleared.")
-
-    def __enter__(self) -> "LeRobotWriter":
-        return self
-
-    def __exit__(self, exc_type, exc, tb) -> None:
-        if exc_type is None:
-            self.close()
-
-
-def _png_bytes(img: np.ndarray) -> bytes:
-    from PIL import Image
-
-    buf = io.BytesIO()
-    Image.fromarray(img).save(buf, format="PNG", compress_level=1)
-    return buf.getvalue()
+    plan = lerobot_plan(root, key_map=key_map, episodes=episodes, gripper=gripper)
+    return convert_sources([plan], out_dir, chunk_size=chunk_size, pad=pad, pad_action_dim=pad_action_dim,
+                           overwrite=overwrite, progress=progress)

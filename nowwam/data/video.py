@@ -1,6 +1,8 @@
 """MP4 encode/decode of ``uint8`` frame stacks with PyAV (FFmpeg bundled in the wheel).
 
-LeRobot v2.x keeps each camera of each episode in its own MP4. These two
+LeRobot v2.x keeps each camera of each episode in its own MP4; v3.0 puts
+several episodes back to back in one MP4 and says at which timestamp each
+starts (:func:`decode_video_at` decodes only the frames asked for). These
 helpers are the only place nowwam touches video, so the codec choice stays in
 one spot:
 
@@ -17,7 +19,7 @@ from pathlib import Path
 
 import numpy as np
 
-__all__ = ["VIDEO_CODECS", "encode_video", "decode_video"]
+__all__ = ["VIDEO_CODECS", "encode_video", "decode_video", "decode_video_at"]
 
 #: codec name -> (pixel format, default encoder options, lossless)
 VIDEO_CODECS: dict[str, tuple[str, dict[str, str], bool]] = {
@@ -88,3 +90,62 @@ def decode_video(path: str | os.PathLike) -> np.ndarray:
     if not frames:
         raise ValueError(f"decode_video: video file {path} holds no frames.")
     return np.stack(frames)
+
+
+def decode_video_at(path: str | os.PathLike, timestamps, fps: float, where: str = "") -> np.ndarray:
+    """Decode the frames shown at ``timestamps`` (seconds) to ``uint8 [len(timestamps), H, W, 3]``.
+
+    Seeks to the keyframe before the first timestamp and decodes only up to
+    the last one, so reading one episode of a multi-episode LeRobot v3.0 MP4
+    does not decode the whole file. Each timestamp takes the frame whose
+    presentation time is nearest, within half a frame (``0.5 / fps``).
+
+    Raises:
+        FileNotFoundError: the file does not exist.
+        ValueError: the file cannot be decoded, or holds no frame at one of
+            the timestamps (names the file, the timestamp and ``where``).
+
+    Examples:
+        >>> import tempfile, os
+        >>> frames = np.random.default_rng(0).integers(0, 256, (6, 8, 8, 3), dtype=np.uint8)
+        >>> path = os.path.join(tempfile.mkdtemp(), "v.mp4")
+        >>> encode_video(frames, path, fps=10)
+        >>> bool((decode_video_at(path, [0.3, 0.4], fps=10) == frames[3:5]).all())
+        True
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"decode_video: video file {path} not found{f' (needed by {where})' if where else ''}.")
+    ts = np.asarray(timestamps, dtype=np.float64).reshape(-1)
+    if ts.size == 0:
+        raise ValueError(f"decode_video_at: no timestamps asked of {path}{f' ({where})' if where else ''}.")
+    tol = 0.5 / float(fps)
+    start, stop = float(ts.min()) - tol, float(ts.max()) + tol
+    av = _av()
+    frames, times = [], []
+    try:
+        with av.open(str(path)) as container:
+            stream = container.streams.video[0]
+            if start > 0 and stream.time_base is not None:
+                container.seek(int(start / stream.time_base), stream=stream, backward=True, any_frame=False)
+            for frame in container.decode(stream):
+                t = frame.time
+                if t is None or t < start:
+                    continue
+                if t > stop:
+                    break
+                frames.append(frame.to_ndarray(format="rgb24"))
+                times.append(t)
+    except Exception as err:  # PyAV raises several error types (InvalidDataError, ...)
+        raise ValueError(f"decode_video: cannot decode video file {path}: {type(err).__name__}: {err}") from err
+    suffix = f" (needed by {where})" if where else ""
+    if not frames:
+        raise ValueError(f"video file {path} has no frames between {max(start, 0):.3f} s and {stop:.3f} s{suffix}.")
+    times_arr = np.asarray(times)
+    nearest = np.abs(times_arr[None, :] - ts[:, None]).argmin(1)
+    off = np.abs(times_arr[nearest] - ts)
+    if (off > tol + 1e-9).any():
+        bad = float(ts[int(off.argmax())])
+        raise ValueError(f"video file {path} has no frame at {bad:.3f} s{suffix}: it has {len(times)} frames from "
+                         f"{times_arr.min():.3f} s to {times_arr.max():.3f} s there (fps {fps:g}).")
+    return np.stack(frames)[nearest]

@@ -197,7 +197,7 @@ def test_missing_and_mismatched_files_named(tmp_path, episodes):
     # a video shorter than its episode
     frames = episodes[1][0]["wrist_image"][:2].numpy()
     encode_video(frames, root / "videos" / "chunk-000" / "wrist_image" / "episode_000001.mp4", fps=10)
-    with pytest.raises(LeRobotFormatError, match="episode_000001.mp4 has 2 frames"):
+    with pytest.raises(LeRobotFormatError, match="episode_000001.mp4 has no frame at .* it has 2 frames"):
         load_lerobot(root, tmp_path / "out", progress=False)
 
 
@@ -211,7 +211,7 @@ def test_meta_errors_named(tmp_path, episodes):
     lines = (root / "meta" / "episodes.jsonl").read_text().splitlines()
     row = json.loads(lines[0]); row["length"] = 21; lines[0] = json.dumps(row)
     (root / "meta" / "episodes.jsonl").write_text("\n".join(lines) + "\n")
-    with pytest.raises(LeRobotFormatError, match="episode_000000.parquet has 20 rows"):
+    with pytest.raises(LeRobotFormatError, match=r"episode_000000.parquet\) has 20 rows but meta/ says episode 0 has length 21"):
         load_lerobot(root, tmp_path / "out", progress=False)
     (root / "meta" / "info.json").write_text("{broken")
     with pytest.raises(LeRobotFormatError, match="info.json"):

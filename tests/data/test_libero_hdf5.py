@@ -56,11 +56,11 @@ def test_errors_name_the_file(tmp_path, demo_files):
     bad.write_bytes(b"garbage" * 10)
     with pytest.raises(ValueError, match="bad_demo.hdf5"):
         load_libero_hdf5(bad, tmp_path / "out", progress=False)
-    noinfo = tmp_path / "noinfo.hdf5"
-    with h5py.File(noinfo, "w") as f:
-        f.create_dataset("data/demo_0/actions", data=np.zeros((2, 7)))
-    with pytest.raises(KeyError, match="noinfo.hdf5 data.attrs has no 'problem_info'"):
-        load_libero_hdf5(noinfo, tmp_path / "out", progress=False)
+    nodata = tmp_path / "nodata.hdf5"
+    with h5py.File(nodata, "w") as f:
+        f.create_dataset("other/demo_0/actions", data=np.zeros((2, 7)))
+    with pytest.raises(KeyError, match="nodata.hdf5 has no 'data' group"):
+        load_libero_hdf5(nodata, tmp_path / "out", progress=False)
     nan = write_libero_hdf5(tmp_path / "nan.hdf5", "x", [dict(make_demo(3, 0), actions=np.full((3, 7), np.nan))])
     with pytest.raises(ValueError, match="NaN"):
         load_libero_hdf5(nan, tmp_path / "out2", progress=False)

@@ -1,0 +1,238 @@
+"""Convert one or several sources (LeRobot folders, HDF5 file sets) into one :class:`FrameDataset`.
+
+Each reader describes its source as a :class:`SourcePlan` (files to
+fingerprint, task table, episode list, and a generator of episode arrays);
+:func:`convert_sources` merges the plans:
+
+* the task tables are merged by string (the same instruction in two sources
+  is one task), so every frame's ``task_index`` points into one table;
+* every frame records its ``"source"`` (the plan's position) and its
+  ``"source_episode"`` (the episode's own index in that source);
+* the statistics (min / max / mean / std) are over the union;
+* the gripper convention of each source is declared or inferred
+  (:mod:`nowwam.data.gripper`) and recorded in ``info["gripper"]``; sources
+  declared in another convention than the first are mapped to it while
+  converting, so the stored actions share one convention.
+"""
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+from collections.abc import Callable, Iterator, Mapping, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import torch
+
+from nowwam.data.dataset import (
+    _META_NAME,
+    FrameDataset,
+    SOURCE_KEY,
+    build_frame_dataset,
+    files_fingerprint,
+    remove_conversion,
+)
+from nowwam.data.gripper import check_gripper_convention, convert_gripper, infer_gripper_convention
+from nowwam.keys import ACTION_KEY
+
+__all__ = ["SourcePlan", "convert_sources", "GRIPPER_AUTO", "GRIPPER_NONE"]
+
+_KIND_NAMES = {"lerobot": "LeRobot dataset", "libero_hdf5": "LIBERO HDF5"}
+
+#: Infer the gripper convention from the stored values.
+GRIPPER_AUTO = "auto"
+#: The actions have no gripper dim to post-process (non-LIBERO data).
+GRIPPER_NONE = "none"
+
+
+@dataclass
+class SourcePlan:
+    """What a reader found in one source, before reading any frame.
+
+    Attributes:
+        kind: ``"lerobot"`` or ``"libero_hdf5"``.
+        path: the source as the user named it (recorded, shown in messages).
+        root: the folder the fingerprinted files are relative to.
+        files: every file whose content the conversion depends on.
+        options: the reader's JSON-serialisable options (fingerprinted).
+        tasks: the source's task table (instruction strings).
+        episodes: ``(name, source_episode, length)`` per episode, in order;
+            ``name`` says where it lives for error messages.
+        read: generator of ``(arrays, local_task_index)`` per episode, in
+            the order of ``episodes``.
+        info: reader metadata recorded in the converted dataset.
+        gripper: ``"pm1"``, ``"unit"``, ``"auto"`` (infer) or ``"none"``.
+    """
+
+    kind: str
+    path: str
+    root: Path
+    files: list[Path]
+    options: dict[str, Any]
+    tasks: list[str]
+    episodes: list[tuple[str, int, int]]
+    read: Callable[[], Iterator[tuple[Mapping, int]]]
+    info: dict[str, Any] = field(default_factory=dict)
+    gripper: str | None = None
+
+    def fingerprint(self) -> str:
+        return files_fingerprint(self.root, self.files, extra={"kind": self.kind, **self.options})
+
+    def describe(self) -> dict[str, Any]:
+        return {"kind": self.kind, "path": self.path, "episodes": len(self.episodes),
+                "frames": sum(n for _, _, n in self.episodes), "tasks": list(self.tasks), **self.info}
+
+
+def _check_gripper(value: str | None) -> str | None:
+    if value in (None, GRIPPER_AUTO, GRIPPER_NONE):
+        return value
+    return check_gripper_convention(value)
+
+
+def convert_sources(
+    plans: Sequence[SourcePlan],
+    out_dir: str | os.PathLike,
+    *,
+    chunk_size: int | None = 16,
+    pad: str = "repeat",
+    pad_action_dim: int | None = None,
+    gripper_index: int = -1,
+    overwrite: bool = False,
+    progress: bool = True,
+) -> FrameDataset:
+    """Convert ``plans`` into one memory-mapped dataset at ``out_dir`` (once).
+
+    A second call with the same source files (see
+    :func:`~nowwam.data.dataset.files_fingerprint` for exactly what is
+    checked) and options reopens ``out_dir``; a different source or options
+    raise :class:`~nowwam.data.DatasetMismatchError` unless ``overwrite``
+    (which deletes only the conversion, see
+    :func:`~nowwam.data.dataset.remove_conversion`).
+
+    Args:
+        plans: the sources, from the readers.
+        out_dir: destination folder.
+        chunk_size / pad / pad_action_dim: see
+            :func:`~nowwam.data.dataset.build_frame_dataset`.
+        gripper_index: position of the gripper in each source's action
+            (before ``pad_action_dim``).
+        overwrite: replace a conversion of other sources / options.
+        progress: tqdm bar.
+
+    Returns:
+        the dataset; ``ds.sources`` describes each source (kind, path, gripper
+        convention) and ``ds.info["gripper"]`` holds
+        ``{"convention", "index", "per_source"}`` when any source has a gripper.
+    """
+    if not plans:
+        raise ValueError("convert_sources: no sources given.")
+    grippers = [_check_gripper(p.gripper) for p in plans]
+    declared = [g for g in grippers if g not in (None, GRIPPER_AUTO, GRIPPER_NONE)]
+    target = declared[0] if declared and len(declared) == len(grippers) else None
+    # only a mapping changes the stored frames: declaring a source's own convention does not re-convert it
+    mapped_to = target if target is not None and any(g != target for g in grippers) else None
+    options = {"chunk_size": chunk_size, "pad": pad, "pad_action_dim": pad_action_dim, "format": 2}
+    if mapped_to is not None:
+        options.update(gripper_index=gripper_index, gripper_mapped_to=mapped_to)
+    if len(plans) == 1:
+        p = plans[0]
+        fingerprint = files_fingerprint(p.root, p.files, extra={"kind": p.kind, **p.options, **options})
+    else:
+        h = hashlib.sha256(json.dumps(options, sort_keys=True).encode())
+        for p in plans:
+            h.update(p.fingerprint().encode())
+        fingerprint = h.hexdigest()[:20]
+    if overwrite:
+        remove_conversion(out_dir)
+    ds = FrameDataset.check_existing(out_dir, fingerprint)
+    if ds is None:
+        ds = _build(plans, out_dir, fingerprint, grippers, target, chunk_size=chunk_size, pad=pad,
+                    pad_action_dim=pad_action_dim, gripper_index=gripper_index, progress=progress)
+    if any(g is not None for g in grippers):
+        _record_gripper(ds, plans, grippers, target, gripper_index)
+    return ds
+
+
+def _build(plans, out_dir, fingerprint, grippers, target, *, chunk_size, pad, pad_action_dim, gripper_index, progress):
+    tasks: list[str] = []
+    for p in plans:
+        tasks += [t for t in p.tasks if t not in tasks]
+    total = sum(n for p in plans for _, _, n in p.episodes)
+
+    def _episodes():
+        for s, plan in enumerate(plans):
+            remap = [tasks.index(t) for t in plan.tasks]
+            items = plan.read()
+            for (name, source_episode, _), (arrays, task) in zip(plan.episodes, items, strict=True):
+                where = name if len(plans) == 1 else f"{plan.path}: {name}"
+                if not 0 <= int(task) < len(remap):
+                    raise ValueError(f"{where} has task index {task} outside its source's task table of {len(remap)}.")
+                if target is not None and grippers[s] != target:
+                    arrays = dict(arrays)
+                    action = arrays[ACTION_KEY].float().clone()
+                    action[:, gripper_index] = convert_gripper(action[:, gripper_index], grippers[s], target)
+                    arrays[ACTION_KEY] = action
+                yield arrays, remap[int(task)], {"name": where, "source": s, "source_episode": source_episode}
+
+    source = plans[0].path if len(plans) == 1 else f"{len(plans)} sources"
+    info: dict[str, Any] = dict(plans[0].info) if len(plans) == 1 else {}
+    fps = {p.info.get("fps") for p in plans if p.info.get("fps") is not None}
+    if len(fps) == 1:
+        info["fps"] = fps.pop()
+    return build_frame_dataset(
+        _episodes(), total_frames=total, out_dir=out_dir, tasks=tasks, fingerprint=fingerprint, info=info,
+        chunk_size=chunk_size, pad=pad, pad_action_dim=pad_action_dim, progress=progress,
+        source=f"{_KIND_NAMES.get(plans[0].kind, plans[0].kind)} {source}" if len(plans) == 1 else source,
+        sources=[p.describe() for p in plans],
+    )
+
+
+def _record_gripper(ds: FrameDataset, plans, grippers, target, gripper_index: int) -> None:
+    """Declare or infer each source's convention from the converted actions, and write it to the sidecar."""
+    action = ds.data.get(ACTION_KEY)
+    dims = int(ds.data["action_dim_is_valid"][0].sum()) if "action_dim_is_valid" in ds.data.keys() else action.shape[-1]
+    index = gripper_index if gripper_index >= 0 else dims + gripper_index
+    if not 0 <= index < dims:
+        raise ValueError(f"gripper_index {gripper_index} outside the action's {dims} dims.")
+    source_of = torch.as_tensor(ds.data.get(SOURCE_KEY)) if SOURCE_KEY in ds.data.keys() else torch.zeros(len(ds), dtype=torch.long)
+    values = torch.as_tensor(action[:, index])
+    per_source = []
+    for s, (plan, declared) in enumerate(zip(plans, grippers)):
+        if declared in (None, GRIPPER_NONE):
+            per_source.append(declared)
+            continue
+        if target is not None:
+            per_source.append(declared)
+            continue
+        v = values[source_of == s]
+        inferred = infer_gripper_convention(float(v.min()), float(v.max()), where=f"{plan.path} (action dim {index})")
+        if declared != GRIPPER_AUTO and declared != inferred:
+            raise ValueError(f"{plan.path}: gripper declared {declared!r} but its values span [{float(v.min()):g}, "
+                             f"{float(v.max()):g}], which reads as {inferred!r}; fix the declaration.")
+        per_source.append(inferred)
+    known = [c for c in per_source if c not in (None, GRIPPER_NONE)]
+    if target is not None:
+        convention = target
+    elif len(set(known)) > 1:
+        listing = ", ".join(f"{p.path}: {c}" for p, c in zip(plans, per_source))
+        raise ValueError(f"the sources store the gripper in different conventions ({listing}); declare the convention of "
+                         "every source (gripper=[...] / --gripper pm1 unit ...) so they are mapped to the first one's "
+                         "while converting.")
+    else:
+        convention = known[0] if known else None
+    record = {"convention": convention, "index": index, "per_source": per_source}
+    if ds.info.get("gripper") == record:
+        return
+    ds.info["gripper"] = record
+    for d, c in zip(ds.sources, per_source):
+        d["gripper"] = c
+    meta_path = Path(ds.path) / _META_NAME
+    meta = json.loads(meta_path.read_text())
+    meta["info"]["gripper"] = record
+    meta["sources"] = ds.sources
+    tmp = meta_path.with_suffix(".json.tmp")
+    tmp.write_text(json.dumps(meta, indent=1))
+    os.replace(tmp, meta_path)
+    ds.meta = meta
