@@ -19,6 +19,7 @@ from __future__ import annotations
 import hashlib
 import json
 import os
+import warnings
 from collections.abc import Callable, Iterator, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -198,7 +199,8 @@ def _record_gripper(ds: FrameDataset, plans, grippers, target, gripper_index: in
         raise ValueError(f"gripper_index {gripper_index} outside the action's {dims} dims.")
     source_of = torch.as_tensor(ds.data.get(SOURCE_KEY)) if SOURCE_KEY in ds.data.keys() else torch.zeros(len(ds), dtype=torch.long)
     values = torch.as_tensor(action[:, index])
-    per_source = []
+    per_source: list[str | None] = []
+    ambiguous: list[tuple[int, ValueError]] = []
     for s, (plan, declared) in enumerate(zip(plans, grippers)):
         if declared in (None, GRIPPER_NONE):
             per_source.append(declared)
@@ -207,12 +209,25 @@ def _record_gripper(ds: FrameDataset, plans, grippers, target, gripper_index: in
             per_source.append(declared)
             continue
         v = values[source_of == s]
-        inferred = infer_gripper_convention(float(v.min()), float(v.max()), where=f"{plan.path} (action dim {index})")
+        try:
+            inferred = infer_gripper_convention(float(v.min()), float(v.max()), where=f"{plan.path} (action dim {index})")
+        except ValueError as err:
+            if "reads the same" not in str(err):
+                raise
+            ambiguous.append((s, err))
+            per_source.append(None)
+            continue
         if declared != GRIPPER_AUTO and declared != inferred:
             raise ValueError(f"{plan.path}: gripper declared {declared!r} but its values span [{float(v.min()):g}, "
                              f"{float(v.max()):g}], which reads as {inferred!r}; fix the declaration.")
         per_source.append(inferred)
     known = [c for c in per_source if c not in (None, GRIPPER_NONE)]
+    for s, err in ambiguous:
+        if len(set(known)) != 1:
+            raise err
+        # a gripper that never opens reads the same in both conventions: take the other sources' one, loudly
+        warnings.warn(f"{err}; assuming {known[0]!r} like the other sources.", stacklevel=3)
+        per_source[s] = known[0]
     if target is not None:
         convention = target
     elif len(set(known)) > 1:

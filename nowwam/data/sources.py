@@ -173,12 +173,15 @@ def load_datasets(
         >>> roots = [tempfile.mkdtemp(), tempfile.mkdtemp()]
         >>> for i, root in enumerate(roots):
         ...     with LeRobotWriter(root, fps=10, camera_features=[]) as w:
-        ...         _ = w.add_episode({"state": torch.zeros(2, 8), "actions": torch.full((2, 7), -1.0 + 2 * i)},
+        ...         gripper = torch.tensor([[-1.0], [1.0]]) if i == 0 else torch.tensor([[1.0], [0.0]])
+        ...         _ = w.add_episode({"state": torch.zeros(2, 8), "actions": torch.cat([torch.zeros(2, 6), gripper], -1)},
         ...                           task=f"task {i}")
         >>> ds = load_datasets(roots, tempfile.mkdtemp(), key_map="state=observation.state,actions=action",
-        ...                    progress=False)
+        ...                    gripper=["pm1", "unit"], progress=False)   # the second is mapped to the first's
         >>> ds.tasks, ds.data["source"].tolist(), ds.info["gripper"]["convention"]
         (['task 0', 'task 1'], [0, 0, 1, 1], 'pm1')
+        >>> ds.data["action"][:, -1].tolist()
+        [-1.0, 1.0, -1.0, 1.0]
     """
     plans = resolve_sources(sources, key_map=key_map, gripper=gripper, rotate_180=rotate_180)
     return convert_sources(plans, out_dir, chunk_size=chunk_size, pad=pad, pad_action_dim=pad_action_dim,
