@@ -205,22 +205,23 @@ def _record_gripper(ds: FrameDataset, plans, grippers, target, gripper_index: in
         if declared in (None, GRIPPER_NONE):
             per_source.append(declared)
             continue
-        if target is not None:
-            per_source.append(declared)
-            continue
         v = values[source_of == s]
+        stored = target if target is not None else declared  # what the converted frames hold
         try:
             inferred = infer_gripper_convention(float(v.min()), float(v.max()), where=f"{plan.path} (action dim {index})")
         except ValueError as err:
+            if declared != GRIPPER_AUTO and "reads the same" in str(err):
+                per_source.append(declared)  # declared, and the values do not contradict it
+                continue
             if "reads the same" not in str(err):
                 raise
             ambiguous.append((s, err))
             per_source.append(None)
             continue
-        if declared != GRIPPER_AUTO and declared != inferred:
+        if declared != GRIPPER_AUTO and stored != inferred:
             raise ValueError(f"{plan.path}: gripper declared {declared!r} but its values span [{float(v.min()):g}, "
                              f"{float(v.max()):g}], which reads as {inferred!r}; fix the declaration.")
-        per_source.append(inferred)
+        per_source.append(declared if declared != GRIPPER_AUTO else inferred)
     known = [c for c in per_source if c not in (None, GRIPPER_NONE)]
     for s, err in ambiguous:
         if len(set(known)) != 1:

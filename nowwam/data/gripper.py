@@ -25,7 +25,7 @@ from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 from tensordict.utils import NestedKey
 
-from nowwam.keys import ACTION_CHUNK_KEY
+from nowwam.keys import ACTION_CHUNK_KEY, ACTION_KEY
 
 __all__ = [
     "GRIPPER_CONVENTIONS",
@@ -123,7 +123,8 @@ class GripperToEnv(TensorDictModuleBase):
     see :func:`nowwam.eval.policies.with_gripper_convention`), it rewrites the
     gripper dim of every key in ``action_keys`` (by default the predicted
     chunk ``("vla_action", "chunk")``, before a
-    :class:`~torchrl.modules.MultiStepActorWrapper` hands it out step by step)
+    :class:`~torchrl.modules.MultiStepActorWrapper` hands it out step by step,
+    and the single ``"action"`` where the policy writes one)
     to exactly ``-1`` / ``+1`` in the simulator's convention. Other dims are
     left untouched.
 
@@ -140,7 +141,7 @@ class GripperToEnv(TensorDictModuleBase):
     """
 
     def __init__(self, convention: str, *, gripper_index: int = -1,
-                 action_keys: Sequence[NestedKey] = (ACTION_CHUNK_KEY,)) -> None:
+                 action_keys: Sequence[NestedKey] = (ACTION_CHUNK_KEY, ACTION_KEY)) -> None:
         super().__init__()
         self.convention = check_gripper_convention(convention)
         self.gripper_index = int(gripper_index)

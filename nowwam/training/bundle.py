@@ -17,7 +17,7 @@ import torch
 from nowwam.training.checkpoint import latest_checkpoint, load_checkpoint
 from nowwam.training.config import ExperimentConfig
 
-__all__ = ["EncoderSpec", "write_policy_bundle", "load_policy_bundle"]
+__all__ = ["EncoderSpec", "write_policy_bundle", "load_policy_bundle", "read_gripper_convention"]
 
 
 @dataclass
@@ -48,10 +48,30 @@ class EncoderSpec:
         return image, text
 
 
-def write_policy_bundle(run_dir: str | os.PathLike, cfg: ExperimentConfig, encoders: EncoderSpec) -> Path:
+def write_policy_bundle(run_dir: str | os.PathLike, cfg: ExperimentConfig, encoders: EncoderSpec,
+                        gripper: dict[str, Any] | None = None) -> Path:
+    """Write ``policy.json``; ``gripper`` is the training data's ``{"convention", "index"}``
+    (``FrameDataset.info["gripper"]``), applied before ``env.step`` by :func:`load_policy_bundle`."""
     path = Path(run_dir) / "policy.json"
-    path.write_text(json.dumps({"config": cfg.to_dict(), "encoders": asdict(encoders)}, indent=2))
+    meta = {"config": cfg.to_dict(), "encoders": asdict(encoders)}
+    if gripper is not None:
+        meta["gripper"] = {"convention": gripper.get("convention"), "index": int(gripper.get("index", -1))}
+    path.write_text(json.dumps(meta, indent=2))
     return path
+
+
+def read_gripper_convention(run_dir: str | os.PathLike) -> dict[str, Any] | None:
+    """The ``{"convention", "index"}`` a run's ``policy.json`` records (``None`` for runs without one)."""
+    path = Path(run_dir) / "policy.json"
+    if not path.exists():
+        raise FileNotFoundError(f"{path} not found: is {run_dir} a training run folder (train_libero.py --out)?")
+    gripper = json.loads(path.read_text()).get("gripper")
+    if gripper is not None and gripper.get("convention") is not None:
+        from nowwam.data.gripper import check_gripper_convention
+
+        check_gripper_convention(gripper["convention"])
+        return gripper
+    return None
 
 
 def load_policy_bundle(
@@ -99,4 +119,9 @@ def load_policy_bundle(
         normalizer = None
     actor = NowWAMActor(model, normalizer=normalizer, generator=torch.Generator().manual_seed(seed))
     policy = make_nowwam_policy(actor, LatentEncoderModule(image, size=spec.image_size), TextEncoderModule(text))
-    return policy, {"config": cfg, "encoders": spec, "checkpoint": ckpt_path}
+    gripper = read_gripper_convention(run_dir)
+    if gripper is not None:  # the simulator gets exactly -1 / +1 whatever the training data's convention
+        from nowwam.eval.policies import with_gripper_convention
+
+        policy = with_gripper_convention(policy, gripper["convention"], gripper["index"])
+    return policy, {"config": cfg, "encoders": spec, "checkpoint": ckpt_path, "gripper": gripper}

@@ -44,8 +44,8 @@ def four_episodes() -> list[tuple[dict, str]]:
     ]
 
 
-def write_lerobot(root: Path, episodes, **kwargs) -> Path:
-    with LeRobotWriter(root, fps=10, camera_features=["image", "wrist_image"], **kwargs) as w:
+def write_lerobot(root: Path, episodes, camera_features=("image", "wrist_image"), **kwargs) -> Path:
+    with LeRobotWriter(root, fps=10, camera_features=list(camera_features), **kwargs) as w:
         for frames, task in episodes:
             w.add_episode(frames, task)
     return root
