@@ -24,6 +24,11 @@ With arguments it trains on your own data and weights, e.g.::
 
     torchrun --nproc_per_node 8 tutorials/train_libero.py --dataset ... --preset libero_authors ...
 
+``--dataset`` takes several LeRobot folders (v2.x or v3.0) and/or HDF5 demo files or
+folders, trained on together (e.g. the four LIBERO suites); ``--features`` names their
+layout (``physical-intelligence``, ``lerobot``) or maps features (``action=action,...``);
+``--gripper`` declares how they store the gripper (``pm1``: -1 open, ``unit``: 1 open;
+default: inferred), which evaluation maps back to the simulator's -1 / +1.
 ``--hdf5`` reads raw LIBERO HDF5 demos instead of a LeRobot folder;
 ``--backbone zimage`` switches the backbone family (use a Z-Image VAE/text encoder).
 Any ``section.field=value`` argument overrides the config (see
@@ -42,7 +47,7 @@ from tensordict import TensorDict
 from torchrl.envs.transforms import Compose
 from torchrl.record.loggers import CSVLogger
 
-from nowwam.data import MinMaxNormalize, build_cache, load_libero_hdf5, load_lerobot
+from nowwam.data import GRIPPER_CONVENTIONS, LAYOUTS, MinMaxNormalize, build_cache, conversion_name, load_datasets
 from nowwam.data.cache import GatherFromTable, frame_pixels
 from nowwam.keys import (
     ACTION_CHUNK_KEY,
@@ -64,7 +69,10 @@ DEFAULT_CACHE = Path(os.environ.get("NOWWAM_CACHE", Path.home() / ".cache" / "no
 def parse_args() -> tuple[argparse.Namespace, list[str]]:
     p = argparse.ArgumentParser(description="Train NowWAM on LIBERO, then evaluate it in the simulator.")
     src = p.add_argument_group("data (default: scripted demonstrations)")
-    src.add_argument("--dataset", help="local LeRobot v2.x LIBERO dataset folder")
+    src.add_argument("--dataset", nargs="+", help="LeRobot dataset folders (v2.x / v3.0) and/or HDF5 demo files or folders")
+    src.add_argument("--features", help=f"feature map 'feature=key,...' or a layout: {sorted(LAYOUTS)} (default: guessed)")
+    src.add_argument("--gripper", nargs="+", default=["auto"], choices=sorted(GRIPPER_CONVENTIONS) + ["auto", "none"],
+                     help="gripper convention, one for all datasets or one per dataset (default: inferred from the values)")
     src.add_argument("--hdf5", nargs="+", help="raw LIBERO HDF5 demo files or folders")
     src.add_argument("--suite", default="libero_object")
     src.add_argument("--tasks", type=int, nargs="+", default=[0], help="task ids (scripted demos and evaluation)")
@@ -141,14 +149,14 @@ def main() -> None:
 
     # 1-2. data -> memory-mapped frames (chunks of 16 with padding masks are built here)
     frames_root = Path(args.cache) / "frames"
-    if args.dataset:
-        ds = load_lerobot(args.dataset, frames_root / Path(args.dataset).name, chunk_size=cfg.model.chunk_size)
-    elif args.hdf5:
-        ds = load_libero_hdf5(args.hdf5, frames_root / "hdf5", chunk_size=cfg.model.chunk_size)
-    else:
-        folder = scripted_dataset(args)
-        ds = load_lerobot(folder, frames_root / folder.name, chunk_size=cfg.model.chunk_size)
-    print(f"[data] {len(ds)} frames, {len(ds.tasks)} task(s): {ds.tasks}")
+    sources = (args.dataset or []) + (args.hdf5 or [])
+    gripper = args.gripper[0] if len(args.gripper) == 1 else args.gripper
+    if not sources:  # the scripted expert commands the gripper as the simulator does: -1 open, +1 close
+        sources, gripper = [scripted_dataset(args)], "pm1"
+    ds = load_datasets(sources, frames_root / conversion_name(sources), key_map=args.features, gripper=gripper,
+                       chunk_size=cfg.model.chunk_size)
+    print(f"[data] {len(ds)} frames from {len(sources)} dataset(s), {len(ds.tasks)} task(s): {ds.tasks}; "
+          f"gripper {ds.info.get('gripper', {}).get('convention')}")
 
     # 3. cached latents and text features (re-used on the next run, rebuilt if the encoder changes)
     spec = encoder_spec(args, cfg.model.backbone)
@@ -176,13 +184,13 @@ def main() -> None:
     print(f"[model] {cfg.model.backbone} backbone ({model.backbone.num_layers} attention layers), "
           f"{n_params / 1e6:.2f} M parameters, head={cfg.model.head}")
     (out / "config.json").write_text(cfg.to_json())
-    write_policy_bundle(out, cfg, spec)  # lets eval_libero_plus.py rebuild this exact policy
+    write_policy_bundle(out, cfg, spec, gripper=ds.info.get("gripper"))  # lets eval_libero_plus.py rebuild this exact policy
     logger = CSVLogger(exp_name="train", log_dir=str(out / "logs"))
     eval_fn = None
     if cfg.train.eval_every:  # periodic check in the simulator during training (train.eval_every=N)
         def eval_fn(ema_model, step):
             records = evaluate_policy(args, ema_model, image_enc, text_enc, normalizer, out / f"eval_step{step:08d}",
-                                      episodes=2)
+                                      episodes=2, gripper=ds.info.get("gripper"))
             return {"success_rate": sum(bool(r.get("success")) for r in records) / max(len(records), 1)}
     trainer = Trainer(loss, rb, cfg, logger=logger, eval_fn=eval_fn, extra_state={"normalizer": normalizer})
     trainer.train()
@@ -194,7 +202,7 @@ def main() -> None:
 
     # 5. evaluation of the EMA weights in the simulator
     if args.eval_episodes > 0:
-        evaluate_policy(args, trainer.eval_model, image_enc, text_enc, normalizer, out)
+        evaluate_policy(args, trainer.eval_model, image_enc, text_enc, normalizer, out, gripper=ds.info.get("gripper"))
     print(f"[done] total {time.perf_counter() - t_start:.0f} s; outputs in {out}")
 
 
@@ -221,16 +229,20 @@ def plot_losses(history, path: Path) -> None:
     print(f"[train] loss curve {path}")
 
 
-def evaluate_policy(args, model, image_enc, text_enc, normalizer, out: Path, episodes: int | None = None) -> list:
+def evaluate_policy(args, model, image_enc, text_enc, normalizer, out: Path, episodes: int | None = None,
+                    gripper: dict | None = None) -> list:
     from nowwam.envs.sim_hooks import RenderOptions
     from nowwam.eval.runner import evaluate
     from nowwam.eval.table import save_table
+    from nowwam.eval.policies import with_gripper_convention
     from nowwam.eval.tasks import libero_tasks
 
     out.mkdir(parents=True, exist_ok=True)
     model.eval()
     actor = NowWAMActor(model, normalizer=normalizer, generator=torch.Generator().manual_seed(0))
     policy = make_nowwam_policy(actor, LatentEncoderModule(image_enc, size=args.image_size), TextEncoderModule(text_enc))
+    if gripper and gripper.get("convention"):  # map + binarise to the simulator's -1 / +1 before env.step
+        policy = with_gripper_convention(policy, gripper["convention"], gripper["index"])
     tasks = libero_tasks([args.suite], task_ids=args.tasks, episodes=episodes or args.eval_episodes, seed=1000)
     max_steps = int(args.max_steps) if str(args.max_steps).isdigit() else args.max_steps
     print(f"[eval] {len(tasks)} episodes of {args.suite} {args.tasks} in the simulator")

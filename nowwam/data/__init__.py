@@ -27,7 +27,7 @@ from nowwam.data.gripper import GRIPPER_CONVENTIONS, GripperToEnv, gripper_to_en
 from nowwam.data.layouts import LAYOUTS, LEROBOT_LAYOUT, PHYSICAL_INTELLIGENCE_LAYOUT, parse_key_map
 from nowwam.data.lerobot import LIBERO_LEROBOT_KEY_MAP, LeRobotFormatError, LeRobotWriter, load_lerobot, read_lerobot_episode
 from nowwam.data.libero_hdf5 import LIBERO_HDF5_KEY_MAP, load_libero_hdf5, resolve_hdf5_files
-from nowwam.data.sources import DatasetSpec, load_datasets, resolve_sources
+from nowwam.data.sources import DatasetSpec, conversion_name, load_datasets, resolve_sources
 from nowwam.data.normalize import MinMaxNormalize, compute_min_max
 
 __all__ = [
@@ -59,6 +59,7 @@ __all__ = [
     "PHYSICAL_INTELLIGENCE_LAYOUT",
     "parse_key_map",
     "DatasetSpec",
+    "conversion_name",
     "load_datasets",
     "resolve_sources",
     "resolve_hdf5_files",

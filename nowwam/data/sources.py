@@ -11,6 +11,7 @@ the named layout whose features the dataset has (:mod:`nowwam.data.layouts`).
 """
 from __future__ import annotations
 
+import hashlib
 import json
 import os
 from collections.abc import Mapping, Sequence
@@ -25,7 +26,7 @@ from nowwam.data.layouts import LAYOUTS, LIBERO_HDF5_LAYOUT, get_layout, parse_k
 from nowwam.data.lerobot import lerobot_plan
 from nowwam.data.libero_hdf5 import libero_hdf5_plan
 
-__all__ = ["DatasetSpec", "source_kind", "guess_layout", "resolve_sources", "load_datasets"]
+__all__ = ["DatasetSpec", "conversion_name", "source_kind", "guess_layout", "resolve_sources", "load_datasets"]
 
 
 @dataclass
@@ -44,6 +45,21 @@ class DatasetSpec:
     key_map: Mapping[str, NestedKey] | str | None = None
     gripper: str | None = None
     episodes: Sequence[int] | None = None
+
+
+def conversion_name(sources: Sequence[str | os.PathLike | DatasetSpec]) -> str:
+    """A folder name for the conversion of ``sources``: the source's name, or a hash of the list.
+
+    Examples:
+        >>> conversion_name(["/data/libero_goal"])
+        'libero_goal'
+        >>> conversion_name(["/data/a", "/data/b"]).startswith("2sources-")
+        True
+    """
+    paths = [str(Path(s.path if isinstance(s, DatasetSpec) else s).resolve()) for s in sources]
+    if len(paths) == 1:
+        return Path(paths[0]).name
+    return f"{len(paths)}sources-{hashlib.sha256(chr(0).join(paths).encode()).hexdigest()[:10]}"
 
 
 def source_kind(path: str | os.PathLike) -> str:
