@@ -206,6 +206,11 @@ def read_lerobot_episode(
         if dtype == "video":
             vpath, start = ref.videos[feature]
             ts = np.asarray(table.column("timestamp").to_numpy(zero_copy_only=False), dtype=np.float64)
+            end = ref.video_ends.get(feature)
+            if end is not None and start + ts.max() > end - 0.5 / meta.fps:
+                # the frame would belong to the next episode of the same mp4
+                raise LeRobotFormatError(f"LeRobot dataset: {name}: timestamps reach {start + ts.max():.3f} s of {vpath}, "
+                                         f"past the episode's videos/{feature}/to_timestamp {end:.3f} s.")
             try:
                 frames = decode_video_at(vpath, start + ts, meta.fps, where=f"{name}, feature {feature!r}")
             except ValueError as err:

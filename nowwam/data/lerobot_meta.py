@@ -92,6 +92,8 @@ class EpisodeRef:
             ``index`` values of its rows; ``None`` for v2.x.
         videos: ``{feature: (mp4 file, from_timestamp)}``: the frame of row
             ``timestamp = t`` is the one shown at ``from_timestamp + t``.
+        video_ends: v3.0 ``{feature: to_timestamp}`` (where the next
+            episode's frames start in the same mp4).
     """
 
     index: int
@@ -99,6 +101,7 @@ class EpisodeRef:
     data_file: Path
     index_range: tuple[int, int] | None = None
     videos: dict[str, tuple[Path, float]] = field(default_factory=dict)
+    video_ends: dict[str, float] = field(default_factory=dict)
 
     def describe(self, root: Path) -> str:
         """``"episode 2 (data/chunk-000/episode_000002.parquet)"``, for error messages."""
@@ -207,6 +210,8 @@ class LeRobotMeta:
                         float(row[f"videos/{f}/from_timestamp"]))
                     for f in self.video_features()
                 }
+                ends = {f: float(row[f"videos/{f}/to_timestamp"]) for f in self.video_features()
+                        if row.get(f"videos/{f}/to_timestamp") is not None}
                 data_file = self.root / data_path.format(chunk_index=int(row["data/chunk_index"]), file_index=int(row["data/file_index"]))
-                self.episodes[e] = EpisodeRef(e, int(row["length"]), data_file, (lo, hi), videos)
+                self.episodes[e] = EpisodeRef(e, int(row["length"]), data_file, (lo, hi), videos, ends)
         self.episodes = dict(sorted(self.episodes.items()))

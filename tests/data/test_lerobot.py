@@ -231,3 +231,14 @@ def test_damaged_conversion_refused(tmp_path, episodes):
     target.write_bytes(target.read_bytes()[:-4])
     with pytest.raises(DatasetMismatchError, match="action.memmap has .* bytes, expected"):
         FrameDataset(tmp_path / "out")
+
+
+def test_conversion_by_an_older_format_is_replaced(tmp_path, episodes):
+    root = write_lerobot(tmp_path / "src", episodes)
+    load_lerobot(root, tmp_path / "out", progress=False)
+    sidecar = tmp_path / "out" / "nowwam_dataset.json"
+    meta = json.loads(sidecar.read_text())
+    meta["format_version"] = 1
+    sidecar.write_text(json.dumps(meta))
+    ds = load_lerobot(root, tmp_path / "out", progress=False)  # re-converted, no mismatch error
+    assert ds.meta["format_version"] == 2 and ds.data["source_episode"].tolist()[-17:] == [3] * 17

@@ -77,3 +77,14 @@ def test_v3_bookkeeping_validated(tmp_path):
 def test_v3_tasks_parquet_with_pandas_index_column(tmp_path):
     root = write_lerobot_v3(tmp_path / "v3", [(make_episode(2, 0), "open the drawer")], task_column="__index_level_0__")
     assert load_lerobot(root, tmp_path / "out", progress=False).tasks == ["open the drawer"]
+
+
+def test_v3_video_timestamps_past_the_episode_refused(tmp_path):
+    eps = [(make_episode(4, 0), "a"), (make_episode(3, 1), "a")]
+    root = write_lerobot_v3(tmp_path / "v3", eps, video=True)
+    path = root / "meta" / "episodes" / "chunk-000" / "file-000.parquet"
+    rows = pq.read_table(path).to_pylist()
+    rows[0]["videos/image/to_timestamp"] = 0.3  # says episode 0 has 3 frames in the mp4, the rows have 4
+    pq.write_table(pa.Table.from_pylist(rows), path)
+    with pytest.raises(LeRobotFormatError, match=r"episode 0 \(data/chunk-000/file-000.parquet\): timestamps reach 0.300 s"):
+        load_lerobot(root, tmp_path / "out", progress=False)
