@@ -70,7 +70,8 @@ def parse_args() -> tuple[argparse.Namespace, list[str]]:
     p = argparse.ArgumentParser(description="Train NowWAM on LIBERO, then evaluate it in the simulator.")
     src = p.add_argument_group("data (default: scripted demonstrations)")
     src.add_argument("--dataset", nargs="+", help="LeRobot dataset folders (v2.x / v3.0) and/or HDF5 demo files or folders")
-    src.add_argument("--features", help=f"feature map 'feature=key,...' or a layout: {sorted(LAYOUTS)} (default: guessed)")
+    src.add_argument("--features", nargs="+", help=f"feature map 'feature=key,...' or a layout {sorted(LAYOUTS)}, one for all "
+                     "datasets or one per dataset (default: guessed)")
     src.add_argument("--gripper", nargs="+", default=["auto"], choices=sorted(GRIPPER_CONVENTIONS) + ["auto", "none"],
                      help="gripper convention, one for all datasets or one per dataset (default: inferred from the values)")
     src.add_argument("--hdf5", nargs="+", help="raw LIBERO HDF5 demo files or folders")
@@ -150,7 +151,7 @@ def main() -> None:
     # 1-2. data -> memory-mapped frames (chunks of 16 with padding masks are built here)
     frames_root = Path(args.cache) / "frames"
     sources = (args.dataset or []) + (args.hdf5 or [])
-    gripper = args.gripper[0] if len(args.gripper) == 1 else args.gripper
+    gripper = args.gripper  # one for all datasets, or one per dataset
     if not sources:  # the scripted expert commands the gripper as the simulator does: -1 open, +1 close
         sources, gripper = [scripted_dataset(args)], "pm1"
     ds = load_datasets(sources, frames_root / conversion_name(sources), key_map=args.features, gripper=gripper,

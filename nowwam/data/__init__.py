@@ -2,7 +2,9 @@
 
 Every reader converts its source into one memory-mapped
 :class:`FrameDataset` (see :mod:`nowwam.data.dataset` for the frame layout),
-which serves TorchRL replay buffers. Sample construction (chunks,
+which serves TorchRL replay buffers; :func:`load_datasets` converts several
+sources (LeRobot v2.x / v3.0 folders, LIBERO HDF5 files) into one, recording
+each source's gripper convention (:mod:`nowwam.data.gripper`). Sample construction (chunks,
 normalisation, delta actions, augmentations) are TorchRL transforms applied to
 sampled batches.
 """

@@ -28,7 +28,6 @@ from typing import Any
 import torch
 
 from nowwam.data.dataset import (
-    _META_NAME,
     FrameDataset,
     SOURCE_KEY,
     build_frame_dataset,
@@ -226,7 +225,7 @@ def _record_gripper(ds: FrameDataset, plans, grippers, target, gripper_index: in
     for s, err in ambiguous:
         if len(set(known)) != 1:
             raise err
-        # a gripper that never opens reads the same in both conventions: take the other sources' one, loudly
+        # a gripper held at 1 throughout reads the same in both conventions: take the other sources' one, loudly
         warnings.warn(f"{err}; assuming {known[0]!r} like the other sources.", stacklevel=3)
         per_source[s] = known[0]
     if target is not None:
@@ -241,14 +240,4 @@ def _record_gripper(ds: FrameDataset, plans, grippers, target, gripper_index: in
     record = {"convention": convention, "index": index, "per_source": per_source}
     if ds.info.get("gripper") == record:
         return
-    ds.info["gripper"] = record
-    for d, c in zip(ds.sources, per_source):
-        d["gripper"] = c
-    meta_path = Path(ds.path) / _META_NAME
-    meta = json.loads(meta_path.read_text())
-    meta["info"]["gripper"] = record
-    meta["sources"] = ds.sources
-    tmp = meta_path.with_suffix(".json.tmp")
-    tmp.write_text(json.dumps(meta, indent=1))
-    os.replace(tmp, meta_path)
-    ds.meta = meta
+    ds.update_meta(info={"gripper": record}, sources=[dict(d, gripper=c) for d, c in zip(ds.sources, per_source)])

@@ -582,6 +582,24 @@ class FrameDataset:
     def __len__(self) -> int:
         return self.data.shape[0]
 
+    def update_meta(self, *, info: Mapping[str, Any] | None = None, sources: Sequence[Mapping[str, Any]] | None = None) -> None:
+        """Merge ``info`` into the sidecar's ``info`` and/or replace ``sources``, atomically.
+
+        For facts known only once the frames are written (e.g. the gripper
+        convention inferred from the converted actions); the frames are
+        untouched.
+        """
+        meta_path = self.path / _META_NAME
+        meta = json.loads(meta_path.read_text())
+        if info is not None:
+            meta["info"].update(info)
+        if sources is not None:
+            meta["sources"] = [dict(x) for x in sources]
+        tmp = meta_path.with_suffix(".json.tmp")
+        tmp.write_text(json.dumps(meta, indent=1))
+        os.replace(tmp, meta_path)
+        self.meta, self.info, self.sources = meta, meta["info"], meta["sources"]
+
     def __repr__(self) -> str:
         return (
             f"{type(self).__name__}(path={str(self.path)!r}, frames={len(self)}, "

@@ -73,7 +73,8 @@ def infer_gripper_convention(low: float, high: float, where: str = "dataset") ->
     low, high = float(low), float(high)
     if low < -1 - _TOL or high > 1 + _TOL:
         raise ValueError(f"{where}: gripper action values span [{low:g}, {high:g}], outside [-1, 1]: neither the 'pm1' "
-                         "nor the 'unit' convention; check the action's last dim (gripper_index) or the key map.")
+                         "nor the 'unit' convention; check the action's gripper dim (gripper_index) or the key map, or pass "
+                         "gripper='none' (--gripper none) for actions without a LIBERO gripper.")
     if low < -_TOL:
         return "pm1"
     if low < 1 - _TOL:

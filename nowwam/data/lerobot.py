@@ -105,7 +105,7 @@ def _column_to_tensor(column: Any, name: str, where: str) -> torch.Tensor:
 
 def _read_table(meta: LeRobotMeta, path: Path):
     """Read a data parquet file, keeping the last one (v3.0 files hold many consecutive episodes)."""
-    cache = meta.__dict__.setdefault("_table_cache", {})
+    cache = meta.table_cache
     if path in cache:
         return cache[path]
     _, pq = _pq()

@@ -149,6 +149,8 @@ class LeRobotMeta:
                 "nowwam reads v2.x (per-episode parquet + episodes.jsonl) and v3.0 (meta/episodes/ parquet)."
             )
         self.meta_files = sorted(p for p in meta.rglob("*") if p.is_file() and not p.name.endswith(".tmp"))
+        #: the last data parquet read (v3.0 files hold many consecutive episodes)
+        self.table_cache: dict[Path, Any] = {}
 
     def video_features(self) -> list[str]:
         return [k for k, v in self.features.items() if v.get("dtype") == "video"]

@@ -105,7 +105,7 @@ def guess_layout(root: str | os.PathLike) -> dict[str, NestedKey]:
 def resolve_sources(
     sources: Sequence[str | os.PathLike | DatasetSpec],
     *,
-    key_map: Mapping[str, NestedKey] | str | None = None,
+    key_map: Mapping[str, NestedKey] | str | Sequence[Mapping[str, NestedKey] | str | None] | None = None,
     gripper: str | Sequence[str | None] | None = GRIPPER_AUTO,
     rotate_180: bool = True,
 ) -> list[SourcePlan]:
@@ -115,7 +115,11 @@ def resolve_sources(
         sources: LeRobot folders, ``.hdf5`` files, folders of ``.hdf5`` files
             (each folder or file is one source), or :class:`DatasetSpec`.
         key_map: feature map or layout name for every source that does not
-            name its own (default: guessed for LeRobot, the LIBERO layout for HDF5).
+            name its own, or a list of them, one per source (``None`` entries:
+            the default), the default being the guessed layout for LeRobot and
+            the LIBERO layout for HDF5. A map whose names hold no ``/`` (LeRobot feature names)
+            applies to the LeRobot sources only; HDF5 sources then keep the
+            LIBERO HDF5 layout (``obs/agentview_rgb``, ...).
         gripper: one convention for all sources or one per source.
         rotate_180: HDF5 camera rotation (see :mod:`nowwam.data.libero_hdf5`).
     """
@@ -126,18 +130,13 @@ def resolve_sources(
     dup = sorted({p for p in seen if seen.count(p) > 1})
     if dup:
         raise ValueError(f"load_datasets: datasets given twice: {dup}.")
-    if gripper is None or isinstance(gripper, str):
-        grippers = [gripper] * len(specs)
-    else:
-        grippers = list(gripper)
-        if len(grippers) != len(specs):
-            raise ValueError(f"load_datasets: {len(grippers)} gripper conventions for {len(specs)} datasets; "
-                             "give one for all or one per dataset.")
+    grippers = _per_source(gripper, len(specs), "gripper conventions", single=(str,))
+    key_maps = _per_source(key_map, len(specs), "feature maps", single=(str, Mapping))
     plans = []
-    for spec, g in zip(specs, grippers):
+    for spec, g, km_default in zip(specs, grippers, key_maps):
         kind = source_kind(spec.path)
         conv = spec.gripper if spec.gripper is not None else g
-        chosen = spec.key_map if spec.key_map is not None else key_map
+        chosen = spec.key_map if spec.key_map is not None else km_default
         if kind == "lerobot":
             km = parse_key_map(chosen) if chosen is not None else guess_layout(spec.path)
             plans.append(lerobot_plan(spec.path, key_map=km, episodes=spec.episodes, gripper=conv))
@@ -151,11 +150,23 @@ def resolve_sources(
     return plans
 
 
+def _per_source(value, n: int, what: str, single: tuple[type, ...]) -> list:
+    """One value for every source, or a list of one per source."""
+    if value is None or isinstance(value, single):
+        return [value] * n
+    values = list(value)
+    if len(values) == 1:
+        return values * n
+    if len(values) != n:
+        raise ValueError(f"load_datasets: {len(values)} {what} for {n} datasets; give one for all or one per dataset.")
+    return values
+
+
 def load_datasets(
     sources: Sequence[str | os.PathLike | DatasetSpec],
     out_dir: str | os.PathLike,
     *,
-    key_map: Mapping[str, NestedKey] | str | None = None,
+    key_map: Mapping[str, NestedKey] | str | Sequence[Mapping[str, NestedKey] | str | None] | None = None,
     gripper: str | Sequence[str | None] | None = GRIPPER_AUTO,
     gripper_index: int = -1,
     rotate_180: bool = True,

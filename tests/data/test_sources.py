@@ -104,6 +104,11 @@ def test_custom_map_per_source_and_from_the_command_line(tmp_path):
     ds = load_datasets([DatasetSpec(root, key_map=cli)], tmp_path / "out", gripper=None, progress=False)
     assert torch.equal(ds.data[IMAGE_KEY], frames["image"].permute(0, 3, 1, 2))
     assert parse_key_map("lerobot") == get_layout("fast-wam")
+    # one map per source
+    ds = load_datasets([root, root2 := write_lerobot(tmp_path / "pi", [(frames, "y")])], tmp_path / "out2",
+                       key_map=[cli, "image=observation.image,state=observation.state,actions=action"], gripper=None, progress=False)
+    assert ds.tasks == ["x", "y"] and torch.equal(ds.episode(1)[IMAGE_KEY], ds.episode(0)[IMAGE_KEY])
+    assert ds.sources[1]["path"] == str(root2)
     with pytest.raises(ValueError, match="expected feature=key"):
         parse_key_map("image")
 

@@ -30,6 +30,7 @@ def test_several_datasets_lerobot_v2_v3_and_hdf5(tmp_path):
     demo["actions"][:, -1] = np.array([-1, 1, 1, 1, -1])
     write_libero_hdf5(tmp_path / "hdf5" / "put_cup_demo.hdf5", "put the cup on the plate", [demo])
     out = run("train_libero.py", "--dataset", str(unit), str(v3), "--hdf5", str(tmp_path / "hdf5"),
+              "--features", "physical-intelligence", "lerobot", "libero-hdf5",
               "--gripper", "unit", "pm1", "pm1", "--eval-episodes", "0", "--cache", str(tmp_path / "cache"),
               "--out", str(tmp_path / "out"), "train.steps=2", "train.ckpt_every=2")
     assert "[data] 16 frames from 3 dataset(s), 3 task(s): ['open the drawer', 'stack the blocks', " \
