@@ -38,3 +38,19 @@ def test_several_datasets_lerobot_v2_v3_and_hdf5(tmp_path):
     # the bundle carries the (first dataset's) convention the other two were mapped to
     assert json.loads((tmp_path / "out" / "policy.json").read_text())["gripper"] == {"convention": "unit", "index": 6}
     assert list((tmp_path / "out" / "checkpoints").glob("*.pt"))
+    # the evaluation policy rebuilt from the run folder ends with the gripper post-processing: exactly -1 / +1
+    from tensordict import NonTensorStack, TensorDict
+
+    from nowwam.data.gripper import GripperToEnv
+    from nowwam.training.bundle import load_policy_bundle
+
+    policy, info = load_policy_bundle(tmp_path / "out")
+    assert info["gripper"] == {"convention": "unit", "index": 6}
+    assert isinstance(policy[-1], GripperToEnv) and policy[-1].convention == "unit"
+    obs = TensorDict({"observation": {"image": torch.zeros(1, 3, 64, 64, dtype=torch.uint8),
+                                      "wrist_image": torch.zeros(1, 3, 64, 64, dtype=torch.uint8),
+                                      "state": torch.zeros(1, 8)},
+                      "language_instruction": NonTensorStack.from_list(["stack the blocks"])}, [1])
+    with torch.no_grad():
+        chunk = policy(obs)["vla_action", "chunk"]
+    assert chunk[..., 6].abs().eq(1).all()
