@@ -158,7 +158,9 @@ def convert_sources(
 def _build(plans, out_dir, fingerprint, grippers, target, *, chunk_size, pad, pad_action_dim, gripper_index, progress):
     tasks: list[str] = []
     for p in plans:
-        tasks += [t for t in p.tasks if t not in tasks]
+        for t in p.tasks:
+            if t not in tasks:
+                tasks.append(t)
     total = sum(n for p in plans for _, _, n in p.episodes)
 
     def _episodes():

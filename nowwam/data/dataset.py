@@ -120,7 +120,7 @@ _EDGE_BLOCK = 1 << 16
 #: Bytes hashed at each of the evenly spaced sample points inside a large file.
 _SAMPLE_BLOCK = 1 << 12
 #: Number of evenly spaced sample points inside a large file.
-_SAMPLES = 64
+_SAMPLES = 16
 #: Files smaller than this are hashed in full.
 _FULL_HASH_BELOW = 1 << 20
 
@@ -151,7 +151,7 @@ def files_fingerprint(root: str | os.PathLike, files: Iterable[str | os.PathLike
     * its size in bytes and its modification time ``st_mtime_ns``,
     * its content: in full for a file under 1 MiB (metadata such as
       ``info.json``); for a larger file (parquet, mp4, hdf5) the first and the
-      last 64 KiB plus 64 blocks of 4 KiB at evenly spaced offsets.
+      last 64 KiB plus 16 blocks of 4 KiB at evenly spaced offsets.
 
     Any edit through the file system updates ``st_mtime_ns``, so an edit that
     keeps the size is detected even where it falls between the sampled

@@ -19,6 +19,7 @@ from PIL import Image
 
 from data_helpers import make_demo, make_episode, write_lerobot, write_libero_hdf5
 from nowwam.data import DatasetMismatchError, LeRobotFormatError, files_fingerprint, load_lerobot, load_libero_hdf5
+from nowwam.data.dataset import _EDGE_BLOCK, _SAMPLE_BLOCK, _SAMPLES
 from nowwam.keys import ACTION_KEY, IMAGE_KEY, STATE_KEY, WRIST_IMAGE_KEY
 
 
@@ -116,14 +117,14 @@ def test_fingerprint_samples_inside_large_files(tmp_path):
     st = path.stat()
     size = st.st_size
     with open(path, "r+b") as f:
-        f.seek((1 << 16) + (size - 2 * (1 << 16) - (1 << 12)) * 31 // 63)
+        f.seek(_EDGE_BLOCK + (size - 2 * _EDGE_BLOCK - _SAMPLE_BLOCK) * (_SAMPLES // 2) // (_SAMPLES - 1))
         f.write(b"\x01")
     os.utime(path, ns=(st.st_atime_ns, st.st_mtime_ns))
     assert files_fingerprint(tmp_path, [path]) != before
     # an edit between the sampled blocks is caught by the modification time
     between = files_fingerprint(tmp_path, [path])
     with open(path, "r+b") as f:
-        f.seek((1 << 16) + 5000)
+        f.seek(_EDGE_BLOCK + _SAMPLE_BLOCK + 100)  # between the first and the second sampled block
         f.write(b"\x02")
     os.utime(path, ns=(st.st_atime_ns, st.st_mtime_ns + 1_000_000))
     assert files_fingerprint(tmp_path, [path]) != between
