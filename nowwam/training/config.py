@@ -1,10 +1,36 @@
-"""Typed training configs with ``section.field=value`` command-line overrides."""
+"""Typed training configs with ``section.field=value`` command-line overrides.
+
+Every field is checked on assignment (construction and overrides included)
+against its rule in :data:`FIELD_RULES`, which also classifies it for resume
+(``fatal``: changes the model, objective or data; ``harmless``: budgets,
+cadences, logging, memory knobs). A new field needs one line there; a test
+fails for any field without one.
+"""
 from __future__ import annotations
 
 import dataclasses
 import json
 from dataclasses import dataclass, field
 from typing import Any, Sequence
+
+from nowwam.training.config_rules import (
+    FATAL,
+    HARMLESS,
+    ConfigError,
+    FieldRule,
+    boolean,
+    choice,
+    choice_from,
+    fatal,
+    harmless,
+    instance_of,
+    integer,
+    mapping,
+    optional,
+    pair,
+    real,
+    text,
+)
 
 __all__ = [
     "ModelConfig",
@@ -13,12 +39,26 @@ __all__ = [
     "TrainConfig",
     "ExperimentConfig",
     "apply_overrides",
+    "config_diff",
+    "resume_conflicts",
+    "ConfigError",
+    "FIELD_RULES",
     "PRESETS",
 ]
 
 
+class _Checked:
+    """Checks every assignment of a dataclass field against :data:`FIELD_RULES`."""
+
+    def __setattr__(self, name: str, value: Any) -> None:
+        rule = _rule_of(type(self), name)
+        if rule is not None:
+            value = rule.check(f"{_section_name(type(self))}.{name}", value)
+        super().__setattr__(name, value)
+
+
 @dataclass
-class ModelConfig:
+class ModelConfig(_Checked):
     """What network to build (see :func:`nowwam.training.build_model`)."""
 
     backbone: str = "flux2"  #: "flux2" | "zimage"
@@ -38,7 +78,7 @@ class ModelConfig:
 
 
 @dataclass
-class LossConfig:
+class LossConfig(_Checked):
     """Options of :class:`~nowwam.objectives.NowWAMLoss`."""
 
     visual_target: str = "current"
@@ -51,7 +91,7 @@ class LossConfig:
 
 
 @dataclass
-class OptimConfig:
+class OptimConfig(_Checked):
     lr: float = 1e-4
     weight_decay: float = 0.0
     betas: tuple[float, float] = (0.9, 0.999)
@@ -63,7 +103,7 @@ class OptimConfig:
 
 
 @dataclass
-class TrainConfig:
+class TrainConfig(_Checked):
     steps: int = 1000
     batch_size: int = 8  #: global batch (split across ranks)
     grad_accum: int = 1
@@ -76,32 +116,201 @@ class TrainConfig:
     out_dir: str = "outputs/run"
     eval_every: int = 0  #: 0 disables the periodic evaluation hook
     resume: bool = True  #: continue from the newest checkpoint in out_dir
+    used_out_dir: str = "refuse"  #: resume=false in a folder with checkpoints: "refuse" | "move_aside"
+    nonfinite: str = "stop"  #: on a NaN/inf loss or gradient norm: "stop" (raise) | "skip" the step
+    max_nonfinite_skips: int = 10  #: with nonfinite="skip": stop after this many skipped steps in a row
 
 
 @dataclass
-class ExperimentConfig:
+class ExperimentConfig(_Checked):
     model: ModelConfig = field(default_factory=ModelConfig)
     loss: LossConfig = field(default_factory=LossConfig)
     optim: OptimConfig = field(default_factory=OptimConfig)
     train: TrainConfig = field(default_factory=TrainConfig)
+
+    def __post_init__(self) -> None:
+        self.check()
+
+    def check(self) -> "ExperimentConfig":
+        """Checks that involve several fields (each field is checked when set)."""
+        tc, lc, mc = self.train, self.loss, self.model
+        if tc.batch_size % tc.grad_accum:
+            raise ConfigError(f"train.batch_size={tc.batch_size} must be divisible by train.grad_accum={tc.grad_accum}")
+        if lc.visual_target in ("future", "past") and lc.target_offset is None:
+            raise ConfigError(f"loss.visual_target={lc.visual_target!r} needs loss.target_offset (an int >= 1)")
+        if lc.visual_target not in ("future", "past") and lc.target_offset is not None:
+            raise ConfigError(f"loss.target_offset={lc.target_offset} only applies to loss.visual_target "
+                              f"'future' or 'past', not {lc.visual_target!r}")
+        return self
 
     def to_dict(self) -> dict[str, Any]:
         return dataclasses.asdict(self)
 
     @classmethod
     def from_dict(cls, d: dict[str, Any]) -> "ExperimentConfig":
-        """Inverse of :meth:`to_dict` (unknown fields raise ``TypeError``)."""
-        sections = {"model": ModelConfig, "loss": LossConfig, "optim": OptimConfig, "train": TrainConfig}
+        """Inverse of :meth:`to_dict`; an unknown section or field raises :class:`ConfigError`."""
+        sections = {f.name: f.default_factory for f in dataclasses.fields(cls)}
+        unknown = sorted(set(d) - set(sections))
+        if unknown:
+            raise ConfigError(f"unknown config section(s) {unknown}; expected {sorted(sections)}")
         out = {}
         for name, kind in sections.items():
             values = dict(d.get(name, {}))
-            if "betas" in values:
-                values["betas"] = tuple(values["betas"])
+            names = [f.name for f in dataclasses.fields(kind)]
+            extra = sorted(set(values) - set(names))
+            if extra:
+                raise ConfigError(f"unknown config field(s) {[f'{name}.{k}' for k in extra]}; {name} has: "
+                                  f"{', '.join(names)}")
             out[name] = kind(**values)
         return cls(**out)
 
     def to_json(self) -> str:
         return json.dumps(self.to_dict(), indent=2)
+
+
+def _backbone_names():
+    from nowwam.modules.backbones import BACKBONES
+
+    return BACKBONES
+
+
+_SECTIONS: dict[type, str] = {
+    ModelConfig: "model", LossConfig: "loss", OptimConfig: "optim", TrainConfig: "train", ExperimentConfig: "config",
+}
+
+_steps = integer(lo=1)
+_cadence = integer(lo=0)  # 0 disables
+
+#: One rule per field: its allowed values and its resume class (``fatal``: changes the
+#: model, objective or data, so a run folder holding another value cannot be resumed with
+#: it; ``harmless``: budgets, cadences, logging, precision and memory knobs).
+FIELD_RULES: dict[type, dict[str, FieldRule]] = {
+    ModelConfig: {
+        "backbone": fatal(choice_from("a registered backbone family ('flux2', 'zimage', ...)", _backbone_names)),
+        "pretrained": fatal(optional(text())),
+        "keep_double": fatal(optional(integer(lo=0))),
+        "keep_single": fatal(optional(integer(lo=0))),
+        "keep_layers": fatal(optional(integer(lo=1))),
+        "tiny_kwargs": fatal(mapping()),
+        "expert_width": fatal(integer(lo=1)),
+        "head": fatal(choice("regression", "flow")),
+        "flow_steps": fatal(integer(lo=1)),
+        "flow_shift": fatal(real(lo=0.0, lo_open=True)),
+        "action_dim": fatal(integer(lo=1)),
+        "chunk_size": fatal(integer(lo=1)),
+        "state_dim": fatal(optional(integer(lo=0))),
+        "gradient_checkpointing": harmless(boolean()),
+    },
+    LossConfig: {
+        "visual_target": fatal(choice("current", "future", "past", "separate_current")),
+        "target_offset": fatal(optional(integer(lo=1))),
+        "sigma_sampling": fatal(choice("shifted", "uniform", "clean")),
+        "shift": fatal(real(lo=0.0, lo_open=True)),
+        "visual_loss": fatal(boolean()),
+        "lambda_vis": fatal(real(lo=0.0)),
+        "lambda_act": fatal(real(lo=0.0)),
+    },
+    OptimConfig: {
+        "lr": fatal(real(lo=0.0, lo_open=True)),
+        "weight_decay": fatal(real(lo=0.0)),
+        "betas": fatal(pair(real(lo=0.0, hi=1.0, hi_open=True))),
+        "warmup_steps": fatal(integer(lo=0)),
+        "schedule": fatal(choice("constant", "cosine")),
+        "min_lr_ratio": fatal(real(lo=0.0, hi=1.0)),
+        "grad_clip": fatal(real(lo=0.0, lo_open=True)),
+        "ema_decay": fatal(optional(real(lo=0.0, hi=1.0, lo_open=True, hi_open=True))),
+    },
+    TrainConfig: {
+        "steps": harmless(_steps),
+        "batch_size": fatal(integer(lo=1)),
+        "grad_accum": harmless(integer(lo=1)),  # same gradient, less memory
+        "seed": fatal(integer(lo=0)),
+        "device": harmless(text(pattern=r"auto|cpu|cuda(:\d+)?|mps",
+                                    describe="'auto', 'cpu', 'cuda', 'cuda:N' or 'mps'")),
+        "bf16": harmless(boolean()),
+        "log_every": harmless(_steps),
+        "ckpt_every": harmless(_cadence),
+        "keep_last": harmless(_cadence),
+        "out_dir": harmless(text()),
+        "eval_every": harmless(_cadence),
+        "resume": harmless(boolean()),
+        "used_out_dir": harmless(choice("refuse", "move_aside")),
+        "nonfinite": harmless(choice("stop", "skip")),
+        "max_nonfinite_skips": harmless(integer(lo=1)),
+    },
+    ExperimentConfig: {
+        "model": fatal(instance_of(ModelConfig)),
+        "loss": fatal(instance_of(LossConfig)),
+        "optim": fatal(instance_of(OptimConfig)),
+        "train": fatal(instance_of(TrainConfig)),
+    },
+}
+
+
+def _rule_of(kind: type, name: str) -> FieldRule | None:
+    for base in kind.__mro__:
+        if base in FIELD_RULES:
+            return FIELD_RULES[base].get(name)
+    return None
+
+
+def _section_name(kind: type) -> str:
+    return next((_SECTIONS[b] for b in kind.__mro__ if b in _SECTIONS), kind.__name__)
+
+
+def _flatten(d: dict[str, Any]) -> dict[str, Any]:
+    return {f"{sec}.{k}": v for sec, values in d.items() for k, v in values.items()}
+
+
+def _normalise(v: Any) -> Any:
+    return [_normalise(x) for x in v] if isinstance(v, (list, tuple)) else v
+
+
+def config_diff(old: dict[str, Any], new: dict[str, Any]) -> dict[str, tuple[Any, Any]]:
+    """``{"section.field": (old, new)}`` for every field whose value differs (two ``to_dict()`` outputs).
+
+    A field missing on one side (an older config) is compared to the class default.
+
+    Examples:
+        >>> a, b = ExperimentConfig(), ExperimentConfig()
+        >>> b.model.head, b.train.steps = "flow", 5
+        >>> config_diff(a.to_dict(), b.to_dict())
+        {'model.head': ('regression', 'flow'), 'train.steps': (1000, 5)}
+    """
+    defaults = _flatten(ExperimentConfig().to_dict())
+    a, b = _flatten(old), _flatten(new)
+    out = {}
+    for key in sorted(set(a) | set(b), key=lambda k: (list(defaults).index(k) if k in defaults else 10**6, k)):
+        va, vb = a.get(key, defaults.get(key)), b.get(key, defaults.get(key))
+        if _normalise(va) != _normalise(vb):
+            out[key] = (va, vb)
+    return out
+
+
+def resume_class(key: str) -> str:
+    """``"fatal"`` or ``"harmless"`` for ``"section.field"`` (unknown fields count as fatal)."""
+    section, _, name = key.partition(".")
+    kind = next((k for k, s in _SECTIONS.items() if s == section), None)
+    rule = _rule_of(kind, name) if kind is not None else None
+    return rule.on_resume if rule is not None else FATAL
+
+
+def resume_conflicts(stored: dict[str, Any], requested: dict[str, Any]) -> tuple[list[str], list[str]]:
+    """Split the differences between a run folder's config and a requested one.
+
+    Returns ``(fatal, harmless)`` lists of ``"section.field: stored -> requested"`` lines.
+
+    Examples:
+        >>> a, b = ExperimentConfig(), ExperimentConfig()
+        >>> b.loss.lambda_vis, b.train.steps = 0.0, 5
+        >>> resume_conflicts(a.to_dict(), b.to_dict())
+        (['loss.lambda_vis: 0.5 -> 0.0'], ['train.steps: 1000 -> 5'])
+    """
+    fatal_lines, harmless_lines = [], []
+    for key, (old, new) in config_diff(stored, requested).items():
+        line = f"{key}: {old!r} -> {new!r}"
+        (harmless_lines if resume_class(key) == HARMLESS else fatal_lines).append(line)
+    return fatal_lines, harmless_lines
 
 
 def _parse(value: str, current: Any, name: str) -> Any:
@@ -127,10 +336,14 @@ def apply_overrides(cfg: ExperimentConfig, overrides: Sequence[str]) -> Experime
         >>> cfg = apply_overrides(ExperimentConfig(), ["train.steps=5", "model.backbone=zimage", "optim.lr=3e-4"])
         >>> cfg.train.steps, cfg.model.backbone, cfg.optim.lr
         (5, 'zimage', 0.0003)
-        >>> apply_overrides(cfg, ["train.stepz=1"])
+        >>> apply_overrides(cfg, ["train.stepz=1"])  # doctest: +ELLIPSIS
         Traceback (most recent call last):
         ...
-        ValueError: unknown config field 'train.stepz'; train has: steps, batch_size, grad_accum, seed, device, bf16, log_every, ckpt_every, keep_last, out_dir, eval_every, resume
+        ValueError: unknown config field 'train.stepz'; train has: steps, batch_size, ...
+        >>> apply_overrides(cfg, ["optim.grad_clip=-1"])
+        Traceback (most recent call last):
+        ...
+        nowwam.training.config_rules.ConfigError: override 'optim.grad_clip=-1': optim.grad_clip=-1.0: expected a finite number > 0
     """
     for item in overrides:
         if "=" not in item:
@@ -143,8 +356,11 @@ def apply_overrides(cfg: ExperimentConfig, overrides: Sequence[str]) -> Experime
         names = [f.name for f in dataclasses.fields(section)]
         if parts[1] not in names:
             raise ValueError(f"unknown config field {path!r}; {parts[0]} has: {', '.join(names)}")
-        setattr(section, parts[1], _parse(value, getattr(section, parts[1]), path))
-    return cfg
+        try:
+            setattr(section, parts[1], _parse(value, getattr(section, parts[1]), path))
+        except ConfigError as err:
+            raise ConfigError(f"override {item!r}: {err}") from None
+    return cfg.check()
 
 
 def _cpu_default() -> ExperimentConfig:
