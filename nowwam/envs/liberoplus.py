@@ -56,6 +56,7 @@ import numpy as np
 from nowwam.envs._mujoco_gl import ensure_headless_gl
 from nowwam.envs.paths import MissingAssetsError, default_libero_paths
 from nowwam.envs.sim_hooks import HookedSimEnv, RenderOptions, SimHook
+from nowwam.safe_load import load_with_numpy_arrays
 
 __all__ = [
     "ASSETS_ENV_VAR",
@@ -560,7 +561,6 @@ def make_liberoplus_env(
             :class:`~nowwam.envs.paths.MissingAssetsError` naming them.
         Other args: as in :func:`~nowwam.envs.make_libero_env`.
     """
-    import torch
     from torchrl.envs.libs.libero import LiberoWrapper
 
     from nowwam.envs.libero import step_limit, wrap_observation_pipeline
@@ -599,7 +599,7 @@ def make_liberoplus_env(
     init_states = None
     if task.category != "layout":
         path = _package_root() / "init_files" / suite / f"{task.base}.pruned_init"
-        states = torch.load(path, weights_only=False)
+        states = load_with_numpy_arrays(path)  # weights_only: a task file cannot run code
         if not 0 <= init_state_id < len(states):
             raise ValueError(f"init_state_id {init_state_id} out of range ({len(states)} init states in {path})")
         init_states = np.asarray(states)[init_state_id : init_state_id + 1]

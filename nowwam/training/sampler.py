@@ -70,4 +70,4 @@ class EpochShuffleSampler(Sampler):
         torch.save(self.state_dict(), f"{path}/sampler_state.pt")
 
     def loads(self, path) -> None:
-        self.load_state_dict(torch.load(f"{path}/sampler_state.pt"))
+        self.load_state_dict(torch.load(f"{path}/sampler_state.pt", weights_only=True))

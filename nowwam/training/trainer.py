@@ -18,6 +18,7 @@ import os
 import random
 import sys
 import time
+import warnings
 from pathlib import Path
 from typing import Any, Callable
 
@@ -29,10 +30,23 @@ from torch import nn
 from torch.optim.swa_utils import AveragedModel, get_ema_multi_avg_fn
 from tqdm.auto import tqdm
 
-from nowwam.training.checkpoint import latest_checkpoint, load_checkpoint, save_checkpoint
-from nowwam.training.config import ExperimentConfig
+from nowwam.training.checkpoint import latest_valid_checkpoint, nonfinite_entries, save_checkpoint
+from nowwam.training.config import ExperimentConfig, resume_conflicts
+from nowwam.training.metrics_log import MetricsLog
+from nowwam.training.run_dir import prepare_run_dir
 
-__all__ = ["Trainer", "lr_lambda"]
+__all__ = ["Trainer", "lr_lambda", "NonFiniteError", "ResumeConfigError"]
+
+#: what a checkpoint must hold to resume from it
+_STATE_KEYS = ("step", "config", "loss", "optimizer", "scheduler", "rng")
+
+
+class NonFiniteError(FloatingPointError):
+    """A NaN/inf loss or gradient norm (``train.nonfinite="stop"``) or a checkpoint that would hold one."""
+
+
+class ResumeConfigError(ValueError):
+    """The run folder's checkpoint was trained with a config that differs in a fatal field."""
 
 
 def lr_lambda(warmup_steps: int, total_steps: int, schedule: str, min_ratio: float = 0.0) -> Callable[[int], float]:
@@ -96,7 +110,7 @@ class Trainer:
         self.rank, self.world_size = _dist_info()
         if self.world_size > 1 and not dist.is_initialized():
             dist.init_process_group("nccl" if torch.cuda.is_available() else "gloo")
-        tc = cfg.train
+        tc = cfg.check().train
         if tc.batch_size % (self.world_size * tc.grad_accum):
             raise ValueError(
                 f"train.batch_size={tc.batch_size} must be divisible by world_size ({self.world_size}) x "
@@ -125,8 +139,13 @@ class Trainer:
         if oc.ema_decay is not None:
             self.ema = AveragedModel(self.model, multi_avg_fn=get_ema_multi_avg_fn(oc.ema_decay), use_buffers=True)
         self.step = 0
+        self.skipped_steps = 0  # non-finite steps skipped (train.nonfinite="skip"), over the whole run
+        self._skips_in_a_row = 0
+        self._started = False
         self.out_dir = Path(tc.out_dir)
         self.history: list[dict[str, float]] = []
+        #: every step of the run, across resumes, once (rank 0 writes it)
+        self.metrics_log = MetricsLog(self.out_dir / "loss_curve.csv")
 
     # -- checkpointing -----------------------------------------------------------
     def state_dict(self) -> dict[str, Any]:
@@ -140,15 +159,19 @@ class Trainer:
             "ema": self.ema.state_dict() if self.ema is not None else None,
             "sampler": sampler.state_dict() if sampler is not None else None,
             "extra": {k: m.state_dict() for k, m in self.extra_state.items()},
-            "rng": {
+            "skipped_steps": self.skipped_steps,
+            "rng": {  # tensors and plain containers only: loadable with weights_only=True
                 "torch": torch.get_rng_state(),
-                "numpy": np.random.get_state(),
+                "numpy": _numpy_rng_to_tensors(np.random.get_state()),
                 "python": random.getstate(),
                 "cuda": torch.cuda.get_rng_state_all() if torch.cuda.is_available() else None,
             },
         }
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
+        missing = [k for k in _STATE_KEYS if k not in state]
+        if missing:
+            raise KeyError(f"not a trainer checkpoint: it lacks {missing} (has {sorted(state)})")
         self.loss.load_state_dict(state["loss"])
         self.optimizer.load_state_dict(state["optimizer"])
         self.scheduler.load_state_dict(state["scheduler"])
@@ -162,24 +185,78 @@ class Trainer:
                 m.load_state_dict(state["extra"][k])
         rng = state["rng"]
         torch.set_rng_state(rng["torch"])
-        np.random.set_state(rng["numpy"])
-        random.setstate(rng["python"])
+        np.random.set_state(_numpy_rng_from_tensors(rng["numpy"]))
+        random.setstate(_as_tuples(rng["python"]))
         if rng.get("cuda") is not None and torch.cuda.is_available():
             torch.cuda.set_rng_state_all(rng["cuda"])
         self.step = int(state["step"])
+        self.skipped_steps = int(state.get("skipped_steps", 0))
 
     def save(self) -> Path | None:
-        """Atomically write ``out_dir/checkpoints/step_<N>.pt`` (rank 0)."""
+        """Atomically write ``out_dir/checkpoints/step_<N>.pt`` (rank 0).
+
+        Raises:
+            NonFiniteError: the weights, EMA or optimiser state hold NaN/inf
+                (nothing is written, older checkpoints are kept).
+        """
         if self.rank != 0:
             return None
-        return save_checkpoint(self.state_dict(), self.out_dir / "checkpoints", self.step, self.cfg.train.keep_last)
+        state = self.state_dict()
+        bad = nonfinite_entries({k: state[k] for k in ("loss", "ema", "optimizer")})
+        if bad:
+            raise NonFiniteError(f"refusing to write the step-{self.step} checkpoint: non-finite values in "
+                                 f"{', '.join(bad)}; the older checkpoints in {self.out_dir / 'checkpoints'} are kept")
+        return save_checkpoint(state, self.out_dir / "checkpoints", self.step, self.cfg.train.keep_last)
+
+    def start(self) -> None:
+        """Prepare ``out_dir`` once, before anything is written in it (``train()`` calls it).
+
+        Checks it is writable, removes temp files of a killed checkpoint write,
+        refuses a fresh run in a used folder (or moves the old run aside, by
+        ``train.used_out_dir``) and, with ``train.resume``, resumes.
+        """
+        if self._started:
+            return
+        tc = self.cfg.train
+        if self.rank == 0:
+            prepare_run_dir(self.out_dir, resume=tc.resume, used_out_dir=tc.used_out_dir)
+            if not tc.resume:
+                self.metrics_log.truncate_after(-1)  # a fresh run starts a fresh curve
+        if dist.is_available() and dist.is_initialized():
+            dist.barrier()
+        if tc.resume:
+            self.maybe_resume()
+        self._started = True
 
     def maybe_resume(self) -> bool:
-        """Load the newest checkpoint in ``out_dir`` if there is one."""
-        path = latest_checkpoint(self.out_dir / "checkpoints")
-        if path is None:
+        """Load the newest valid checkpoint in ``out_dir`` if there is one.
+
+        A corrupt newest checkpoint is skipped with a warning naming it. The
+        stored config is compared with this trainer's: a difference in a field
+        that changes the model, objective or data raises
+        :class:`ResumeConfigError` listing it; other differences (step budget,
+        cadences, logging) are allowed and reported.
+        """
+        found = latest_valid_checkpoint(self.out_dir / "checkpoints", quarantine=self.rank == 0)
+        if found is None:
             return False
-        self.load_state_dict(load_checkpoint(path))
+        path, state = found
+        if not isinstance(state.get("config"), dict):
+            raise KeyError(f"{path} holds no 'config': not a checkpoint written by nowwam's Trainer")
+        fatal, harmless = resume_conflicts(state["config"], self.cfg.to_dict())
+        if fatal:
+            raise ResumeConfigError(
+                f"cannot resume from {path}: it was trained with another config (stored -> requested):\n  "
+                + "\n  ".join(fatal)
+                + "\nthese fields change the model, objective or data. Use another --out / train.out_dir, or "
+                "train.resume=false train.used_out_dir=move_aside to move the old run aside."
+            )
+        if harmless and self.rank == 0:
+            warnings.warn(f"resuming {path} with changed settings: {'; '.join(harmless)}", RuntimeWarning,
+                          stacklevel=2)
+        self.load_state_dict(state)
+        if self.rank == 0:
+            self.metrics_log.truncate_after(self.step)  # drop steps the killed run logged after this checkpoint
         return True
 
     @property
@@ -223,15 +300,41 @@ class Trainer:
             self._average_gradients(totals)
         grad_norm = torch.nn.utils.clip_grad_norm_(self.model.parameters(), self.cfg.optim.grad_clip)
         lr = self.optimizer.param_groups[0]["lr"]  # the rate this step used
-        self.optimizer.step()
-        self.scheduler.step()
-        if self.ema is not None:
-            self.ema.update_parameters(self.model)
-        self.step += 1
         totals["loss"] = sum(v for k, v in totals.items() if k.startswith("loss_"))
         totals["grad_norm"] = float(grad_norm)
         totals["lr"] = lr
+        finite = math.isfinite(totals["loss"]) and math.isfinite(totals["grad_norm"])
+        if finite:
+            self.optimizer.step()
+            if self.ema is not None:
+                self.ema.update_parameters(self.model)
+            self._skips_in_a_row = 0
+        else:
+            self._on_nonfinite(totals)
+        self.scheduler.step()
+        self.step += 1
+        totals["skipped_steps"] = float(self.skipped_steps)
         return totals
+
+    def _on_nonfinite(self, totals: dict[str, float]) -> None:
+        """Stop (default) or skip the update of a step whose loss or gradient norm is NaN/inf."""
+        tc = self.cfg.train
+        self.optimizer.zero_grad(set_to_none=True)
+        terms = ", ".join(f"{k}={v:.4g}" for k, v in totals.items() if k.startswith("loss") or k == "grad_norm")
+        where = f"step {self.step + 1}: {terms}"
+        if tc.nonfinite == "skip":
+            self.skipped_steps += 1
+            self._skips_in_a_row += 1
+            if self._skips_in_a_row <= tc.max_nonfinite_skips:
+                warnings.warn(f"skipped the update of {where} ({self.skipped_steps} skipped so far)", RuntimeWarning,
+                              stacklevel=3)
+                return
+            where += f" ({self._skips_in_a_row} non-finite steps in a row > train.max_nonfinite_skips)"
+        raise NonFiniteError(
+            f"non-finite training loss or gradient norm at {where}. Nothing was updated and no checkpoint is "
+            f"written; the last good one is in {self.out_dir / 'checkpoints'}. Lower optim.lr, check the data, "
+            "or set train.nonfinite=skip to skip such steps."
+        )
 
     def _average_gradients(self, totals: dict[str, float]) -> None:
         # plain data-parallel all-reduce; every rank holds every gradient (zeros if unused)
@@ -250,8 +353,7 @@ class Trainer:
     def train(self) -> list[dict[str, float]]:
         """Run until ``train.steps``; returns the per-step metrics of this call."""
         tc = self.cfg.train
-        if tc.resume:
-            self.maybe_resume()
+        self.start()
         # in a log file (no TTY) refresh rarely instead of writing a line per step
         interactive = sys.stderr.isatty()
         bar = tqdm(total=tc.steps, initial=self.step, disable=self.rank != 0, desc="train", dynamic_ncols=True,
@@ -263,6 +365,8 @@ class Trainer:
             metrics["step"] = self.step
             run.append(metrics)
             self.history.append(metrics)
+            if self.rank == 0:
+                self.metrics_log.append(metrics)
             rate = (self.step - n0) * tc.batch_size / max(time.perf_counter() - t0, 1e-9)
             bar.update(1)
             bar.set_postfix(loss=f"{metrics['loss']:.4f}", lr=f"{metrics['lr']:.2e}", samples_s=f"{rate:.1f}",
@@ -289,3 +393,18 @@ class Trainer:
         if self.logger is not None:
             for k, v in results.items():
                 self.logger.log_scalar(f"eval/{k}", float(v), step=self.step)
+
+
+def _numpy_rng_to_tensors(state: tuple) -> dict[str, Any]:
+    name, keys, pos, has_gauss, cached = state
+    return {"name": name, "keys": torch.from_numpy(np.asarray(keys, dtype=np.int64)), "pos": int(pos),
+            "has_gauss": int(has_gauss), "cached_gaussian": float(cached)}
+
+
+def _numpy_rng_from_tensors(state: dict[str, Any]) -> tuple:
+    keys = state["keys"].numpy().astype(np.uint32)
+    return state["name"], keys, state["pos"], state["has_gauss"], state["cached_gaussian"]
+
+
+def _as_tuples(x: Any) -> Any:
+    return tuple(_as_tuples(v) for v in x) if isinstance(x, (list, tuple)) else x
