@@ -57,6 +57,7 @@ from nowwam.modules.encoders import LatentEncoderModule, TextEncoderModule
 from nowwam.modules.policy import NowWAMActor, make_nowwam_policy
 from nowwam.training import PRESETS, EpochShuffleSampler, Trainer, apply_overrides, build_loss, build_model
 from nowwam.training.bundle import EncoderSpec, write_policy_bundle
+from nowwam.training.run_dir import prepare_run_dir
 
 DEFAULT_CACHE = Path(os.environ.get("NOWWAM_CACHE", Path.home() / ".cache" / "nowwam"))
 
@@ -103,6 +104,22 @@ def make_config(args, overrides):
     return apply_overrides(cfg, overrides)
 
 
+def hdf5_files(sources: list[str]) -> list[Path]:
+    """The ``.hdf5`` files named by ``--hdf5``: files as given, folders expanded (sorted)."""
+    files: list[Path] = []
+    for src in map(Path, sources):
+        if src.is_dir():
+            found = sorted(src.glob("*.hdf5"))
+            if not found:
+                raise FileNotFoundError(f"--hdf5 {src}: no .hdf5 files in this folder")
+            files += found
+        elif src.is_file():
+            files.append(src)
+        else:
+            raise FileNotFoundError(f"--hdf5 {src}: no such file or folder")
+    return files
+
+
 def scripted_dataset(args) -> Path:
     """Generate (once) and return the folder of scripted LeRobot demonstrations."""
     from nowwam.demos.generate import generate_demos
@@ -136,7 +153,8 @@ def main() -> None:
     t_start = time.perf_counter()
     cfg = make_config(args, overrides)
     out = Path(args.out)
-    out.mkdir(parents=True, exist_ok=True)
+    # writable? a fresh run in a used folder refused (or the old run moved aside) before anything is written
+    prepare_run_dir(out, resume=cfg.train.resume, used_out_dir=cfg.train.used_out_dir)
     torch.manual_seed(cfg.train.seed)
 
     # 1-2. data -> memory-mapped frames (chunks of 16 with padding masks are built here)
@@ -144,7 +162,7 @@ def main() -> None:
     if args.dataset:
         ds = load_lerobot(args.dataset, frames_root / Path(args.dataset).name, chunk_size=cfg.model.chunk_size)
     elif args.hdf5:
-        ds = load_libero_hdf5(args.hdf5, frames_root / "hdf5", chunk_size=cfg.model.chunk_size)
+        ds = load_libero_hdf5(hdf5_files(args.hdf5), frames_root / "hdf5", chunk_size=cfg.model.chunk_size)
     else:
         folder = scripted_dataset(args)
         ds = load_lerobot(folder, frames_root / folder.name, chunk_size=cfg.model.chunk_size)
@@ -175,8 +193,6 @@ def main() -> None:
     n_params = sum(p.numel() for p in model.parameters())
     print(f"[model] {cfg.model.backbone} backbone ({model.backbone.num_layers} attention layers), "
           f"{n_params / 1e6:.2f} M parameters, head={cfg.model.head}")
-    (out / "config.json").write_text(cfg.to_json())
-    write_policy_bundle(out, cfg, spec)  # lets eval_libero_plus.py rebuild this exact policy
     logger = CSVLogger(exp_name="train", log_dir=str(out / "logs"))
     eval_fn = None
     if cfg.train.eval_every:  # periodic check in the simulator during training (train.eval_every=N)
@@ -185,12 +201,16 @@ def main() -> None:
                                       episodes=2)
             return {"success_rate": sum(bool(r.get("success")) for r in records) / max(len(records), 1)}
     trainer = Trainer(loss, rb, cfg, logger=logger, eval_fn=eval_fn, extra_state={"normalizer": normalizer})
+    trainer.start()  # resumes only if the folder's run has the same model, objective and data settings
+    if trainer.rank == 0:  # written after that check, so the folder never claims weights it does not hold
+        (out / "config.json").write_text(cfg.to_json())
+        write_policy_bundle(out, cfg, spec)  # lets eval_libero_plus.py rebuild this exact policy
     trainer.train()
     ckpt = trainer.save()
     if trainer.rank != 0:
         return
     print(f"[train] done in {time.perf_counter() - t_start:.0f} s; checkpoint {ckpt}")
-    plot_losses(trainer.history, out / "loss_curve.png")
+    plot_losses(trainer.metrics_log.read(), out / "loss_curve.png")  # the whole run, across resumes
 
     # 5. evaluation of the EMA weights in the simulator
     if args.eval_episodes > 0:

@@ -35,8 +35,8 @@ def shift_sigma(u: torch.Tensor, shift: float) -> torch.Tensor:
         >>> shift_sigma(torch.tensor([0.0, 0.5, 1.0]), 0.25)
         tensor([0.0000, 0.2000, 1.0000])
     """
-    if shift <= 0:
-        raise ValueError(f"shift must be > 0, got {shift}")
+    if not shift > 0 or shift == float("inf"):  # also rejects NaN
+        raise ValueError(f"shift must be a finite number > 0, got {shift}")
     return shift * u / (1.0 + (shift - 1.0) * u)
 
 

@@ -51,6 +51,9 @@ class NowWAM(nn.Module):
         chunk_size: int = 16,
         head_kwargs: dict | None = None,
     ) -> None:
+        for name, value in (("action_dim", action_dim), ("chunk_size", chunk_size), ("expert_width", expert_width)):
+            if value is not None and (not isinstance(value, int) or isinstance(value, bool) or value < 1):
+                raise ValueError(f"NowWAM: {name} must be an int >= 1, got {value!r}.")
         super().__init__()
         self.backbone = backbone
         self.expert = ActionExpert(
@@ -109,6 +112,7 @@ class NowWAM(nn.Module):
                 head's noiser: pure noise for regression, ``x_t`` for flow).
             action_time: ``[B]`` action time of ``action_input``.
         """
+        _check_latent(latent, "latent")
         if action_input.ndim != 3 or action_input.shape[1:] != (self.chunk_size, self.action_dim):
             raise ValueError(
                 f"NowWAM: action chunk must be [B, {self.chunk_size}, {self.action_dim}], got {tuple(action_input.shape)}."
@@ -129,8 +133,17 @@ class NowWAM(nn.Module):
         generator: torch.Generator | None = None,
     ) -> torch.Tensor:
         """Inference: one clean backbone pass (sigma = 0), then the head's step(s)."""
+        _check_latent(latent, "latent")
         b = latent.shape[0]
         sigma = torch.zeros(b, device=latent.device, dtype=latent.dtype)
         ctx = self.backbone(latent, text_embeds, text_mask, sigma, state, compute_velocity=False)
         like = torch.empty(b, self.chunk_size, self.action_dim, device=latent.device, dtype=latent.dtype)
         return self.head.sample(self._predictor(ctx), like, generator)
+
+
+def _check_latent(latent: torch.Tensor, name: str) -> None:
+    if not torch.is_floating_point(latent):
+        raise TypeError(f"NowWAM: {name} must be a floating-point latent [B, C, H, W], got {latent.dtype} "
+                        "(encode images with a latent encoder first).")
+    if latent.ndim == 0 or latent.shape[0] == 0:
+        raise ValueError(f"NowWAM: {name} has an empty batch (shape {tuple(latent.shape)}).")

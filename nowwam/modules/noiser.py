@@ -7,6 +7,7 @@ needs to supervise it.
 """
 from __future__ import annotations
 
+import math
 from typing import Sequence
 
 import torch
@@ -85,10 +86,13 @@ class FlowNoiser(Transform):
         generator: torch.Generator | None = None,
         check_finite: bool = True,
     ) -> None:
-        if shift <= 0:
-            raise ValueError(f"FlowNoiser: shift must be > 0, got {shift}.")
-        if sigma is not None and not 0.0 <= float(sigma) <= 1.0:
+        if not (math.isfinite(shift) and shift > 0):
+            raise ValueError(f"FlowNoiser: shift must be a finite number > 0, got {shift}.")
+        if sigma is not None and not 0.0 <= float(sigma) <= 1.0:  # also False for NaN
             raise ValueError(f"FlowNoiser: fixed sigma must lie in [0, 1], got {sigma}.")
+        if sigma is not None and shift != 0.25:
+            raise ValueError(f"FlowNoiser: give either a fixed sigma ({sigma}) or a shift ({shift}), not both; "
+                             "a fixed sigma ignores the shift.")
         ns = _as_tuple(namespace)
         out_keys = [ns + (f,) for f in _OUT_FIELDS]
         super().__init__(in_keys=[in_key], out_keys=out_keys)

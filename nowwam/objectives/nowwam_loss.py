@@ -1,6 +1,7 @@
 """NowWAM's training objective and the paper's baselines/ablations as options."""
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from typing import Literal
 
@@ -185,15 +186,17 @@ class NowWAMLoss(LossModule):
             raise ValueError(f"NowWAMLoss: target_offset only applies to 'future'/'past', not {visual_target!r}.")
         if sigma_sampling != "shifted" and shift != 0.25:
             raise ValueError(f"NowWAMLoss: shift={shift} is only used with sigma_sampling='shifted'.")
-        if shift <= 0:
-            raise ValueError(f"NowWAMLoss: shift must be > 0, got {shift}.")
+        if not (math.isfinite(shift) and shift > 0):
+            raise ValueError(f"NowWAMLoss: shift must be a finite number > 0, got {shift}.")
         if not visual_loss and visual_target != "current":
             raise ValueError(
                 f"NowWAMLoss: visual_target={visual_target!r} without a visual loss adds a stream nothing learns "
                 "from or attends to; use visual_loss=True or visual_target='current'."
             )
-        if lambda_vis < 0 or lambda_act < 0:
-            raise ValueError(f"NowWAMLoss: loss weights must be >= 0, got lambda_vis={lambda_vis}, lambda_act={lambda_act}.")
+        if not all(math.isfinite(w) and w >= 0 for w in (lambda_vis, lambda_act)):
+            raise ValueError(
+                f"NowWAMLoss: loss weights must be finite numbers >= 0, got lambda_vis={lambda_vis}, lambda_act={lambda_act}."
+            )
         if not apply_noiser and sigma_sampling != "shifted":
             raise ValueError(
                 "NowWAMLoss: with apply_noiser=False the batch's noiser decides sigma; drop sigma_sampling."
@@ -220,13 +223,16 @@ class NowWAMLoss(LossModule):
         return keys
 
     # -- helpers ----------------------------------------------------------------------
-    def _get(self, td: TensorDictBase, key: NestedKey, what: str) -> torch.Tensor:
+    def _get(self, td: TensorDictBase, key: NestedKey, what: str, floating: bool = False) -> torch.Tensor:
         value = td.get(key, None)
         if value is None:
             raise KeyError(
                 f"NowWAMLoss: missing {what} at key {key!r} (change it with loss.set_keys({what}=...)); "
                 f"batch keys: {sorted(map(str, td.keys(True, True)))}."
             )
+        if floating and not torch.is_floating_point(value):
+            raise TypeError(f"NowWAMLoss: {what} at key {key!r} must be floating point, got {value.dtype} "
+                            "(encode images to latents first; convert integer data with .float()).")
         if torch.is_floating_point(value) and not torch.isfinite(value).all():
             raise ValueError(f"NowWAMLoss: {what} at key {key!r} contains NaN or inf values.")
         return value
@@ -242,12 +248,14 @@ class NowWAMLoss(LossModule):
         td = tensordict.reshape(-1) if tensordict.batch_dims > 1 else tensordict
         if td.batch_dims != 1:
             raise ValueError(f"NowWAMLoss: expected a batched tensordict, got batch_size={tuple(tensordict.batch_size)}.")
+        if td.batch_size[0] == 0:
+            raise ValueError("NowWAMLoss: the batch is empty (batch_size=[0]); the loss of no samples is undefined.")
         k = self.tensor_keys
-        latent = self._get(td, k.latent, "latent")
-        text = self._get(td, k.text_embeds, "text_embeds")
+        latent = self._get(td, k.latent, "latent", floating=True)
+        text = self._get(td, k.text_embeds, "text_embeds", floating=True)
         text_mask = self._get(td, k.text_mask, "text_mask")
-        state = self._get(td, k.state, "state") if k.state is not None else None
-        actions = self._get(td, k.action, "action")
+        state = self._get(td, k.state, "state", floating=True) if k.state is not None else None
+        actions = self._get(td, k.action, "action", floating=True)
         is_pad = td.get(k.action_is_pad, None)
         dim_mask = td.get(k.action_dim_mask, None)
 

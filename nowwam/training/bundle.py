@@ -15,7 +15,7 @@ from typing import Any
 import torch
 
 from nowwam.training.checkpoint import latest_checkpoint, load_checkpoint
-from nowwam.training.config import ExperimentConfig
+from nowwam.training.config import ExperimentConfig, config_diff
 
 __all__ = ["EncoderSpec", "write_policy_bundle", "load_policy_bundle"]
 
@@ -84,13 +84,14 @@ def load_policy_bundle(
     if ckpt_path is None:
         raise FileNotFoundError(f"no checkpoint under {run_dir / 'checkpoints'}")
     state = load_checkpoint(ckpt_path)
+    _check_checkpoint_matches(ckpt_path, state, meta["config"], meta_path)
     image, text = spec.build()
     model = build_model(cfg.model, text_dim=text.embed_dim if cfg.model.pretrained is None else None)
     if use_ema and state.get("ema") is not None:
         weights = {k[len("module."):]: v for k, v in state["ema"].items() if k.startswith("module.")}
     else:
         weights = {k[len("model."):]: v for k, v in state["loss"].items() if k.startswith("model.")}
-    model.load_state_dict(weights)
+    _load_weights(model, weights, ckpt_path)
     model.eval()
     normalizer = MinMaxNormalize()
     if "normalizer" in state.get("extra", {}):
@@ -100,3 +101,34 @@ def load_policy_bundle(
     actor = NowWAMActor(model, normalizer=normalizer, generator=torch.Generator().manual_seed(seed))
     policy = make_nowwam_policy(actor, LatentEncoderModule(image, size=spec.image_size), TextEncoderModule(text))
     return policy, {"config": cfg, "encoders": spec, "checkpoint": ckpt_path}
+
+
+def _check_checkpoint_matches(ckpt_path: Path, state: dict[str, Any], config: dict[str, Any], meta_path: Path) -> None:
+    """Say what differs before trying to load weights into a model built from another config."""
+    if not isinstance(state.get("loss"), dict):
+        raise KeyError(f"{ckpt_path} holds no 'loss' weights (it has {sorted(state)}): not a checkpoint written "
+                       "by nowwam's Trainer")
+    stored = state.get("config")
+    if isinstance(stored, dict):
+        model_diff = {k: v for k, v in config_diff(stored, config).items() if k.startswith("model.")}
+        if model_diff:
+            lines = "\n  ".join(f"{k}: {a!r} (checkpoint) vs {b!r} ({meta_path.name})" for k, (a, b) in model_diff.items())
+            raise ValueError(f"{ckpt_path} was trained with another model config than {meta_path}:\n  {lines}")
+
+
+def _load_weights(model: torch.nn.Module, weights: dict[str, torch.Tensor], ckpt_path: Path, show: int = 5) -> None:
+    """``load_state_dict`` with a short summary of what does not fit (not a dump of every tensor)."""
+    own = model.state_dict()
+    missing = [k for k in own if k not in weights]
+    unexpected = [k for k in weights if k not in own]
+    shapes = [f"{k}: {tuple(weights[k].shape)} in the checkpoint, {tuple(v.shape)} in the model"
+              for k, v in own.items() if k in weights and tuple(weights[k].shape) != tuple(v.shape)]
+    problems = []
+    for what, items in (("missing", missing), ("unexpected", unexpected), ("of another shape", shapes)):
+        if items:
+            more = f" (+{len(items) - show} more)" if len(items) > show else ""
+            problems.append(f"{len(items)} weight(s) {what}: {'; '.join(items[:show])}{more}")
+    if problems:
+        raise ValueError(f"the weights in {ckpt_path} do not fit the model built from the run's config:\n  "
+                         + "\n  ".join(problems))
+    model.load_state_dict(weights)
