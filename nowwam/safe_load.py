@@ -14,8 +14,12 @@ import torch
 
 __all__ = ["load_with_numpy_arrays", "NUMPY_ARRAY_GLOBALS"]
 
-#: What rebuilding an ``np.ndarray`` from a pickle needs (and nothing more).
-NUMPY_ARRAY_GLOBALS = [np.core.multiarray._reconstruct, np.ndarray, np.dtype]
+#: What rebuilding a numeric ``np.ndarray`` from a pickle needs (and nothing more): the
+#: array rebuilder, the array and dtype classes and the numeric dtype classes (no object arrays).
+NUMPY_ARRAY_GLOBALS = [np.core.multiarray._reconstruct, np.ndarray, np.dtype] + [
+    getattr(np.dtypes, name) for name in dir(getattr(np, "dtypes", None)) if name.endswith("DType")
+    and name not in ("ObjectDType", "VoidDType")
+]
 
 
 def load_with_numpy_arrays(path: str | os.PathLike, map_location: str | torch.device = "cpu") -> Any:

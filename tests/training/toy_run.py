@@ -13,7 +13,7 @@ import torch
 from tensordict import TensorDict
 from torchrl.data import LazyTensorStorage, ReplayBuffer
 
-from nowwam.training import EpochShuffleSampler, ExperimentConfig, Trainer, build_loss, build_model
+from nowwam.training import EpochShuffleSampler, ExperimentConfig, Trainer, apply_overrides, build_loss, build_model
 
 
 def toy_dataset(model, n: int = 16) -> TensorDict:
@@ -36,18 +36,21 @@ def toy_dataset(model, n: int = 16) -> TensorDict:
     )
 
 
-def make_trainer(out_dir: str, steps: int, ckpt_every: int = 0) -> Trainer:
+def make_trainer(out_dir: str, steps: int, ckpt_every: int = 0, overrides: tuple[str, ...] = (),
+                 batch_transform=None) -> Trainer:
+    """The toy trainer; ``overrides`` are ``section.field=value`` strings applied last."""
     cfg = ExperimentConfig()
     cfg.model.chunk_size = 4
     cfg.optim.lr, cfg.optim.warmup_steps, cfg.optim.ema_decay = 3e-3, 2, 0.9
     cfg.train.steps, cfg.train.batch_size, cfg.train.ckpt_every = steps, 4, ckpt_every
     cfg.train.out_dir, cfg.train.device, cfg.train.keep_last = out_dir, "cpu", 2
+    apply_overrides(cfg, overrides)
     torch.manual_seed(0)  # model init, identical on every rank
     model = build_model(cfg.model)
     loss = build_loss(model, cfg.loss, apply_noiser=False)
     rb = ReplayBuffer(storage=LazyTensorStorage(16), sampler=EpochShuffleSampler(seed=7), batch_size=4)
     rb.extend(toy_dataset(model))
-    return Trainer(loss, rb, cfg)
+    return Trainer(loss, rb, cfg, batch_transform=batch_transform)
 
 
 if __name__ == "__main__":
