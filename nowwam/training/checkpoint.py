@@ -1,8 +1,8 @@
 """Crash-safe checkpoints: atomic writes, keep-last-N, newest-valid lookup, pickle-free loading.
 
 Checkpoints are read with ``torch.load(weights_only=True)``: tensors, numbers,
-strings and plain containers only, so a file someone sent you cannot run code
-when it is opened.
+strings, plain containers and numeric numpy arrays only, so a file someone sent
+you cannot run code when it is opened.
 """
 from __future__ import annotations
 
@@ -15,6 +15,8 @@ from pathlib import Path
 from typing import Any, Iterator
 
 import torch
+
+from nowwam.safe_load import NUMPY_ARRAY_GLOBALS
 
 __all__ = [
     "atomic_save",
@@ -144,7 +146,9 @@ def load_checkpoint(path: str | os.PathLike, map_location: str | torch.device = 
     if not Path(path).is_file():
         raise FileNotFoundError(f"no checkpoint file at {str(path)!r}")
     try:
-        state = torch.load(path, map_location=map_location, weights_only=True)
+        # numeric numpy arrays allowed (exactly those classes): older checkpoints stored numpy's RNG state so
+        with torch.serialization.safe_globals(NUMPY_ARRAY_GLOBALS):
+            state = torch.load(path, map_location=map_location, weights_only=True)
     except Exception as err:  # noqa: BLE001 - re-raised with the path
         what = str(err).splitlines()
         reason = next((line.strip() for line in what if "Unsupported global" in line), what[0] if what else repr(err))

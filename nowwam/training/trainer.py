@@ -220,12 +220,12 @@ class Trainer:
         tc = self.cfg.train
         if self.rank == 0:
             prepare_run_dir(self.out_dir, resume=tc.resume, used_out_dir=tc.used_out_dir)
-            if not tc.resume:
-                self.metrics_log.truncate_after(-1)  # a fresh run starts a fresh curve
         if dist.is_available() and dist.is_initialized():
             dist.barrier()
         if tc.resume:
             self.maybe_resume()
+        if self.rank == 0:  # drop rows logged after the checkpoint we start from (all of them when fresh)
+            self.metrics_log.truncate_after(self.step)
         self._started = True
 
     def maybe_resume(self) -> bool:
@@ -255,8 +255,6 @@ class Trainer:
             warnings.warn(f"resuming {path} with changed settings: {'; '.join(harmless)}", RuntimeWarning,
                           stacklevel=2)
         self.load_state_dict(state)
-        if self.rank == 0:
-            self.metrics_log.truncate_after(self.step)  # drop steps the killed run logged after this checkpoint
         return True
 
     @property
@@ -401,7 +399,9 @@ def _numpy_rng_to_tensors(state: tuple) -> dict[str, Any]:
             "has_gauss": int(has_gauss), "cached_gaussian": float(cached)}
 
 
-def _numpy_rng_from_tensors(state: dict[str, Any]) -> tuple:
+def _numpy_rng_from_tensors(state: dict[str, Any] | tuple) -> tuple:
+    if isinstance(state, tuple):  # checkpoints written before the RNG states were stored as tensors
+        return state
     keys = state["keys"].numpy().astype(np.uint32)
     return state["name"], keys, state["pos"], state["has_gauss"], state["cached_gaussian"]
 

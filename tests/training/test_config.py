@@ -4,10 +4,10 @@ import math
 
 import pytest
 
-from nowwam.training import ExperimentConfig, LossConfig, ModelConfig, OptimConfig, TrainConfig, apply_overrides
+from nowwam.training import ExperimentConfig, OptimConfig, TrainConfig, apply_overrides
 from nowwam.training.config import FIELD_RULES, ConfigError, resume_class, resume_conflicts
 
-SECTIONS = {"model": ModelConfig, "loss": LossConfig, "optim": OptimConfig, "train": TrainConfig}
+SECTIONS = {f.name: f.default_factory for f in dataclasses.fields(ExperimentConfig)}  # new sections included
 
 
 def test_every_field_has_a_rule_and_a_resume_class():

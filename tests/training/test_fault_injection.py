@@ -253,3 +253,27 @@ def test_the_loss_csv_covers_the_whole_run_across_a_resume_without_duplicate_ste
     rows = second.metrics_log.read()
     assert [r["step"] for r in rows] == [1, 2, 3, 4, 5, 6]
     assert rows[4]["loss"] == pytest.approx(before[5], rel=1e-6)  # step 5 redone identically
+
+
+def test_a_checkpoint_from_before_tensor_rng_states_still_resumes(tmp_path):
+    import numpy as np
+
+    make_trainer(str(tmp_path), steps=2, ckpt_every=2).train()
+    path = tmp_path / "checkpoints" / "step_00000002.pt"
+    state = torch.load(path, weights_only=True)
+    state["rng"]["numpy"] = np.random.get_state()  # the old layout: a tuple holding an ndarray
+    torch.save(state, path)
+    resumed = make_trainer(str(tmp_path), steps=2, ckpt_every=2)
+    assert resumed.maybe_resume() and resumed.step == 2
+
+
+def test_rows_of_a_run_killed_before_its_first_checkpoint_are_dropped(tmp_path):
+    from nowwam.training.metrics_log import MetricsLog
+
+    log = MetricsLog(tmp_path / "loss_curve.csv")
+    for step in (1, 2, 3):
+        log.append({"step": step, "loss": 9.0})
+    trainer = make_trainer(str(tmp_path), steps=2, ckpt_every=2)
+    trainer.train()
+    assert [r["step"] for r in trainer.metrics_log.read()] == [1, 2]
+    assert all(r["loss"] != 9.0 for r in trainer.metrics_log.read())
