@@ -35,6 +35,7 @@ import argparse
 import json
 import os
 import time
+from dataclasses import asdict
 from pathlib import Path
 
 import torch
@@ -200,7 +201,9 @@ def main() -> None:
             records = evaluate_policy(args, ema_model, image_enc, text_enc, normalizer, out / f"eval_step{step:08d}",
                                       episodes=2)
             return {"success_rate": sum(bool(r.get("success")) for r in records) / max(len(records), 1)}
-    trainer = Trainer(loss, rb, cfg, logger=logger, eval_fn=eval_fn, extra_state={"normalizer": normalizer})
+    data_identity = {"dataset": ds.fingerprint, "encoders": asdict(spec)}  # resume refuses other data or encoders
+    trainer = Trainer(loss, rb, cfg, logger=logger, eval_fn=eval_fn, extra_state={"normalizer": normalizer},
+                      data_identity=data_identity)
     trainer.start()  # resumes only if the folder's run has the same model, objective and data settings
     if trainer.rank == 0:  # written after that check, so the folder never claims weights it does not hold
         (out / "config.json").write_text(cfg.to_json())

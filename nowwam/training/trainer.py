@@ -93,6 +93,10 @@ class Trainer:
             batch before noising (e.g. image augmentation).
         extra_state: modules saved with every checkpoint (e.g. the action/state
             normalisers, so evaluation un-normalises exactly as training did).
+        data_identity: what defines the training data outside the config
+            (e.g. ``{"dataset": fingerprint, "encoders": {...}}``; JSON-like
+            values). Stored with every checkpoint; resuming with other values
+            is refused like a fatal config change.
     """
 
     def __init__(
@@ -105,6 +109,7 @@ class Trainer:
         eval_fn: Callable[[nn.Module, int], dict[str, float]] | None = None,
         batch_transform: Callable[[TensorDictBase], TensorDictBase] | None = None,
         extra_state: dict[str, nn.Module] | None = None,
+        data_identity: dict[str, Any] | None = None,
     ) -> None:
         self.cfg = cfg
         self.rank, self.world_size = _dist_info()
@@ -129,6 +134,7 @@ class Trainer:
         self.eval_fn = eval_fn
         self.batch_transform = batch_transform
         self.extra_state = extra_state or {}
+        self.data_identity = dict(data_identity or {})
         oc = cfg.optim
         params = [p for p in self.model.parameters() if p.requires_grad]
         self.optimizer = torch.optim.AdamW(params, lr=oc.lr, betas=tuple(oc.betas), weight_decay=oc.weight_decay)
@@ -160,6 +166,7 @@ class Trainer:
             "sampler": sampler.state_dict() if sampler is not None else None,
             "extra": {k: m.state_dict() for k, m in self.extra_state.items()},
             "skipped_steps": self.skipped_steps,
+            "data_identity": self.data_identity,
             "rng": {  # tensors and plain containers only: loadable with weights_only=True
                 "torch": torch.get_rng_state(),
                 "numpy": _numpy_rng_to_tensors(np.random.get_state()),
@@ -244,6 +251,11 @@ class Trainer:
         if not isinstance(state.get("config"), dict):
             raise KeyError(f"{path} holds no 'config': not a checkpoint written by nowwam's Trainer")
         fatal, harmless = resume_conflicts(state["config"], self.cfg.to_dict())
+        stored_data = state.get("data_identity") or {}
+        for key in sorted(set(stored_data) | set(self.data_identity)):
+            old, new = stored_data.get(key), self.data_identity.get(key)
+            if _plain(old) != _plain(new):
+                fatal.append(f"data {key}: {old!r} -> {new!r}")
         if fatal:
             raise ResumeConfigError(
                 f"cannot resume from {path}: it was trained with another config (stored -> requested):\n  "
@@ -404,6 +416,13 @@ def _numpy_rng_from_tensors(state: dict[str, Any] | tuple) -> tuple:
         return state
     keys = state["keys"].numpy().astype(np.uint32)
     return state["name"], keys, state["pos"], state["has_gauss"], state["cached_gaussian"]
+
+
+def _plain(x: Any) -> Any:
+    """Tuples as lists, so a value compares equal to itself after a save/load round trip."""
+    if isinstance(x, dict):
+        return {k: _plain(v) for k, v in x.items()}
+    return [_plain(v) for v in x] if isinstance(x, (list, tuple)) else x
 
 
 def _as_tuples(x: Any) -> Any:

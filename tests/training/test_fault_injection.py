@@ -277,3 +277,17 @@ def test_rows_of_a_run_killed_before_its_first_checkpoint_are_dropped(tmp_path):
     trainer.train()
     assert [r["step"] for r in trainer.metrics_log.read()] == [1, 2]
     assert all(r["loss"] != 9.0 for r in trainer.metrics_log.read())
+
+
+def test_resume_with_other_data_is_refused(tmp_path):
+    first = make_trainer(str(tmp_path), steps=2, ckpt_every=2)
+    first.data_identity = {"dataset": "abc123", "encoders": {"image_size": 64}}
+    first.train()
+    other = make_trainer(str(tmp_path), steps=4, ckpt_every=2)
+    other.data_identity = {"dataset": "abc123", "encoders": {"image_size": 128}}
+    with pytest.raises(ResumeConfigError, match=r"data encoders: \{'image_size': 64\} -> \{'image_size': 128\}"):
+        other.train()
+    same = make_trainer(str(tmp_path), steps=3, ckpt_every=3)
+    same.data_identity = {"dataset": "abc123", "encoders": {"image_size": 64}}
+    with pytest.warns(RuntimeWarning, match="train.steps"):
+        assert [m["step"] for m in same.train()] == [3]
