@@ -195,7 +195,8 @@ class NowWAMLoss(LossModule):
             )
         if not all(math.isfinite(w) and w >= 0 for w in (lambda_vis, lambda_act)):
             raise ValueError(
-                f"NowWAMLoss: loss weights must be finite numbers >= 0, got lambda_vis={lambda_vis}, lambda_act={lambda_act}."
+                "NowWAMLoss: loss weights must be finite numbers >= 0, "
+                f"got lambda_vis={lambda_vis}, lambda_act={lambda_act}."
             )
         if not apply_noiser and sigma_sampling != "shifted":
             raise ValueError(

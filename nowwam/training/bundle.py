@@ -112,7 +112,8 @@ def _check_checkpoint_matches(ckpt_path: Path, state: dict[str, Any], config: di
     if isinstance(stored, dict):
         model_diff = {k: v for k, v in config_diff(stored, config).items() if k.startswith("model.")}
         if model_diff:
-            lines = "\n  ".join(f"{k}: {a!r} (checkpoint) vs {b!r} ({meta_path.name})" for k, (a, b) in model_diff.items())
+            lines = "\n  ".join(f"{k}: {a!r} (checkpoint) vs {b!r} ({meta_path.name})"
+                                 for k, (a, b) in model_diff.items())
             raise ValueError(f"{ckpt_path} was trained with another model config than {meta_path}:\n  {lines}")
 
 

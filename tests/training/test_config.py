@@ -14,7 +14,8 @@ def test_every_field_has_a_rule_and_a_resume_class():
     for name, kind in {**SECTIONS, "config": ExperimentConfig}.items():
         fields = {f.name for f in dataclasses.fields(kind)}
         ruled = set(FIELD_RULES[kind])
-        assert fields == ruled, f"{name}: fields without a rule {sorted(fields - ruled)}, stale rules {sorted(ruled - fields)}"
+        assert fields == ruled, (f"{name}: fields without a rule in FIELD_RULES {sorted(fields - ruled)}, "
+                                 f"stale rules {sorted(ruled - fields)}")
         for field in fields:
             assert FIELD_RULES[kind][field].on_resume in ("fatal", "harmless"), (name, field)
 
