@@ -9,18 +9,19 @@ Run: ``python tutorials/custom_trainer.py [--steps N]`` (under a minute on a 2-c
 """
 import argparse
 
+parser = argparse.ArgumentParser(description="Train a tiny NowWAM with NowWAMLoss in a hand-written loop.")
+parser.add_argument("--steps", type=int, default=150, help="optimisation steps (default: 150)")
+args = parser.parse_args()
+if args.steps < 1:
+    parser.error(f"--steps must be >= 1, got {args.steps}")
+
+# heavy imports after the command line, so --help answers at once
 import torch
 from torchrl.envs.custom import ToyVLAEnv
 
 from nowwam.modules import NowWAM
 from nowwam.modules.encoders import Flux2LatentEncoder, LatentEncoderModule, Qwen3TextEncoder, TextEncoderModule
 from nowwam.objectives import NowWAMLoss
-
-parser = argparse.ArgumentParser(description="Train a tiny NowWAM with NowWAMLoss in a hand-written loop.")
-parser.add_argument("--steps", type=int, default=150, help="optimisation steps (default: 150)")
-args = parser.parse_args()
-if args.steps < 1:
-    parser.error(f"--steps must be >= 1, got {args.steps}")
 
 torch.manual_seed(0)
 env = ToyVLAEnv(action_dim=4, state_dim=8, image_shape=(3, 32, 64), success_steps=3, batch_size=[32], seed=0)
