@@ -155,7 +155,8 @@ def main() -> None:
     cfg = make_config(args, overrides)
     out = Path(args.out)
     # writable? a fresh run in a used folder refused (or the old run moved aside) before anything is written
-    prepare_run_dir(out, resume=cfg.train.resume, used_out_dir=cfg.train.used_out_dir)
+    if int(os.environ.get("RANK", 0)) == 0:  # torchrun: one process owns the folder
+        prepare_run_dir(out, resume=cfg.train.resume, used_out_dir=cfg.train.used_out_dir)
     torch.manual_seed(cfg.train.seed)
 
     # 1-2. data -> memory-mapped frames (chunks of 16 with padding masks are built here)

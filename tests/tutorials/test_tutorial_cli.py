@@ -56,7 +56,12 @@ def test_train_libero_reads_an_hdf5_folder_and_refuses_to_resume_another_model(t
     config = (tmp_path / "out" / "config.json").read_text()
     rows = (tmp_path / "out" / "loss_curve.csv").read_text().splitlines()
     assert rows[0].startswith("step,") and len(rows) == 3, rows
-    with pytest.raises(ResumeConfigError, match=r"model.expert_width: 64 -> 32"):
+    with pytest.raises(ResumeConfigError, match=r"model.expert_width: 64 -> 32") as err:
         _main(train_libero, monkeypatch, *common, "model.expert_width=32")
+    assert "data " not in str(err.value)  # same files, same encoders: only the model differs
     assert (tmp_path / "out" / "config.json").read_text() == config  # not relabelled
     assert json.loads((tmp_path / "out" / "policy.json").read_text())["config"]["model"]["expert_width"] == 64
+    with pytest.warns(RuntimeWarning, match="train.steps: 2 -> 3"):  # a longer budget continues the run
+        _main(train_libero, monkeypatch, *common, "train.steps=3")
+    rows = (tmp_path / "out" / "loss_curve.csv").read_text().splitlines()
+    assert [r.split(",")[0] for r in rows[1:]] == ["1", "2", "3"], rows
