@@ -40,6 +40,7 @@ import argparse
 import json
 import os
 import time
+from dataclasses import asdict
 from pathlib import Path
 
 import torch
@@ -62,6 +63,7 @@ from nowwam.modules.encoders import LatentEncoderModule, TextEncoderModule
 from nowwam.modules.policy import NowWAMActor, make_nowwam_policy
 from nowwam.training import PRESETS, EpochShuffleSampler, Trainer, apply_overrides, build_loss, build_model
 from nowwam.training.bundle import EncoderSpec, write_policy_bundle
+from nowwam.training.run_dir import prepare_run_dir
 
 DEFAULT_CACHE = Path(os.environ.get("NOWWAM_CACHE", Path.home() / ".cache" / "nowwam"))
 
@@ -145,7 +147,9 @@ def main() -> None:
     t_start = time.perf_counter()
     cfg = make_config(args, overrides)
     out = Path(args.out)
-    out.mkdir(parents=True, exist_ok=True)
+    # writable? a fresh run in a used folder refused (or the old run moved aside) before anything is written
+    if int(os.environ.get("RANK", 0)) == 0:  # torchrun: one process owns the folder
+        prepare_run_dir(out, resume=cfg.train.resume, used_out_dir=cfg.train.used_out_dir)
     torch.manual_seed(cfg.train.seed)
 
     # 1-2. data -> memory-mapped frames (chunks of 16 with padding masks are built here)
@@ -184,8 +188,6 @@ def main() -> None:
     n_params = sum(p.numel() for p in model.parameters())
     print(f"[model] {cfg.model.backbone} backbone ({model.backbone.num_layers} attention layers), "
           f"{n_params / 1e6:.2f} M parameters, head={cfg.model.head}")
-    (out / "config.json").write_text(cfg.to_json())
-    write_policy_bundle(out, cfg, spec, gripper=ds.info.get("gripper"))  # lets eval_libero_plus.py rebuild this exact policy
     logger = CSVLogger(exp_name="train", log_dir=str(out / "logs"))
     eval_fn = None
     if cfg.train.eval_every:  # periodic check in the simulator during training (train.eval_every=N)
@@ -193,13 +195,19 @@ def main() -> None:
             records = evaluate_policy(args, ema_model, image_enc, text_enc, normalizer, out / f"eval_step{step:08d}",
                                       episodes=2, gripper=ds.info.get("gripper"))
             return {"success_rate": sum(bool(r.get("success")) for r in records) / max(len(records), 1)}
-    trainer = Trainer(loss, rb, cfg, logger=logger, eval_fn=eval_fn, extra_state={"normalizer": normalizer})
+    data_identity = {"dataset": ds.fingerprint, "encoders": asdict(spec)}  # resume refuses other data or encoders
+    trainer = Trainer(loss, rb, cfg, logger=logger, eval_fn=eval_fn, extra_state={"normalizer": normalizer},
+                      data_identity=data_identity)
+    trainer.start()  # resumes only if the folder's run has the same model, objective and data settings
+    if trainer.rank == 0:  # written after that check, so the folder never claims weights it does not hold
+        (out / "config.json").write_text(cfg.to_json())
+        write_policy_bundle(out, cfg, spec, gripper=ds.info.get("gripper"))  # lets eval_libero_plus.py rebuild this exact policy
     trainer.train()
     ckpt = trainer.save()
     if trainer.rank != 0:
         return
     print(f"[train] done in {time.perf_counter() - t_start:.0f} s; checkpoint {ckpt}")
-    plot_losses(trainer.history, out / "loss_curve.png")
+    plot_losses(trainer.metrics_log.read(), out / "loss_curve.png")  # the whole run, across resumes
 
     # 5. evaluation of the EMA weights in the simulator
     if args.eval_episodes > 0:
