@@ -162,8 +162,8 @@ class ReacherExpert(TensorDictModuleBase):
 
     def __init__(
         self,
-        kp: float = 10.0,
-        kd: float = 1.0,
+        kp: float = 3.0,
+        kd: float = 0.3,
         damping: float = 1e-3,
         *,
         position_key: NestedKey = "position",
