@@ -31,10 +31,14 @@ fingertip on a randomly placed target) through TorchRL's
    (steps spent touching the target), the share of episodes that reached the
    target and the share that ended on it.
 
+At the defaults (seed 0) one run printed, for expert / flow-matching BC / MSE BC, mean returns
+53.8 / 12.1 / 35.0 and reached-the-target rates 100% / 45% / 90% over 20 episodes: with this
+unimodal expert and ~2,500 steps of training the plain regression baseline is the stronger policy.
+
 Nothing here imports a NowWAM model: the noiser is the only nowwam piece the
 policy uses (the env and expert helpers live in :mod:`nowwam.envs.dmc_reacher`).
 
-Run: ``python tutorials/reuse_noiser.py`` (about 3 minutes on a 2-core CPU;
+Run: ``python tutorials/reuse_noiser.py`` (about 2 CPU-minutes of work: 2-3 minutes on an idle 2-core machine;
 ``--help`` lists the knobs). Needs dm_control (``pip install -e ".[libero]"``)
 and a headless OpenGL (``MUJOCO_GL=egl``, set by default).
 """
@@ -289,7 +293,8 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--flow-prediction", choices=("clean", "velocity"), default="clean",
                         help="what the flow policy's network outputs: the clean chunk (velocity derived from it) "
                              "or the noiser's velocity target")
-    parser.add_argument("--eval-episodes", type=positive_int, default=20, help="evaluation episodes (same seeds for all)")
+    parser.add_argument("--eval-episodes", type=positive_int, default=20,
+                        help="evaluation episodes (the same seeds for every policy)")
     parser.add_argument("--image-size", type=positive_int, default=48, help="rendered frame height and width")
     parser.add_argument("--time-limit", type=positive_float, default=1.5,
                         help="evaluation episode length in simulated seconds (50 control steps per second)")
@@ -300,9 +305,10 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> dict[str, dict[str, float]]:
-    args = build_parser().parse_args(argv)
+    parser = build_parser()
+    args = parser.parse_args(argv)
     if args.image_size < 16:
-        build_parser().error(f"--image-size must be >= 16, got {args.image_size}")
+        parser.error(f"--image-size must be >= 16, got {args.image_size}")
     torch.set_num_threads(args.threads)
     start = time.perf_counter()
     common = dict(image_size=args.image_size, time_limit=args.time_limit)

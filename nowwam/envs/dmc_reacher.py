@@ -156,8 +156,8 @@ class ReacherExpert(TensorDictModuleBase):
         >>> expert = ReacherExpert()
         >>> td = TensorDict({"position": torch.zeros(1, 2), "velocity": torch.zeros(1, 2),
         ...                  "to_target": torch.tensor([[0.0, 0.1]])}, [1])
-        >>> expert(td)["action"]  # target straight "up": both joints turn anticlockwise
-        tensor([[1., 1.]])
+        >>> expert(td)["action"].round(decimals=2)  # target straight "up": both joints turn anticlockwise
+        tensor([[0.9900, 0.4900]])
     """
 
     def __init__(

@@ -21,10 +21,32 @@ def run(script: str, *args: str, timeout: int = 900) -> str:
     return proc.stdout
 
 
-def test_reuse_noiser_learns_the_toy_task():
-    out = run("reuse_noiser.py", "--steps", "400")
-    rate = float(re.search(r"success rate .*: (\d+)%", out).group(1))
-    assert rate >= 50, out
+HAS_DMC = importlib.util.find_spec("dm_control") is not None
+
+
+@pytest.mark.slow
+@pytest.mark.skipif(not HAS_DMC, reason="needs dm_control (the [libero] extra; CI installs it)")
+def test_reuse_noiser_on_dm_control_reacher_shortened():
+    out = run("reuse_noiser.py", "--demos", "4", "--demo-time-limit", "0.4", "--steps", "20", "--eval-episodes", "2",
+              "--time-limit", "1.0", "--image-size", "32", timeout=300)
+    assert "[demos] 4 episodes, 80 frames" in out, out
+    rows = dict(re.findall(r"^(expert \(privileged state\)|flow-matching BC \(clean\)|MSE regression BC)\s+"
+                           r"(\d+\.\d) ± \d+\.\d\s+\d+%", out, flags=re.M))
+    assert len(rows) == 3, out  # the expert and both policies were evaluated in the simulator
+    assert 0 < float(rows["expert (privileged state)"]) <= 50, out  # the expert touches the target within 50 steps
+    assert all(0 <= float(v) <= 50 for v in rows.values()), out
+
+
+def test_reuse_noiser_rejects_bad_flags_without_training(capsys):
+    spec = importlib.util.spec_from_file_location("reuse_noiser", TUTORIALS / "reuse_noiser.py")
+    tutorial = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(tutorial)  # defines things only; main() is not called
+    for flags, message in [(["--eval-episodes", "0"], "--eval-episodes: must be an integer >= 1"),
+                           (["--demo-noise", "nan"], "--demo-noise: must be a finite number >= 0"),
+                           (["--flow-prediction", "x"], "invalid choice")]:
+        with pytest.raises(SystemExit) as exit_info:
+            tutorial.main(flags)
+        assert exit_info.value.code == 2 and message in capsys.readouterr().err
 
 
 def test_custom_trainer_loop_reduces_action_loss():
