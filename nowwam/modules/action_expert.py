@@ -16,7 +16,12 @@ import torch.nn.functional as F
 from diffusers.models.embeddings import TimestepEmbedding, Timesteps, apply_rotary_emb
 from torch import nn
 
-__all__ = ["ActionExpertConfig", "ActionExpert", "ActionExpertBlock", "mixed_attention"]
+__all__ = ["ATTENTION_OBSERVERS", "ActionExpertConfig", "ActionExpert", "ActionExpertBlock", "mixed_attention"]
+
+#: Callables ``observe(query, key, mask)`` shown the inputs of every :func:`mixed_attention` call
+#: (``query`` ``[B, S_act, H, D]``, ``key`` ``[B, S_ctx + S_act, H, D]``, ``mask`` ``bool [B, 1, 1, S_k]``).
+#: Empty by default, so SDPA stays the only work; :mod:`nowwam.viz.attention` fills it while recording maps.
+ATTENTION_OBSERVERS: list = []
 
 
 def mixed_attention(
@@ -41,6 +46,8 @@ def mixed_attention(
     v = torch.cat([context_value.to(value.dtype), value], dim=1)
     own = torch.ones(key.shape[:2], dtype=torch.bool, device=key.device)
     mask = torch.cat([context_mask, own], dim=1)[:, None, None, :]
+    for observe in ATTENTION_OBSERVERS:  # empty unless attention maps are being recorded
+        observe(query, k, mask)
     out = F.scaled_dot_product_attention(query.transpose(1, 2), k.transpose(1, 2), v.transpose(1, 2), attn_mask=mask)
     return out.transpose(1, 2)
 

@@ -1,0 +1,49 @@
+"""Command line: ``python -m nowwam.viz {plots,training,report} ...``.
+
+* ``plots --records RUN/eval_records.jsonl [--out DIR]``: evaluation PNGs beside the records;
+* ``training RUN_DIR [--out PNG]``: training curves from the run's CSV logs;
+* ``report RUN_DIR [--out HTML]``: the self-contained HTML run report.
+"""
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+from nowwam.viz.eval_plots import save_eval_plots
+from nowwam.viz.report import write_report
+from nowwam.viz.train_plots import plot_training
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="python -m nowwam.viz", description="Plots and reports of NowWAM runs.")
+    sub = parser.add_subparsers(dest="command", required=True)
+    plots = sub.add_parser("plots", help="evaluation plots from the harness's JSONL records")
+    plots.add_argument("--records", required=True, help="eval_records.jsonl")
+    plots.add_argument("--out", help="output folder (default: beside the records)")
+    training = sub.add_parser("training", help="training curves from a run folder's CSV logs")
+    training.add_argument("run_dir")
+    training.add_argument("--out", help="PNG path (default: RUN_DIR/training_curves.png)")
+    report = sub.add_parser("report", help="self-contained HTML report of a run folder")
+    report.add_argument("run_dir")
+    report.add_argument("--out", help="HTML path (default: RUN_DIR/report.html)")
+    report.add_argument("--records", help="records file (default: RUN_DIR/eval_records.jsonl)")
+    report.add_argument("--max-videos", type=int, default=3)
+    args = parser.parse_args(argv)
+    try:
+        if args.command == "plots":
+            out = Path(args.out) if args.out else Path(args.records).parent
+            for name, path in save_eval_plots(args.records, out).items():
+                print(f"[viz] {name}: {path}")
+        elif args.command == "training":
+            print(f"[viz] training curves: {plot_training(args.run_dir, args.out)}")
+        else:
+            print(f"[viz] report: {write_report(args.run_dir, args.out, max_videos=args.max_videos, records=args.records)}")
+    except (FileNotFoundError, ValueError) as err:
+        print(f"error: {err}", file=sys.stderr)
+        return 2
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

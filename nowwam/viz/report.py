@@ -1,0 +1,190 @@
+"""One self-contained HTML page per run: config, data, model size, curves, success, rollouts.
+
+Everything is embedded (images and videos as base64 ``data:`` URIs), so the
+page is a single file that can be mailed or attached to an issue. The run
+folder is the one ``tutorials/train_libero.py --out RUN`` leaves:
+``config.json``, ``policy.json``, ``run_info.json``, ``logs/``,
+``checkpoints/``, ``eval_records.jsonl``, ``videos/`` and ``attention/``;
+whatever is missing is reported as missing on the page.
+"""
+from __future__ import annotations
+
+import base64
+import html
+import json
+import os
+import time
+from pathlib import Path
+from typing import Any
+
+from nowwam.eval.table import _columns, _row_order, success_table
+
+__all__ = ["count_checkpoint_parameters", "write_report"]
+
+_MIME = {".png": "image/png", ".gif": "image/gif", ".jpg": "image/jpeg", ".mp4": "video/mp4", ".webm": "video/webm"}
+_STYLE = """
+body{font-family:system-ui,sans-serif;margin:2em auto;max-width:1150px;color:#222}
+h1{font-size:1.6em}h2{border-bottom:1px solid #ccc;padding-bottom:.2em;margin-top:1.6em}
+table{border-collapse:collapse;font-size:.9em}td,th{border:1px solid #bbb;padding:.25em .6em;text-align:right}
+th{background:#f2f2f2}td:first-child,th:first-child{text-align:left}
+img,video{max-width:100%;border:1px solid #ddd;margin:.3em 0}
+.missing{color:#a33;font-style:italic}.kv td{text-align:left}figure{margin:.6em 0}
+figcaption{font-size:.85em;color:#555}pre{background:#f7f7f7;padding:.6em;overflow:auto;font-size:.8em}
+"""
+
+
+def _embed(path: Path, caption: str = "") -> str:
+    mime = _MIME.get(path.suffix.lower())
+    if mime is None:
+        raise ValueError(f"cannot embed {path}: unknown media type {path.suffix!r}")
+    data = base64.b64encode(path.read_bytes()).decode()
+    if mime.startswith("video"):
+        tag = f'<video controls loop muted src="data:{mime};base64,{data}"></video>'
+    else:
+        tag = f'<img alt="{html.escape(path.name)}" src="data:{mime};base64,{data}">'
+    cap = f"<figcaption>{html.escape(caption or path.name)}</figcaption>"
+    return f"<figure>{tag}{cap}</figure>"
+
+
+def _missing(what: str) -> str:
+    return f'<p class="missing">{html.escape(what)}</p>'
+
+
+def _kv(rows: dict[str, Any]) -> str:
+    body = "".join(f"<tr><td>{html.escape(str(k))}</td><td>{html.escape(str(v))}</td></tr>" for k, v in rows.items())
+    return f'<table class="kv">{body}</table>'
+
+
+def _read_json(path: Path) -> dict | None:
+    if not path.is_file():
+        return None
+    try:
+        return json.loads(path.read_text())
+    except json.JSONDecodeError as err:
+        raise ValueError(f"{path} is not valid JSON ({err})") from err
+
+
+def count_checkpoint_parameters(path: str | os.PathLike) -> int:
+    """Parameters of the model in a trainer checkpoint (loaded with ``weights_only=True``, memory-mapped)."""
+    import torch
+
+    state = torch.load(path, map_location="cpu", weights_only=True, mmap=True)
+    model = state.get("model", state) if isinstance(state, dict) else None
+    if not isinstance(model, dict):
+        raise ValueError(f"{path}: no model state dict in this checkpoint")
+    return sum(t.numel() for t in model.values() if hasattr(t, "numel"))
+
+
+def _success_html(records) -> str:
+    table = success_table(records)
+    columns = _columns(table)
+    head = "".join(f"<th>{html.escape(c)}</th>" for c in ["Suite", *columns, "n", "errors"])
+    body = ""
+    for row in _row_order(table):
+        cells = table[row]
+        values = [f"{cells[c]['sr']:.1f}" if c in cells else "-" for c in columns]
+        values += [str(cells.get("Overall", {}).get("n", 0)), str(cells.get("errors", 0))]
+        body += f"<tr><td>{html.escape(row)}</td>" + "".join(f"<td>{v}</td>" for v in values) + "</tr>"
+    return f'<table class="success"><tr>{head}</tr>{body}</table>'
+
+
+def _model_section(run: Path, info: dict | None) -> str:
+    from nowwam.training.checkpoint import latest_checkpoint
+
+    rows = {}
+    if info and "parameters" in info:
+        rows["parameters"] = f"{info['parameters'] / 1e6:.3f} M"
+    else:
+        ckpt = latest_checkpoint(run / "checkpoints") if (run / "checkpoints").is_dir() else None
+        if ckpt is not None:
+            rows["parameters"] = f"{count_checkpoint_parameters(ckpt) / 1e6:.3f} M (from {ckpt.name})"
+    if info:
+        rows.update({k: v for k, v in info.get("model", {}).items()})
+    return _kv(rows) if rows else _missing("no run_info.json and no checkpoint: model size unknown")
+
+
+def write_report(run_dir: str | os.PathLike, path: str | os.PathLike | None = None, *, max_videos: int = 3,
+                 records: str | os.PathLike | None = None) -> Path:
+    """Write ``RUN/report.html`` (or ``path``) for the run folder ``run_dir``.
+
+    Training curves and evaluation plots are (re)drawn from the logs and
+    records into ``RUN/plots/``; up to ``max_videos`` rollout videos and
+    attention overlays are embedded. A corrupt records file raises.
+    """
+    from nowwam.viz.eval_plots import load_records, save_eval_plots
+    from nowwam.viz.train_plots import plot_training
+
+    run = Path(run_dir)
+    if not run.is_dir():
+        raise FileNotFoundError(f"run folder {run} does not exist")
+    plots = run / "plots"
+    config = _read_json(run / "config.json")
+    bundle = _read_json(run / "policy.json")
+    info = _read_json(run / "run_info.json")
+    parts = [f"<h1>NowWAM run report: {html.escape(run.resolve().name)}</h1>",
+             f"<p>{html.escape(str(run.resolve()))} &mdash; written {time.strftime('%Y-%m-%d %H:%M:%S')}</p>"]
+
+    parts.append('<h2 id="config">Config</h2>')
+    if config:
+        summary = {f"{section}.{k}": v for section in ("model", "train") for k, v in config.get(section, {}).items()
+                   if k in ("backbone", "head", "pretrained", "expert_width", "chunk_size", "steps", "batch_size", "lr",
+                            "ema_decay", "seed")}
+        parts.append(_kv(summary))
+        parts.append(f"<details><summary>full config.json</summary><pre>{html.escape(json.dumps(config, indent=2))}</pre></details>")
+    else:
+        parts.append(_missing("no config.json in the run folder"))
+
+    parts.append('<h2 id="data">Data</h2>')
+    data_rows = dict((info or {}).get("data", {}))
+    if bundle:
+        enc = bundle.get("encoders", {})
+        data_rows.update({f"encoders.{k}": v for k, v in enc.items() if k in ("backbone", "image_size", "vae", "text_encoder")})
+        if bundle.get("gripper"):
+            data_rows["gripper"] = bundle["gripper"]
+    parts.append(_kv(data_rows) if data_rows else _missing("no run_info.json / policy.json: data unknown"))
+
+    parts.append('<h2 id="model">Model</h2>')
+    parts.append(_model_section(run, info))
+
+    parts.append('<h2 id="curves">Training curves</h2>')
+    try:
+        parts.append(_embed(plot_training(run, plots / "training_curves.png"), "losses (raw, smoothed), learning rate, eval"))
+    except FileNotFoundError as err:
+        parts.append(_missing(str(err)))
+
+    parts.append('<h2 id="success">Evaluation</h2>')
+    records_path = Path(records) if records is not None else run / "eval_records.jsonl"
+    if records_path.is_file() or records is not None:
+        recs = load_records(records_path)
+        parts.append(f"<p>{len(recs)} episodes from {html.escape(records_path.name)}</p>")
+        parts.append(_success_html(recs))
+        for name, plot in save_eval_plots(recs, plots).items():
+            parts.append(_embed(plot, name.replace("_", " ")))
+    else:
+        parts.append(_missing(f"no evaluation records ({records_path.name}) in the run folder"))
+
+    parts.append('<h2 id="rollouts">Rollouts</h2>')
+    videos = sorted(p for p in (run / "videos").glob("*") if p.suffix.lower() in _MIME)[:max_videos] \
+        if (run / "videos").is_dir() else []
+    parts.extend(_embed(v, f"rollout {v.stem}") for v in videos)
+    if not videos:
+        parts.append(_missing("no rollout videos in the run folder"))
+
+    parts.append('<h2 id="attention">Attention over rollouts</h2>')
+    index = _read_json(run / "attention" / "attention.json") or []
+    for entry in index[:max_videos]:
+        caption = f"{entry.get('instruction') or entry['name']}: {entry['calls']} replanning steps, grid {entry['grid']}"
+        parts.append(f"<h3>{html.escape(entry['name'])}</h3>")
+        for key in ("strip", "video"):
+            file = run / "attention" / entry[key]
+            parts.append(_embed(file, f"{key}: {caption}") if file.is_file() else _missing(f"missing {file.name}"))
+    if not index:
+        parts.append(_missing("no attention maps in the run folder (attention/attention.json)"))
+
+    page = f"<!DOCTYPE html><html><head><meta charset='utf-8'><title>NowWAM report {html.escape(run.name)}</title>" \
+           f"<style>{_STYLE}</style></head><body>{''.join(parts)}</body></html>"
+    out = run / "report.html" if path is None else Path(path)
+    tmp = out.with_name(f".{out.name}.tmp")
+    tmp.write_text(page)
+    os.replace(tmp, out)  # a crash never leaves half a report
+    return out
