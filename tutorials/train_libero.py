@@ -185,6 +185,10 @@ def main() -> None:
     print(f"[model] {cfg.model.backbone} backbone ({model.backbone.num_layers} attention layers), "
           f"{n_params / 1e6:.2f} M parameters, head={cfg.model.head}")
     (out / "config.json").write_text(cfg.to_json())
+    (out / "run_info.json").write_text(json.dumps({  # read by the run report (python -m nowwam.viz report)
+        "parameters": n_params, "model": {"backbone": cfg.model.backbone, "attention layers": model.backbone.num_layers},
+        "data": {"sources": [str(s) for s in sources], "frames": len(ds), "tasks": list(ds.tasks),
+                 "gripper": ds.info.get("gripper", {}).get("convention")}}, indent=2))
     write_policy_bundle(out, cfg, spec, gripper=ds.info.get("gripper"))  # lets eval_libero_plus.py rebuild this exact policy
     logger = CSVLogger(exp_name="train", log_dir=str(out / "logs"))
     eval_fn = None
@@ -203,7 +207,11 @@ def main() -> None:
 
     # 5. evaluation of the EMA weights in the simulator
     if args.eval_episodes > 0:
-        evaluate_policy(args, trainer.eval_model, image_enc, text_enc, normalizer, out, gripper=ds.info.get("gripper"))
+        evaluate_policy(args, trainer.eval_model, image_enc, text_enc, normalizer, out, gripper=ds.info.get("gripper"),
+                        attention=True)
+    from nowwam.viz import write_report
+
+    print(f"[report] {write_report(out)}")
     print(f"[done] total {time.perf_counter() - t_start:.0f} s; outputs in {out}")
 
 
@@ -231,7 +239,7 @@ def plot_losses(history, path: Path) -> None:
 
 
 def evaluate_policy(args, model, image_enc, text_enc, normalizer, out: Path, episodes: int | None = None,
-                    gripper: dict | None = None) -> list:
+                    gripper: dict | None = None, attention: bool = False) -> list:
     from nowwam.envs.sim_hooks import RenderOptions
     from nowwam.eval.runner import evaluate
     from nowwam.eval.table import save_table
@@ -244,6 +252,11 @@ def evaluate_policy(args, model, image_enc, text_enc, normalizer, out: Path, epi
     policy = make_nowwam_policy(actor, LatentEncoderModule(image_enc, size=args.image_size), TextEncoderModule(text_enc))
     if gripper and gripper.get("convention"):  # map + binarise to the simulator's -1 / +1 before env.step
         policy = with_gripper_convention(policy, gripper["convention"], gripper["index"])
+    recorder = None
+    if attention:  # one attention map per replanning step, actions bit-identical (nowwam.viz)
+        from nowwam.viz import AttentionRolloutRecorder
+
+        policy = recorder = AttentionRolloutRecorder(policy, model, args.image_size, execute=12)
     tasks = libero_tasks([args.suite], task_ids=args.tasks, episodes=episodes or args.eval_episodes, seed=1000)
     max_steps = int(args.max_steps) if str(args.max_steps).isdigit() else args.max_steps
     print(f"[eval] {len(tasks)} episodes of {args.suite} {args.tasks} in the simulator")
@@ -259,6 +272,11 @@ def evaluate_policy(args, model, image_enc, text_enc, normalizer, out: Path, epi
         verbose=True,
     )
     save_table(records, out)
+    from nowwam.viz import save_eval_plots
+
+    save_eval_plots(records, out)  # PNGs beside the table
+    if recorder is not None:
+        recorder.save(out / "attention")
     ok = sum(bool(r.get("success")) for r in records)
     (out / "eval_summary.json").write_text(json.dumps({"episodes": len(records), "successes": ok}, indent=2))
     print(f"[eval] success {ok}/{len(records)} = {ok / max(len(records), 1):.0%}")

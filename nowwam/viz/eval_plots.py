@@ -142,6 +142,7 @@ def plot_success_vs_level(records: Sequence[dict[str, Any]], path: str | os.Path
         for lv, rate in zip(levels, rates):
             ax.annotate(str(stats[category][lv][1]), (lv, rate), fontsize=6, color="dimgray",
                         textcoords="offset points", xytext=(3, 3))
+    ax.xaxis.get_major_locator().set_params(integer=True)
     ax.set_xlabel("perturbation level")
     ax.set_ylabel("success rate (%)")
     ax.set_ylim(-5, 105)
@@ -165,6 +166,7 @@ def plot_episode_lengths(records: Sequence[dict[str, Any]], path: str | os.PathL
         edges = [lo + (hi - lo + 1) * i / bins for i in range(bins + 1)]
     ax.hist([ok, failed], bins=edges, label=[f"success ({len(ok)})", f"failure ({len(failed)})"],
             color=["tab:green", "tab:red"], stacked=False)
+    ax.yaxis.get_major_locator().set_params(integer=True)
     ax.set_xlabel("episode length (env steps)")
     ax.set_ylabel("episodes")
     ax.set_title("Episode lengths" + (f" ({errors} errored episodes not shown)" if errors else ""), fontsize=10)

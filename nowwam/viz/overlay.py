@@ -56,7 +56,14 @@ def overlay_map(frame: torch.Tensor, attention: torch.Tensor, alpha: float = 0.5
 
 
 def _pick(n: int, most: int) -> list[int]:
-    return sorted({round(i * (n - 1) / max(most - 1, 1)) for i in range(min(n, most))})
+    """At most ``most`` evenly spaced indices of ``range(n)``, first and last included.
+
+    Examples:
+        >>> _pick(2, 8), _pick(10, 4)
+        ([0, 1], [0, 3, 6, 9])
+    """
+    k = min(n, most)
+    return sorted({round(i * (n - 1) / max(k - 1, 1)) for i in range(k)})
 
 
 def save_attention_strip(

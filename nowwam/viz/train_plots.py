@@ -98,9 +98,11 @@ def plot_training(run_dir: str | os.PathLike, path: str | os.PathLike | None = N
                 ax.plot(steps, values, color=color, label=label)
         if title == "losses" and all(v > 0 for _, vs in series.values() for v in vs if math.isfinite(v)):
             ax.set_yscale("log")
+        if title == "evaluation" and all("success" in name for name in series):
+            ax.set_ylim(-5, 105)
         ax.set_title(title, fontsize=10)
         ax.set_xlabel("step")
-        ax.legend(fontsize=7)
+        ax.legend(fontsize=7, loc="best")
     fig.tight_layout()
     path = Path(run_dir) / "training_curves.png" if path is None else Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
