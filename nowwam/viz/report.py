@@ -29,19 +29,21 @@ table{border-collapse:collapse;font-size:.9em}td,th{border:1px solid #bbb;paddin
 th{background:#f2f2f2}td:first-child,th:first-child{text-align:left}
 img,video{max-width:100%;border:1px solid #ddd;margin:.3em 0}
 .missing{color:#a33;font-style:italic}.kv td{text-align:left}figure{margin:.6em 0}
-figcaption{font-size:.85em;color:#555}pre{background:#f7f7f7;padding:.6em;overflow:auto;font-size:.8em}
+figcaption{font-size:.85em;color:#555}.media{min-width:420px;image-rendering:pixelated}
+.plots{display:flex;flex-wrap:wrap;gap:.8em}pre{background:#f7f7f7;padding:.6em;overflow:auto;font-size:.8em}
 """
 
 
-def _embed(path: Path, caption: str = "") -> str:
+def _embed(path: Path, caption: str = "", media: bool = False) -> str:
     mime = _MIME.get(path.suffix.lower())
     if mime is None:
         raise ValueError(f"cannot embed {path}: unknown media type {path.suffix!r}")
     data = base64.b64encode(path.read_bytes()).decode()
     if mime.startswith("video"):
-        tag = f'<video controls loop muted src="data:{mime};base64,{data}"></video>'
+        tag = f'<video class="media" controls loop muted src="data:{mime};base64,{data}"></video>'
     else:
-        tag = f'<img alt="{html.escape(path.name)}" src="data:{mime};base64,{data}">'
+        cls = ' class="media"' if media else ""
+        tag = f'<img{cls} alt="{html.escape(path.name)}" src="data:{mime};base64,{data}">'
     cap = f"<figcaption>{html.escape(caption or path.name)}</figcaption>"
     return f"<figure>{tag}{cap}</figure>"
 
@@ -158,15 +160,15 @@ def write_report(run_dir: str | os.PathLike, path: str | os.PathLike | None = No
         recs = load_records(records_path)
         parts.append(f"<p>{len(recs)} episodes from {html.escape(records_path.name)}</p>")
         parts.append(_success_html(recs))
-        for name, plot in save_eval_plots(recs, plots).items():
-            parts.append(_embed(plot, name.replace("_", " ")))
+        figures = [_embed(plot, name.replace("_", " ")) for name, plot in save_eval_plots(recs, plots).items()]
+        parts.append(f'<div class="plots">{"".join(figures)}</div>')
     else:
         parts.append(_missing(f"no evaluation records ({records_path.name}) in the run folder"))
 
     parts.append('<h2 id="rollouts">Rollouts</h2>')
     videos = sorted(p for p in (run / "videos").glob("*") if p.suffix.lower() in _MIME)[:max_videos] \
         if (run / "videos").is_dir() else []
-    parts.extend(_embed(v, f"rollout {v.stem}") for v in videos)
+    parts.append('<div class="plots">' + "".join(_embed(v, f"rollout {v.stem}", media=True) for v in videos) + "</div>")
     if not videos:
         parts.append(_missing("no rollout videos in the run folder"))
 
@@ -177,7 +179,8 @@ def write_report(run_dir: str | os.PathLike, path: str | os.PathLike | None = No
         parts.append(f"<h3>{html.escape(entry['name'])}</h3>")
         for key in ("strip", "video"):
             file = run / "attention" / entry[key]
-            parts.append(_embed(file, f"{key}: {caption}") if file.is_file() else _missing(f"missing {file.name}"))
+            parts.append(_embed(file, f"{key}: {caption}", media=key == "video") if file.is_file()
+                         else _missing(f"missing {file.name}"))
     if not index:
         parts.append(_missing("no attention maps in the run folder (attention/attention.json)"))
 

@@ -36,7 +36,8 @@ def read_scalar_csv(path: str | os.PathLike) -> tuple[list[int], list[float]]:
 def find_scalars(run_dir: str | os.PathLike) -> dict[str, tuple[list[int], list[float]]]:
     """All logged scalars of a run, ``{"train/loss": (steps, values), ...}``; raises if there are none."""
     run_dir = Path(run_dir)
-    roots = sorted(run_dir.glob("logs/*/scalars")) or sorted(run_dir.glob("**/scalars"))
+    # the run folder, its logs/ folder or one experiment's folder
+    roots = sorted(run_dir.glob("logs/*/scalars")) or sorted(run_dir.glob("*/scalars")) or sorted(run_dir.glob("scalars"))
     if not roots:
         raise FileNotFoundError(
             f"no training logs under {run_dir} (expected CSVLogger output at {run_dir}/logs/<exp>/scalars/*/*.csv)"
