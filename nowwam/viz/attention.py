@@ -26,7 +26,7 @@ import torch
 
 from nowwam.modules.action_expert import ATTENTION_OBSERVERS
 
-__all__ = ["AttentionMaps", "AttentionRecorder", "attention_probabilities"]
+__all__ = ["AttentionMaps", "AttentionRecorder", "attention_probabilities", "token_grid"]
 
 
 def attention_probabilities(query: torch.Tensor, key: torch.Tensor, mask: torch.Tensor | None) -> torch.Tensor:
@@ -47,6 +47,23 @@ def attention_probabilities(query: torch.Tensor, key: torch.Tensor, mask: torch.
     if mask is not None:
         logits = logits.masked_fill(~mask.bool(), float("-inf"))
     return logits.softmax(dim=-1)
+
+
+def token_grid(latent_hw: tuple[int, int], n_tokens: int) -> tuple[int, int]:
+    """The image-token grid of a ``latent_hw`` latent that the backbone turned into ``n_tokens`` tokens.
+
+    FLUX.2 latents arrive pre-patchified (one token per latent pixel); Z-Image
+    patchifies 2x2 inside the model. The patch side is what makes the counts agree.
+
+    Examples:
+        >>> token_grid((14, 28), 392), token_grid((4, 8), 8)
+        ((14, 28), (2, 4))
+    """
+    h, w = latent_hw
+    patch = round(math.sqrt(h * w / max(n_tokens, 1)))
+    if patch < 1 or h % patch or w % patch or (h // patch) * (w // patch) != n_tokens:
+        raise RuntimeError(f"AttentionRecorder: {n_tokens} image tokens do not tile a {h}x{w} latent in square patches.")
+    return h // patch, w // patch
 
 
 @dataclass
@@ -145,10 +162,10 @@ class AttentionRecorder:
 
     def _after_backbone(self, module, args, kwargs, output):
         latent = args[0] if args else kwargs["latent"]
-        h, w = latent.shape[-2:]
+        n_img = int(output.context_mask.shape[1]) - int(output.text_length)
+        h, w = token_grid(tuple(latent.shape[-2:]), n_img)
         self._expert_calls = []  # a new context: the expert passes that follow read it
-        self._context = {"grid": (int(h), int(w)), "text_length": int(output.text_length),
-                         "n_ctx": int(output.context_mask.shape[1]), "backbone": None}
+        self._context = {"grid": (h, w), "text_length": int(output.text_length), "backbone": None}
         if self.record_backbone:
             self._context["backbone"] = self._backbone_maps(output, h * w)
 
@@ -203,11 +220,6 @@ class AttentionRecorder:
         ctx = self._context
         h, w = ctx["grid"]
         n_img, start = h * w, ctx["text_length"]
-        if ctx["n_ctx"] - start != n_img:
-            raise RuntimeError(
-                f"AttentionRecorder: context of {ctx['n_ctx']} tokens after {start} text tokens does not hold the "
-                f"{h}x{w} image grid of the latent."
-            )
         calls = torch.stack(self._expert_calls)  # [passes * L, B, H, S_k]
         calls = calls.unflatten(0, (-1, n_layers)).mean(0)  # mean over denoising passes -> [L, B, H, S_k]
         expert = calls[..., start : start + n_img].transpose(0, 1)  # [B, L, H, n_img]

@@ -30,7 +30,7 @@ th{background:#f2f2f2}td:first-child,th:first-child{text-align:left}
 img,video{max-width:100%;border:1px solid #ddd;margin:.3em 0}
 .missing{color:#a33;font-style:italic}.kv td{text-align:left}figure{margin:.6em 0}
 figcaption{font-size:.85em;color:#555}.media{min-width:420px;image-rendering:pixelated}
-.plots{display:flex;flex-wrap:wrap;gap:.8em}pre{background:#f7f7f7;padding:.6em;overflow:auto;font-size:.8em}
+.plots{display:flex;flex-wrap:wrap;gap:.8em}.plots figure{flex:1 1 45%}pre{background:#f7f7f7;padding:.6em;overflow:auto;font-size:.8em}
 """
 
 

@@ -32,10 +32,12 @@ def test_probabilities_reproduce_sdpa():
     assert (probs[~mask.expand_as(probs)] == 0).all()
 
 
-@pytest.mark.parametrize("head", ["regression", "flow"])
-def test_maps_are_probability_maps_and_actions_bit_identical(head):
-    model = NowWAM.tiny(head=head, head_kwargs={"num_steps": 3} if head == "flow" else None).eval()
+@pytest.mark.parametrize("backbone,head", [("flux2", "regression"), ("flux2", "flow"), ("zimage", "regression")])
+def test_maps_are_probability_maps_and_actions_bit_identical(backbone, head):
+    model = NowWAM.tiny(backbone, head=head, head_kwargs={"num_steps": 3} if head == "flow" else None).eval()
     lat, txt, mask, state = _inputs()
+    if backbone == "zimage":  # 16 channels, patchified 2x2 inside the model: the same 2 x 4 token grid
+        lat, txt = torch.randn(2, 16, 4, 8), torch.randn(2, 6, model.backbone.text_dim)
     with torch.no_grad():
         plain = model.act(lat, txt, mask, state, generator=torch.Generator().manual_seed(1))
         with AttentionRecorder(model) as rec:
@@ -119,3 +121,17 @@ def test_recorder_without_a_pass_says_so():
         pass
     with pytest.raises(RuntimeError, match="no NowWAM backbone"):
         rec.maps()
+
+
+def test_token_map_lands_on_its_pixels():
+    from nowwam.viz import overlay_map, upsample_map
+
+    grid = torch.zeros(2, 4)
+    grid[0, 3] = 1.0  # top-right token = top half of the wrist camera's right edge
+    heat = upsample_map(grid, (32, 64))
+    row, col = divmod(int(heat.argmax()), 64)
+    assert row < 16 and col >= 48
+    with pytest.raises(ValueError, match="does not tile"):
+        upsample_map(grid, (30, 64))
+    out = overlay_map(torch.zeros(3, 32, 64, dtype=torch.uint8), grid)
+    assert out[:, :16, 48:].float().mean() > out[:, 16:, :16].float().mean()
