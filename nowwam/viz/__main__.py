@@ -2,7 +2,9 @@
 
 * ``plots --records RUN/eval_records.jsonl [--out DIR]``: evaluation PNGs beside the records;
 * ``training RUN_DIR [--out PNG]``: training curves from the run's CSV logs;
-* ``report RUN_DIR [--out HTML]``: the self-contained HTML run report.
+* ``report RUN_DIR [--out HTML]``: the self-contained HTML run report;
+* ``attention RUN_DIR [--suite S --tasks 0 --episodes 1 --layers 0 1 --head H]``: roll the run's
+  policy out in LIBERO and save attention strips / videos (``RUN_DIR/attention_maps``).
 """
 from __future__ import annotations
 
@@ -29,6 +31,15 @@ def main(argv: list[str] | None = None) -> int:
     report.add_argument("--out", help="HTML path (default: RUN_DIR/report.html)")
     report.add_argument("--records", help="records file (default: RUN_DIR/eval_records.jsonl)")
     report.add_argument("--max-videos", type=int, default=3)
+    att = sub.add_parser("attention", help="roll out a run's policy in LIBERO and save its attention maps")
+    att.add_argument("run_dir")
+    att.add_argument("--suite", default="libero_object")
+    att.add_argument("--tasks", type=int, nargs="+", default=[0])
+    att.add_argument("--episodes", type=int, default=1, help="episodes per task")
+    att.add_argument("--max-steps", default="standard", help="'standard', 'authors' or an int")
+    att.add_argument("--layers", type=int, nargs="+", help="expert layers to average (default: all)")
+    att.add_argument("--head", type=int, help="one attention head (default: mean of heads)")
+    att.add_argument("--out", help="output folder (default: RUN_DIR/attention_maps)")
     args = parser.parse_args(argv)
     try:
         if args.command == "plots":
@@ -37,6 +48,15 @@ def main(argv: list[str] | None = None) -> int:
                 print(f"[viz] {name}: {path}")
         elif args.command == "training":
             print(f"[viz] training curves: {plot_training(args.run_dir, args.out)}")
+        elif args.command == "attention":
+            from nowwam.eval.tasks import libero_tasks
+            from nowwam.viz.rollout import record_attention
+
+            tasks = libero_tasks([args.suite], task_ids=args.tasks, episodes=args.episodes, seed=1000)
+            max_steps = int(args.max_steps) if str(args.max_steps).isdigit() else args.max_steps
+            for entry in record_attention(args.run_dir, tasks, args.out, env_options={"max_steps": max_steps},
+                                          layers=args.layers, head=args.head):
+                print(f"[viz] attention: {entry['strip']} ({entry['calls']} replanning steps)")
         else:
             print(f"[viz] report: {write_report(args.run_dir, args.out, max_videos=args.max_videos, records=args.records)}")
     except (FileNotFoundError, ValueError) as err:

@@ -25,7 +25,7 @@ from nowwam.keys import IMAGE_KEY, INSTRUCTION_KEY, WRIST_IMAGE_KEY
 from nowwam.viz.attention import AttentionMaps, AttentionRecorder
 from nowwam.viz.overlay import save_attention_strip, save_attention_video, to_uint8_frame
 
-__all__ = ["AttentionRolloutRecorder", "EpisodeAttention"]
+__all__ = ["AttentionRolloutRecorder", "EpisodeAttention", "record_attention"]
 
 
 @dataclass
@@ -129,3 +129,51 @@ class AttentionRolloutRecorder(TensorDictModuleBase):
                           "expert_image_mass": [round(float(x), 4) for x in mass]})
         (out_dir / "attention.json").write_text(json.dumps(index, indent=2))
         return index
+
+
+def record_attention(
+    run_dir: str | os.PathLike,
+    tasks,
+    out_dir: str | os.PathLike | None = None,
+    *,
+    env_fn=None,
+    env_options: dict | None = None,
+    execute: int = 12,
+    layers: Sequence[int] | None = None,
+    head: int | None = None,
+) -> list[dict]:
+    """Rebuild a run's policy from its folder, roll out ``tasks`` and save their attention maps.
+
+    Args:
+        run_dir: a training run folder (``policy.json`` + ``checkpoints/``).
+        tasks: :class:`~nowwam.eval.EvalTask` episodes.
+        out_dir: where strips, videos and ``attention_records.jsonl`` go (default ``RUN/attention_maps``).
+        env_fn, env_options: as in :func:`nowwam.eval.evaluate` (default: the LIBERO env at the
+            policy's image size).
+        execute: actions executed per replanning.
+        layers, head: which expert layers to average (None: all) and which head (None: mean).
+
+    Returns:
+        The entries of ``attention.json`` (one per episode).
+    """
+    from nowwam.eval import evaluate
+    from nowwam.eval.tasks import make_task_env
+    from nowwam.modules.policy import NowWAMActor
+    from nowwam.training.bundle import load_policy_bundle
+
+    policy, info = load_policy_bundle(run_dir)
+    actor = next((m for m in policy.modules() if isinstance(m, NowWAMActor)), None)
+    if actor is None:
+        raise RuntimeError(f"the policy rebuilt from {run_dir} holds no NowWAMActor")
+    size = info["encoders"].image_size
+    out_dir = Path(run_dir) / "attention_maps" if out_dir is None else Path(out_dir)
+    recorder = AttentionRolloutRecorder(policy, actor.model, size, execute=execute)
+    options = {"image_size": size, "render_size": size} if env_fn is None else {}
+    records_path = out_dir / "attention_records.jsonl"
+    if records_path.exists():  # the maps live in memory: every episode is re-run, not resumed
+        records_path.unlink()
+    records = evaluate(list(tasks), records_path, policy=recorder, env_fn=env_fn or make_task_env,
+                       env_options={**options, **(env_options or {})}, chunk_size=actor.model.chunk_size,
+                       execute=execute)
+    names = [re.sub(r"[^A-Za-z0-9_.-]+", "_", r["key"]) for r in records]
+    return recorder.save(out_dir, layers=layers, head=head, names=names)

@@ -42,6 +42,9 @@ def test_train_libero_end_to_end_shortened(tmp_path):
     produced = {p.name for p in (tmp_path / "out").iterdir()}
     assert {"checkpoints", "loss_curve.png", "eval_records.jsonl", "success_table.txt", "config.json"} <= produced
     assert list((tmp_path / "out" / "videos").glob("*"))
+    # plots beside the table, attention maps of the evaluation and the one-file report (nowwam.viz)
+    assert {"report.html", "run_info.json", "eval_success.png", "eval_episode_lengths.png"} <= produced
+    assert (tmp_path / "out" / "attention" / "attention.json").exists() and "[report]" in out
     # the LIBERO-Plus evaluation rebuilds the trained policy from the run folder
     plus = run("eval_libero_plus.py", "--run", str(tmp_path / "out"), "--suites", "libero_object",
                "--categories", "camera", "--per-category", "1", "--max-steps", "12")

@@ -12,7 +12,7 @@ from nowwam.viz import load_records, plot_training, write_report
 from nowwam.viz.__main__ import main
 
 sys.path.insert(0, str(Path(__file__).parent))
-from tiny_run import make_run  # noqa: E402
+from tiny_run import camera_tasks, make_run, perturbable_env_fn  # noqa: E402
 
 
 @pytest.fixture(scope="module")
@@ -40,6 +40,17 @@ def test_rollout_maps_one_per_replanning_step(run):
     for entry in index:
         _png(run_dir / "attention" / entry["strip"])
         assert (run_dir / "attention" / entry["video"]).stat().st_size > 0
+
+
+def test_record_attention_rebuilds_the_run_policy(run, tmp_path, capsys):
+    from nowwam.viz.rollout import record_attention
+
+    entries = record_attention(run[0], camera_tasks(1, ()), tmp_path / "att", env_fn=perturbable_env_fn,
+                               layers=[1], head=0)
+    assert len(entries) == 1 and entries[0]["calls"] == 1
+    _png(tmp_path / "att" / entries[0]["strip"])
+    assert main(["attention", str(tmp_path / "not_a_run")]) == 2
+    assert "policy.json not found" in capsys.readouterr().err
 
 
 def test_eval_plots_command(run, capsys):

@@ -79,6 +79,7 @@ def make_run(run_dir, steps=6, eval_every=3):
 
     from nowwam.eval import evaluate
     from nowwam.training import EpochShuffleSampler, ExperimentConfig, Trainer, build_loss, build_model
+    from nowwam.training.bundle import EncoderSpec, write_policy_bundle
     from nowwam.viz import AttentionRolloutRecorder
 
     sys.path.insert(0, str(Path(__file__).parents[1] / "training"))
@@ -110,6 +111,8 @@ def make_run(run_dir, steps=6, eval_every=3):
     trainer.train()
     trainer.save()
     (run_dir / "config.json").write_text(cfg.to_json())
+    write_policy_bundle(run_dir, cfg, EncoderSpec(backbone="flux2", image_size=SIZE, text_hidden_layers=(1, 2, 3),
+                                                  tiny_text={"hidden_size": 16, "head_dim": 8, "max_length": 32}))
     eval_model = trainer.eval_model.eval()
     recorder = AttentionRolloutRecorder(policy_of(eval_model), eval_model, SIZE, execute=12)
     records = evaluate(camera_tasks(), run_dir / "eval_records.jsonl", policy=recorder, env_fn=perturbable_env_fn,
