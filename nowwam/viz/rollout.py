@@ -124,9 +124,12 @@ class AttentionRolloutRecorder(TensorDictModuleBase):
             strip = save_attention_strip(frames, rows, out_dir / f"{name}_strip.png", title=title, steps=episode.steps)
             video = save_attention_video(frames, rows, out_dir / f"{name}_attention.mp4")
             mass = torch.stack([m.expert_mass[0].mean() for m in episode.maps])
+            # share of each normalised map on the left half of the frame (the agent view of the two cameras)
+            share = {name: [round(float(x), 4) for x in maps[..., : maps.shape[-1] // 2].sum((-2, -1))]
+                     for name, maps in rows.items()}
             index.append({"name": name, "instruction": episode.instruction, "strip": strip.name, "video": video.name,
                           "calls": len(episode.maps), "steps": episode.steps, "grid": list(episode.maps[0].grid),
-                          "expert_image_mass": [round(float(x), 4) for x in mass]})
+                          "expert_image_mass": [round(float(x), 4) for x in mass], "left_half_share": share})
         (out_dir / "attention.json").write_text(json.dumps(index, indent=2))
         return index
 
