@@ -170,6 +170,7 @@ class AttentionRecorder:
             self._context["backbone"] = self._backbone_maps(output, h * w)
 
     @staticmethod
+    @torch.no_grad()
     def _backbone_maps(output, n_img: int) -> tuple[torch.Tensor, torch.Tensor]:
         n_txt = output.text_length
         key_ok = output.context_mask  # padded text keys are hidden, as in the backbone's own mask
@@ -185,6 +186,7 @@ class AttentionRecorder:
         stacked = torch.stack(maps, dim=1)  # [B, L, H, n_img]
         return stacked, stacked.sum(-1)
 
+    @torch.no_grad()  # maps are read-outs: never part of a graph, even if recorded during training
     def _observe(self, query, key, mask) -> None:
         probs = attention_probabilities(query, key, mask)  # [B, H, S_act, S_k]
         self._expert_calls.append(probs.mean(dim=2))
