@@ -25,6 +25,7 @@ from torchrl.envs.libs.libero import LiberoEnv
 from torchrl.envs.transforms import Transform
 
 from nowwam.envs._mujoco_gl import ensure_headless_gl
+from nowwam.envs.frame_gate import schedule_frame_reads
 from nowwam.envs.image import ResizeImages, SideBySideImages
 from nowwam.envs.paths import ASSETS_ENV_VAR, MissingAssetsError, configure_libero_paths, missing_file_from_error
 from nowwam.envs.sim_hooks import HookedSimEnv, RenderOptions, SimHook
@@ -165,6 +166,7 @@ def make_libero_env(
     distractors=None,
     env_kwargs: dict | None = None,
     device=None,
+    read_every: int | None = None,
 ) -> TransformedEnv:
     """Build one LIBERO task as a :class:`~torchrl.envs.TransformedEnv`.
 
@@ -199,6 +201,13 @@ def make_libero_env(
             since stored init states no longer fit).
         env_kwargs: extra ``OffScreenRenderEnv`` kwargs.
         device: output device.
+        read_every: render the cameras only for the observations of policy
+            steps ``0, read_every, 2 * read_every, ...`` (what a chunked policy
+            replanning every ``read_every`` steps reads; the other steps'
+            images are black). Physics and success run every step, and the
+            rendered frames are identical to an always-rendering env's.
+            ``None`` (default): render every step. See
+            :mod:`nowwam.envs.frame_gate`.
 
     Returns:
         The transformed env. ``env.base_env.sim_env`` is the hooked LIBERO env.
@@ -265,7 +274,7 @@ def make_libero_env(
         raise MissingAssetsError(
             [missing], get_libero_path("assets"), f"make_libero_env(assets=...) / ${ASSETS_ENV_VAR}"
         ) from err
-    return wrap_observation_pipeline(
+    env = wrap_observation_pipeline(
         base,
         image_size=image_size,
         wrist=wrist,
@@ -274,6 +283,9 @@ def make_libero_env(
         transforms=transforms,
         seed=seed,
     )
+    if read_every is not None:
+        schedule_frame_reads(env, read_every)
+    return env
 
 
 def wrap_observation_pipeline(

@@ -24,6 +24,8 @@ from typing import Any
 
 import numpy as np
 
+from nowwam.envs.frame_gate import FrameGate
+
 __all__ = ["HookedSimEnv", "RenderOptions", "SimHook"]
 
 
@@ -37,6 +39,10 @@ class SimHook:
 
     #: parameters drawn for the current episode (also written to eval records)
     params: dict[str, Any]
+
+    #: True for a hook that must see every rendered frame (e.g. one that keeps
+    #: state across frames); it turns render-only-when-read off.
+    needs_frame_stream: bool = False
 
     def __init__(self) -> None:
         self.params = {}
@@ -112,6 +118,7 @@ class HookedSimEnv:
         self.hooks = list(hooks)
         self._rng = np.random.default_rng(seed)
         self._obs_postprocess = obs_postprocess
+        self.frames = FrameGate()
 
     def __getattr__(self, name: str):
         # only called for attributes not found on the proxy
@@ -144,6 +151,7 @@ class HookedSimEnv:
     last_obs: dict | None = None
 
     def reset(self):
+        self.frames.restart()
         obs = self._inner.reset()
         if not self.hooks:
             self.last_obs = obs
@@ -158,6 +166,7 @@ class HookedSimEnv:
         return self.last_obs
 
     def set_init_state(self, init_state):
+        self.frames.restart()
         self._inner.set_state(init_state)
         self._inner.sim.forward()
         for hook in self.hooks:
@@ -166,7 +175,8 @@ class HookedSimEnv:
         return self.last_obs
 
     def step(self, action):
-        out = self._inner.step(action)
+        with self.frames.step(self._inner.env):
+            out = self._inner.step(action)
         self.last_obs = out[0]
         return out
 

@@ -9,7 +9,12 @@
 * an exception while building or stepping an env becomes an ``error`` record
   and the run goes on; with worker processes, a worker that dies (segfault,
   OOM kill, timeout) is recorded the same way and replaced;
-* optional per-episode videos.
+* optional per-episode videos;
+* render only what is read: the LIBERO / LIBERO-Plus envs render their
+  cameras only at the replanning steps (every ``execute`` steps), unless a
+  video is recorded or ``render_every_step=True`` (see
+  :mod:`nowwam.envs.frame_gate`); every policy call checks that the frame it
+  reads was rendered.
 """
 from __future__ import annotations
 
@@ -43,6 +48,29 @@ def chunked(policy: TensorDictModuleBase, chunk_size: int | None = 16, execute: 
     if chunk_size is None or isinstance(policy, MultiStepActorWrapper):
         return policy
     return MultiStepActorWrapper(policy, n_steps=chunk_size, replan_interval=execute)
+
+
+class _CheckFrameRendered(TensorDictModuleBase):
+    """Refuse to run the policy on an observation whose frames were not rendered.
+
+    Guards render-only-when-read: the env's schedule and the chunk wrapper's
+    replanning must agree, or the policy would silently see black frames.
+    """
+
+    def __init__(self, policy: TensorDictModuleBase):
+        super().__init__()
+        self.policy = policy
+        self.in_keys, self.out_keys = list(policy.in_keys), list(policy.out_keys)
+        self.gate = None  # the current env's FrameGate (None: always rendered)
+
+    def forward(self, tensordict):
+        if self.gate is not None and not self.gate.last_rendered:
+            raise RuntimeError(
+                f"the policy read the observation of a step whose frames were not rendered (gate at sim step "
+                f"{self.gate.steps}, read_every={self.gate.read_every}); render-only-when-read is out of sync "
+                "with the chunk wrapper: pass render_every_step=True"
+            )
+        return self.policy(tensordict)
 
 
 def _add_batch_dim(data):
@@ -89,6 +117,8 @@ class EpisodeRunner:
             returns single actions).
         video_dir: if set, write ``<video_dir>/<key>.mp4`` (or ``.gif``).
         max_steps: rollout cap when the env has no ``max_episode_steps``.
+        render_every_step: render the cameras at every step even when no
+            video is recorded (default: only at the steps the policy reads).
     """
 
     def __init__(
@@ -101,7 +131,13 @@ class EpisodeRunner:
         execute: int | None = 12,
         video_dir: str | os.PathLike | None = None,
         max_steps: int = 1000,
+        render_every_step: bool = False,
     ):
+        self._read_every = None
+        self._frame_check = None
+        if chunk_size is not None and not isinstance(policy, MultiStepActorWrapper) and not render_every_step:
+            self._frame_check = policy = _CheckFrameRendered(policy)
+            self._read_every = execute if execute is not None else chunk_size
         self.policy = chunked(policy, chunk_size, execute)
         self.env_fn = env_fn
         self.env_options = dict(env_options or {})
@@ -124,8 +160,17 @@ class EpisodeRunner:
             # MultiStepActorWrapper caches chunks with a batch dim: give the env one
             env.append_transform(BatchSizeTransform(reshape_fn=_add_batch_dim))
         env.append_transform(InitTracker())
+        self._schedule_frames(env)
         self._env, self._env_key = env, task.env_key()
         return env
+
+    def _schedule_frames(self, env) -> None:
+        from nowwam.envs.frame_gate import schedule_frame_reads
+
+        if self._frame_check is None:
+            return
+        on_read = self.video_dir is None and schedule_frame_reads(env, self._read_every)
+        self._frame_check.gate = env.base_env.sim_env.frames if on_read else None
 
     def close(self) -> None:
         if self._env is not None:
@@ -134,6 +179,8 @@ class EpisodeRunner:
             except Exception:  # noqa: BLE001 - a broken env must not stop the run
                 pass
         self._env = self._env_key = None
+        if self._frame_check is not None:
+            self._frame_check.gate = None
 
     def run(self, task: EvalTask) -> dict[str, Any]:
         start = time.perf_counter()
@@ -213,6 +260,7 @@ def evaluate(
     retry_errors: bool = False,
     episode_timeout: float | None = None,
     verbose: bool = False,
+    render_every_step: bool = False,
 ) -> list[dict[str, Any]]:
     """Evaluate a policy on ``tasks``, appending one record per episode to ``results``.
 
@@ -234,6 +282,8 @@ def evaluate(
         episode_timeout: seconds after which a worker's episode is killed and
             recorded as an error (workers only).
         verbose: print one line per episode.
+        render_every_step: render the cameras at every step, not only at the
+            replanning steps the policy reads (results are the same; slower).
 
     Returns:
         The records of ``tasks`` (old and new), in task order.
@@ -251,6 +301,7 @@ def evaluate(
             todo.append(task)
             seen.add(task.key)
     runner_kwargs = dict(env_fn=env_fn, env_options=env_options, chunk_size=chunk_size, execute=execute, video_dir=video_dir)
+    runner_kwargs["render_every_step"] = render_every_step
 
     def report(record):
         log.append(record)

@@ -1,0 +1,157 @@
+"""Render camera frames only at the steps whose observation someone reads.
+
+A chunked policy (NowWAM: chunk 16, execute 12) reads the observation once
+every ``execute`` steps, yet robosuite renders every camera at every control
+step, and at 64 px that rendering is most of an episode's wall time.
+:class:`FrameGate` sits between robosuite's camera observables and the
+renderer: on a step whose frame will not be read it hands the observable a
+black frame of the same shape and dtype instead of calling the renderer.
+Physics, controllers, the success check and robosuite's sampling clocks are
+untouched (the gate wraps the *sensor* function, not the observable), so the
+frames that are rendered are bit-identical to those of an always-rendering
+env.
+
+The schedule is counted in simulator steps since the last reset / init state:
+``settle_steps`` no-op steps, then policy steps. Policy step ``k``'s
+observation (``k = 0`` is the reset observation) is read when
+``k % read_every == 0``, which is what
+:class:`~torchrl.modules.MultiStepActorWrapper` does with
+``replan_interval=read_every``. :attr:`FrameGate.last_rendered` says whether
+the latest observation was rendered, so a harness can check at every policy
+call that it never reads a black frame (see :mod:`nowwam.eval.runner`).
+"""
+from __future__ import annotations
+
+import contextlib
+from collections.abc import Iterator
+
+import numpy as np
+
+__all__ = ["FrameGate", "schedule_frame_reads"]
+
+#: robosuite observables whose sensor renders a camera (RGB frames)
+_FRAME_SUFFIX = "_image"
+
+
+class _GatedSensor:
+    """A robosuite sensor that renders only while its gate is open."""
+
+    def __init__(self, sensor, gate: FrameGate, shape: tuple[int, ...]):
+        self.sensor, self.gate, self.shape = sensor, gate, tuple(shape)
+        self.__modality__ = getattr(sensor, "__modality__", "image")
+        self.__name__ = getattr(sensor, "__name__", "gated_sensor")
+
+    def __call__(self, obs_cache):
+        if self.gate.open:
+            return self.sensor(obs_cache)
+        self.gate.skipped += 1
+        return np.zeros(self.shape, dtype=np.uint8)
+
+
+class FrameGate:
+    """Decides, step by step, whether robosuite renders the cameras.
+
+    ``mode="always"`` (the default) renders every step, like a plain LIBERO
+    env. :meth:`schedule` switches to render-only-when-read.
+
+    Examples:
+        >>> gate = FrameGate()
+        >>> gate.schedule(read_every=3, settle_steps=2)
+        >>> gate.restart()
+        >>> [gate.will_render(n) for n in range(1, 10)]  # sim steps 1..9 after reset
+        [False, True, False, False, True, False, False, True, False]
+    """
+
+    def __init__(self) -> None:
+        self.mode = "always"
+        self.read_every: int | None = None
+        self.settle_steps = 0
+        self.open = True
+        self.steps = 0  # simulator steps since the last reset / init state
+        self.last_rendered = True
+        self.skipped = 0  # camera renders skipped (for benchmarks and tests)
+
+    def schedule(self, read_every: int | None, settle_steps: int = 0) -> None:
+        """Render only the observations a policy reading every ``read_every`` steps sees.
+
+        Args:
+            read_every: policy steps between reads; ``None`` or 1: render every step.
+            settle_steps: no-op steps the env runs after each reset before the
+                first policy observation.
+        """
+        if read_every is not None and int(read_every) < 1:
+            raise ValueError(f"read_every must be >= 1 or None, got {read_every}")
+        if int(settle_steps) < 0:
+            raise ValueError(f"settle_steps must be >= 0, got {settle_steps}")
+        every = None if read_every is None or int(read_every) == 1 else int(read_every)
+        self.mode = "always" if every is None else "on_read"
+        self.read_every, self.settle_steps = every, int(settle_steps)
+
+    def restart(self) -> None:
+        """A reset or an init state: the next frame is policy step 0's (or a settle step's)."""
+        self.steps = 0
+        self.last_rendered = True
+
+    def will_render(self, sim_step: int) -> bool:
+        """Whether simulator step ``sim_step`` (1-based since the restart) renders."""
+        if self.mode == "always":
+            return True
+        policy_step = sim_step - self.settle_steps
+        return policy_step >= 0 and policy_step % self.read_every == 0
+
+    @contextlib.contextmanager
+    def step(self, robosuite_env) -> Iterator[None]:
+        """Context of one simulator step of ``robosuite_env``: open or close the gate for it."""
+        self.steps += 1
+        render = self.will_render(self.steps)
+        if not render:
+            self._install(robosuite_env)
+        self.open = render
+        try:
+            yield
+        finally:
+            self.open = True
+            self.last_rendered = render
+
+    def _install(self, robosuite_env) -> None:
+        # robosuite rebuilds its observables on a hard reset: (re)wrap lazily
+        for name, observable in robosuite_env._observables.items():
+            if name.endswith(_FRAME_SUFFIX) and not isinstance(observable._sensor, _GatedSensor):
+                observable._sensor = _GatedSensor(observable._sensor, self, observable._data_shape)
+
+
+def schedule_frame_reads(env, read_every: int | None) -> bool:
+    """Make a LIBERO / LIBERO-Plus env render only every ``read_every``-th policy observation.
+
+    Falls back to rendering every step (and returns ``False``) when ``env``
+    has no :class:`~nowwam.envs.HookedSimEnv` inside, or when one of its sim
+    hooks or transforms declares ``needs_frame_stream = True``.
+
+    Args:
+        env: an env from :func:`~nowwam.envs.make_libero_env` /
+            :func:`~nowwam.envs.make_liberoplus_env` (possibly transformed further).
+        read_every: policy steps between observation reads (``None``: all).
+
+    Returns:
+        Whether render-only-when-read is on.
+    """
+    base = getattr(env, "base_env", env)
+    sim = getattr(base, "sim_env", None)
+    gate = getattr(sim, "frames", None)
+    if not isinstance(gate, FrameGate):
+        return False
+    transforms = list(getattr(env, "transform", ()) or ()) if hasattr(env, "transform") else []
+    needs_stream = any(getattr(h, "needs_frame_stream", False) for h in getattr(sim, "hooks", ())) or any(
+        getattr(t, "needs_frame_stream", False) for t in _flatten(transforms)
+    )
+    gate.schedule(None if needs_stream else read_every, settle_steps=int(getattr(base, "settle_steps", 0)))
+    return gate.mode == "on_read"
+
+
+def _flatten(transforms):
+    for t in transforms:
+        inner = getattr(t, "transforms", None)
+        if inner is not None and t is not inner:
+            yield from _flatten(list(inner))
+        else:
+            yield t

@@ -1,0 +1,79 @@
+"""Render-only-when-read gives the same episode as rendering every step (slow: real LIBERO)."""
+import pytest
+import torch
+from tensordict.nn import TensorDictModuleBase
+
+pytest.importorskip("libero")
+
+from torchrl.envs.utils import check_env_specs  # noqa: E402
+
+from nowwam.envs import make_libero_env  # noqa: E402
+from nowwam.eval import EvalTask  # noqa: E402
+from nowwam.eval.runner import EpisodeRunner  # noqa: E402
+from nowwam.keys import ACTION_CHUNK_KEY, IMAGE_KEY, STATE_KEY, WRIST_IMAGE_KEY  # noqa: E402
+
+pytestmark = pytest.mark.slow
+
+ENV_OPTIONS = {"max_steps": 40, "image_size": 32, "render_size": 64, "settle_steps": 3}
+
+
+class PixelPolicy(TensorDictModuleBase):
+    """A chunk policy whose actions depend on the pixels (a black frame would change them); logs what it read."""
+
+    def __init__(self):
+        super().__init__()
+        self.in_keys, self.out_keys = [IMAGE_KEY, WRIST_IMAGE_KEY, STATE_KEY], [ACTION_CHUNK_KEY]
+        self.reads = []
+
+    def forward(self, td):
+        image, wrist, state = td.get(IMAGE_KEY), td.get(WRIST_IMAGE_KEY), td.get(STATE_KEY)
+        feature = torch.cat([image.float().mean((-1, -2)), wrist.float().mean((-1, -2))], -1) / 255  # [B, 6]
+        chunk = torch.zeros(*state.shape[:-1], 16, 7)
+        chunk[..., :6] = 0.5 * torch.sin(feature[..., None, :] * 40 + torch.arange(16.0)[:, None])
+        chunk[..., 6] = 1.0 if len(self.reads) % 2 else -1.0
+        self.reads.append((image.clone(), wrist.clone(), state.clone()))
+        td.set(ACTION_CHUNK_KEY, chunk)
+        return td
+
+
+def _run(render_every_step):
+    policy = PixelPolicy()
+    runner = EpisodeRunner(policy, env_options=ENV_OPTIONS, render_every_step=render_every_step)
+    try:
+        record = runner.run(EvalTask("libero_goal", 0, episode=0, seed=3))
+        gate = runner._env.base_env.sim_env.frames if runner._env is not None else None
+        skipped = gate.skipped if gate is not None else None
+    finally:
+        runner.close()
+    return record, policy.reads, skipped
+
+
+def test_render_only_when_read_changes_nothing():
+    always, reads_always, skipped_always = _run(render_every_step=True)
+    on_read, reads_on_read, skipped_on_read = _run(render_every_step=False)
+    assert always["error"] is None and on_read["error"] is None, (always["error"], on_read["error"])
+    assert skipped_always == 0 and skipped_on_read > 0  # the fast path really skipped renders
+    # 2 cameras x (3 settle + 40 steps - 4 read observations (0, 12, 24, 36)) skipped
+    assert skipped_on_read == 2 * (3 + 40 - 4)
+    drop = {"time_s"}
+    assert {k: v for k, v in always.items() if k not in drop} == {k: v for k, v in on_read.items() if k not in drop}
+    assert len(reads_always) == len(reads_on_read) == 4  # policy steps 0, 12, 24, 36
+    for (img_a, wrist_a, state_a), (img_b, wrist_b, state_b) in zip(reads_always, reads_on_read):
+        assert img_a.float().mean() > 10  # a real frame, not a black one
+        assert torch.equal(img_a, img_b) and torch.equal(wrist_a, wrist_b) and torch.equal(state_a, state_b)
+
+
+def test_on_read_env_specs_and_schedule():
+    env = make_libero_env("libero_goal", 0, image_size=32, render_size=64, settle_steps=2, max_steps=6, seed=0, read_every=3)
+    try:
+        gate = env.base_env.sim_env.frames
+        assert gate.mode == "on_read" and gate.read_every == 3
+        check_env_specs(env)
+        td = env.reset()
+        assert td["observation", "image"].float().mean() > 10  # policy step 0 is read: rendered
+        rollout = env.rollout(6, auto_reset=False, tensordict=td)
+        means = rollout["next", "observation", "image"].float().mean((-1, -2, -3))
+        # steps 1..6: only step 3 and 6 are read (rendered); the others are black
+        assert [bool(m > 10) for m in means] == [False, False, True, False, False, True]
+    finally:
+        env.close()
