@@ -17,6 +17,7 @@ from torchrl.envs.transforms import Transform
 
 from nowwam.keys import LATENT_KEY, NOISER_NAMESPACE
 from nowwam.modules.flow import interpolate, sample_sigma, velocity_target
+from nowwam.modules.checks import check_finite
 
 __all__ = ["FlowNoiser"]
 
@@ -138,8 +139,8 @@ class FlowNoiser(Transform):
                 f"FlowNoiser: input {in_key!r} of shape {tuple(x.shape)} does not start with "
                 f"the tensordict batch shape {tuple(batch_shape)}."
             )
-        if self.check_finite and not torch.isfinite(x).all():
-            raise ValueError(f"FlowNoiser: input {in_key!r} contains NaN or inf values.")
+        if self.check_finite:
+            check_finite("FlowNoiser", f"input {in_key!r}", x)
         for field, value in self.noise_tensor(x, batch_shape).items():
             tensordict.set(self.key(field), value)
         return tensordict

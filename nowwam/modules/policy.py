@@ -17,6 +17,7 @@ from tensordict.nn import TensorDictModuleBase, TensorDictSequential
 from tensordict.utils import NestedKey
 
 from nowwam.keys import ACTION_CHUNK_KEY, ACTION_KEY, LATENT_KEY, STATE_KEY, TEXT_EMBEDS_KEY, TEXT_MASK_KEY
+from nowwam.modules.checks import value_checks_enabled
 from nowwam.modules.model import NowWAM
 
 __all__ = ["NowWAMActor", "make_nowwam_policy"]
@@ -82,6 +83,31 @@ class NowWAMActor(TensorDictModuleBase):
         self.normalizer = normalizer
         self.generator = generator
         self.no_grad = no_grad
+        self._act = model.act
+        self._compiled = False
+
+    def compile(self, **compile_kwargs) -> "NowWAMActor":
+        """Compile the model's :meth:`~NowWAM.act` (default ``fullgraph=True``); returns ``self``.
+
+        The data-dependent input checks (finite values, a valid first text
+        token) then run here, once per call and outside the graph, where the
+        chunk has to come back to the host anyway; inside the graph they are
+        skipped (see :mod:`nowwam.modules.checks`). A ``generator`` cannot be
+        traced: compile an actor built without one.
+
+        Examples:
+            >>> import torch
+            >>> actor = NowWAMActor(NowWAM.tiny()).compile()  # compiles lazily, on the first call
+            >>> actor._compiled
+            True
+        """
+        if self.generator is not None:
+            raise ValueError("NowWAMActor.compile: torch.compile cannot trace a torch.Generator; build the actor "
+                             "without generator= (seed with torch.manual_seed) to compile it.")
+        compile_kwargs.setdefault("fullgraph", True)
+        self._act = torch.compile(self.model.act, **compile_kwargs)
+        self._compiled = True
+        return self
 
     def _read(self, td: TensorDictBase, key: NestedKey, batch: torch.Size | None, trailing: int) -> torch.Tensor:
         """The input at ``key``, its leading (batch) dims flattened to one."""
@@ -115,7 +141,12 @@ class NowWAMActor(TensorDictModuleBase):
             state = self._read(td, self.state_key, batch, 1).float()
             if self.normalizer is not None:
                 state = self.normalizer.normalize(self.state_key, state)
-        chunk = self.model.act(latent, text, mask, state, generator=self.generator)
+        if self._compiled:
+            if value_checks_enabled():  # once per call, outside the compiled graph
+                self.model.backbone.check_values(latent, text, mask, state=state)
+            chunk = self._act(latent, text, mask, state)
+        else:
+            chunk = self._act(latent, text, mask, state, generator=self.generator)
         if self.normalizer is not None:
             chunk = self.normalizer.unnormalize(self.chunk_key, chunk)
         chunk = chunk.reshape(*batch, *chunk.shape[1:])

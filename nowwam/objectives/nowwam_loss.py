@@ -21,6 +21,7 @@ from nowwam.keys import (
     TEXT_MASK_KEY,
 )
 from nowwam.modules.model import NowWAM
+from nowwam.modules.checks import check_finite
 from nowwam.modules.noiser import FlowNoiser
 from nowwam.objectives.functional import masked_action_mse, per_sample_mse
 
@@ -227,8 +228,7 @@ class NowWAMLoss(LossModule):
                 f"NowWAMLoss: missing {what} at key {key!r} (change it with loss.set_keys({what}=...)); "
                 f"batch keys: {sorted(map(str, td.keys(True, True)))}."
             )
-        if torch.is_floating_point(value) and not torch.isfinite(value).all():
-            raise ValueError(f"NowWAMLoss: {what} at key {key!r} contains NaN or inf values.")
+        check_finite("NowWAMLoss", f"{what} at key {key!r}", value)
         return value
 
     def _noised(self, td: TensorDictBase, noiser: FlowNoiser, clean: torch.Tensor, namespace) -> dict[str, torch.Tensor]:

@@ -28,6 +28,7 @@ import torch
 from torch import nn
 
 from nowwam.modules.backbones.recording import KVRecorder, LayerRecord
+from nowwam.modules.checks import value_checks_enabled
 
 __all__ = ["BackboneOutput", "GenerativeBackbone", "insert_state_token", "select_blocks"]
 
@@ -220,8 +221,8 @@ class GenerativeBackbone(nn.Module, ABC):
             )
         if text_mask.dtype != torch.bool:
             raise TypeError(f"{name}: text_mask must be bool, got {text_mask.dtype}.")
-        if text_mask.shape[1] == 0 or not bool(text_mask[:, 0].all()):
-            raise ValueError(f"{name}: every sample needs at least one valid text token (text_mask[:, 0] False).")
+        if text_mask.shape[1] == 0:
+            raise ValueError(f"{name}: every sample needs at least one valid text token (text_mask has length 0).")
         if sigma.shape != (b,):
             raise ValueError(f"{name}: sigma must have shape [{b}], got {tuple(sigma.shape)}.")
         if state is not None and state.shape != (b, self.state_dim):
@@ -230,7 +231,20 @@ class GenerativeBackbone(nn.Module, ABC):
             raise ValueError(
                 f"{name}: target_latent shape {tuple(target_latent.shape)} != latent shape {tuple(latent.shape)}."
             )
+        if value_checks_enabled():
+            self.check_values(latent, text_embeds, text_mask, sigma, state, target_latent)
+
+    def check_values(self, latent, text_embeds, text_mask, sigma=None, state=None, target_latent=None) -> None:
+        """The data-dependent input checks (finite values, a valid first text token).
+
+        They sync with the device, so :meth:`forward` skips them while
+        ``torch.compile`` traces; compiled callers run them here, outside the
+        graph (see :mod:`nowwam.modules.checks`).
+        """
+        name = type(self).__name__
+        if text_mask.numel() and not bool(text_mask[:, 0].all()):
+            raise ValueError(f"{name}: every sample needs at least one valid text token (text_mask[:, 0] False).")
         for key, t in (("latent", latent), ("text_embeds", text_embeds), ("sigma", sigma), ("state", state),
                        ("target_latent", target_latent)):
-            if t is not None and not torch.isfinite(t).all():
+            if t is not None and t.numel() and not bool(torch.isfinite(t).all()):
                 raise ValueError(f"{name}: {key} contains NaN or inf values.")

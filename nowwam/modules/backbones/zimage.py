@@ -40,6 +40,7 @@ from torch import nn
 
 from nowwam.modules.backbones.base import GenerativeBackbone, select_blocks
 from nowwam.modules.backbones.recording import KVRecorder, RecorderSlot, RecordingZImageAttnProcessor
+from nowwam.modules.checks import value_checks_enabled
 
 __all__ = ["ZImageBackbone", "prune_zimage", "attention_modules", "TINY_ZIMAGE_CONFIG", "SEQ_MULTIPLE"]
 
@@ -160,6 +161,11 @@ class ZImageBackbone(GenerativeBackbone):
         self._slot = RecorderSlot()
         self.install_recording_processors()
         self._init_state_projection(state_dim)
+        rope = transformer.rope_embedder
+        if rope.freqs_cis is None:
+            # diffusers builds this table lazily under `with torch.device("cpu")`, which torch.compile
+            # cannot trace: build it now (it follows the inputs' device on the first call)
+            rope.freqs_cis = rope.precompute_freqs_cis(rope.axes_dims, rope.axes_lens, theta=rope.theta)
 
     @property
     def num_layers(self) -> int:  # type: ignore[override]
@@ -251,6 +257,8 @@ class ZImageBackbone(GenerativeBackbone):
         lens = list(self.transformer.config.axes_lens)
         if ids.ndim != 2 or ids.shape[-1] != len(lens):
             raise ValueError(f"ZImageBackbone: position ids must be [N, {len(lens)}], got {tuple(ids.shape)}.")
+        if not value_checks_enabled():  # a device sync; _check_extent bounds the same from python ints
+            return
         if ids.numel() and (bool((ids < 0).any()) or any(int(ids[:, a].max()) >= lens[a] for a in range(len(lens)))):
             top = [int(ids[:, a].max()) for a in range(len(lens))] if ids.numel() else []
             raise ValueError(

@@ -29,6 +29,7 @@ from tensordict.utils import NestedKey
 from torch import Tensor, nn
 
 from nowwam.keys import IMAGE_KEY, LATENT_KEY, WRIST_IMAGE_KEY
+from nowwam.modules.checks import check_finite, value_checks_enabled
 
 __all__ = [
     "concat_cameras",
@@ -59,8 +60,9 @@ def _to_unit_float(name: str, image: Tensor) -> Tensor:
     _check_image(name, image)
     if image.dtype == torch.uint8:
         return image.float().div_(255.0)
-    if image.numel() and not torch.isfinite(image).all():
-        raise ValueError(f"{name}: image contains NaN or inf values.")
+    if not value_checks_enabled():  # data-dependent: skipped inside compiled graphs
+        return image
+    check_finite(name, "image", image)
     if image.numel() and (image.min() < 0.0 or image.max() > 1.0):
         raise ValueError(
             f"{name}: floating images must lie in [0, 1], got range "
