@@ -1,0 +1,169 @@
+"""Simulator throughput of the LIBERO env: camera size, render options, render-only-when-read, workers.
+
+Two cameras (agent view + wrist) rendered at ``--sizes`` px (the policy's
+images equal the render size here), stepped with random actions. Each
+setting is timed in blocks of ``--execute`` steps (one replanning period of
+a chunked policy, so a render-only-when-read block renders exactly once);
+steps/s is ``execute`` over the median block time after one warm-up block.
+
+Tables:
+
+1. steps/s per size for every combination of render options (reflections and
+   shadows on / off) and render-only-when-read (off: every step renders; on:
+   one step in ``execute``), and the projected 280-step episode (a
+   ``libero_object`` episode at the standard limit) with its speed-up;
+2. 1 vs 2 worker processes (aggregate steps/s, each worker its own env);
+3. the projected wall time of the full LIBERO-Plus protocol per worker
+   (every episode run to its step limit: an upper bound; env time only, the
+   policy's time comes on top).
+
+Run: ``python benchmarks/env.py --sizes 64 128 224 256 --blocks 3``.
+"""
+from __future__ import annotations
+
+import argparse
+import multiprocessing as mp
+import os
+import statistics
+import sys
+import time
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from _common import format_table, machine  # noqa: E402
+
+os.environ.setdefault("MUJOCO_GL", "egl")
+os.environ.setdefault("PYOPENGL_PLATFORM", os.environ["MUJOCO_GL"])
+
+EPISODE_STEPS = 280
+SETTLE_STEPS = 10
+
+
+def _make_env(size: int, fast_render: bool, suite="libero_object", task_id=0):
+    from nowwam.envs import RenderOptions, make_libero_env
+
+    render = RenderOptions(reflections=False, shadows=False) if fast_render else None
+    return make_libero_env(suite, task_id, image_size=None, render_size=size, settle_steps=SETTLE_STEPS,
+                           max_steps=10_000, seed=0, render=render)
+
+
+def _time_blocks(env, read_every: int | None, execute: int, blocks: int) -> tuple[float, float, float]:
+    """Median wall seconds and median CPU seconds (all threads) per block of ``execute`` steps after one
+    warm-up block, and the wall seconds of the reset."""
+    import torch
+
+    from nowwam.envs.frame_gate import schedule_frame_reads
+
+    schedule_frame_reads(env, read_every)
+    generator = torch.Generator().manual_seed(0)
+    low, high = env.action_spec.space.low, env.action_spec.space.high
+    start = time.perf_counter()
+    td = env.reset()
+    reset_s = time.perf_counter() - start
+    times, cpu = [], []
+    for block in range(blocks + 1):
+        start, start_cpu = time.perf_counter(), time.process_time()
+        for _ in range(execute):
+            action = low + (high - low) * torch.rand(low.shape, generator=generator)
+            action[-1] = -1.0
+            td["action"] = action * 0.3
+            td = env.step(td)["next"]
+        if block:  # block 0 is the warm-up
+            times.append(time.perf_counter() - start)
+            cpu.append(time.process_time() - start_cpu)
+    return statistics.median(times), statistics.median(cpu), reset_s
+
+
+def size_table(sizes, execute, blocks, render_options=(False, True)) -> tuple[str, dict[str, float]]:
+    rows, rates = [], {}
+    for size in sizes:
+        for fast in render_options:
+            env = _make_env(size, fast)
+            try:
+                results = {}
+                for on_read in (False, True):
+                    block, cpu, reset_s = _time_blocks(env, execute if on_read else None, execute, blocks)
+                    results[on_read] = (block / execute, cpu / execute, reset_s)
+            finally:
+                env.close()
+            episode = {k: reset_s + EPISODE_STEPS * step for k, (step, _, reset_s) in results.items()}
+            episode_cpu = {k: EPISODE_STEPS * cpu for k, (_, cpu, _) in results.items()}
+            for on_read in (False, True):
+                step, cpu, _ = results[on_read]
+                rates[f"{size} px, {'fast render' if fast else 'default render'}, read-only render "
+                      f"{'on' if on_read else 'off'}"] = 1 / step
+                rows.append([size, "off" if fast else "on", "on" if on_read else "off", round(1 / step, 1),
+                             round(cpu * 1e3, 1), round(episode[on_read], 1), f"{episode[False] / episode[on_read]:.2f}x",
+                             f"{episode_cpu[False] / episode_cpu[on_read]:.2f}x"])
+    return format_table(["px", "reflections+shadows", "render only when read", "steps/s (wall)", "CPU ms/step",
+                         "280-step episode s (wall)", "episode speed-up (wall)", "episode speed-up (CPU)"], rows,
+                        f"env steps/s, two cameras, libero_object task 0 (read every {execute} steps; "
+                        f"median of {blocks} blocks of {execute} steps after 1 warm-up block)"), rates
+
+
+def _worker(size, execute, blocks, on_read, barrier, queue):
+    import torch
+
+    torch.set_num_threads(1)
+    env = _make_env(size, False)
+    barrier.wait()
+    start = time.perf_counter()
+    block, _, _ = _time_blocks(env, execute if on_read else None, execute, blocks)
+    queue.put((execute / block, time.perf_counter() - start))
+    env.close()
+
+
+def workers_table(size, execute, blocks, counts=(1, 2), on_read=True) -> str:
+    ctx = mp.get_context("spawn")
+    rows = []
+    for n in counts:
+        barrier, queue = ctx.Barrier(n), ctx.Queue()
+        procs = [ctx.Process(target=_worker, args=(size, execute, blocks, on_read, barrier, queue)) for _ in range(n)]
+        for p in procs:
+            p.start()
+        rates = [queue.get()[0] for _ in procs]
+        for p in procs:
+            p.join()
+        rows.append([n, round(sum(rates), 1), round(statistics.mean(rates), 1)])
+    return format_table(["workers", "aggregate steps/s", "steps/s per worker"], rows,
+                        f"worker processes ({size} px, render only when read {'on' if on_read else 'off'}, "
+                        f"{os.cpu_count()} cores visible)")
+
+
+def protocol_table(steps_per_s: dict[str, float]) -> str:
+    """Projected LIBERO-Plus protocol time per worker at the measured steps/s."""
+    from nowwam.envs.libero import step_limit
+    from nowwam.envs.liberoplus import liberoplus_protocol
+
+    tasks = liberoplus_protocol()
+    steps = sum(step_limit(t.suite) + SETTLE_STEPS for t in tasks)
+    rows = [[name, len(tasks), steps, round(rate, 1), round(steps / rate / 3600, 1)] for name, rate in steps_per_s.items()]
+    return format_table(["setting", "episodes", "env steps (all to the limit)", "steps/s", "hours per worker"], rows,
+                        "projected LIBERO-Plus protocol wall time per worker (env only; upper bound)")
+
+
+def run(sizes=(64, 224), execute=12, blocks=2, workers=True, protocol=True, render_options=(False, True)) -> str:
+    table, rates = size_table(sizes, execute, blocks, render_options)
+    out = [f"env benchmark; machine: {machine()}", table]
+    if workers:
+        out.append(workers_table(min(sizes), execute, blocks))
+    if protocol:
+        out.append(protocol_table(rates))
+    return "\n\n".join(out)
+
+
+def main(argv=None) -> None:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--sizes", type=int, nargs="+", default=[64, 128, 224, 256])
+    p.add_argument("--execute", type=int, default=12, help="policy replanning period (NowWAM: 12)")
+    p.add_argument("--blocks", type=int, default=3)
+    p.add_argument("--no-workers", action="store_true")
+    p.add_argument("--no-protocol", action="store_true")
+    p.add_argument("--default-render-only", action="store_true", help="skip the reflections/shadows-off rows")
+    args = p.parse_args(argv)
+    print(run(args.sizes, args.execute, args.blocks, workers=not args.no_workers, protocol=not args.no_protocol,
+              render_options=(False,) if args.default_render_only else (False, True)))
+
+
+if __name__ == "__main__":
+    main()

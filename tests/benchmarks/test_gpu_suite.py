@@ -1,0 +1,14 @@
+"""The GPU suite runs on a CPU at the tiny shape (CI smoke) and writes its tables to a file."""
+import gpu_suite
+from conftest import table_rows
+
+
+def test_gpu_suite_cpu_smoke(tmp_path):
+    out = tmp_path / "suite.md"
+    gpu_suite.main(["--shape", "tiny", "--device", "cpu", "--batches", "1", "--repeats", "1", "--no-compile",
+                    "--out", str(out)])
+    text = out.read_text()
+    assert [r[0] for r in table_rows(text, "| variant")] == ["nowwam", "future"]
+    floor = table_rows(text, "| batch")[0]
+    assert float(floor[3]) > 0 and floor[5].endswith("x")
+    assert [r[0] for r in table_rows(text, "| actor")] == ["eager", "eager bf16 autocast"]
