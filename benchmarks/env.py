@@ -101,6 +101,37 @@ def size_table(sizes, execute, blocks, render_options=(False, True)) -> tuple[st
                         f"median of {blocks} blocks of {execute} steps after 1 warm-up block)"), rates
 
 
+def episode_table(sizes, steps: int, execute: int = 12) -> str:
+    """Whole episodes through the harness (:class:`~nowwam.eval.runner.EpisodeRunner`), render every step vs only when read."""
+    from nowwam.eval import EvalTask, RandomChunkPolicy
+    from nowwam.eval.runner import EpisodeRunner
+
+    rows = []
+    for size in sizes:
+        times = {}
+        for every_step in (True, False):
+            options = {"max_steps": steps, "image_size": size, "render_size": size, "settle_steps": SETTLE_STEPS}
+            runner = EpisodeRunner(RandomChunkPolicy(scale=0.3), env_options=options, execute=execute,
+                                   render_every_step=every_step)
+            try:
+                runner._get_env(EvalTask("libero_object", 0, episode=1, seed=1))  # build the env before timing
+                start_cpu = time.process_time()
+                record = runner.run(EvalTask("libero_object", 0, episode=1, seed=1))  # same env, next init state
+                cpu = time.process_time() - start_cpu
+            finally:
+                runner.close()
+            if record["error"]:
+                raise RuntimeError(record["error"])
+            times[every_step] = (record["time_s"], cpu, record["steps"])
+        (wall_a, cpu_a, n), (wall_b, cpu_b, _) = times[True], times[False]
+        rows.append([size, n, round(wall_a, 1), round(wall_b, 1), f"{wall_a / wall_b:.2f}x", round(cpu_a, 1),
+                     round(cpu_b, 1), f"{cpu_a / cpu_b:.2f}x"])
+    return format_table(["px", "steps", "every step s (wall)", "only when read s (wall)", "speed-up (wall)",
+                         "every step CPU s", "only when read CPU s", "speed-up (CPU)"], rows,
+                        f"one episode through the harness, libero_object task 0, random chunks, execute {execute} "
+                        f"(env + harness; the env is built before timing)")
+
+
 def _worker(size, execute, blocks, on_read, barrier, queue):
     import torch
 
@@ -142,9 +173,12 @@ def protocol_table(steps_per_s: dict[str, float]) -> str:
                         "projected LIBERO-Plus protocol wall time per worker (env only; upper bound)")
 
 
-def run(sizes=(64, 224), execute=12, blocks=2, workers=True, protocol=True, render_options=(False, True)) -> str:
+def run(sizes=(64, 224), execute=12, blocks=2, workers=True, protocol=True, render_options=(False, True),
+        episode_sizes=(), episode_steps=280) -> str:
     table, rates = size_table(sizes, execute, blocks, render_options)
     out = [f"env benchmark; machine: {machine()}", table]
+    if episode_sizes:
+        out.append(episode_table(episode_sizes, episode_steps, execute))
     if workers:
         out.append(workers_table(min(sizes), execute, blocks))
     if protocol:
@@ -160,9 +194,12 @@ def main(argv=None) -> None:
     p.add_argument("--no-workers", action="store_true")
     p.add_argument("--no-protocol", action="store_true")
     p.add_argument("--default-render-only", action="store_true", help="skip the reflections/shadows-off rows")
+    p.add_argument("--episode-sizes", type=int, nargs="*", default=[], help="also time whole episodes at these px")
+    p.add_argument("--episode-steps", type=int, default=280)
     args = p.parse_args(argv)
     print(run(args.sizes, args.execute, args.blocks, workers=not args.no_workers, protocol=not args.no_protocol,
-              render_options=(False,) if args.default_render_only else (False, True)))
+              render_options=(False,) if args.default_render_only else (False, True),
+              episode_sizes=args.episode_sizes, episode_steps=args.episode_steps))
 
 
 if __name__ == "__main__":
