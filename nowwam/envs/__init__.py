@@ -33,6 +33,7 @@ from nowwam.envs.perturbations.layout import LayoutPerturbation
 from nowwam.envs.perturbations.light import LightPerturbation
 from nowwam.envs.perturbations.robot_init import RobotInitPerturbation
 from nowwam.envs.perturbations.sensor_noise import SensorNoise
+from nowwam.envs.frame_gate import FrameGate, schedule_frame_reads
 from nowwam.envs.sim_hooks import HookedSimEnv, RenderOptions, SimHook
 from nowwam.envs.state import EEFQuatToAxisAngle, quat_xyzw_to_axis_angle
 
@@ -73,4 +74,6 @@ __all__ = [
     "quat_xyzw_to_axis_angle",
     "resize_uint8",
     "step_limit",
+    "FrameGate",
+    "schedule_frame_reads",
 ]
