@@ -27,7 +27,7 @@ from collections.abc import Iterator
 
 import numpy as np
 
-__all__ = ["FrameGate", "schedule_frame_reads"]
+__all__ = ["FrameGate", "needs_frame_stream", "schedule_frame_reads"]
 
 #: robosuite observables whose sensor renders a camera (RGB frames)
 _FRAME_SUFFIX = "_image"
@@ -124,8 +124,8 @@ def schedule_frame_reads(env, read_every: int | None) -> bool:
     """Make a LIBERO / LIBERO-Plus env render only every ``read_every``-th policy observation.
 
     Falls back to rendering every step (and returns ``False``) when ``env``
-    has no :class:`~nowwam.envs.HookedSimEnv` inside, or when one of its sim
-    hooks or transforms declares ``needs_frame_stream = True``.
+    has no :class:`~nowwam.envs.HookedSimEnv` inside, or when something needs
+    every frame (see :func:`needs_frame_stream`).
 
     Args:
         env: an env from :func:`~nowwam.envs.make_libero_env` /
@@ -140,12 +140,29 @@ def schedule_frame_reads(env, read_every: int | None) -> bool:
     gate = getattr(sim, "frames", None)
     if not isinstance(gate, FrameGate):
         return False
-    transforms = list(getattr(env, "transform", ()) or ()) if hasattr(env, "transform") else []
-    needs_stream = any(getattr(h, "needs_frame_stream", False) for h in getattr(sim, "hooks", ())) or any(
-        getattr(t, "needs_frame_stream", False) for t in _flatten(transforms)
-    )
-    gate.schedule(None if needs_stream else read_every, settle_steps=int(getattr(base, "settle_steps", 0)))
+    gate.schedule(None if needs_frame_stream(env) else read_every, settle_steps=int(getattr(base, "settle_steps", 0)))
     return gate.mode == "on_read"
+
+
+def needs_frame_stream(env) -> bool:
+    """Whether something in ``env`` must see every rendered frame, so that skipping renders would change results.
+
+    True when a sim hook or a transform declares ``needs_frame_stream = True``,
+    when the :class:`~nowwam.envs.HookedSimEnv` post-processes every raw
+    observation (``obs_postprocess``), or when the simulator applies its own
+    per-frame sensor noise (LIBERO-Plus ``noise`` tasks: drawn from NumPy's
+    global RNG at every step, so it must keep running on real frames for the
+    later frames to match).
+    """
+    base = getattr(env, "base_env", env)
+    sim = getattr(base, "sim_env", None)
+    transforms = list(getattr(env, "transform", ()) or ()) if hasattr(env, "transform") else []
+    return (
+        any(getattr(h, "needs_frame_stream", False) for h in getattr(sim, "hooks", ()))
+        or any(getattr(t, "needs_frame_stream", False) for t in _flatten(transforms))
+        or getattr(sim, "_obs_postprocess", None) is not None
+        or bool(getattr(getattr(sim, "inner", None), "noise", 0))
+    )
 
 
 def _flatten(transforms):
