@@ -22,6 +22,7 @@ from nowwam.keys import (
     TEXT_MASK_KEY,
 )
 from nowwam.modules.model import NowWAM
+from nowwam.modules.checks import check_finite
 from nowwam.modules.noiser import FlowNoiser
 from nowwam.objectives.functional import masked_action_mse, per_sample_mse
 
@@ -234,8 +235,7 @@ class NowWAMLoss(LossModule):
         if floating and not torch.is_floating_point(value):
             raise TypeError(f"NowWAMLoss: {what} at key {key!r} must be floating point, got {value.dtype} "
                             "(encode images to latents first; convert integer data with .float()).")
-        if torch.is_floating_point(value) and not torch.isfinite(value).all():
-            raise ValueError(f"NowWAMLoss: {what} at key {key!r} contains NaN or inf values.")
+        check_finite("NowWAMLoss", f"{what} at key {key!r}", value)
         return value
 
     def _noised(self, td: TensorDictBase, noiser: FlowNoiser, clean: torch.Tensor, namespace) -> dict[str, torch.Tensor]:
