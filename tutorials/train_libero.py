@@ -55,6 +55,7 @@ from nowwam.keys import (
 )
 from nowwam.modules.encoders import LatentEncoderModule, TextEncoderModule
 from nowwam.modules.policy import NowWAMActor, make_nowwam_policy
+from nowwam.pocket.build import BUILD_COMMAND, default_stack_dir, find_pocket_stack, pocket_weights_tag
 from nowwam.training import PRESETS, EpochShuffleSampler, Trainer, apply_overrides, build_loss, build_model
 from nowwam.training.bundle import EncoderSpec, write_policy_bundle
 
@@ -78,6 +79,8 @@ def parse_args() -> tuple[argparse.Namespace, list[str]]:
     mdl.add_argument("--pretrained", help="diffusers folder / hub id of the backbone (default: tiny random)")
     mdl.add_argument("--vae", help="diffusers folder / hub id holding the VAE (default: tiny random)")
     mdl.add_argument("--text-encoder", help="folder / hub id with text_encoder/ and tokenizer/ (default: tiny random)")
+    mdl.add_argument("--no-pocket", action="store_true",
+                     help="random tiny weights even when the pocket stack (tutorials/pretrain_pocket.py) is built")
     ev = p.add_argument_group("evaluation")
     ev.add_argument("--eval-episodes", type=int, default=10, help="episodes per task (0 skips evaluation)")
     ev.add_argument("--eval-workers", type=int, default=0)
@@ -121,8 +124,38 @@ def scripted_dataset(args) -> Path:
     return folder
 
 
-def encoder_spec(args, backbone: str) -> EncoderSpec:
+def use_pocket_stack(args) -> dict | None:
+    """Default to the pocket-pretrained stack when it is built and no weights were asked for.
+
+    Sets ``--pretrained/--vae/--text-encoder`` to its folder and returns its
+    ``pocket.json``; otherwise says that the weights are random and how to build it.
+    """
+    if args.pretrained or args.vae or args.text_encoder or args.backbone == "zimage" or args.preset != "cpu_default":
+        return None
+    found = None if args.no_pocket else find_pocket_stack(args.cache)
+    if found is not None and found[1].get("image_size") != args.image_size:
+        print(f"[model] the pocket stack in {found[0]} is for {found[1].get('image_size')} px images, not "
+              f"{args.image_size}: not using it")
+        found = None
+    if found is None:
+        cache = "" if Path(args.cache) == DEFAULT_CACHE else f" --cache {args.cache}"
+        why = "--no-pocket" if args.no_pocket else f"no pocket stack in {default_stack_dir(args.cache)}"
+        print(f"[model] {why}: falling back to RANDOM weights for the backbone, VAE and text encoder "
+              f"(nothing pretrained is adapted). Build the pocket stack with: {BUILD_COMMAND}{cache}")
+        return None
+    folder, meta = found
+    args.pretrained = args.vae = args.text_encoder = str(folder)
+    print(f"[model] adapting the pocket-pretrained FLUX.2 stack in {folder} (VAE held-out PSNR "
+          f"{meta['vae']['psnr_held_out']:.1f} dB); --no-pocket trains from random weights")
+    return meta
+
+
+def encoder_spec(args, backbone: str, pocket: dict | None = None) -> EncoderSpec:
     """FLUX.2: Qwen3 layers 9/18/27 (1/2/3 of the tiny one); Z-Image: the second-to-last layer."""
+    if pocket is not None:  # its tiny text encoder: the layers and context it was pretrained with
+        return EncoderSpec(backbone=backbone, image_size=args.image_size, vae=args.vae, text_encoder=args.text_encoder,
+                           text_hidden_layers=tuple(pocket["text_hidden_layers"]),
+                           text_max_length=pocket["text_max_length"])
     if backbone == "flux2":
         layers = (9, 18, 27) if args.text_encoder else (1, 2, 3)
     else:
@@ -134,6 +167,7 @@ def encoder_spec(args, backbone: str) -> EncoderSpec:
 def main() -> None:
     args, overrides = parse_args()
     t_start = time.perf_counter()
+    pocket = use_pocket_stack(args)
     cfg = make_config(args, overrides)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
@@ -151,10 +185,10 @@ def main() -> None:
     print(f"[data] {len(ds)} frames, {len(ds.tasks)} task(s): {ds.tasks}")
 
     # 3. cached latents and text features (re-used on the next run, rebuilt if the encoder changes)
-    spec = encoder_spec(args, cfg.model.backbone)
+    spec = encoder_spec(args, cfg.model.backbone, pocket)
     image_enc, text_enc = spec.build()
     size = args.image_size
-    enc_id = f"{type(image_enc).__name__}:{args.vae or 'tiny-seed0'}"
+    enc_id = f"{type(image_enc).__name__}:{args.vae or 'tiny-seed0'}{pocket_weights_tag(args.vae)}"
     latents = build_cache(Path(args.cache) / "latents", frame_pixels(ds, size), image_enc.encode, cache_id=enc_id,
                           dataset_fingerprint=ds.fingerprint, resolution=(size, 2 * size), num_items=len(ds))
     embeds, mask = text_enc.encode(list(ds.tasks))

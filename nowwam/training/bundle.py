@@ -34,6 +34,8 @@ class EncoderSpec:
     text_encoder: str | None = None
     text_hidden_layers: tuple[int, ...] = (9, 18, 27)
     tiny_text: dict[str, Any] = field(default_factory=dict)
+    #: context length of a pretrained ``text_encoder`` (None: the encoder's default, 128)
+    text_max_length: int | None = None
 
     def build(self):
         from nowwam.modules.encoders import Flux2LatentEncoder, Qwen3TextEncoder, ZImageLatentEncoder
@@ -42,7 +44,8 @@ class EncoderSpec:
         image = image_cls.from_pretrained(self.vae) if self.vae else image_cls.tiny()
         layers = tuple(self.text_hidden_layers)
         if self.text_encoder:
-            text = Qwen3TextEncoder.from_pretrained(self.text_encoder, hidden_layers=layers)
+            length = {} if self.text_max_length is None else {"max_length": int(self.text_max_length)}
+            text = Qwen3TextEncoder.from_pretrained(self.text_encoder, hidden_layers=layers, **length)
         else:
             text = Qwen3TextEncoder.tiny(hidden_layers=layers, **self.tiny_text)
         return image, text

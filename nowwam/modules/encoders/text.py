@@ -49,37 +49,45 @@ _TINY_CHAT_TEMPLATE = (
     "{% for m in messages %}" + _IM_START + "{{ m['role'] }}\n{{ m['content'] }}" + _IM_END + "\n{% endfor %}"
     "{% if add_generation_prompt %}" + _IM_START + "assistant\n{% endif %}"
 )
+# Extra words of the tiny tokenizer beyond every LIBERO / LIBERO-Plus instruction word
+# (``_tiny_vocab.LIBERO_WORDS``): the prompt template and the chat-template roles.
 _TINY_CORPUS = (
     DEFAULT_PROMPT_TEMPLATE.format(task=""),
-    "user assistant",
-    "pick up the black bowl between the plate and the ramekin and place it on the plate",
-    "put both the alphabet soup and the tomato sauce in the basket",
-    "open the middle drawer of the cabinet",
-    "turn on the stove and put the moka pot on it",
-    "put the cream cheese in the bowl",
+    "system user assistant",
 )
 
 
 def build_tiny_tokenizer(corpus: Iterable[str] = _TINY_CORPUS) -> PreTrainedTokenizerFast:
-    """A real (word-level) fast tokenizer trained locally on ``corpus``: no download.
+    """A real (word-level) fast tokenizer built locally: no download.
 
+    Its vocabulary is every word of every LIBERO and LIBERO-Plus instruction
+    (case kept; regenerate with ``python -m nowwam.pocket.vocab``) plus the words
+    of ``corpus``, so distinct LIBERO instructions never encode identically.
     It has a ``<pad>`` (id 0) and ``<unk>`` token, Qwen's ``<|im_start|>`` /
-    ``<|im_end|>`` special tokens and a Qwen-shaped chat template. Words not in
-    the corpus map to ``<unk>``, so any sentence still gives one token per word.
+    ``<|im_end|>`` special tokens and a Qwen-shaped chat template. Other words
+    map to ``<unk>``, so any sentence still gives one token per word.
+    ``name_or_path`` names the vocabulary by its hash, so caches keyed on the
+    tokenizer change when the vocabulary does.
 
     Examples:
         >>> tok = build_tiny_tokenizer()
-        >>> tok("pick up the bowl")["input_ids"] == tok("pick up the plate")["input_ids"]
+        >>> tok("put the ketchup in the basket")["input_ids"] == tok("put the butter in the basket")["input_ids"]
         False
-        >>> tok.pad_token_id
-        0
+        >>> tok.pad_token_id, tok.unk_token_id in tok("pick up the ketchup")["input_ids"]
+        (0, False)
     """
-    from tokenizers import Tokenizer, models, pre_tokenizers, trainers
+    import hashlib
 
-    tok = Tokenizer(models.WordLevel(unk_token=_UNK))
-    tok.pre_tokenizer = pre_tokenizers.Whitespace()
-    trainer = trainers.WordLevelTrainer(special_tokens=[_PAD, _UNK, _IM_START, _IM_END])
-    tok.train_from_iterator(list(corpus), trainer)
+    from tokenizers import Tokenizer, models, pre_tokenizers
+
+    from nowwam.modules.encoders._tiny_vocab import LIBERO_WORDS
+
+    split = pre_tokenizers.Whitespace()
+    words = set(LIBERO_WORDS) | {w for text in corpus for w, _ in split.pre_tokenize_str(text)}
+    specials = [_PAD, _UNK, _IM_START, _IM_END]
+    vocab = {w: i for i, w in enumerate(specials + sorted(words - set(specials)))}
+    tok = Tokenizer(models.WordLevel(vocab=vocab, unk_token=_UNK))
+    tok.pre_tokenizer = split
     fast = PreTrainedTokenizerFast(
         tokenizer_object=tok,
         pad_token=_PAD,
@@ -88,6 +96,8 @@ def build_tiny_tokenizer(corpus: Iterable[str] = _TINY_CORPUS) -> PreTrainedToke
         padding_side="right",
     )
     fast.chat_template = _TINY_CHAT_TEMPLATE
+    digest = hashlib.sha256("\n".join(vocab).encode()).hexdigest()[:12]
+    fast.name_or_path = f"nowwam-tiny-wordlevel-{digest}"
     return fast
 
 

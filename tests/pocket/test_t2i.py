@@ -1,0 +1,23 @@
+"""Pocket DiT: rectified-flow text-to-image training lowers the held-out loss."""
+import torch
+
+from nowwam.modules.backbones import Flux2Backbone
+from nowwam.modules.encoders import Qwen3TextEncoder
+from nowwam.pocket.t2i import T2IConfig, make_transformer, sample_latents, train_t2i
+
+
+def test_training_lowers_held_out_flow_loss_and_samples():
+    g = torch.Generator().manual_seed(0)
+    captions = ["open the top drawer of the cabinet", "put the ketchup in the basket", "turn on the stove"]
+    prototypes = 2 * torch.randn(3, 8, 2, 4, generator=g)  # one latent "scene" per caption
+    task = torch.arange(60) % 3
+    latents = prototypes[task] + 0.1 * torch.randn(60, 8, 2, 4, generator=g)
+    text_enc = Qwen3TextEncoder.tiny(hidden_size=16, head_dim=8, max_length=24)
+    text, mask = text_enc.encode(captions)
+    cfg = T2IConfig(num_attention_heads=2, batch_size=16, lr=3e-3, minutes=0, max_steps=60, eval_every=20)
+    backbone = Flux2Backbone(make_transformer(cfg, in_channels=8, text_dim=text_enc.embed_dim), state_dim=None)
+    report = train_t2i(backbone, latents, task, text, mask, torch.arange(48, 60), cfg, progress=False)
+    assert report["steps"] == 60 and report["best_step"] > 0
+    assert report["held_out_loss_best"] < 0.8 * report["held_out_loss_initial"]
+    z = sample_latents(backbone, text, mask, (8, 2, 4), steps=4, generator=g)
+    assert z.shape == (3, 8, 2, 4) and torch.isfinite(z).all()

@@ -1,0 +1,122 @@
+"""Pretrain the pocket stack: a tiny FLUX.2-shaped VAE + text-to-image DiT, offline, on CPU.
+
+NowWAM adapts a *pretrained* generative image model. FLUX.2-klein cannot be
+downloaded offline, so this builds a pocket-sized one from LIBERO renders:
+
+1. renders frames of every task of the four LIBERO suites (plus libero_90 tasks),
+   from several init states with scripted and random arm motion, both cameras,
+   captioned with the task's instruction (two simulator processes; cached);
+2. trains an ``AutoencoderKLFlux2`` (reconstruction + KL) and sets its latent
+   normalisation from the data; reports held-out PSNR, saves ``reconstructions.png``;
+3. trains a ``Flux2Transformer2DModel`` (the tutorial backbone's size) as a
+   rectified-flow text-to-image model on the VAE latents, conditioned on the
+   frozen tiny text encoder; saves ``samples.png``;
+4. writes the result with ``Flux2KleinPipeline.save_pretrained`` to
+   ``<cache>/pocket/stack`` (transformer/, vae/, text_encoder/, tokenizer/, scheduler/).
+
+``tutorials/train_libero.py`` then adapts this stack by default (the same
+``from_pretrained`` code as for the real klein), or pass it explicitly::
+
+    python tutorials/train_libero.py --pretrained DIR --vae DIR --text-encoder DIR
+
+Defaults fit about 25 minutes on 2 CPU cores (rendering ~8, VAE 9, DiT 6 min);
+the budgets are flags. A finished stage is reused on the next run.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+import time
+from pathlib import Path
+
+import torch
+
+from nowwam.pocket.build import PocketConfig, build_pocket, default_stack_dir
+from nowwam.pocket.captions import PRETRAIN_SUITES
+from nowwam.pocket.data import RenderConfig
+from nowwam.pocket.t2i import T2IConfig
+from nowwam.pocket.vae import VAEConfig
+
+DEFAULT_CACHE = Path(os.environ.get("NOWWAM_CACHE", Path.home() / ".cache" / "nowwam"))
+#: libero_90 tasks rendered by default: every third one (30 tasks, all its scene types), to fit the time budget.
+DEFAULT_LIBERO90_STRIDE = 3
+
+
+def _positive(kind):
+    def parse(text: str):
+        value = kind(text)
+        if value <= 0:
+            raise argparse.ArgumentTypeError(f"must be > 0, got {text}")
+        return value
+    return parse
+
+
+def parse_args(argv=None) -> argparse.Namespace:
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("--cache", default=str(DEFAULT_CACHE), help="cache root (the stack goes to CACHE/pocket/stack)")
+    p.add_argument("--out", help="write the stack here instead of CACHE/pocket/stack")
+    d = p.add_argument_group("pretraining frames")
+    d.add_argument("--suites", nargs="+", default=list(PRETRAIN_SUITES), choices=list(PRETRAIN_SUITES))
+    d.add_argument("--libero90-stride", type=_positive(int), default=DEFAULT_LIBERO90_STRIDE,
+                   help="render every k-th libero_90 task (1: all 90)")
+    d.add_argument("--task-ids", type=int, nargs="+", help="only these task ids in every suite (quick runs)")
+    d.add_argument("--episodes-per-task", type=_positive(int), default=4, help="init states visited per task")
+    d.add_argument("--frames-per-episode", type=_positive(int), default=6)
+    d.add_argument("--steps-between-frames", type=_positive(int), default=15)
+    d.add_argument("--image-size", type=_positive(int), default=64, help="camera side (the tutorial's default)")
+    d.add_argument("--workers", type=int, default=2, help="simulator processes (0: in this process)")
+    t = p.add_argument_group("training budgets")
+    t.add_argument("--vae-minutes", type=float, default=9.0)
+    t.add_argument("--vae-steps", type=_positive(int), help="stop the VAE after this many steps (also)")
+    t.add_argument("--dit-minutes", type=float, default=6.0)
+    t.add_argument("--dit-steps", type=_positive(int), help="stop the DiT after this many steps (also)")
+    t.add_argument("--threads", type=_positive(int), default=2, help="torch CPU threads")
+    t.add_argument("--seed", type=int, default=0)
+    p.add_argument("--quiet", action="store_true", help="no progress bars")
+    args = p.parse_args(argv)
+    if args.vae_minutes <= 0 and args.vae_steps is None:
+        p.error("--vae-minutes must be > 0 unless --vae-steps is given")
+    if args.dit_minutes <= 0 and args.dit_steps is None:
+        p.error("--dit-minutes must be > 0 unless --dit-steps is given")
+    if args.image_size % 16:
+        p.error(f"--image-size must be a multiple of 16, got {args.image_size}")
+    return args
+
+
+def make_config(args: argparse.Namespace) -> PocketConfig:
+    """The :class:`PocketConfig` of the command line."""
+    render = RenderConfig(suites=tuple(args.suites), task_ids=tuple(args.task_ids) if args.task_ids else None,
+                          libero90_stride=args.libero90_stride, episodes_per_task=args.episodes_per_task,
+                          frames_per_episode=args.frames_per_episode, steps_between_frames=args.steps_between_frames,
+                          image_size=args.image_size, seed=args.seed)
+    return PocketConfig(
+        render=render,
+        vae=VAEConfig(minutes=args.vae_minutes, max_steps=args.vae_steps, seed=args.seed),
+        t2i=T2IConfig(minutes=args.dit_minutes, max_steps=args.dit_steps, seed=args.seed),
+    )
+
+
+def main(argv=None) -> int:
+    args = parse_args(argv)
+    torch.set_num_threads(args.threads)
+    cfg = make_config(args)
+    t0 = time.perf_counter()
+    out = build_pocket(cfg, args.cache, out=args.out, workers=args.workers, progress=not args.quiet)
+    meta = json.loads((out / "pocket.json").read_text())
+    print(f"[pocket] done in {time.perf_counter() - t0:.0f} s: {out}")
+    print(f"[pocket]   VAE held-out PSNR {meta['vae']['psnr_held_out']:.2f} dB "
+          f"(random init {meta['vae']['psnr_initial']:.2f}, mean image {meta['vae']['psnr_mean_image']:.2f})")
+    print(f"[pocket]   DiT held-out flow loss {meta['dit']['held_out_loss_initial']:.4f} -> "
+          f"{meta['dit']['held_out_loss_best']:.4f}")
+    print(f"[pocket]   images: {out / 'reconstructions.png'}, {out / 'samples.png'}")
+    if args.out is None or Path(args.out) == default_stack_dir(args.cache):
+        print("[pocket] tutorials/train_libero.py now adapts this stack by default")
+    else:
+        print(f"[pocket] use it with: python tutorials/train_libero.py --pretrained {out} --vae {out} --text-encoder {out}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
