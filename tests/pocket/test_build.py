@@ -1,0 +1,114 @@
+"""The pocket stack round-trips through the loaders a user points at the real FLUX.2 klein."""
+import importlib.util
+import sys
+from pathlib import Path
+
+import pytest
+import torch
+
+from nowwam.modules.encoders import Flux2LatentEncoder
+from nowwam.pocket.build import (
+    BUILD_COMMAND,
+    TINY_TEXT,
+    _text_encoder,
+    default_stack_dir,
+    find_pocket_stack,
+    pocket_weights_tag,
+    save_stack,
+)
+from nowwam.pocket.t2i import T2IConfig, make_transformer
+from nowwam.pocket.vae import VAEConfig, make_vae, set_latent_stats
+from nowwam.training.bundle import EncoderSpec
+
+from tests.pocket.test_vae import SMALL, smooth_images
+
+ROOT = Path(__file__).resolve().parents[2]
+
+
+def write_stack(cache: Path, seed: int = 0) -> tuple[Path, object, object, object]:
+    vae = make_vae(VAEConfig(**SMALL, seed=seed), sample_size=32)
+    set_latent_stats(vae, smooth_images(4))
+    text_enc = _text_encoder()
+    transformer = make_transformer(T2IConfig(num_attention_heads=2, seed=seed), in_channels=128,
+                                   text_dim=text_enc.embed_dim)
+    meta = {"format": 1, "fingerprint": f"test{seed}", "image_size": 32,
+            "text_hidden_layers": list(TINY_TEXT["hidden_layers"]), "text_max_length": TINY_TEXT["max_length"],
+            "vae": {"psnr_held_out": 20.0}}
+    folder = default_stack_dir(cache)
+    save_stack(folder, vae, transformer, text_enc, meta)
+    return folder, vae, transformer, text_enc
+
+
+def test_stack_loads_through_the_user_facing_from_pretrained_paths(tmp_path):
+    from diffusers import Flux2KleinPipeline
+
+    from nowwam.training import build_model
+    from nowwam.training.config import ModelConfig
+
+    folder, vae, transformer, text_enc = write_stack(tmp_path)
+    assert {p.name for p in folder.iterdir()} >= {"model_index.json", "transformer", "vae", "text_encoder",
+                                                   "tokenizer", "scheduler", "pocket.json"}
+    # what train_libero.py builds from --vae / --text-encoder
+    spec = EncoderSpec(backbone="flux2", image_size=32, vae=str(folder), text_encoder=str(folder),
+                       text_hidden_layers=tuple(TINY_TEXT["hidden_layers"]), text_max_length=TINY_TEXT["max_length"])
+    image_enc, loaded_text = spec.build()
+    assert torch.equal(image_enc.vae.bn.running_mean, vae.bn.running_mean)  # data statistics survive the round trip
+    pixels = smooth_images(2).float() / 127.5 - 1
+    assert torch.allclose(image_enc.encode(pixels), Flux2LatentEncoder(vae.eval()).encode(pixels), atol=1e-6)
+    words = ["put the ketchup in the basket", "put the butter in the basket"]
+    (a, ma), (b, mb) = loaded_text.encode(words), text_enc.encode(words)
+    assert torch.equal(ma, mb) and torch.allclose(a, b, atol=1e-6) and loaded_text.max_length == 32
+    # what --pretrained builds (Flux2Backbone.from_pretrained, pipeline layout)
+    model = build_model(ModelConfig(backbone="flux2", pretrained=str(folder), chunk_size=4, expert_width=32))
+    for name, p in transformer.state_dict().items():
+        assert torch.equal(model.backbone.transformer.state_dict()[name], p), name
+    # and diffusers' own pipeline runs on it
+    pipe = Flux2KleinPipeline.from_pretrained(folder)
+    out = pipe(prompt="put the ketchup in the basket", height=32, width=64, num_inference_steps=2,
+               text_encoder_out_layers=tuple(TINY_TEXT["hidden_layers"]), max_sequence_length=32, output_type="pt")
+    assert out.images.shape == (1, 3, 32, 64)
+
+
+def test_rebuilding_the_stack_changes_the_latent_cache_tag(tmp_path):
+    assert find_pocket_stack(tmp_path) is None and pocket_weights_tag(None) == ""
+    folder, *_ = write_stack(tmp_path, seed=0)
+    found = find_pocket_stack(tmp_path)
+    assert found is not None and found[0] == folder
+    tag = pocket_weights_tag(folder)
+    write_stack(tmp_path, seed=1)  # replaced in place
+    assert tag.startswith("@") and pocket_weights_tag(folder) not in ("", tag)
+    assert not folder.with_name(folder.name + ".partial").exists()
+
+
+def _train_libero():
+    spec = importlib.util.spec_from_file_location("train_libero_under_test", ROOT / "tutorials" / "train_libero.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def _args(module, monkeypatch, *argv):
+    monkeypatch.setattr(sys, "argv", ["train_libero.py", *argv])
+    return module.parse_args()[0]
+
+
+def test_train_libero_uses_the_stack_by_default_and_says_when_it_falls_back(tmp_path, monkeypatch, capsys):
+    module = _train_libero()
+    args = _args(module, monkeypatch, "--cache", str(tmp_path), "--image-size", "32")
+    assert module.use_pocket_stack(args) is None and args.pretrained is None
+    said = capsys.readouterr().out
+    assert "RANDOM weights" in said and BUILD_COMMAND in said and f"--cache {tmp_path}" in said
+
+    folder, *_ = write_stack(tmp_path)
+    args = _args(module, monkeypatch, "--cache", str(tmp_path), "--image-size", "32")
+    meta = module.use_pocket_stack(args)
+    assert meta is not None and args.pretrained == args.vae == args.text_encoder == str(folder)
+    assert "adapting the pocket-pretrained" in capsys.readouterr().out
+    spec = module.encoder_spec(args, "flux2", meta)
+    assert spec.text_hidden_layers == (1, 2, 3) and spec.text_max_length == 32
+
+    # explicit weights, --no-pocket, or another resolution leave it alone
+    for argv in (["--no-pocket"], ["--image-size", "64"], ["--vae", str(folder)]):
+        args = _args(module, monkeypatch, "--cache", str(tmp_path), *(["--image-size", "32"] if "--image-size" not in argv else []), *argv)
+        module.use_pocket_stack(args)
+        assert args.pretrained is None, argv
