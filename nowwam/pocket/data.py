@@ -8,9 +8,11 @@ caption of a frame is its task's instruction.
 
 The frames are rendered by worker processes (one simulator each), one task per
 job, and every finished task is written to its own ``.npz`` at once, so an
-interrupted run resumes at the first missing task. The folder is chosen by the
-fingerprint of the :class:`RenderConfig` and ``dataset.json`` is written last:
-an existing ``dataset.json`` means the set is complete.
+interrupted run resumes at the first missing task. Task files are keyed by the
+per-task settings (so sets with other task lists share them); a frame set's
+folder is keyed by the fingerprint of the whole :class:`RenderConfig` and its
+``dataset.json`` is written last: an existing ``dataset.json`` means the set is
+complete.
 """
 from __future__ import annotations
 
@@ -82,6 +84,19 @@ class RenderConfig:
             False
         """
         blob = json.dumps({"format": _FORMAT, **asdict(self)}, sort_keys=True, default=list)
+        return hashlib.sha256(blob.encode()).hexdigest()[:12]
+
+    def task_fingerprint(self) -> str:
+        """Hash of what one task's frames depend on (not which tasks are in the set).
+
+        Frame sets that differ only in their task lists share rendered tasks.
+
+        Examples:
+            >>> RenderConfig(suites=("libero_goal",)).task_fingerprint() == RenderConfig().task_fingerprint()
+            True
+        """
+        per_task = {k: v for k, v in asdict(self).items() if k not in ("suites", "task_ids", "libero90_stride")}
+        blob = json.dumps({"format": _FORMAT, **per_task}, sort_keys=True, default=list)
         return hashlib.sha256(blob.encode()).hexdigest()[:12]
 
 
@@ -182,12 +197,12 @@ def render_task(job: tuple[str, int, dict]) -> dict:
             "modes": modes, "seconds": time.time() - t0}
 
 
-def _task_file(folder: Path, suite: str, task_id: int) -> Path:
-    return folder / "tasks" / f"{suite}_{task_id:03d}.npz"
+def _task_file(tasks_dir: Path, suite: str, task_id: int) -> Path:
+    return tasks_dir / f"{suite}_{task_id:03d}.npz"
 
 
-def _save_task(folder: Path, result: dict) -> None:
-    path = _task_file(folder, result["suite"], result["task_id"])
+def _save_task(tasks_dir: Path, result: dict) -> None:
+    path = _task_file(tasks_dir, result["suite"], result["task_id"])
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_suffix(".tmp.npz")
     np.savez(tmp, agent=result["agent"], wrist=result["wrist"], episode=result["episode"],
@@ -213,7 +228,10 @@ def _jobs(cfg: RenderConfig) -> list[tuple[str, int]]:
 
 
 def render_frames(cfg: RenderConfig, root: str | os.PathLike, *, workers: int = 2, progress: bool = True) -> Path:
-    """Render (or reuse) the frames of ``cfg`` under ``root/<fingerprint>``; returns that folder.
+    """Render (or reuse) the frames of ``cfg``; returns the frame-set folder ``root/frames_<fingerprint>``.
+
+    Rendered tasks are kept in ``root/tasks_<task fingerprint>`` and shared by
+    every frame set with the same per-task settings.
 
     Args:
         cfg: what to render.
@@ -226,10 +244,12 @@ def render_frames(cfg: RenderConfig, root: str | os.PathLike, *, workers: int = 
     folder = Path(root) / f"frames_{cfg.fingerprint()}"
     if (folder / _MANIFEST).exists():
         return folder
+    tasks_dir = Path(root) / f"tasks_{cfg.task_fingerprint()}"
     folder.mkdir(parents=True, exist_ok=True)
+    tasks_dir.mkdir(parents=True, exist_ok=True)
     (folder / "config.json").write_text(json.dumps(asdict(cfg), indent=1, default=list))
     jobs = _jobs(cfg)
-    todo = [j for j in jobs if not _task_file(folder, *j).exists()]
+    todo = [j for j in jobs if not _task_file(tasks_dir, *j).exists()]
     cfg_dict = asdict(cfg)
     bar = tqdm(total=len(jobs), initial=len(jobs) - len(todo), desc="[pocket] render tasks", unit="task",
                disable=not progress, dynamic_ncols=True)
@@ -239,16 +259,17 @@ def render_frames(cfg: RenderConfig, root: str | os.PathLike, *, workers: int = 
         # spawn: a forked MuJoCo/EGL context is not safe to reuse
         with mp.get_context("spawn").Pool(min(workers, len(payload)), maxtasksperchild=8) as pool:
             for result in pool.imap_unordered(render_task, payload):
-                _save_task(folder, result)
+                _save_task(tasks_dir, result)
                 bar.update(1)
                 bar.set_postfix_str(f"{result['suite']} {result['task_id']}", refresh=False)
     else:
         for job in payload:
-            _save_task(folder, render_task(job))
+            _save_task(tasks_dir, render_task(job))
             bar.update(1)
     bar.close()
-    frames = sum(int(np.load(_task_file(folder, *j))["episode"].shape[0]) for j in jobs)
-    manifest = {"format": _FORMAT, "fingerprint": cfg.fingerprint(), "tasks": [list(j) for j in jobs],
+    frames = sum(int(np.load(_task_file(tasks_dir, *j))["episode"].shape[0]) for j in jobs)
+    manifest = {"format": _FORMAT, "fingerprint": cfg.fingerprint(), "tasks_dir": tasks_dir.name,
+                "tasks": [list(j) for j in jobs],
                 "frames": frames, "render_seconds": round(time.time() - t0, 1)}
     tmp = folder / (_MANIFEST + ".tmp")
     tmp.write_text(json.dumps(manifest, indent=1))
@@ -263,9 +284,10 @@ def load_frames(folder: str | os.PathLike) -> PocketFrames:
     if not manifest_path.exists():
         raise FileNotFoundError(f"{folder} is not a complete pocket frame set (no {_MANIFEST}); render it first.")
     manifest = json.loads(manifest_path.read_text())
+    tasks_dir = folder.parent / manifest["tasks_dir"]
     images, task_index, episode, instructions, tasks = [], [], [], [], []
     for k, (suite, task_id) in enumerate(manifest["tasks"]):
-        with np.load(_task_file(folder, suite, task_id)) as z:
+        with np.load(_task_file(tasks_dir, suite, task_id)) as z:
             meta = json.loads(str(z["meta"]))
             both = np.concatenate([z["agent"], z["wrist"]], axis=2)  # [n, S, 2S, 3]
             images.append(torch.from_numpy(both).permute(0, 3, 1, 2).contiguous())

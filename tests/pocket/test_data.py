@@ -46,9 +46,9 @@ def test_render_two_tasks_then_build_a_tiny_stack(tmp_path):
     meta = json.loads((folder / "dataset.json").read_text())
     assert meta["frames"] == 6 and meta["fingerprint"] == render.fingerprint()
     # cached: a second call renders nothing
-    stamp = (folder / "tasks" / "libero_object_000.npz").stat().st_mtime_ns
+    stamp = (folder.parent / meta["tasks_dir"] / "libero_object_000.npz").stat().st_mtime_ns
     assert render_frames(render, tmp_path / "cache" / "pocket", workers=2, progress=False) == folder
-    assert (folder / "tasks" / "libero_object_000.npz").stat().st_mtime_ns == stamp
+    assert (folder.parent / meta["tasks_dir"] / "libero_object_000.npz").stat().st_mtime_ns == stamp
 
     # the whole build on those frames, with step budgets
     cfg = PocketConfig(render=render, vae=VAEConfig(minutes=0, max_steps=3, batch_size=4),
