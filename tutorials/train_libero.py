@@ -5,10 +5,12 @@ With no arguments this runs the *embedded default*, offline, on a CPU:
 1. scripted pick-and-place demonstrations of one LIBERO task are generated in the
    real simulator (once; cached under ``--cache``),
 2. they are read back as a LeRobot dataset into a memory-mapped replay buffer,
-3. VAE latents and text features are precomputed once with tiny random
-   FLUX.2-shaped encoders (cached, verified),
+3. VAE latents and text features are precomputed once (cached, verified) with
+   the pocket-pretrained FLUX.2-shaped stack when it is built
+   (``python tutorials/pretrain_pocket.py``, ~25 min), else with tiny *random*
+   encoders (the script says which),
 4. a tiny FLUX.2-shaped NowWAM is trained (current-frame denoising + action
-   regression, EMA),
+   regression, EMA), adapting the pocket DiT when it is there,
 5. the EMA policy is evaluated for a few episodes in the simulator with chunk
    execution (16 planned, 12 executed) and a success table is printed,
 
