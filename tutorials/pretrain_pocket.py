@@ -19,8 +19,11 @@ downloaded offline, so this builds a pocket-sized one from LIBERO renders:
 
     python tutorials/train_libero.py --pretrained DIR --vae DIR --text-encoder DIR
 
-Defaults fit about 25 minutes on 2 CPU cores (rendering ~8, VAE 9, DiT 6 min);
-the budgets are flags. A finished stage is reused on the next run.
+The training stages stop at wall-clock budgets (``--vae-minutes 9``,
+``--dit-minutes 6``); rendering (70 tasks x 24 two-camera frames by default) is
+fixed-size and is the part that grows on a busy machine -- shrink it with
+``--libero90-stride``, ``--episodes-per-task`` or ``--frames-per-episode``. Every
+finished stage (and every rendered task) is cached and reused on the next run.
 """
 from __future__ import annotations
 
@@ -72,7 +75,8 @@ def parse_args(argv=None) -> argparse.Namespace:
     t.add_argument("--vae-steps", type=_positive(int), help="stop the VAE after this many steps (also)")
     t.add_argument("--dit-minutes", type=float, default=6.0)
     t.add_argument("--dit-steps", type=_positive(int), help="stop the DiT after this many steps (also)")
-    t.add_argument("--threads", type=_positive(int), default=2, help="torch CPU threads")
+    t.add_argument("--threads", type=_positive(int), default=1,
+                   help="torch CPU threads (1: on a shared 2-core machine two threads were ~10x slower per step)")
     t.add_argument("--seed", type=int, default=0)
     p.add_argument("--quiet", action="store_true", help="no progress bars")
     args = p.parse_args(argv)
