@@ -48,13 +48,8 @@ def liberoplus_instructions() -> list[str]:
     """Distinct instructions of the LIBERO-Plus protocol (base tasks and language rewrites)."""
     from nowwam.envs.liberoplus import liberoplus_protocol, task_instruction
 
-    seen: dict[str, None] = {}
-    for task in liberoplus_protocol():
-        if task.category == "language":
-            seen.setdefault(task_instruction(task))
-        else:
-            seen.setdefault(task_instruction(task))
-    return list(seen)
+    # language tasks carry a rewritten instruction; every other category the base task's
+    return list(dict.fromkeys(task_instruction(task) for task in liberoplus_protocol()))
 
 
 def all_instructions() -> list[str]:
