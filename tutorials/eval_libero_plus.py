@@ -11,8 +11,12 @@ The run folder is what ``tutorials/train_libero.py --out`` wrote (``policy.json`
 go to ``<out>/liberoplus_records.jsonl`` (rerunning resumes where it stopped) and
 the per-suite x per-category success table to ``<out>/liberoplus_table.{txt,md,json}``.
 Tasks whose assets are not installed (LIBERO-Plus's extra ``assets.zip``: most
-light and background tasks) are skipped with ``--runnable-only`` (the default)
-and reported.
+light and background tasks) are skipped unless ``--all-tasks`` and reported.
+
+On a cluster, give every job the same arguments plus ``--shard K/N`` (records go
+to ``liberoplus_records.shard-K-of-N.jsonl``), then merge and check them with
+``python -m nowwam.eval merge --results <out>/liberoplus_records.jsonl``
+(see docs/evaluation.md). The exit status is 1 when some episodes errored.
 """
 from __future__ import annotations
 
@@ -20,26 +24,30 @@ import argparse
 import functools
 from pathlib import Path
 
-from nowwam.envs.liberoplus import CATEGORIES, LIBEROPLUS_SUITES, liberoplus_eval_tasks
+from nowwam.envs.liberoplus import CATEGORIES, LIBEROPLUS_SUITES
 from nowwam.envs.sim_hooks import RenderOptions
+from nowwam.eval.cli import int_at_least, parse_max_steps, shard_arg
 from nowwam.eval.runner import evaluate
 from nowwam.eval.table import save_table
+from nowwam.eval.tasks import liberoplus_eval_tasks
 from nowwam.training.bundle import load_policy_bundle
 
 
-def main() -> None:
+def main() -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--run", required=True, help="training run folder (train_libero.py --out)")
-    p.add_argument("--suites", nargs="+", default=list(LIBEROPLUS_SUITES))
-    p.add_argument("--categories", nargs="+", default=list(CATEGORIES))
-    p.add_argument("--per-category", type=int, default=None, help="first N tasks of each category and suite")
+    p.add_argument("--suites", nargs="+", default=list(LIBEROPLUS_SUITES), choices=LIBEROPLUS_SUITES)
+    p.add_argument("--categories", nargs="+", default=list(CATEGORIES), choices=CATEGORIES)
+    p.add_argument("--per-category", type=int_at_least(1), default=None, help="first N tasks of each category and suite")
     p.add_argument("--all-tasks", action="store_true", help="also try tasks whose assets are missing (recorded as errors)")
-    p.add_argument("--workers", type=int, default=0, help="parallel simulator processes")
-    p.add_argument("--max-steps", default="standard", help="'standard', 'authors' or an int")
-    p.add_argument("--render-size", type=int, default=256, help="LIBERO-Plus noise (fog, glass blur) is defined at 256")
+    p.add_argument("--workers", type=int_at_least(0), default=0, help="parallel simulator processes")
+    p.add_argument("--max-steps", type=parse_max_steps, default="standard", help="'standard', 'authors' or an int")
+    p.add_argument("--render-size", type=int_at_least(8), default=256, help="LIBERO-Plus noise (fog, glass blur) is defined at 256")
     p.add_argument("--full-render", action="store_true", help="reflections on (use what the policy was trained with)")
     p.add_argument("--out", default=None, help="default: the run folder")
     p.add_argument("--videos", action="store_true")
+    p.add_argument("--shard", type=shard_arg, default=None, metavar="K/N", help="run the K-th of N blocks of the task list")
+    p.add_argument("--rerun-changed", action="store_true", help="re-run recorded episodes run with other settings")
     args = p.parse_args()
 
     out = Path(args.out or args.run)
@@ -49,9 +57,9 @@ def main() -> None:
     for suite in args.suites:
         for category in args.categories:
             tasks += liberoplus_eval_tasks([suite], [category], runnable_only=not args.all_tasks,
-                                           limit=args.per_category, seed=len(tasks))
+                                           limit=args.per_category)
     print(f"[eval] {len(tasks)} LIBERO-Plus episodes; checkpoint {info['checkpoint']}")
-    max_steps = int(args.max_steps) if str(args.max_steps).isdigit() else args.max_steps
+    max_steps = args.max_steps
     policy_fn = functools.partial(_policy, str(args.run))  # picklable: each worker rebuilds the policy
     records = evaluate(
         tasks,
@@ -64,8 +72,16 @@ def main() -> None:
         execute=12,
         video_dir=out / "liberoplus_videos" if args.videos else None,
         verbose=True,
+        setup={"checkpoint": str(info["checkpoint"])},
+        rerun_changed=args.rerun_changed,
+        shard=args.shard,
     )
-    save_table(records, out, name="liberoplus_table")
+    name = "liberoplus_table" if args.shard is None else f"liberoplus_table.shard-{args.shard[0]}-of-{args.shard[1]}"
+    save_table(records, out, name=name)
+    errors = sum(1 for r in records if r.get("error"))
+    if errors:
+        print(f"[eval] {errors} of {len(records)} episodes errored (see their 'error' field)")
+    return 1 if errors else 0
 
 
 def _policy(run: str):
@@ -73,4 +89,4 @@ def _policy(run: str):
 
 
 if __name__ == "__main__":
-    main()
+    raise SystemExit(main())

@@ -103,19 +103,31 @@ def make_config(args, overrides):
     return apply_overrides(cfg, overrides)
 
 
+def demo_attempt_states(args) -> list[int]:
+    """Init states the scripted demonstrations may use: the tail of LIBERO's 50, disjoint from evaluation's head."""
+    from nowwam.demos.generate import NUM_INIT_STATES, tail_init_states
+
+    attempts = min(2 * args.demos + 3, NUM_INIT_STATES - args.eval_episodes)
+    if attempts < args.demos:
+        raise SystemExit(f"--demos {args.demos} + --eval-episodes {args.eval_episodes} do not fit in LIBERO's "
+                         f"{NUM_INIT_STATES} init states without overlap")
+    return tail_init_states(attempts)
+
+
 def scripted_dataset(args) -> Path:
     """Generate (once) and return the folder of scripted LeRobot demonstrations."""
     from nowwam.demos.generate import generate_demos
 
+    states = demo_attempt_states(args)
     tag = f"{args.suite}_t{'-'.join(map(str, args.tasks))}_n{args.demos}_s{args.image_size}"
-    tag += "_full" if args.full_render else "_fast"
+    tag += ("_full" if args.full_render else "_fast") + f"_init{states[-1]}-{states[0]}"
     folder = Path(args.cache) / "demos" / tag
     done = folder / "generation_report.json"
     if done.exists() and (folder / "meta" / "info.json").exists():
         print(f"[data] reusing scripted demonstrations in {folder}")
         return folder
     print(f"[data] generating {args.demos} scripted demonstrations per task of {args.suite} {args.tasks} -> {folder}")
-    report = generate_demos(args.suite, args.tasks, args.demos, folder, image_size=args.image_size,
+    report = generate_demos(args.suite, args.tasks, args.demos, folder, image_size=args.image_size, init_states=states,
                             fast_render=not args.full_render, mode="overwrite", verbose=True)
     print(report.summary())
     return folder
@@ -148,6 +160,9 @@ def main() -> None:
     else:
         folder = scripted_dataset(args)
         ds = load_lerobot(folder, frames_root / folder.name, chunk_size=cfg.model.chunk_size)
+        from nowwam.demos.generate import demo_init_states
+
+        args.train_init_states = demo_init_states(folder)  # recorded in the run and checked by the evaluation
     print(f"[data] {len(ds)} frames, {len(ds.tasks)} task(s): {ds.tasks}")
 
     # 3. cached latents and text features (re-used on the next run, rebuilt if the encoder changes)
@@ -232,6 +247,12 @@ def evaluate_policy(args, model, image_enc, text_enc, normalizer, out: Path, epi
     actor = NowWAMActor(model, normalizer=normalizer, generator=torch.Generator().manual_seed(0))
     policy = make_nowwam_policy(actor, LatentEncoderModule(image_enc, size=args.image_size), TextEncoderModule(text_enc))
     tasks = libero_tasks([args.suite], task_ids=args.tasks, episodes=episodes or args.eval_episodes, seed=1000)
+    train_states = getattr(args, "train_init_states", None)
+    (out / "init_states.json").write_text(json.dumps({
+        "demonstrations": train_states,  # None: not scripted here (--dataset / --hdf5), unknown
+        "evaluation": {f"{t.suite}/{t.task_id}": sorted(x.episode for x in tasks if x.task_id == t.task_id)
+                       for t in tasks},
+    }, indent=1))
     max_steps = int(args.max_steps) if str(args.max_steps).isdigit() else args.max_steps
     print(f"[eval] {len(tasks)} episodes of {args.suite} {args.tasks} in the simulator")
     records = evaluate(
@@ -244,6 +265,7 @@ def evaluate_policy(args, model, image_enc, text_enc, normalizer, out: Path, epi
         execute=12,
         video_dir=out / "videos",
         verbose=True,
+        train_init_states=train_states,  # warns if an evaluation episode starts from a demonstration's state
     )
     save_table(records, out)
     ok = sum(bool(r.get("success")) for r in records)

@@ -30,7 +30,12 @@ CLI::
 
     python -m nowwam.demos.generate --suite libero_object --tasks 0 1 --episodes 5 --out DIR
 
-A ``generation_report.json`` next to ``meta/`` records attempts and successes per task.
+A ``generation_report.json`` next to ``meta/`` records attempts, successes and
+the init state of every kept episode per task (:func:`demo_init_states` reads
+them back). Keep demonstrations and evaluation on disjoint init states, as
+LIBERO's protocol expects: ``init_states=tail_init_states(n)`` takes the
+demonstrations from the tail of the 50 stored states while
+:func:`nowwam.eval.libero_tasks` evaluates on the head.
 """
 from __future__ import annotations
 
@@ -47,7 +52,47 @@ import numpy as np
 
 from nowwam.demos.scripted_expert import ExpertConfig, Phase, PickPlaceExpert
 
-__all__ = ["TaskSpec", "EpisodeResult", "GenerationReport", "LiberoTask", "run_episode", "generate_demos", "main"]
+__all__ = [
+    "TaskSpec",
+    "EpisodeResult",
+    "GenerationReport",
+    "LiberoTask",
+    "demo_init_states",
+    "run_episode",
+    "generate_demos",
+    "main",
+    "tail_init_states",
+]
+
+#: Init states LIBERO stores per task.
+NUM_INIT_STATES = 50
+
+
+def tail_init_states(count: int, num_states: int = NUM_INIT_STATES) -> list[int]:
+    """The last ``count`` init states, from the end: the demonstration side of a head/tail split.
+
+    Examples:
+        >>> tail_init_states(3)
+        [49, 48, 47]
+    """
+    if not 1 <= count <= num_states:
+        raise ValueError(f"count must be in 1..{num_states}, got {count}")
+    return list(range(num_states - 1, num_states - 1 - count, -1))
+
+
+def demo_init_states(dataset: str | os.PathLike) -> dict[str, list[int]]:
+    """``{"suite/task_id": init states of the kept episodes}`` from a dataset's ``generation_report.json``.
+
+    This is what :func:`nowwam.eval.evaluate` takes as ``train_init_states=``
+    to warn when an evaluation reuses a training state.
+    """
+    path = Path(dataset)
+    path = path / "generation_report.json" if path.is_dir() else path
+    tasks = json.loads(path.read_text()).get("tasks", [])
+    out: dict[str, list[int]] = {}
+    for task in tasks:
+        out.setdefault(f"{task['suite']}/{task['task_id']}", []).extend(int(s) for s in task.get("init_states", []))
+    return {k: sorted(set(v)) for k, v in out.items()}
 
 #: LIBERO's control frequency (Hz): one action per 50 ms.
 CONTROL_FREQ = 20
@@ -268,6 +313,7 @@ def generate_demos(
     frame_stride: int = 1,
     max_attempts: int | None = None,
     init_offset: int = 0,
+    init_states: Sequence[int] | None = None,
     max_steps: int = 400,
     settle_steps: int = 10,
     video: bool = False,
@@ -289,7 +335,10 @@ def generate_demos(
         frame_stride: store every k-th control step.
         max_attempts: attempts per task (default ``2 * episodes + 3``); each uses
             the next init state.
-        init_offset: first init state.
+        init_offset: first init state (attempts use ``init_offset``, ``init_offset + 1``, ...).
+        init_states: the init states to attempt, in order (overrides
+            ``init_offset``; ``max_attempts`` defaults to their number). Use
+            :func:`tail_init_states` to keep the head of the 50 for evaluation.
         max_steps: control-step limit per attempt.
         settle_steps: no-op steps after the init state (not recorded).
         video: store cameras as MP4 instead of PNG-in-parquet.
@@ -309,6 +358,11 @@ def generate_demos(
         raise ValueError(f"episodes must be >= 1, got {episodes}")
     if image_size < 8:
         raise ValueError(f"image_size must be >= 8, got {image_size}")
+    if init_states is not None:
+        init_states = [int(s) for s in init_states]
+        if not init_states or any(s < 0 for s in init_states):
+            raise ValueError(f"init_states must be a non-empty list of indices >= 0, got {init_states}")
+        max_attempts = len(init_states) if max_attempts is None else min(int(max_attempts), len(init_states))
     max_attempts = 2 * episodes + 3 if max_attempts is None else int(max_attempts)
     fps = CONTROL_FREQ / frame_stride if fps is None else float(fps)
     out = Path(out)
@@ -330,7 +384,7 @@ def generate_demos(
             for attempt in range(max_attempts):
                 if entry["successes"] >= episodes:
                     break
-                init = init_offset + attempt
+                init = init_states[attempt] if init_states is not None else init_offset + attempt
                 cfg = ExpertConfig(noise=noise, seed=seed + 1000 * int(task_id) + init)
                 entry["attempts"] += 1
                 res = run_episode(task, init, expert_config=cfg, record=True, image_size=image_size, frame_stride=frame_stride)
@@ -366,6 +420,8 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--frame-stride", type=int, default=1, help="store every k-th control step")
     p.add_argument("--max-attempts", type=int, default=None)
     p.add_argument("--init-offset", type=int, default=0)
+    p.add_argument("--init-states", type=int, nargs="+", default=None,
+                   help="init states to attempt, in order (e.g. the tail 49 48 ... so evaluation keeps the head)")
     p.add_argument("--max-steps", type=int, default=400)
     p.add_argument("--settle-steps", type=int, default=10)
     p.add_argument("--video", action="store_true", help="store cameras as MP4")
@@ -382,7 +438,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     args = _parser().parse_args(argv)
     report = generate_demos(
         args.suite, args.tasks, args.episodes, args.out, image_size=args.image_size, frame_stride=args.frame_stride,
-        max_attempts=args.max_attempts, init_offset=args.init_offset, max_steps=args.max_steps,
+        max_attempts=args.max_attempts, init_offset=args.init_offset, init_states=args.init_states, max_steps=args.max_steps,
         settle_steps=args.settle_steps, video=args.video, mode=args.mode, fps=args.fps,
         fast_render=args.fast_render, noise=args.noise, seed=args.seed,
     )

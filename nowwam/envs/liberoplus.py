@@ -38,6 +38,7 @@ Pitfalls handled here (each has a test):
 """
 from __future__ import annotations
 
+import difflib
 import functools
 import hashlib
 import importlib.util
@@ -67,7 +68,6 @@ __all__ = [
     "LiberoPlusTask",
     "classify_task_name",
     "configure_liberoplus_assets",
-    "liberoplus_eval_tasks",
     "liberoplus_protocol",
     "make_liberoplus_env",
     "missing_assets",
@@ -337,26 +337,62 @@ def configure_liberoplus_assets(assets: str | os.PathLike | None = None) -> Path
     return root
 
 
+_SCENE_FIELDS = {
+    "scene_xml": re.compile(r"[\"']scene_xml[\"']\s*:\s*[\"']([^\"']+)[\"']"),
+    # the arena swaps its floor / wall texture files for these styles (arenas/style.py)
+    "floor_style": re.compile(r"[\"']floor_style[\"']\s*:\s*[\"']([^\"']+)[\"']"),
+    "wall_style": re.compile(r"[\"']wall_style[\"']\s*:\s*[\"']([^\"']+)[\"']"),
+}
+
+
 @functools.lru_cache(maxsize=None)
-def _scene_xml_by_problem() -> dict[str, str]:
-    # problem class -> scene_xml, read from the problem modules' source
-    mapping: dict[str, str] = {}
+def _scene_by_problem() -> dict[str, dict[str, str]]:
+    # problem class -> {scene_xml, floor_style, wall_style}, read from the problem modules' source;
+    # a field a class does not set comes from its nearest parent that does (as the kwargs defaults do)
+    own: dict[str, dict[str, str]] = {}
     parents: dict[str, str] = {}
     for path in sorted((_package_root() / "envs" / "problems").glob("*.py")):
         source = path.read_text()
         for match in re.finditer(r"^class (\w+)\(([\w.]+)\):(.*?)(?=^class |\Z)", source, re.S | re.M):
             name, parent, body = match.groups()
             parents[name] = parent
-            xml = re.search(r"[\"']scene_xml[\"']\s*:\s*[\"']([^\"']+)[\"']", body)
-            if xml:
-                mapping[name] = xml.group(1)
-    for name, parent in parents.items():
-        seen = name
-        while seen not in mapping and seen in parents:
-            seen = parents[seen]
-        if seen in mapping:
-            mapping.setdefault(name, mapping[seen])
-    return {k.lower(): v for k, v in mapping.items()}
+            own[name] = {f: m.group(1) for f, pattern in _SCENE_FIELDS.items() if (m := pattern.search(body))}
+    resolved: dict[str, dict[str, str]] = {}
+    for name in own:
+        fields: dict[str, str] = {}
+        seen, chain = name, set()
+        while seen in own and seen not in chain:
+            chain.add(seen)
+            for key, value in own[seen].items():
+                fields.setdefault(key, value)
+            seen = parents.get(seen)
+        resolved[name.lower()] = fields
+    return resolved
+
+
+def _style_textures(scene_xml: Path, fields: dict[str, str]) -> list[str]:
+    # the arena replaces the file name of the scene's `texplane` / `tex-wall` textures by the style's file
+    from liberoplus.liberoplus.envs.arenas.style import STYLE_MAPPING
+
+    if not any(f in fields for f in ("floor_style", "wall_style")) or not scene_xml.is_file():
+        return []
+    tree = ET.parse(scene_xml)
+    missing = []
+    for field_name, kind, texture in (("floor_style", "floor", "texplane"), ("wall_style", "wall", "tex-wall")):
+        style = fields.get(field_name)
+        if style is None:
+            continue
+        filename = STYLE_MAPPING[kind].get(style)
+        if filename is None:
+            missing.append(f"<unknown LIBERO-Plus {kind} style {style!r}>")
+            continue
+        element = tree.find(f".//texture[@name='{texture}']")
+        folder = (scene_xml.parent / element.get("file")).parent if element is not None and element.get("file") else (
+            scene_xml.parent.parent / "textures")
+        path = folder / filename
+        if not path.exists():
+            missing.append(str(path.resolve()))
+    return missing
 
 
 def _bddl_info(path: Path) -> tuple[str, list[str]]:
@@ -428,17 +464,20 @@ def missing_assets(task: LiberoPlusTask, assets: str | os.PathLike | None = None
     """Asset files ``task`` needs that are not under the asset root (empty: runnable).
 
     Checks the scene XML of the task's problem class (and the files it
-    references) and the XML (and referenced meshes / textures) of every object
-    in its BDDL file.
+    references), the floor / wall texture files its scene style swaps in (set in
+    code by the problem class, e.g. ``floor_style="CarbonFiber001_COL_6K"``), and
+    the XML (and referenced meshes / textures) of every object in its BDDL file.
     """
     root = configure_liberoplus_assets(assets)
     bddl = task.bddl_file if task.bddl_file.exists() else task.base_bddl_file
     problem, categories = _bddl_info(bddl)
     seen: set[Path] = set()
     missing: list[str] = []
-    scene = _scene_xml_by_problem().get(problem.lower())
+    fields = _scene_by_problem().get(problem.lower(), {})
+    scene = fields.get("scene_xml")
     if scene is not None:
         missing += _xml_missing_files(root / scene, seen)
+        missing += _style_textures(root / scene, fields)
     shim = Path.home() / ".cache" / "nowwam" / "liberoplus" / hashlib.sha1(str(root).encode()).hexdigest()[:12]
     for category in categories:
         xml = _object_xml(category)
@@ -515,13 +554,23 @@ def _noise_postprocess(raw_env):
 def _resolve(suite: str, task: str | int | LiberoPlusTask) -> LiberoPlusTask:
     if isinstance(task, LiberoPlusTask):
         return task
+    if suite not in LIBEROPLUS_SUITES:
+        close = difflib.get_close_matches(str(suite), LIBEROPLUS_SUITES, n=1)
+        hint = f"; did you mean {close[0]!r}?" if close else ""
+        raise ValueError(f"unknown LIBERO-Plus suite {suite!r}{hint} (suites: {', '.join(LIBEROPLUS_SUITES)})")
     names = _task_map()[suite]
-    if isinstance(task, int):
-        index = task
-    else:
+    if isinstance(task, (int, np.integer)) and not isinstance(task, bool):
+        index = int(task)
+        if not 0 <= index < len(names):
+            raise ValueError(f"LIBERO-Plus task index {index} out of range for {suite} (0..{len(names) - 1})")
+    elif isinstance(task, str):
         if task not in names:
-            raise ValueError(f"{task!r} is not a LIBERO-Plus task of {suite}")
+            close = difflib.get_close_matches(task, names, n=1)
+            hint = f"; did you mean {close[0]!r}?" if close else ""
+            raise ValueError(f"{task!r} is not a LIBERO-Plus task of {suite}{hint}")
         index = names.index(task)
+    else:
+        raise TypeError(f"task must be a task name, an index or a LiberoPlusTask, got {type(task).__name__}")
     name = names[index]
     category, base, params = classify_task_name(name)
     return LiberoPlusTask(suite, index, name, category, base, params)
@@ -624,26 +673,3 @@ def make_liberoplus_env(
         base, image_size=image_size, wrist=wrist, side_by_side=side_by_side,
         pixel_transforms=pixel_transforms, transforms=transforms, seed=seed,
     )
-
-
-def liberoplus_eval_tasks(
-    suites: Iterable[str] | None = None,
-    categories: Iterable[str] | None = None,
-    *,
-    runnable_only: bool = False,
-    limit: int | None = None,
-    seed: int = 0,
-    assets: str | os.PathLike | None = None,
-):
-    """LIBERO-Plus protocol as :class:`~nowwam.eval.EvalTask` episodes (1 trial per task)."""
-    from nowwam.eval.tasks import EvalTask
-
-    tasks = liberoplus_protocol(suites, categories)
-    if runnable_only:
-        tasks, _ = runnable_tasks(tasks, assets)
-    if limit is not None:
-        tasks = tasks[:limit]
-    return [
-        EvalTask(t.suite, t.index, benchmark="liberoplus", name=t.name, category=t.category, episode=0, seed=seed + i)
-        for i, t in enumerate(tasks)
-    ]

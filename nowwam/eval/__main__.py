@@ -3,26 +3,43 @@
 Runs (or resumes) an evaluation and prints / saves the success table.
 ``--policy`` takes ``zero``, ``random`` or ``module:factory`` (a zero-argument
 callable returning a TensorDict policy); ``--env-fn`` takes ``module:function``.
+Every argument is checked before anything runs. ``--shard K/N`` runs one block
+of the task list; ``python -m nowwam.eval merge --results out/r.jsonl`` then
+checks that the shards cover every episode exactly once and writes the table.
+
+Exit status: 0 all episodes completed; 1 some episodes errored (the table
+shows them apart); 2 bad arguments, a changed setup, or an incomplete merge;
+3 a worker could not start.
 """
 from __future__ import annotations
 
 import argparse
 import importlib
+import sys
 from pathlib import Path
 
+from nowwam.eval.cli import int_at_least, parse_max_steps, positive_float, shard_arg
 from nowwam.eval.policies import ConstantChunkPolicy, RandomChunkPolicy
-from nowwam.eval.runner import evaluate
+from nowwam.eval.runner import WorkerStartupError, evaluate
+from nowwam.eval.setup import SetupMismatchError
+from nowwam.eval.shard import IncompleteEvaluationError, merge_shards
 from nowwam.eval.table import save_table
-from nowwam.eval.tasks import libero_tasks, make_task_env
+from nowwam.eval.tasks import LIBERO_INIT_STATES, LIBERO_SUITES, libero_tasks, liberoplus_eval_tasks, make_task_env
 
-__all__ = ["main"]
+__all__ = ["build_parser", "main", "merge_main"]
+
+_LIBEROPLUS_SUITES = ("libero_spatial", "libero_object", "libero_goal", "libero_10")  # nowwam.envs.liberoplus, no import
+_LIBEROPLUS_CATEGORIES = ("camera", "robot", "language", "light", "background", "noise", "layout")
 
 
-def _load(spec: str):
+def _load(spec: str, flag: str):
     module, _, name = spec.partition(":")
     if not name:
-        raise SystemExit(f"expected module:attribute, got {spec!r}")
-    return getattr(importlib.import_module(module), name)
+        raise SystemExit(f"{flag}: expected module:attribute, got {spec!r}")
+    try:
+        return getattr(importlib.import_module(module), name)
+    except (ImportError, AttributeError) as err:
+        raise SystemExit(f"{flag} {spec!r}: {type(err).__name__}: {err}") from None
 
 
 def _policy_fn(spec: str):
@@ -30,38 +47,78 @@ def _policy_fn(spec: str):
         return ConstantChunkPolicy
     if spec == "random":
         return RandomChunkPolicy
-    return _load(spec)
+    return _load(spec, "--policy")
 
 
-def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="python -m nowwam.eval", description=__doc__)
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="python -m nowwam.eval", description=__doc__,
+                                     formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--results", required=True, help="episode log (.jsonl); resumed if it exists")
     parser.add_argument("--table-dir", default=None, help="where to save the success table (default: next to --results)")
     parser.add_argument("--benchmark", choices=["libero", "liberoplus"], default="libero")
     parser.add_argument("--suites", nargs="+", default=["libero_spatial", "libero_object", "libero_goal", "libero_10"])
-    parser.add_argument("--task-ids", nargs="*", type=int, default=None)
-    parser.add_argument("--episodes", type=int, default=50, help="LIBERO init states per task")
+    parser.add_argument("--task-ids", nargs="*", type=int_at_least(0), default=None, help="LIBERO task ids")
+    parser.add_argument("--episodes", type=int_at_least(1, LIBERO_INIT_STATES), default=50,
+                        help="LIBERO init states per task (the first N of 50)")
+    parser.add_argument("--seed", type=int_at_least(0), default=0, help="base seed of the episodes")
     parser.add_argument("--categories", nargs="*", default=None, help="LIBERO-Plus categories to keep")
-    parser.add_argument("--limit", type=int, default=None, help="LIBERO-Plus: first N tasks after filtering")
+    parser.add_argument("--limit", type=int_at_least(1), default=None, help="LIBERO-Plus: first N tasks after filtering")
     parser.add_argument("--runnable-only", action="store_true", help="LIBERO-Plus: skip tasks whose assets are missing")
     parser.add_argument("--policy", default="zero")
     parser.add_argument("--env-fn", default=None)
-    parser.add_argument("--workers", type=int, default=0)
-    parser.add_argument("--chunk-size", type=int, default=16)
-    parser.add_argument("--execute", type=int, default=12)
-    parser.add_argument("--max-steps", default="standard", help="standard | authors | an int")
-    parser.add_argument("--settle-steps", type=int, default=10)
-    parser.add_argument("--image-size", type=int, default=224)
-    parser.add_argument("--render-size", type=int, default=256)
+    parser.add_argument("--workers", type=int_at_least(0), default=0)
+    parser.add_argument("--chunk-size", type=int_at_least(1), default=16)
+    parser.add_argument("--execute", type=int_at_least(1), default=12)
+    parser.add_argument("--max-steps", type=parse_max_steps, default="standard", help="standard | authors | an int")
+    parser.add_argument("--settle-steps", type=int_at_least(0), default=10)
+    parser.add_argument("--image-size", type=int_at_least(8), default=224)
+    parser.add_argument("--render-size", type=int_at_least(8), default=256)
     parser.add_argument("--no-reflections", action="store_true")
     parser.add_argument("--video-dir", default=None)
-    parser.add_argument("--episode-timeout", type=float, default=None)
+    parser.add_argument("--episode-timeout", type=positive_float, default=None)
     parser.add_argument("--retry-errors", action="store_true")
-    args = parser.parse_args(argv)
+    parser.add_argument("--rerun-changed", action="store_true",
+                        help="re-run recorded episodes whose setup (env options, chunking, policy) differs")
+    parser.add_argument("--shard", type=shard_arg, default=None, metavar="K/N",
+                        help="run the K-th of N blocks of the task list (K = 1..N); merge with `merge`")
+    parser.add_argument("--no-progress", action="store_true")
+    return parser
 
-    max_steps = int(args.max_steps) if args.max_steps.isdigit() else args.max_steps
+
+def _check(parser: argparse.ArgumentParser, args: argparse.Namespace) -> None:
+    # values argparse cannot check alone; everything is refused before any episode runs
+    if args.execute > args.chunk_size:
+        parser.error(f"--execute {args.execute} must be <= --chunk-size {args.chunk_size}")
+    known = LIBERO_SUITES if args.benchmark == "libero" else _LIBEROPLUS_SUITES
+    bad = [s for s in args.suites if s not in known]
+    if bad:
+        parser.error(f"--suites: unknown {args.benchmark} suite(s) {bad}; choose from {', '.join(known)}")
+    if args.benchmark == "libero":
+        for flag in ("categories", "limit"):
+            if getattr(args, flag) is not None:
+                parser.error(f"--{flag} applies to --benchmark liberoplus only")
+        if args.task_ids is not None:
+            for suite in args.suites:
+                out = [t for t in args.task_ids if t >= LIBERO_SUITES[suite]]
+                if out:
+                    parser.error(f"--task-ids {out} out of range for {suite} (0..{LIBERO_SUITES[suite] - 1})")
+    else:
+        if args.task_ids is not None:
+            parser.error("--task-ids applies to --benchmark libero; use --categories / --limit for liberoplus")
+        bad = [c for c in args.categories or () if c.lower() not in _LIBEROPLUS_CATEGORIES]
+        if bad:
+            parser.error(f"--categories: unknown {bad}; choose from {', '.join(_LIBEROPLUS_CATEGORIES)}")
+
+
+def main(argv: list[str] | None = None) -> int:
+    argv = list(sys.argv[1:] if argv is None else argv)
+    if argv[:1] == ["merge"]:
+        return merge_main(argv[1:])
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    _check(parser, args)
     env_options = {
-        "max_steps": max_steps,
+        "max_steps": args.max_steps,
         "settle_steps": args.settle_steps,
         "image_size": args.image_size,
         "render_size": args.render_size,
@@ -70,31 +127,70 @@ def main(argv: list[str] | None = None) -> int:
         from nowwam.envs.sim_hooks import RenderOptions
 
         env_options["render"] = RenderOptions(reflections=False)
+    policy_fn = _policy_fn(args.policy)
+    env_fn = _load(args.env_fn, "--env-fn") if args.env_fn else make_task_env
     if args.benchmark == "libero":
-        tasks = libero_tasks(args.suites, task_ids=args.task_ids, episodes=args.episodes)
+        tasks = libero_tasks(args.suites, task_ids=args.task_ids, episodes=args.episodes, seed=args.seed)
     else:
-        from nowwam.envs.liberoplus import liberoplus_eval_tasks
-
-        tasks = liberoplus_eval_tasks(
-            suites=args.suites, categories=args.categories, runnable_only=args.runnable_only, limit=args.limit
+        tasks = liberoplus_eval_tasks(suites=args.suites, categories=args.categories, runnable_only=args.runnable_only,
+                                      limit=args.limit, seed=args.seed)
+    if not tasks:
+        parser.error("the arguments select no episode")
+    try:
+        records = evaluate(
+            tasks,
+            args.results,
+            policy_fn=policy_fn,
+            env_fn=env_fn,
+            env_options=env_options,
+            num_workers=args.workers,
+            chunk_size=args.chunk_size,
+            execute=args.execute,
+            video_dir=args.video_dir,
+            retry_errors=args.retry_errors,
+            episode_timeout=args.episode_timeout,
+            verbose=True,
+            progress=not args.no_progress,
+            setup={"policy": args.policy, "env_fn": args.env_fn or "default"},
+            rerun_changed=args.rerun_changed,
+            shard=args.shard,
         )
-    env_fn = _load(args.env_fn) if args.env_fn else make_task_env
-    records = evaluate(
-        tasks,
-        args.results,
-        policy_fn=_policy_fn(args.policy),
-        env_fn=env_fn,
-        env_options=env_options,
-        num_workers=args.workers,
-        chunk_size=args.chunk_size,
-        execute=args.execute,
-        video_dir=args.video_dir,
-        retry_errors=args.retry_errors,
-        episode_timeout=args.episode_timeout,
-        verbose=True,
-    )
-    save_table(records, args.table_dir or Path(args.results).parent)
+    except SetupMismatchError as err:
+        print(f"error: {err}", file=sys.stderr)
+        return 2
+    except WorkerStartupError as err:
+        print(f"error: {err}", file=sys.stderr)
+        return 3
+    table_dir = args.table_dir or Path(args.results).parent
+    name = "success_table" if args.shard is None else f"success_table.shard-{args.shard[0]}-of-{args.shard[1]}"
+    save_table(records, table_dir, name=name)
+    return _exit_status(records)
+
+
+def _exit_status(records) -> int:
+    errors = sum(1 for r in records if r.get("error"))
+    if errors:
+        print(f"{errors} of {len(records)} episode(s) errored (see their 'error' field; "
+              "rerun with --retry-errors to retry them)", file=sys.stderr)
+        return 1
     return 0
+
+
+def merge_main(argv: list[str] | None = None) -> int:
+    """``python -m nowwam.eval merge --results out/r.jsonl``: check and merge the shards, save the table."""
+    parser = argparse.ArgumentParser(prog="python -m nowwam.eval merge", description=merge_main.__doc__)
+    parser.add_argument("--results", required=True, help="the --results path the shards were run with")
+    parser.add_argument("--table-dir", default=None, help="where to save the success table (default: next to --results)")
+    parser.add_argument("--overwrite", action="store_true", help="replace an existing merged --results file")
+    args = parser.parse_args(argv)
+    try:
+        records = merge_shards(args.results, overwrite=args.overwrite)
+    except IncompleteEvaluationError as err:
+        print(f"error: {err}", file=sys.stderr)
+        return 2
+    print(f"merged {len(records)} episodes into {args.results}")
+    save_table(records, args.table_dir or Path(args.results).parent)
+    return _exit_status(records)
 
 
 if __name__ == "__main__":

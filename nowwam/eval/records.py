@@ -4,6 +4,10 @@ One line per finished episode. Each line is written with a single
 ``os.write`` on an ``O_APPEND`` descriptor and ``fsync``-ed, so a crash leaves
 at most one partial *last* line; :class:`EpisodeLog` drops such a tail on
 open, which is what makes resuming safe after ``SIGKILL``.
+
+An episode re-run (``retry_errors``, a changed setup) appends a new line under
+the same key; readers keep the *last* record of each key, so a table rebuilt
+from the file never counts an episode twice.
 """
 from __future__ import annotations
 
@@ -13,17 +17,28 @@ from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
-__all__ = ["EpisodeLog", "read_records"]
+__all__ = ["EpisodeLog", "latest_per_key", "read_records"]
 
 REQUIRED_FIELDS = ("key", "suite", "task", "category", "seed", "success", "steps", "time_s", "error")
 
 
-def read_records(path: str | os.PathLike) -> list[dict[str, Any]]:
-    """All complete records of a log (a truncated last line is ignored).
+def read_records(path: str | os.PathLike, *, latest: bool = True) -> list[dict[str, Any]]:
+    """The complete records of a log (a truncated last line is ignored).
+
+    Args:
+        path: the ``.jsonl`` log.
+        latest: keep only the last record of each key (in the order keys first
+            appeared); ``False`` returns every line, re-runs included.
 
     Examples:
         >>> read_records("/nonexistent.jsonl")
         []
+        >>> import json, tempfile
+        >>> path = tempfile.mkdtemp() + "/r.jsonl"
+        >>> with open(path, "w") as f:
+        ...     _ = f.write(json.dumps({"key": "a", "error": "boom"}) + "\n" + json.dumps({"key": "a", "error": None}) + "\n")
+        >>> [r["error"] for r in read_records(path)], len(read_records(path, latest=False))
+        ([None], 2)
     """
     path = Path(path)
     if not path.exists():
@@ -40,7 +55,20 @@ def read_records(path: str | os.PathLike) -> list[dict[str, Any]]:
             out.append(json.loads(line))
         except json.JSONDecodeError as err:
             raise ValueError(f"{path}:{number}: corrupt record ({err}); fix or remove that line") from err
-    return out
+    return latest_per_key(out) if latest else out
+
+
+def latest_per_key(records: list[dict[str, Any]]) -> list[dict[str, Any]]:
+    """The last record of each ``key``, in the order the keys first appear.
+
+    Examples:
+        >>> latest_per_key([{"key": "a", "v": 1}, {"key": "b", "v": 2}, {"key": "a", "v": 3}])
+        [{'key': 'a', 'v': 3}, {'key': 'b', 'v': 2}]
+    """
+    by_key: dict[str, dict[str, Any]] = {}
+    for record in records:
+        by_key[record.get("key")] = record  # a dict keeps a key's first position when its value is replaced
+    return list(by_key.values())
 
 
 class EpisodeLog:
@@ -79,7 +107,10 @@ class EpisodeLog:
         return iter(self.records())
 
     def done_keys(self, *, include_errors: bool = True) -> set[str]:
-        """Keys of the episodes already recorded (errors count unless ``include_errors=False``)."""
+        """Keys of the episodes already recorded (errors count unless ``include_errors=False``).
+
+        An episode counts by its latest record: an error retried successfully is done.
+        """
         return {r["key"] for r in self.records() if include_errors or r.get("error") is None}
 
     def append(self, record: dict[str, Any]) -> None:

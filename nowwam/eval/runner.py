@@ -8,17 +8,28 @@
   so a killed run resumes where it stopped;
 * an exception while building or stepping an env becomes an ``error`` record
   and the run goes on; with worker processes, a worker that dies (segfault,
-  OOM kill, timeout) is recorded the same way and replaced;
-* optional per-episode videos.
+  OOM kill, timeout) during an episode is recorded the same way and replaced,
+  while a worker that cannot *start* (its policy factory or an import fails)
+  stops the run with :class:`WorkerStartupError` naming the cause, before any
+  episode is burnt;
+* optional per-episode videos: a video that cannot be written is a warning on
+  the record (``video_error``), never an error of the episode;
+* every record stores the run's setup (env options, chunking,
+  :func:`~nowwam.eval.setup.run_setup`); resuming with another setup refuses
+  (:class:`~nowwam.eval.setup.SetupMismatchError`) unless asked to re-run;
+* a progress bar with the episode count, successes, errors and ETA;
+* ``shard=(K, N)`` runs the K-th block of the task list (:mod:`nowwam.eval.shard`).
 """
 from __future__ import annotations
 
 import multiprocessing as mp
 import os
 import re
+import sys
 import time
 import traceback
-from collections.abc import Callable, Sequence
+import warnings
+from collections.abc import Callable, Iterable, Mapping, Sequence
 from multiprocessing.connection import wait
 from pathlib import Path
 from typing import Any
@@ -29,10 +40,16 @@ from torchrl.envs import BatchSizeTransform, InitTracker, TransformedEnv
 from torchrl.modules import MultiStepActorWrapper
 
 from nowwam.eval.records import EpisodeLog
-from nowwam.eval.tasks import EvalTask, make_task_env
+from nowwam.eval.setup import SetupMismatchError, changed_episodes, run_setup
+from nowwam.eval.shard import parse_shard, shard_results_path, shard_tasks, write_shard_manifest
+from nowwam.eval.tasks import EvalTask, make_task_env, reused_training_states
 from nowwam.keys import IMAGE_KEY, INSTRUCTION_KEY, WRIST_IMAGE_KEY
 
-__all__ = ["EpisodeRunner", "chunked", "evaluate"]
+__all__ = ["EpisodeRunner", "WorkerStartupError", "chunked", "evaluate"]
+
+
+class WorkerStartupError(RuntimeError):
+    """A worker process failed before running any episode (policy factory, import, env setup)."""
 
 
 def chunked(policy: TensorDictModuleBase, chunk_size: int | None = 16, execute: int | None = 12) -> TensorDictModuleBase:
@@ -166,13 +183,23 @@ class EpisodeRunner:
                 instruction = rollout.reshape(-1)[0].get(INSTRUCTION_KEY)
                 instruction = getattr(instruction, "data", instruction)  # NonTensorData -> str
                 record["instruction"] = instruction if isinstance(instruction, str) else str(instruction)
-            if self.video_dir is not None:
-                record["video"] = str(self._save_video(task, rollout))
         except Exception as err:  # noqa: BLE001 - isolate the failing env, keep the run going
             record["error"] = _error_text(err)
             self.close()
+        else:
+            if self.video_dir is not None:
+                self._record_video(task, rollout, record)
         record["time_s"] = round(time.perf_counter() - start, 3)
         return record
+
+    def _record_video(self, task: EvalTask, rollout, record: dict[str, Any]) -> None:
+        # the outcome is already decided: a video that cannot be written (read-only or full disk,
+        # no frames) is a warning on the record, never an error of the episode
+        try:
+            record["video"] = str(self._save_video(task, rollout))
+        except Exception as err:  # noqa: BLE001
+            record["video_error"] = f"{type(err).__name__}: {err}"
+            warnings.warn(f"episode {task.key}: video not written ({record['video_error']})", RuntimeWarning, stacklevel=2)
 
     def _save_video(self, task: EvalTask, rollout) -> Path:
         from nowwam.eval.video import save_video
@@ -188,7 +215,13 @@ class EpisodeRunner:
 def _worker(conn, policy_fn, runner_kwargs) -> None:
     # each worker owns one MuJoCo/EGL context and one policy instance
     torch.set_num_threads(1)
-    runner = EpisodeRunner(policy_fn(), **runner_kwargs)
+    try:
+        runner = EpisodeRunner(policy_fn(), **runner_kwargs)
+    except BaseException as err:  # noqa: BLE001 - reported to the parent, which stops the run
+        conn.send(("startup_error", "".join(traceback.format_exception(type(err), err, err.__traceback__))))
+        conn.close()
+        return
+    conn.send(("ready", None))
     while True:
         message = conn.recv()
         if message is None:
@@ -196,6 +229,42 @@ def _worker(conn, policy_fn, runner_kwargs) -> None:
         conn.send(("start", None))  # the episode clock starts now, not at spawn/import time
         conn.send(("done", runner.run(EvalTask(**message))))
     runner.close()
+
+
+def _check_run_args(num_workers, chunk_size, execute, episode_timeout) -> None:
+    if not isinstance(num_workers, int) or num_workers < 0:
+        raise ValueError(f"num_workers must be an int >= 0 (0: run in this process), got {num_workers!r}")
+    if chunk_size is not None and (not isinstance(chunk_size, int) or chunk_size < 1):
+        raise ValueError(f"chunk_size must be an int >= 1 or None, got {chunk_size!r}")
+    if chunk_size is not None and execute is not None and not 1 <= execute <= chunk_size:
+        raise ValueError(f"execute must be in 1..chunk_size={chunk_size}, got {execute!r}")
+    if episode_timeout is not None and not episode_timeout > 0:
+        raise ValueError(f"episode_timeout must be > 0 seconds, got {episode_timeout!r}")
+
+
+class _Progress:
+    """tqdm bar over the episodes to run: count, ETA, successes and errors so far."""
+
+    def __init__(self, total: int, done: int, enabled: bool, verbose: bool):
+        from tqdm.auto import tqdm
+
+        interactive = sys.stderr.isatty()
+        self.bar = tqdm(total=total + done, initial=done, desc="eval", unit="episode", dynamic_ncols=True,
+                        disable=not enabled, mininterval=0.1 if interactive else 30.0)
+        self.verbose, self.counts = verbose, {"ok": 0, "fail": 0, "error": 0}
+
+    def update(self, record: dict[str, Any]) -> None:
+        status = "error" if record["error"] else ("ok" if record["success"] else "fail")
+        self.counts[status] += 1
+        if self.verbose:
+            note = " (video not written)" if record.get("video_error") else ""
+            self.bar.write(f"[{status.upper() if status == 'error' else status}] {record['key']} steps={record['steps']} "
+                           f"t={record['time_s']}s{note}")
+        self.bar.update(1)
+        self.bar.set_postfix(self.counts, refresh=False)
+
+    def close(self) -> None:
+        self.bar.close()
 
 
 def evaluate(
@@ -213,15 +282,24 @@ def evaluate(
     retry_errors: bool = False,
     episode_timeout: float | None = None,
     verbose: bool = False,
+    progress: bool = True,
+    setup: Mapping[str, Any] | None = None,
+    rerun_changed: bool = False,
+    shard: str | tuple[int, int] | None = None,
+    train_init_states: Mapping[str, Iterable[int]] | None = None,
 ) -> list[dict[str, Any]]:
     """Evaluate a policy on ``tasks``, appending one record per episode to ``results``.
 
     Episodes already in ``results`` are skipped (``retry_errors=True`` re-runs
-    the ones that failed with an error).
+    the ones that failed with an error). Each record stores the run's setup
+    (``env_options``, ``chunk_size``, ``execute`` and ``setup``); if recorded
+    episodes of ``tasks`` were run with another setup, the call refuses with
+    :class:`~nowwam.eval.setup.SetupMismatchError` naming what changed, or
+    re-runs them with ``rerun_changed=True`` (the new records supersede the old).
 
     Args:
         tasks: the episodes.
-        results: the ``.jsonl`` log.
+        results: the ``.jsonl`` log (with ``shard``: the name the shards derive theirs from).
         policy: the policy, for ``num_workers=0`` (in-process).
         policy_fn: a picklable zero-argument factory of the policy; required
             for ``num_workers > 0`` (each worker builds its own).
@@ -229,44 +307,81 @@ def evaluate(
         env_options: extra env kwargs (e.g. ``{"image_size": 224, "max_steps": "authors"}``).
         num_workers: worker processes (0: run here).
         chunk_size / execute: chunk execution (16 / 12 for NowWAM).
-        video_dir: save one video per episode.
+        video_dir: save one video per episode (a failed write is a warning on the record).
         retry_errors: re-run episodes recorded with an error.
         episode_timeout: seconds after which a worker's episode is killed and
             recorded as an error (workers only).
         verbose: print one line per episode.
+        progress: show a progress bar (count, ETA, successes / failures / errors).
+        setup: anything else the results depend on (policy name, checkpoint...);
+            stored in the records and compared on resume.
+        rerun_changed: re-run recorded episodes whose setup differs instead of refusing.
+        shard: ``"K/N"`` or ``(K, N)``: run only the K-th of N blocks of ``tasks``
+            into ``<results stem>.shard-K-of-N.jsonl`` (merge with
+            :func:`~nowwam.eval.shard.merge_shards`).
+        train_init_states: ``{"suite/task_id": init states used for training}``;
+            a ``UserWarning`` lists evaluation episodes that reuse one.
 
     Returns:
-        The records of ``tasks`` (old and new), in task order.
+        The records of ``tasks`` (of this shard, with ``shard``), old and new, in task order.
+
+    Raises:
+        SetupMismatchError: see above.
+        WorkerStartupError: a worker could not start (the cause is in the message).
     """
     if (policy is None) == (policy_fn is None):
         raise ValueError("pass exactly one of policy= (in-process) or policy_fn= (picklable factory)")
-    if num_workers > 0 and policy_fn is None:
+    if num_workers and policy_fn is None:
         raise ValueError("num_workers > 0 needs policy_fn=, a picklable factory building the policy in each worker")
-    log = EpisodeLog(results)
-    done = log.done_keys(include_errors=not retry_errors)
-    seen: set[str] = set()
-    todo = []
+    _check_run_args(num_workers, chunk_size, execute, episode_timeout)
+    unique: dict[str, EvalTask] = {}
     for task in tasks:
-        if task.key not in done and task.key not in seen:
-            todo.append(task)
-            seen.add(task.key)
+        unique.setdefault(task.key, task)
+    tasks = list(unique.values())
+    if shard is not None:
+        k, n = parse_shard(shard)
+        write_shard_manifest(results, [t.key for t in tasks], k, n)
+        tasks, results = shard_tasks(tasks, k, n), shard_results_path(results, k, n)
+    if train_init_states:
+        reused = reused_training_states(tasks, train_init_states)
+        if reused:
+            shown = ", ".join(f"{name}: {states}" for name, states in sorted(reused.items()))
+            warnings.warn(f"{sum(map(len, reused.values()))} evaluation episode(s) start from init states the policy "
+                          f"was trained on ({shown}); their success measures recall, not generalisation",
+                          UserWarning, stacklevel=2)
+    this_setup = run_setup(env_options, chunk_size=chunk_size, execute=execute, extra=setup)
+    log = EpisodeLog(results)
+    recorded = log.records()
+    changed = changed_episodes(recorded, [t.key for t in tasks], this_setup)
+    if changed and not rerun_changed:
+        example = next(iter(changed.values()))
+        raise SetupMismatchError(
+            f"{results} holds {len(changed)} of these episodes run with another setup ({'; '.join(example)}). "
+            "Use another results file, or re-run them with rerun_changed=True (CLI: --rerun-changed); "
+            "the new records then supersede the old ones in tables."
+        )
+    done = {r["key"] for r in recorded if (not retry_errors or r.get("error") is None) and r["key"] not in changed}
+    todo = [task for task in tasks if task.key not in done]
     runner_kwargs = dict(env_fn=env_fn, env_options=env_options, chunk_size=chunk_size, execute=execute, video_dir=video_dir)
+    bar = _Progress(len(todo), len(tasks) - len(todo), progress, verbose)
 
     def report(record):
+        record["setup"] = this_setup
         log.append(record)
-        if verbose:
-            status = "ERROR" if record["error"] else ("ok" if record["success"] else "fail")
-            print(f"[{status}] {record['key']} steps={record['steps']} t={record['time_s']}s", flush=True)
+        bar.update(record)
 
-    if num_workers == 0:
-        runner = EpisodeRunner(policy if policy is not None else policy_fn(), **runner_kwargs)
-        try:
-            for task in todo:
-                report(runner.run(task))
-        finally:
-            runner.close()
-    else:
-        _run_parallel(todo, policy_fn, runner_kwargs, num_workers, episode_timeout, report)
+    try:
+        if num_workers == 0:
+            runner = EpisodeRunner(policy if policy is not None else policy_fn(), **runner_kwargs)
+            try:
+                for task in todo:
+                    report(runner.run(task))
+            finally:
+                runner.close()
+        else:
+            _run_parallel(todo, policy_fn, runner_kwargs, num_workers, episode_timeout, report)
+    finally:
+        bar.close()
     by_key = {r["key"]: r for r in log.records()}
     return [by_key[t.key] for t in tasks if t.key in by_key]
 
@@ -280,6 +395,7 @@ class _Worker:
         self.task: EvalTask | None = None
         self.started: float | None = None
         self.last_env_key = None
+        self.ready = False  # set by the worker's "ready" message, once its policy and runner are built
 
     def send(self, task: EvalTask) -> None:
         self.task, self.started, self.last_env_key = task, None, task.env_key()
@@ -324,12 +440,17 @@ def _run_parallel(todo, policy_fn, runner_kwargs, num_workers, episode_timeout, 
                     continue
                 reason = None
                 record = None
-                while worker.conn in ready and worker.conn.poll():
+                # drain even when only the process sentinel fired: a worker can send and then die
+                while worker.conn.poll():
                     try:
                         kind, payload = worker.conn.recv()
                     except (EOFError, OSError):
                         break
-                    if kind == "start":
+                    if kind == "ready":
+                        worker.ready = True
+                    elif kind == "startup_error":
+                        raise WorkerStartupError(f"an evaluation worker failed to start; no episode was run by it:\n{payload}")
+                    elif kind == "start":
                         worker.started = time.monotonic()
                     else:
                         record = payload
@@ -340,6 +461,13 @@ def _run_parallel(todo, policy_fn, runner_kwargs, num_workers, episode_timeout, 
                     dispatch(worker)
                     continue
                 elapsed = 0.0 if worker.started is None else now - worker.started
+                if not worker.process.is_alive() and not worker.ready:
+                    # died before building its policy (e.g. the factory could not be unpickled/imported)
+                    raise WorkerStartupError(
+                        f"an evaluation worker exited (code {worker.process.exitcode}) before it was ready; "
+                        "no episode was run by it. Its traceback is on stderr above; check that policy_fn and "
+                        "env_fn are importable, picklable callables."
+                    )
                 if not worker.process.is_alive():
                     reason = f"worker process died (exit code {worker.process.exitcode}) during the episode"
                 elif episode_timeout is not None and worker.started is not None and elapsed > episode_timeout:

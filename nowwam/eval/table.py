@@ -23,49 +23,57 @@ SUITE_ROWS = ("libero_spatial", "libero_object", "libero_goal", "libero_10", "li
 _CLEAN = "clean"
 
 
-def success_table(records: Iterable[dict[str, Any]], *, errors_as_failures: bool = True) -> dict[str, dict[str, Any]]:
-    """``{suite | "All": {column: {"n", "success", "sr"}}}`` from episode records.
+def success_table(records: Iterable[dict[str, Any]]) -> dict[str, dict[str, Any]]:
+    """``{suite | "All": {column: {"n", "success", "sr", "errors"}, "errors": int}}`` from episode records.
 
     Episodes without a category count in a ``Clean`` column. ``Overall`` is the
-    episode-weighted success rate of the row. Errors count as failures unless
-    ``errors_as_failures=False`` (then they are left out and counted in ``errors``).
+    episode-weighted success rate of the row. An errored episode (the env or
+    the simulator failed, the outcome is unknown) is never folded into a rate:
+    ``n`` counts completed episodes, ``sr`` is successes over them, and
+    ``errors`` counts the errored ones beside them (per cell and per row).
 
     Examples:
         >>> recs = [{"suite": "libero_goal", "category": "camera", "success": True, "error": None},
-        ...         {"suite": "libero_goal", "category": "camera", "success": False, "error": None}]
-        >>> success_table(recs)["All"]["Camera"]["sr"]
-        50.0
+        ...         {"suite": "libero_goal", "category": "camera", "success": False, "error": None},
+        ...         {"suite": "libero_goal", "category": "camera", "success": False, "error": "MissingAssetsError"}]
+        >>> success_table(recs)["All"]["Camera"]
+        {'n': 2, 'success': 1, 'errors': 1, 'sr': 50.0}
     """
     known = {label for label, _ in CATEGORY_COLUMNS}
     headers = dict(CATEGORY_COLUMNS)
     table: dict[str, dict[str, Any]] = {}
 
-    def add(row: str, column: str, success: bool) -> None:
-        cell = table.setdefault(row, {}).setdefault(column, {"n": 0, "success": 0})
-        cell["n"] += 1
-        cell["success"] += int(success)
+    def add(row: str, column: str, success: bool, error: bool) -> None:
+        cell = table.setdefault(row, {}).setdefault(column, {"n": 0, "success": 0, "errors": 0})
+        if error:
+            cell["errors"] += 1
+        else:
+            cell["n"] += 1
+            cell["success"] += int(success)
 
-    errors: dict[str, int] = {}
     for record in records:
         category = record.get("category") or _CLEAN
         category = category.lower()
         if category not in known and category != _CLEAN:
             raise ValueError(f"unknown category {record.get('category')!r} in record {record.get('key')}; known: {sorted(known)}")
         column = headers.get(category, "Clean")
-        if record.get("error"):
-            errors[record["suite"]] = errors.get(record["suite"], 0) + 1
-            errors["All"] = errors.get("All", 0) + 1
-            if not errors_as_failures:
-                continue
-        success = bool(record.get("success")) and not record.get("error")
+        error = bool(record.get("error"))
+        success = bool(record.get("success")) and not error
         for row in (record["suite"], "All"):
-            add(row, column, success)
-            add(row, "Overall", success)
-    for row, cells in table.items():
+            add(row, column, success, error)
+            add(row, "Overall", success, error)
+    for cells in table.values():
         for cell in cells.values():
             cell["sr"] = round(100.0 * cell["success"] / cell["n"], 1) if cell["n"] else None
-        cells["errors"] = errors.get(row, 0)
+        cells["errors"] = cells["Overall"]["errors"]
     return table
+
+
+def _cell_text(cell: dict[str, Any] | None) -> str:
+    if cell is None:
+        return "-"
+    rate = "-" if cell["sr"] is None else f"{cell['sr']:.1f}"
+    return f"{rate} ({cell['errors']} err)" if cell.get("errors") else rate
 
 
 def _columns(table) -> list[str]:
@@ -81,7 +89,11 @@ def _row_order(table) -> list[str]:
 
 
 def format_table(table: dict[str, dict[str, Any]], *, markdown: bool = False) -> str:
-    """Render :func:`success_table` as text (``-`` = no episodes; last column = episodes).
+    """Render :func:`success_table` as text.
+
+    A cell is the success rate over completed episodes (``-``: none completed),
+    followed by ``(k err)`` when ``k`` of its episodes errored; ``n`` = completed
+    episodes of the row, ``errors`` = errored ones.
 
     Examples:
         >>> recs = [{"suite": "libero_goal", "category": None, "success": True, "error": None}]
@@ -93,7 +105,7 @@ def format_table(table: dict[str, dict[str, Any]], *, markdown: bool = False) ->
     lines = []
     for row in _row_order(table):
         cells = table[row]
-        values = [f"{cells[c]['sr']:.1f}" if c in cells else "-" for c in columns]
+        values = [_cell_text(cells.get(c)) for c in columns]
         lines.append([row, *values, str(cells.get("Overall", {}).get("n", 0)), str(cells.get("errors", 0))])
     if markdown:
         out = ["| " + " | ".join(header) + " |", "|" + "|".join(["---"] * len(header)) + "|"]

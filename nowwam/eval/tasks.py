@@ -2,11 +2,41 @@
 from __future__ import annotations
 
 import json
-from collections.abc import Iterable, Sequence
+import os
+import zlib
+from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import asdict, dataclass, field
 from typing import Any
 
-__all__ = ["EvalTask", "libero_tasks", "make_task_env"]
+__all__ = [
+    "LIBERO_SUITES",
+    "EvalTask",
+    "episode_seed",
+    "libero_tasks",
+    "liberoplus_eval_tasks",
+    "make_task_env",
+    "reused_training_states",
+]
+
+#: LIBERO suites and their number of tasks.
+LIBERO_SUITES = {"libero_spatial": 10, "libero_object": 10, "libero_goal": 10, "libero_10": 10, "libero_90": 90}
+#: Init states LIBERO stores per task.
+LIBERO_INIT_STATES = 50
+
+
+def episode_seed(base: int, suite: str, task: str | int, episode: int) -> int:
+    """The seed of one episode: a function of what defines it, not of its position in a list.
+
+    Adding a suite or a task to an evaluation leaves every other episode's seed
+    (and so its key and its recorded result) unchanged.
+
+    Examples:
+        >>> episode_seed(0, "libero_goal", 3, 7) == episode_seed(0, "libero_goal", 3, 7)
+        True
+        >>> episode_seed(0, "libero_goal", 3, 7) != episode_seed(0, "libero_goal", 3, 8)
+        True
+    """
+    return (int(base) + zlib.crc32(f"{suite}/{task}/{int(episode)}".encode())) % (2**31)
 
 
 @dataclass(frozen=True)
@@ -28,6 +58,8 @@ class EvalTask:
     Examples:
         >>> EvalTask("libero_goal", 3, episode=7).key
         'libero/libero_goal/3/-/7/0'
+        >>> EvalTask("libero_goal", 3, benchmark="liberoplus", name="put_it_light_2", category="light").key
+        'liberoplus/libero_goal/put_it_light_2/light/0/0'
     """
 
     suite: str
@@ -41,8 +73,14 @@ class EvalTask:
 
     @property
     def key(self) -> str:
-        """Unique id of the episode inside a results file (used to resume)."""
-        base = f"{self.benchmark}/{self.suite}/{self.task_id}/{self.category or '-'}/{self.episode}/{self.seed}"
+        """Unique id of the episode: what defines it (benchmark, suite, task, perturbation, init state, seed).
+
+        The task is named by ``name`` when it has one (LIBERO-Plus), else by its
+        index in the suite; perturbation specs and other options are part of it.
+        Never the episode's position in a task list.
+        """
+        task = self.name or str(self.task_id)
+        base = f"{self.benchmark}/{self.suite}/{task}/{self.category or '-'}/{self.episode}/{self.seed}"
         if self.options:
             base += "/" + json.dumps(self.options, sort_keys=True, separators=(",", ":"))
         return base
@@ -55,6 +93,17 @@ class EvalTask:
         return asdict(self)
 
 
+def _check_suites(suites: Sequence[str], known: Iterable[str], benchmark: str) -> None:
+    import difflib
+
+    known = list(known)
+    for suite in suites:
+        if suite not in known:
+            close = difflib.get_close_matches(str(suite), known, n=1)
+            hint = f"; did you mean {close[0]!r}?" if close else ""
+            raise ValueError(f"unknown {benchmark} suite {suite!r}{hint} (suites: {', '.join(known)})")
+
+
 def libero_tasks(
     suites: Sequence[str] = ("libero_spatial", "libero_object", "libero_goal", "libero_10"),
     *,
@@ -65,21 +114,106 @@ def libero_tasks(
 ) -> list[EvalTask]:
     """The standard LIBERO protocol: every task x ``episodes`` init states.
 
+    Args:
+        suites: LIBERO suites.
+        task_ids: task indices (default: all tasks of each suite).
+        episodes: a number ``n`` (init states ``0..n-1``, the head of LIBERO's 50)
+            or the init-state indices themselves.
+        seed: base seed; each episode's seed is :func:`episode_seed` of it.
+        options: extra options of every task (see :class:`EvalTask`).
+
+    Raises:
+        ValueError: an unknown suite, a task id or an init state out of range.
+
     Examples:
         >>> tasks = libero_tasks(["libero_goal"], task_ids=[0, 1], episodes=2)
-        >>> [(t.task_id, t.episode, t.seed) for t in tasks]
-        [(0, 0, 0), (0, 1, 1), (1, 0, 2), (1, 1, 3)]
+        >>> [(t.task_id, t.episode) for t in tasks]
+        [(0, 0), (0, 1), (1, 0), (1, 1)]
+        >>> tasks[3].seed == libero_tasks(["libero_spatial", "libero_goal"], task_ids=[1], episodes=2)[3].seed
+        True
     """
-    episode_ids = list(range(episodes)) if isinstance(episodes, int) else list(episodes)
+    suites = list(suites)
+    _check_suites(suites, LIBERO_SUITES, "LIBERO")
+    if isinstance(episodes, int):
+        if not 1 <= episodes <= LIBERO_INIT_STATES:
+            raise ValueError(f"episodes must be in 1..{LIBERO_INIT_STATES} (LIBERO stores {LIBERO_INIT_STATES} init states per task), got {episodes}")
+        episode_ids = list(range(episodes))
+    else:
+        episode_ids = [int(e) for e in episodes]
+        bad = [e for e in episode_ids if not 0 <= e < LIBERO_INIT_STATES]
+        if bad or not episode_ids:
+            raise ValueError(f"init states must be in 0..{LIBERO_INIT_STATES - 1}, got {bad or 'none'}")
     out: list[EvalTask] = []
     for suite in suites:
-        ids = list(task_ids) if task_ids is not None else list(range(90 if suite == "libero_90" else 10))
+        count = LIBERO_SUITES[suite]
+        ids = list(task_ids) if task_ids is not None else list(range(count))
+        bad = [t for t in ids if not 0 <= int(t) < count]
+        if bad:
+            raise ValueError(f"task ids {bad} out of range for {suite} (0..{count - 1})")
         for task_id in ids:
             for episode in episode_ids:
-                out.append(
-                    EvalTask(suite, int(task_id), episode=int(episode), seed=seed + len(out), options=dict(options or {}))
-                )
+                out.append(EvalTask(suite, int(task_id), episode=int(episode),
+                                    seed=episode_seed(seed, suite, int(task_id), int(episode)), options=dict(options or {})))
     return out
+
+
+def liberoplus_eval_tasks(
+    suites: Iterable[str] | None = None,
+    categories: Iterable[str] | None = None,
+    *,
+    runnable_only: bool = False,
+    limit: int | None = None,
+    seed: int = 0,
+    assets: str | os.PathLike | None = None,
+) -> list[EvalTask]:
+    """The LIBERO-Plus protocol as :class:`EvalTask` episodes (one trial per task).
+
+    Args:
+        suites / categories: filters (see :func:`~nowwam.envs.liberoplus.liberoplus_protocol`).
+        runnable_only: keep only tasks whose every asset is installed
+            (:func:`~nowwam.envs.liberoplus.runnable_tasks`).
+        limit: the first ``limit`` tasks after filtering.
+        seed: base seed; each task's seed is :func:`episode_seed` of it and its name.
+        assets: the LIBERO-Plus asset root to check against.
+    """
+    from nowwam.envs.liberoplus import liberoplus_protocol, runnable_tasks
+
+    if limit is not None and limit < 1:
+        raise ValueError(f"limit must be >= 1, got {limit}")
+    tasks = liberoplus_protocol(suites, categories)
+    if runnable_only:
+        tasks, _ = runnable_tasks(tasks, assets)
+    if limit is not None:
+        tasks = tasks[:limit]
+    return [
+        EvalTask(t.suite, t.index, benchmark="liberoplus", name=t.name, category=t.category, episode=0,
+                 seed=episode_seed(seed, t.suite, t.name, 0))
+        for t in tasks
+    ]
+
+
+def reused_training_states(tasks: Iterable[EvalTask], train_init_states: Mapping[str, Iterable[int]]) -> dict[str, list[int]]:
+    """``{"suite/task_id": [init states]}`` of evaluation episodes that start from a training init state.
+
+    Args:
+        tasks: the evaluation episodes.
+        train_init_states: ``{"suite/task_id": init states the training data came from}``
+            (e.g. :func:`nowwam.demos.generate.demo_init_states` of a scripted dataset).
+
+    Examples:
+        >>> tasks = libero_tasks(["libero_object"], task_ids=[0], episodes=3)
+        >>> reused_training_states(tasks, {"libero_object/0": [2, 40]})
+        {'libero_object/0': [2]}
+    """
+    used = {str(k): {int(s) for s in v} for k, v in train_init_states.items()}
+    out: dict[str, list[int]] = {}
+    for task in tasks:
+        if task.benchmark != "libero":  # LIBERO-Plus tasks carry their own init states
+            continue
+        name = f"{task.suite}/{task.task_id}"
+        if int(task.episode) in used.get(name, ()):
+            out.setdefault(name, []).append(int(task.episode))
+    return {k: sorted(set(v)) for k, v in out.items()}
 
 
 def make_task_env(task: EvalTask, **env_options):

@@ -7,8 +7,7 @@ import pytest
 pytest.importorskip("libero")
 pytest.importorskip("liberoplus")
 
-from nowwam.eval import EvalTask, RandomChunkPolicy, evaluate, save_table  # noqa: E402
-from nowwam.envs.liberoplus import liberoplus_eval_tasks  # noqa: E402
+from nowwam.eval import EvalTask, RandomChunkPolicy, evaluate, liberoplus_eval_tasks, save_table  # noqa: E402
 
 pytestmark = pytest.mark.slow
 

@@ -1,0 +1,69 @@
+"""argparse value types shared by the evaluation entry points (each names the allowed values)."""
+from __future__ import annotations
+
+import argparse
+
+from nowwam.eval.shard import parse_shard
+
+__all__ = ["int_at_least", "parse_max_steps", "positive_float", "shard_arg"]
+
+
+def int_at_least(minimum: int, maximum: int | None = None):
+    """An argparse ``type=`` accepting integers in ``minimum..maximum``.
+
+    Examples:
+        >>> int_at_least(1)("3")
+        3
+        >>> int_at_least(1)("0")
+        Traceback (most recent call last):
+        argparse.ArgumentTypeError: must be >= 1, got 0
+    """
+
+    def parse(text: str) -> int:
+        try:
+            value = int(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"expected an integer, got {text!r}") from None
+        if value < minimum or (maximum is not None and value > maximum):
+            allowed = f">= {minimum}" if maximum is None else f"in {minimum}..{maximum}"
+            raise argparse.ArgumentTypeError(f"must be {allowed}, got {value}")
+        return value
+
+    return parse
+
+
+def positive_float(text: str) -> float:
+    """An argparse ``type=`` accepting numbers > 0."""
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a number of seconds, got {text!r}") from None
+    if not value > 0:
+        raise argparse.ArgumentTypeError(f"must be > 0, got {text}")
+    return value
+
+
+def parse_max_steps(text: str) -> str | int:
+    """``standard`` | ``authors`` | a positive int.
+
+    Examples:
+        >>> parse_max_steps("authors"), parse_max_steps("50")
+        ('authors', 50)
+    """
+    if text in ("standard", "authors"):
+        return text
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected 'standard', 'authors' or a positive integer, got {text!r}") from None
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"must be >= 1, got {value}")
+    return value
+
+
+def shard_arg(text: str) -> tuple[int, int]:
+    """An argparse ``type=`` for ``--shard K/N``."""
+    try:
+        return parse_shard(text)
+    except ValueError as err:
+        raise argparse.ArgumentTypeError(str(err)) from None
