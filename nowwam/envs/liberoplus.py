@@ -69,6 +69,7 @@ __all__ = [
     "classify_task_name",
     "configure_liberoplus_assets",
     "liberoplus_protocol",
+    "load_init_states",
     "make_liberoplus_env",
     "missing_assets",
     "runnable_tasks",
@@ -551,6 +552,20 @@ def _noise_postprocess(raw_env):
     return apply
 
 
+def load_init_states(path: str | os.PathLike) -> np.ndarray:
+    """A ``.pruned_init`` file (a pickled numpy array) without running arbitrary pickled code.
+
+    ``torch.load(weights_only=True)`` with exactly the numpy types such a file
+    holds allow-listed; anything else in the file is refused.
+    """
+    import torch
+
+    allowed = [np.core.multiarray._reconstruct, np.ndarray, np.dtype,
+               *{type(np.dtype(name)) for name in ("float64", "float32")}]
+    with torch.serialization.safe_globals(allowed):
+        return np.asarray(torch.load(path, weights_only=True))
+
+
 def _resolve(suite: str, task: str | int | LiberoPlusTask) -> LiberoPlusTask:
     if isinstance(task, LiberoPlusTask):
         return task
@@ -648,7 +663,7 @@ def make_liberoplus_env(
     init_states = None
     if task.category != "layout":
         path = _package_root() / "init_files" / suite / f"{task.base}.pruned_init"
-        states = torch.load(path, weights_only=False)
+        states = load_init_states(path)
         if not 0 <= init_state_id < len(states):
             raise ValueError(f"init_state_id {init_state_id} out of range ({len(states)} init states in {path})")
         init_states = np.asarray(states)[init_state_id : init_state_id + 1]

@@ -42,9 +42,14 @@ def test_one_scripted_episode_is_a_lerobot_dataset(tmp_path):
 
     out = tmp_path / "demos"
     stride, size = 4, 32
-    report = generate_demos("libero_object", [0], 1, out, image_size=size, frame_stride=stride, max_attempts=2, verbose=False)
+    from nowwam.demos.generate import demo_init_states, tail_init_states
+
+    # demonstrations from the tail of the 50 init states (evaluation keeps the head)
+    report = generate_demos("libero_object", [0], 1, out, image_size=size, frame_stride=stride,
+                            init_states=tail_init_states(2), verbose=False)
     (entry,) = report.tasks
     assert entry["successes"] == 1, entry
+    assert entry["init_states"][0] in (49, 48) and demo_init_states(out) == {"libero_object/0": entry["init_states"]}
     assert entry["instruction"] == "pick up the alphabet soup and place it in the basket"
 
     # LeRobot v2.x layout

@@ -89,3 +89,27 @@ def test_missing_assets_are_named_with_the_setting():
     assert missing[0] in str(info.value) and "NOWWAM_LIBEROPLUS_ASSETS" in str(info.value)
     ok, bad = runnable_tasks(liberoplus_protocol(["libero_spatial"], ["light", "camera"])[:: 40])
     assert ok and bad and all(t.category == "camera" for t in ok) and all("light" in name for name in bad)
+
+
+def test_scene_style_textures_are_checked():
+    # issue 12 item 13: a libero_object background task passed the check and then failed with
+    # MissingAssetsError textures/CarbonFiber001_COL_6K.png (its floor style is set in code, not in the scene XML)
+    task = next(t for t in liberoplus_protocol(["libero_object"], ["background"])
+                if t.name == "pick_up_the_alphabet_soup_and_place_it_in_the_basket_table_1")
+    missing = missing_assets(task)
+    assert any(m.endswith("textures/CarbonFiber001_COL_6K.png") for m in missing), missing
+    ok, bad = runnable_tasks([task])
+    assert not ok and task.name in bad
+
+
+def test_docs_runnable_count_comes_from_the_check():
+    import re
+    from collections import Counter
+    from pathlib import Path
+
+    ok, _ = runnable_tasks(liberoplus_protocol())
+    counts = Counter(t.category for t in ok)
+    docs = (Path(__file__).resolve().parents[2] / "docs" / "envs.md").read_text()
+    stated = re.search(r"With the standard tree ([\d,]+) tasks are runnable", docs)
+    assert stated and int(stated.group(1).replace(",", "")) == len(ok), (len(ok), dict(counts))
+    assert f"{counts['background']} Background tasks" in docs, dict(counts)

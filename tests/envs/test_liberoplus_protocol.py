@@ -83,3 +83,55 @@ def test_libero10_scene_prefix_dropped():
 
     task = LiberoPlusTask("libero_10", 0, "x", category, base, {})
     assert task_instruction(task) == "put both the alphabet soup and the tomato sauce in the basket"
+
+
+def test_bad_suite_or_task_gives_a_clear_error():
+    # issue 12 item 19: make_liberoplus_env("libero_gaol", 0) gave a bare KeyError, an index out of range an IndexError
+    from nowwam.envs.liberoplus import _resolve
+
+    with pytest.raises(ValueError, match="unknown LIBERO-Plus suite 'libero_gaol'; did you mean 'libero_goal'"):
+        _resolve("libero_gaol", 0)
+    with pytest.raises(ValueError, match=r"task index 2591 out of range for libero_goal \(0..2590\)"):
+        _resolve("libero_goal", 2591)
+    with pytest.raises(ValueError, match="out of range"):
+        _resolve("libero_goal", -1)
+    with pytest.raises(ValueError, match="not a LIBERO-Plus task of libero_goal"):
+        _resolve("libero_goal", "open_the_top_drawer_light_999")
+    assert _resolve("libero_goal", 5).index == 5
+
+
+def test_make_env_rejects_a_bad_suite_before_building_anything():
+    from nowwam.envs.liberoplus import make_liberoplus_env
+
+    with pytest.raises(ValueError, match="did you mean 'libero_goal'"):
+        make_liberoplus_env("libero_gaol", 0)
+
+
+def test_cli_constants_match_the_protocol():
+    from nowwam.eval import __main__ as cli
+
+    assert cli._LIBEROPLUS_SUITES == LIBEROPLUS_SUITES and cli._LIBEROPLUS_CATEGORIES == CATEGORIES
+
+
+class _Payload:
+    def __reduce__(self):
+        import os
+
+        return (os.system, ("echo pwned > /dev/null",))
+
+
+def test_init_state_files_load_without_arbitrary_code(tmp_path):
+    # issue 12 item 4 (the LIBERO-Plus part): init files were read with torch.load(weights_only=False)
+    import pickle
+
+    import torch
+
+    from nowwam.envs.liberoplus import _package_root, load_init_states
+
+    real = next((_package_root() / "init_files" / "libero_goal").glob("*.pruned_init"))
+    states = load_init_states(real)
+    assert states.ndim == 2 and states.shape[0] == 50
+    crafted = tmp_path / "evil.pruned_init"
+    torch.save(_Payload(), crafted)
+    with pytest.raises(pickle.UnpicklingError, match="Weights only load failed"):
+        load_init_states(crafted)

@@ -2,7 +2,8 @@
 
 Behaviour is driven by ``EvalTask.options``: ``succeed_at`` (step index of
 success), ``raise_at`` (raise in step), ``die_at`` (hard-kill the process in
-step, like a simulator segfault), ``sleep`` (seconds per step).
+step, like a simulator segfault), ``sleep`` (seconds per step), ``image_size``
+(add a uint8 agent-view image, so that videos can be written).
 """
 import os
 import signal
@@ -17,13 +18,18 @@ POLICY_CALLS = []
 
 
 class FakeLiberoEnv(EnvBase):
-    def __init__(self, succeed_at=None, raise_at=None, die_at=None, sleep=0.0, max_episode_steps=30, instruction="do it"):
+    def __init__(self, succeed_at=None, raise_at=None, die_at=None, sleep=0.0, max_episode_steps=30, instruction="do it",
+                 image_size=None):
         super().__init__()
+        self.image_size = image_size
         self.succeed_at, self.raise_at, self.die_at, self.sleep = succeed_at, raise_at, die_at, sleep
         self.max_episode_steps = max_episode_steps
         self.instruction = instruction
+        observation = {"state": Unbounded(shape=(8,))}
+        if image_size:
+            observation["image"] = Bounded(0, 255, shape=(3, image_size, image_size), dtype=torch.uint8)
         self.observation_spec = Composite(
-            observation=Composite(state=Unbounded(shape=(8,))),
+            observation=Composite(**observation),
             language_instruction=NonTensor(shape=(), example_data=instruction),
             success=Categorical(2, dtype=torch.bool, shape=(1,)),
         )
@@ -32,8 +38,11 @@ class FakeLiberoEnv(EnvBase):
         self._t = 0
 
     def _obs(self, success):
+        observation = {"state": torch.full((8,), float(self._t))}
+        if self.image_size:
+            observation["image"] = torch.full((3, self.image_size, self.image_size), self._t % 256, dtype=torch.uint8)
         return TensorDict({
-            "observation": {"state": torch.full((8,), float(self._t))},
+            "observation": observation,
             "language_instruction": self.instruction,
             "success": torch.tensor([success]),
         }, [])
@@ -68,3 +77,24 @@ class FakeLiberoEnv(EnvBase):
 
 def fake_env_fn(task, **env_options):
     return FakeLiberoEnv(**{**env_options, **task.options})
+
+
+def cli_env_fn(task, **env_options):
+    """For CLI tests: ignores the LIBERO env options; the outcome follows the task and init state.
+
+    ``max_steps`` (an int) caps the episode, so a changed ``--max-steps`` changes the setup.
+    """
+    limit = env_options.get("max_steps")
+    steps = limit if isinstance(limit, int) else 30
+    succeed = (task.task_id + task.episode) % 2 == 0
+    return FakeLiberoEnv(succeed_at=3 if succeed else None, max_episode_steps=steps, **task.options)
+
+
+def crashing_env_fn(task, **env_options):
+    """Every env build fails (a broken simulator install)."""
+    raise RuntimeError("simulated env build failure")
+
+
+def failing_policy_factory():
+    """A policy factory that fails in the worker (a missing checkpoint, a bad config)."""
+    raise FileNotFoundError("simulated missing checkpoint /nonexistent/ckpt.pt")
