@@ -36,7 +36,7 @@ def read_records(path: str | os.PathLike, *, latest: bool = True) -> list[dict[s
         >>> import json, tempfile
         >>> path = tempfile.mkdtemp() + "/r.jsonl"
         >>> with open(path, "w") as f:
-        ...     _ = f.write(json.dumps({"key": "a", "error": "boom"}) + "\n" + json.dumps({"key": "a", "error": None}) + "\n")
+        ...     _ = f.write(json.dumps({"key": "a", "error": "boom"}) + chr(10) + json.dumps({"key": "a", "error": None}) + chr(10))
         >>> [r["error"] for r in read_records(path)], len(read_records(path, latest=False))
         ([None], 2)
     """
