@@ -399,7 +399,10 @@ class _Worker:
 
     def send(self, task: EvalTask) -> None:
         self.task, self.started, self.last_env_key = task, None, task.env_key()
-        self.conn.send(task.to_dict())
+        try:
+            self.conn.send(task.to_dict())
+        except (BrokenPipeError, ConnectionResetError, EOFError, OSError):
+            pass  # the worker is already dead: the main loop sees its exit and reports it (start-up failure or lost episode)
 
     def kill(self) -> None:
         if self.process.is_alive():

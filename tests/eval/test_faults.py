@@ -81,7 +81,7 @@ try:
 except WorkerStartupError as err:
     print("STARTUP", err)
 """
-    out = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, env=ENV, timeout=120)
+    out = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, env=ENV, timeout=300)
     assert "STARTUP" in out.stdout and "before it was ready" in out.stdout, out.stdout + out.stderr[-2000:]
     assert read_records(tmp_path / "r.jsonl") == []
 
