@@ -22,6 +22,7 @@
 """
 from __future__ import annotations
 
+import hashlib
 import multiprocessing as mp
 import os
 import re
@@ -208,7 +209,8 @@ class EpisodeRunner:
         frames = rollout["next", *IMAGE_KEY]
         if WRIST_IMAGE_KEY in keys:
             frames = torch.cat([frames, rollout["next", *WRIST_IMAGE_KEY]], -1)
-        name = re.sub(r"[^A-Za-z0-9_.-]+", "_", task.key)[:200]
+        # readable and unique: long LIBERO-Plus keys are cut, the digest keeps them apart
+        name = re.sub(r"[^A-Za-z0-9_.-]+", "_", task.key)[:180] + "_" + hashlib.sha1(task.key.encode()).hexdigest()[:8]
         return save_video(frames.reshape(-1, *frames.shape[-3:]), self.video_dir / f"{name}.mp4")
 
 
