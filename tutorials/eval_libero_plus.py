@@ -28,7 +28,7 @@ from nowwam.envs.liberoplus import CATEGORIES, LIBEROPLUS_SUITES
 from nowwam.envs.sim_hooks import RenderOptions
 from nowwam.eval.cli import int_at_least, parse_max_steps, shard_arg
 from nowwam.eval.runner import evaluate
-from nowwam.eval.table import save_table
+from nowwam.eval.table import save_report
 from nowwam.eval.tasks import liberoplus_eval_tasks
 from nowwam.training.bundle import load_policy_bundle
 
@@ -77,7 +77,7 @@ def main() -> int:
         shard=args.shard,
     )
     name = "liberoplus_table" if args.shard is None else f"liberoplus_table.shard-{args.shard[0]}-of-{args.shard[1]}"
-    save_table(records, out, name=name)
+    save_report(records, out, name=name)  # table + plots beside it
     errors = sum(1 for r in records if r.get("error"))
     if errors:
         print(f"[eval] {errors} of {len(records)} episodes errored (see their 'error' field)")

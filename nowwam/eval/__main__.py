@@ -23,7 +23,7 @@ from nowwam.eval.policies import ConstantChunkPolicy, RandomChunkPolicy
 from nowwam.eval.runner import WorkerStartupError, evaluate
 from nowwam.eval.setup import SetupMismatchError
 from nowwam.eval.shard import IncompleteEvaluationError, merge_shards
-from nowwam.eval.table import save_table
+from nowwam.eval.table import save_report
 from nowwam.eval.tasks import LIBERO_INIT_STATES, LIBERO_SUITES, libero_tasks, liberoplus_eval_tasks, make_task_env
 
 __all__ = ["build_parser", "main", "merge_main"]
@@ -163,7 +163,7 @@ def main(argv: list[str] | None = None) -> int:
         return 3
     table_dir = args.table_dir or Path(args.results).parent
     name = "success_table" if args.shard is None else f"success_table.shard-{args.shard[0]}-of-{args.shard[1]}"
-    save_table(records, table_dir, name=name)
+    save_report(records, table_dir, name=name)
     return _exit_status(records)
 
 
@@ -189,7 +189,7 @@ def merge_main(argv: list[str] | None = None) -> int:
         print(f"error: {err}", file=sys.stderr)
         return 2
     print(f"merged {len(records)} episodes into {args.results}")
-    save_table(records, args.table_dir or Path(args.results).parent)
+    save_report(records, args.table_dir or Path(args.results).parent)
     return _exit_status(records)
 
 

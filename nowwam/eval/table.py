@@ -3,11 +3,12 @@ from __future__ import annotations
 
 import json
 import os
-from collections.abc import Iterable
+import warnings
+from collections.abc import Iterable, Sequence
 from pathlib import Path
 from typing import Any
 
-__all__ = ["CATEGORY_COLUMNS", "SUITE_ROWS", "format_table", "save_table", "success_table"]
+__all__ = ["CATEGORY_COLUMNS", "SUITE_ROWS", "format_table", "save_report", "save_table", "success_table"]
 
 #: (category label in records, column header) in the paper's order.
 CATEGORY_COLUMNS = (
@@ -128,3 +129,21 @@ def save_table(records: Iterable[dict[str, Any]], out_dir: str | os.PathLike, *,
     paths["json"].write_text(json.dumps(table, indent=2, sort_keys=True) + "\n")
     print(text)
     return paths
+
+
+def save_report(records: Sequence[dict[str, Any]], out_dir: str | os.PathLike, *, name: str = "success_table") -> None:
+    """:func:`save_table`, then the evaluation plots beside it (:func:`nowwam.viz.save_eval_plots`).
+
+    What the harness's command lines write at the end of a run. Without
+    matplotlib (it comes with the ``libero`` extra) the table is still written
+    and a warning says why there are no plots.
+    """
+    records = list(records)
+    save_table(records, out_dir, name=name)
+    try:
+        from nowwam.viz import save_eval_plots
+    except ImportError as err:
+        warnings.warn(f"no evaluation plots ({err}); install matplotlib for them", RuntimeWarning, stacklevel=2)
+        return
+    prefix = "eval_" if name == "success_table" else f"eval_{name.removeprefix('success_table.')}_"
+    save_eval_plots(records, out_dir, prefix=prefix)

@@ -105,17 +105,20 @@ def plot_success_table(records: Sequence[dict[str, Any]], path: str | os.PathLik
     fig, ax = plt.subplots(figsize=(max(5.0, 1.1 * len(columns) + 1.5), 3.6))
     for i, row in enumerate(rows):
         xs = [j + (i - (len(rows) - 1) / 2) * width for j in range(len(columns))]
-        values = [table[row][c]["sr"] if c in table[row] else 0.0 for c in columns]
+        # a cell whose episodes all errored has no rate (sr None): draw no bar, label it with its errors
+        values = [(table[row][c]["sr"] or 0.0) if c in table[row] else 0.0 for c in columns]
         bars = ax.bar(xs, values, width, label=row, hatch="//" if row == "All" else None,
                       edgecolor="black" if row == "All" else None, linewidth=0.5)
         for bar, c in zip(bars, columns):
             if c in table[row]:
-                ax.annotate(f"{table[row][c]['n']}", (bar.get_x() + bar.get_width() / 2, bar.get_height()),
+                cell = table[row][c]
+                label = f"{cell['n']}" + (f"+{cell['errors']}err" if cell.get("errors") else "")
+                ax.annotate(label, (bar.get_x() + bar.get_width() / 2, bar.get_height()),
                             ha="center", va="bottom", fontsize=6, color="dimgray")
     ax.set_xticks(range(len(columns)), columns)
     ax.set_ylim(0, 109)
     ax.set_ylabel("success rate (%)")
-    ax.set_title("Success per suite x category (numbers: episodes)", fontsize=10)
+    ax.set_title("Success per suite x category (numbers: completed episodes + errored)", fontsize=10)
     ax.legend(fontsize=7, ncol=min(len(rows), 3), loc="upper left", bbox_to_anchor=(1.0, 1.0))
     fig.tight_layout()
     return _save(fig, path)
