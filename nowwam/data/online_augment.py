@@ -1,0 +1,178 @@
+"""Augmentation in the training path: raw frames -> :class:`ImageAugment` -> frozen VAE.
+
+Two ways to train on augmented frames:
+
+* **online** (the authors' way, the default with a pretrained VAE):
+  :class:`AugmentAndEncode` is a batch transform of the trainer; every sampled
+  batch's raw camera frames are augmented and encoded on the training device,
+  so each step sees fresh augmentations;
+* **cached variants** (for CPU runs, where a VAE pass per step costs too much):
+  :func:`augmented_frame_pixels` feeds :func:`~nowwam.data.build_cache` with
+  ``K`` seeded augmented variants per frame (the cache key carries the
+  augmentation's fingerprint and ``K``), and :class:`PickAugmentedVariant`
+  picks one variant per sample at sampling time.
+"""
+from __future__ import annotations
+
+from collections.abc import Callable, Sequence
+
+import torch
+from tensordict import TensorDictBase
+from tensordict.utils import NestedKey
+from torchrl.envs.transforms import Transform
+
+from nowwam.data.augment import ImageAugment
+from nowwam.keys import IMAGE_KEY, LATENT_KEY, WRIST_IMAGE_KEY
+
+__all__ = ["AugmentAndEncode", "augmented_frame_pixels", "PickAugmentedVariant", "LATENT_VARIANTS_KEY"]
+
+#: ``[N, K, C, h, w]`` cached latents of ``K`` augmented variants per frame
+LATENT_VARIANTS_KEY: NestedKey = ("observation", "latent_variants")
+
+
+class AugmentAndEncode(Transform):
+    """Augment a batch's raw camera frames, encode them with the frozen VAE, write the latent.
+
+    Args:
+        encoder: the image encoder (``encode([N, 3, H, 2W] in [-1, 1]) -> latents``).
+        augment: an :class:`ImageAugment` (None: encode un-augmented frames).
+        size: side of each camera fed to the VAE.
+        device: where augmentation and encoding run (the training device);
+            the latent is written back on the batch's device.
+        in_keys: ``(agent_view_key, wrist_key)`` raw ``uint8`` frames.
+        out_key: latent key. Defaults to :data:`~nowwam.keys.LATENT_KEY`.
+        drop_images: remove the raw frames from the batch afterwards.
+
+    Examples:
+        >>> from tensordict import TensorDict
+        >>> from nowwam.modules.encoders import Flux2LatentEncoder
+        >>> t = AugmentAndEncode(Flux2LatentEncoder.tiny(), ImageAugment(generator=torch.Generator().manual_seed(0)), size=32)
+        >>> td = TensorDict({IMAGE_KEY: torch.zeros(2, 3, 40, 40, dtype=torch.uint8),
+        ...                  WRIST_IMAGE_KEY: torch.zeros(2, 3, 40, 40, dtype=torch.uint8)}, [2])
+        >>> t(td)[LATENT_KEY].shape
+        torch.Size([2, 128, 2, 4])
+    """
+
+    def __init__(
+        self,
+        encoder,
+        augment: ImageAugment | None,
+        *,
+        size: int = 224,
+        device: torch.device | str | None = None,
+        in_keys: Sequence[NestedKey] = (IMAGE_KEY, WRIST_IMAGE_KEY),
+        out_key: NestedKey = LATENT_KEY,
+        drop_images: bool = True,
+    ) -> None:
+        if len(in_keys) != 2:
+            raise ValueError(f"AugmentAndEncode: expected two camera keys, got {list(in_keys)}.")
+        super().__init__(in_keys=list(in_keys), out_keys=[out_key])
+        self.encoder = encoder
+        self.augment = augment
+        self.size = int(size)
+        self.device = torch.device(device) if device is not None else None
+        self.drop_images = drop_images
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        from nowwam.modules.encoders.image import concat_cameras
+
+        cams = []
+        for key in self.in_keys:
+            v = tensordict.get(key, None)
+            if v is None:
+                raise KeyError(f"AugmentAndEncode: missing camera {key!r}; the replay buffer must keep the raw frames.")
+            cams.append(v.as_subclass(torch.Tensor) if isinstance(v, torch.Tensor) else v)
+        device = self.device or next(self.encoder.parameters()).device
+        home = cams[0].device
+        cams = [c.to(device) for c in cams]
+        if self.augment is not None:
+            coin = self.augment.draw_coin(cams[0].shape[:-3].numel())
+            cams = [self.augment.augment(c, coin) for c in cams]
+        with torch.no_grad():
+            latent = self.encoder.encode(concat_cameras(*cams, size=self.size))
+        tensordict.set(self.out_keys[0], latent.to(home, torch.float32))
+        if self.drop_images:
+            tensordict.exclude(*self.in_keys, inplace=True)
+        return tensordict
+
+    _call = forward
+
+    def _inv_call(self, tensordict: TensorDictBase) -> TensorDictBase:
+        return tensordict
+
+
+def augmented_frame_pixels(
+    dataset,
+    size: int,
+    augment: ImageAugment,
+    variants: int,
+    *,
+    seed: int = 0,
+    keys: Sequence[NestedKey] = (IMAGE_KEY, WRIST_IMAGE_KEY),
+) -> Callable[[int, int], torch.Tensor]:
+    """Cache inputs of ``variants`` augmented copies of every frame (item ``m`` = frame ``m // K``, copy ``m % K``).
+
+    Each item's draws come from a generator seeded with ``(seed, m)``, so a
+    rebuilt or resumed cache is identical. Use ``num_items=len(dataset) *
+    variants`` and put :meth:`ImageAugment.fingerprint` and ``K`` in the
+    cache id.
+    """
+    from nowwam.modules.encoders.image import concat_cameras
+
+    if variants < 1:
+        raise ValueError(f"augmented_frame_pixels: variants must be >= 1, got {variants}.")
+    for k in keys:
+        if k not in dataset.data.keys(True, True):
+            raise KeyError(f"augmented_frame_pixels: dataset {dataset.path} has no camera {k!r}.")
+    agent, wrist = (dataset.data.get(k).as_subclass(torch.Tensor) for k in keys)
+
+    def _get(i: int, j: int) -> torch.Tensor:
+        out = []
+        for m in range(i, j):
+            frame = m // variants
+            gen = torch.Generator().manual_seed(seed * 1_000_003 + m)
+            aug = ImageAugment(**{**_params(augment), "generator": gen})
+            coin = aug.draw_coin(1)
+            a, w = (aug.augment(c[frame : frame + 1], coin) for c in (agent, wrist))
+            out.append(concat_cameras(a, w, size=size))
+        return torch.cat(out)
+
+    return _get
+
+
+def _params(aug: ImageAugment) -> dict:
+    return dict(p=aug.p, brightness=aug.brightness, contrast=aug.contrast, saturation=aug.saturation, hue=aug.hue,
+                gamma=aug.gamma, exposure_ev=aug.exposure_ev, noise_std=aug.noise_std, crop_side=aug.crop_side,
+                rotation_deg=aug.rotation_deg)
+
+
+class PickAugmentedVariant(Transform):
+    """Replace ``[B, K, ...]`` cached variants by one uniformly drawn variant per sample.
+
+    Examples:
+        >>> from tensordict import TensorDict
+        >>> td = TensorDict({LATENT_VARIANTS_KEY: torch.arange(6.).view(2, 3, 1)}, [2])
+        >>> out = PickAugmentedVariant(generator=torch.Generator().manual_seed(0))(td)
+        >>> out[LATENT_KEY].shape, LATENT_VARIANTS_KEY in out.keys(True)
+        (torch.Size([2, 1]), False)
+    """
+
+    def __init__(self, in_key: NestedKey = LATENT_VARIANTS_KEY, out_key: NestedKey = LATENT_KEY, *,
+                 generator: torch.Generator | None = None) -> None:
+        super().__init__(in_keys=[in_key], out_keys=[out_key])
+        self.generator = generator
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        v = tensordict.get(self.in_keys[0], None)
+        if v is None:
+            raise KeyError(f"PickAugmentedVariant: missing {self.in_keys[0]!r}.")
+        v = v.as_subclass(torch.Tensor)
+        b, k = v.shape[:2]
+        pick = torch.randint(0, k, (b,), generator=self.generator).to(v.device)
+        tensordict.set(self.out_keys[0], v[torch.arange(b, device=v.device), pick].clone())
+        return tensordict.exclude(self.in_keys[0])
+
+    _call = forward
+
+    def _inv_call(self, tensordict: TensorDictBase) -> TensorDictBase:
+        return tensordict
