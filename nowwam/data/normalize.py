@@ -9,7 +9,9 @@ normaliser, without access to the dataset.
 
 A dimension with ``max == min`` (e.g. a gripper that never moves in a small
 dataset, or a padded action dim) maps to ``0`` and un-normalises back to
-``min``: no division by zero.
+``min``: no division by zero. The authors' rules are an option
+(:data:`NORMALIZER_RULES` ``"authors"``): normalised values clamped to
+``[-5, 5]`` and a dimension with range ``< 1e-4`` mapped to ``x - min``.
 """
 from __future__ import annotations
 
@@ -23,7 +25,13 @@ from torchrl.envs.transforms import Transform
 
 from nowwam.keys import ACTION_CHUNK_KEY, ACTION_KEY, STATE_KEY
 
-__all__ = ["MinMaxNormalize", "compute_min_max"]
+__all__ = ["MinMaxNormalize", "compute_min_max", "NORMALIZER_RULES"]
+
+#: ``data.normalizer`` values -> :class:`MinMaxNormalize` options
+NORMALIZER_RULES: dict[str, dict[str, Any]] = {
+    "minmax": {"clamp": None, "constant": "zero", "eps": 1e-8},
+    "authors": {"clamp": 5.0, "constant": "offset", "eps": 1e-4},
+}
 
 
 def _key_str(key: NestedKey) -> str:
@@ -72,7 +80,11 @@ class MinMaxNormalize(Transform):
             ``load_state_dict``.
         clip: clamp normalised values to ``[-1, 1]`` (for data outside the
             training range at evaluation).
-        eps: ranges ``max - min <= eps`` count as constant.
+        eps: ranges ``max - min <= eps`` count as constant (``< eps`` with
+            ``constant="offset"``).
+        clamp: clamp normalised values to ``[-clamp, clamp]`` (authors: 5).
+        constant: a constant dim maps to ``0`` (``"zero"``) or to ``x - min``
+            (``"offset"``, the authors').
 
     Examples:
         >>> from tensordict import TensorDict
@@ -89,6 +101,14 @@ class MinMaxNormalize(Transform):
         >>> _ = fresh.load_state_dict(norm.state_dict())
         >>> fresh.unnormalize("action", torch.tensor([-1.0, 1.0])).tolist()
         [0.0, 5.0]
+
+        The authors' rules: clamp to [-5, 5], a constant dim keeps ``x - min``:
+
+        >>> auth = MinMaxNormalize({"a": (torch.tensor([0.0, 5.0]), torch.tensor([2.0, 5.0]))}, **NORMALIZER_RULES["authors"])
+        >>> auth.normalize("a", torch.tensor([100.0, 5.5])).tolist()
+        [5.0, 0.5]
+        >>> auth.unnormalize("a", torch.tensor([0.0, 0.5])).tolist()
+        [1.0, 5.5]
     """
 
     def __init__(
@@ -97,10 +117,18 @@ class MinMaxNormalize(Transform):
         *,
         clip: bool = False,
         eps: float = 1e-8,
+        clamp: float | None = None,
+        constant: str = "zero",
     ) -> None:
         super().__init__(in_keys=[], out_keys=[])
+        if constant not in ("zero", "offset"):
+            raise ValueError(f"MinMaxNormalize: constant must be 'zero' or 'offset', got {constant!r}.")
+        if clamp is not None and not clamp > 0:
+            raise ValueError(f"MinMaxNormalize: clamp must be > 0 or None, got {clamp!r}.")
         self.clip = clip
         self.eps = float(eps)
+        self.clamp = None if clamp is None else float(clamp)
+        self.constant = constant
         self._set_stats(stats or {})
 
     # -- construction -----------------------------------------------------
@@ -159,12 +187,16 @@ class MinMaxNormalize(Transform):
             "high": [getattr(self, f"high_{i}").cpu() for i in range(len(self.keys))],
             "clip": self.clip,
             "eps": self.eps,
+            "clamp": self.clamp,
+            "constant": self.constant,
         }
 
     def set_extra_state(self, state: dict) -> None:
         keys = [tuple(k) if isinstance(k, list) else k for k in state["keys"]]
         self.clip = bool(state["clip"])
         self.eps = float(state["eps"])
+        self.clamp = state.get("clamp")  # absent in checkpoints from before the option
+        self.constant = state.get("constant", "zero")
         self._set_stats({k: (lo, hi) for k, lo, hi in zip(keys, state["low"], state["high"])})
 
     # -- tensors ----------------------------------------------------------
@@ -182,15 +214,23 @@ class MinMaxNormalize(Transform):
         """``2 (x - min) / (max - min) - 1``, and ``0`` on constant dims."""
         low, high = self._bounds(key, x)
         span = high - low
-        const = span <= self.eps
+        const = self._constant_dims(span)
         y = 2.0 * (x - low) / torch.where(const, torch.ones_like(span), span) - 1.0
-        y = torch.where(const, torch.zeros_like(y), y)
+        y = torch.where(const, x - low if self.constant == "offset" else torch.zeros_like(y), y)
+        if self.clamp is not None:
+            y = y.clamp(-self.clamp, self.clamp)
         return y.clamp(-1.0, 1.0) if self.clip else y
 
+    def _constant_dims(self, span: torch.Tensor) -> torch.Tensor:
+        return span < self.eps if self.constant == "offset" else span <= self.eps
+
     def unnormalize(self, key: NestedKey, y: torch.Tensor) -> torch.Tensor:
-        """Inverse of :meth:`normalize` (constant dims return ``min``)."""
+        """Inverse of :meth:`normalize` (constant dims return ``min``, or ``y + min`` with ``constant="offset"``)."""
         low, high = self._bounds(key, y)
-        return (y + 1.0) * 0.5 * (high - low) + low
+        x = (y + 1.0) * 0.5 * (high - low) + low
+        if self.constant == "offset":
+            x = torch.where(self._constant_dims(high - low), y + low, x)
+        return x
 
     # -- transform hooks ----------------------------------------------------
     def _apply_all(self, tensordict: TensorDictBase, inverse: bool) -> TensorDictBase:
@@ -216,4 +256,4 @@ class MinMaxNormalize(Transform):
         return self._apply_all(tensordict, inverse=True)
 
     def __repr__(self) -> str:
-        return f"{type(self).__name__}(keys={self.keys}, clip={self.clip})"
+        return f"{type(self).__name__}(keys={self.keys}, clip={self.clip}, clamp={self.clamp}, constant={self.constant!r})"

@@ -7,6 +7,7 @@ import torch
 from torch import nn
 
 from nowwam.modules.action_expert import ActionExpert, ActionExpertConfig
+from nowwam.modules.action_expert_mirrored import EXPERT_STYLES, MirroredActionExpert, MirroredExpertConfig
 from nowwam.modules.action_heads import ActionHead, make_action_head
 from nowwam.modules.backbones import BackboneOutput, GenerativeBackbone, make_backbone
 
@@ -32,6 +33,13 @@ class NowWAM(nn.Module):
             ``default_expert_width`` (the authors': 1024 for FLUX.2, 1280 for Z-Image).
         action_dim, chunk_size: the action chunk's shape (default 16 x 7).
         head_kwargs: options of the head (``num_steps``, ``shift`` for flow).
+        expert_style: ``"generic"`` (:class:`ActionExpert`, one block type) or
+            ``"mirrored"`` (the authors': FLUX.2's double/single block types
+            mirrored 1:1, :class:`~nowwam.modules.action_expert_mirrored.MirroredActionExpert`).
+        expert_init: ``"random"`` or ``"backbone"`` (mirrored only: every
+            expert tensor but the action input/head resized from the
+            backbone's, the authors' rule).
+        expert_seed: seed of the action input/head init of the mirrored expert.
 
     Examples:
         >>> model = NowWAM.tiny()
@@ -50,17 +58,29 @@ class NowWAM(nn.Module):
         action_dim: int = 7,
         chunk_size: int = 16,
         head_kwargs: dict | None = None,
+        expert_style: str = "generic",
+        expert_init: str = "random",
+        expert_seed: int = 0,
     ) -> None:
         super().__init__()
         self.backbone = backbone
-        self.expert = ActionExpert(
-            ActionExpertConfig.for_backbone(
-                backbone,
-                width=backbone.default_expert_width if expert_width is None else expert_width,
-                action_dim=action_dim,
-                chunk_size=chunk_size,
+        width = backbone.default_expert_width if expert_width is None else expert_width
+        if expert_style not in EXPERT_STYLES:
+            raise ValueError(f"NowWAM: expert_style must be one of {EXPERT_STYLES}, got {expert_style!r}.")
+        if expert_init not in ("random", "backbone"):
+            raise ValueError(f"NowWAM: expert_init must be 'random' or 'backbone', got {expert_init!r}.")
+        if expert_style == "generic":
+            if expert_init != "random":
+                raise ValueError("NowWAM: expert_init='backbone' needs expert_style='mirrored' (the generic expert has no backbone counterpart).")
+            self.expert = ActionExpert(
+                ActionExpertConfig.for_backbone(backbone, width=width, action_dim=action_dim, chunk_size=chunk_size)
             )
-        )
+        else:
+            cfg = MirroredExpertConfig.for_backbone(backbone, width=width, action_dim=action_dim, chunk_size=chunk_size)
+            self.expert = MirroredActionExpert(cfg, seed=expert_seed)
+            if expert_init == "backbone":
+                self.expert.init_from_backbone(backbone.transformer, seed=expert_seed)
+        self.expert_style = expert_style
         self.head = make_action_head(head, **(head_kwargs or {}))
 
     @classmethod

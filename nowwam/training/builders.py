@@ -30,6 +30,11 @@ def build_model(cfg: ModelConfig, *, text_dim: int | None = None) -> NowWAM:
             kwargs.update(keep_double=cfg.keep_double, keep_single=cfg.keep_single)
         elif cfg.keep_layers is not None:
             kwargs["keep_layers"] = cfg.keep_layers
+    rope_slots = getattr(cfg, "rope_slots", "sequence")
+    if rope_slots != "sequence":
+        if cfg.backbone != "flux2":
+            raise ValueError(f"model.rope_slots={rope_slots!r} is defined for FLUX.2 only; {cfg.backbone!r} uses 'sequence'.")
+        kwargs["rope_slots"] = rope_slots
     backbone = make_backbone(cfg.backbone, cfg.pretrained, **kwargs)
     if cfg.gradient_checkpointing:
         inner = getattr(backbone, "transformer", None)
@@ -44,6 +49,8 @@ def build_model(cfg: ModelConfig, *, text_dim: int | None = None) -> NowWAM:
         action_dim=cfg.action_dim,
         chunk_size=cfg.chunk_size,
         head_kwargs=head_kwargs,
+        expert_style=getattr(cfg, "expert_style", "generic"),
+        expert_init=getattr(cfg, "expert_init", "random"),
     )
 
 

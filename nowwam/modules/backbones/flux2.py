@@ -44,6 +44,13 @@ TINY_FLUX2_CONFIG = dict(
 # Image tokens of the conditioning (current) stream in the target-stream
 # ablations sit at a different time coordinate, as FLUX.2 does for edit references.
 _CONDITION_T = 10
+# The authors' action tokens: time slot 2, the chunk index on the H axis.
+_ACTION_T = 2
+
+#: ``rope_slots`` values: "sequence" puts the current image at T = 0 and the
+#: actions after the text on the L axis; "authors" puts the current image at
+#: T = 10 (FLUX.2's edit-reference slot) and action k at (T=2, H=k, W=0, L=0).
+ROPE_SLOTS = ("sequence", "authors")
 
 
 def prune_flux2(
@@ -76,6 +83,7 @@ class Flux2Backbone(GenerativeBackbone):
     Args:
         transformer: a :class:`~diffusers.Flux2Transformer2DModel`.
         state_dim: proprio size (8 on LIBERO); None disables the state token.
+        rope_slots: ``"sequence"`` or ``"authors"`` (see :data:`ROPE_SLOTS`).
 
     Examples:
         >>> bb = Flux2Backbone.tiny(state_dim=8)
@@ -88,8 +96,12 @@ class Flux2Backbone(GenerativeBackbone):
 
     family = "flux2"
 
-    def __init__(self, transformer: Flux2Transformer2DModel, state_dim: int | None = 8) -> None:
+    def __init__(self, transformer: Flux2Transformer2DModel, state_dim: int | None = 8,
+                 rope_slots: str = "sequence") -> None:
         super().__init__()
+        if rope_slots not in ROPE_SLOTS:
+            raise ValueError(f"Flux2Backbone: rope_slots must be one of {ROPE_SLOTS}, got {rope_slots!r}.")
+        self.rope_slots = rope_slots
         if not isinstance(transformer, Flux2Transformer2DModel):
             raise TypeError(f"Flux2Backbone wraps a diffusers Flux2Transformer2DModel, got {type(transformer).__name__}.")
         self.transformer = transformer
@@ -118,6 +130,7 @@ class Flux2Backbone(GenerativeBackbone):
         keep_single: int | Sequence[int] | None = None,
         state_dim: int | None = 8,
         torch_dtype: torch.dtype | None = None,
+        rope_slots: str = "sequence",
         **kwargs,
     ) -> "Flux2Backbone":
         """Load a diffusers FLUX.2 transformer (local folder or hub id), then prune.
@@ -129,12 +142,13 @@ class Flux2Backbone(GenerativeBackbone):
         if subfolder is not None and os.path.isdir(path_or_id) and not os.path.isdir(os.path.join(path_or_id, subfolder)):
             subfolder = None  # a bare model folder
         model = Flux2Transformer2DModel.from_pretrained(path_or_id, subfolder=subfolder, torch_dtype=torch_dtype, **kwargs)
-        return cls(prune_flux2(model, keep_double, keep_single), state_dim=state_dim)
+        return cls(prune_flux2(model, keep_double, keep_single), state_dim=state_dim, rope_slots=rope_slots)
 
     @classmethod
-    def tiny(cls, state_dim: int | None = 8, **overrides) -> "Flux2Backbone":
+    def tiny(cls, state_dim: int | None = 8, rope_slots: str = "sequence", **overrides) -> "Flux2Backbone":
         """A randomly initialised tiny FLUX.2 (see :data:`TINY_FLUX2_CONFIG`)."""
-        return cls(Flux2Transformer2DModel(**{**TINY_FLUX2_CONFIG, **overrides}), state_dim=state_dim)
+        return cls(Flux2Transformer2DModel(**{**TINY_FLUX2_CONFIG, **overrides}), state_dim=state_dim,
+                   rope_slots=rope_slots)
 
     def install_recording_processors(self) -> None:
         """Replace every attention processor with its recording twin."""
@@ -173,6 +187,11 @@ class Flux2Backbone(GenerativeBackbone):
         return ids
 
     def action_position_ids(self, chunk: int, offset: int, device=None) -> torch.Tensor:
+        if self.rope_slots == "authors":
+            ids = torch.zeros(chunk, 4, dtype=torch.long, device=device)
+            ids[:, 0] = _ACTION_T
+            ids[:, 1] = torch.arange(chunk, device=device)
+            return ids
         # actions continue the text's sequence axis, after the text and state positions
         return self.text_ids(offset + chunk, device=device)[offset:]
 
@@ -190,7 +209,7 @@ class Flux2Backbone(GenerativeBackbone):
         n_img = tokens.shape[1]
         n_txt = text.shape[1]
         if target is None:
-            img_ids = self.image_ids(h, w, device=device)
+            img_ids = self.image_ids(h, w, _CONDITION_T if self.rope_slots == "authors" else 0, device=device)
             hidden = tokens
         else:
             img_ids = torch.cat([self.image_ids(h, w, _CONDITION_T, device), self.image_ids(h, w, 0, device)])
