@@ -1,0 +1,149 @@
+"""The authors' recipe, detail by detail: one table, the single source of ``docs/recipe.md``.
+
+Every :class:`RecipeRow` names a config field (``section.field``), the value
+the authors ran (FACTS.md, "Authors' recipe, detail by detail") and a short
+description. ``docs/recipe.md`` is rendered from :data:`RECIPE` by
+``python scripts/render_recipe.py``; a test checks that the file is up to
+date, that the ``libero_authors`` preset resolves to every row's authors'
+value and that the library defaults are what the table says.
+
+:data:`POLICY_FIELDS` lists the fields that change what a *trained* policy
+expects at inference; they are stored in the policy bundle and checked on
+load (:func:`check_recipe`).
+
+Examples:
+    >>> from nowwam.training.config import PRESETS
+    >>> resolve(PRESETS["libero_authors"](), "optim.betas")
+    (0.9, 0.95)
+    >>> [r.field for r in RECIPE if r.item.startswith("RoPE")]
+    ['model.rope_slots']
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any
+
+from nowwam.training.config import PRESETS, ExperimentConfig
+
+__all__ = ["RecipeRow", "RECIPE", "POLICY_FIELDS", "resolve", "render_markdown", "check_recipe",
+           "RecipeMismatchError"]
+
+
+@dataclass(frozen=True)
+class RecipeRow:
+    """One detail of the recipe."""
+
+    group: str  #: issue item: augmentation, expert, positions & prompt, optimiser, evaluation, ...
+    item: str
+    field: str  #: ``section.field`` of :class:`~nowwam.training.config.ExperimentConfig`
+    authors: Any
+    note: str = ""
+
+
+RECIPE: tuple[RecipeRow, ...] = (
+    RecipeRow("1 augmentation", "Image augmentation", "data.augment", "online",
+              "authors: augment raw frames, VAE-encode every step; 'cached' = K seeded variants per frame (CPU)"),
+    RecipeRow("1 augmentation", "Per-sample augmentation probability", "data.augment_p", 0.65,
+              "one coin per sample; per camera one of {corruption, colour, both, both}; crop side U(0.92, 1), "
+              "rotation +-8 deg (mean fill) always when augmenting"),
+    RecipeRow("2 expert", "Action-expert style", "model.expert_style", "mirrored",
+              "FLUX.2 block types 1:1 (5 double + 10 single), shared modulations, no biases; ~390 M"),
+    RecipeRow("2 expert", "Action-expert initialisation", "model.expert_init", "backbone",
+              "backbone tensors interpolated 3072->1024 (MLP 9216->4096), x sqrt(3) on resized inputs; "
+              "action in/out seeded"),
+    RecipeRow("2 expert", "Action-expert width", "model.expert_width", 1024, "Z-Image flavour: 1280"),
+    RecipeRow("2 expert", "Backbone double blocks kept", "model.keep_double", 5, "klein-4B has 5"),
+    RecipeRow("2 expert", "Backbone single blocks kept", "model.keep_single", 10, "klein-4B has 20"),
+    RecipeRow("3 positions & prompt", "RoPE slots (FLUX.2)", "model.rope_slots", "authors",
+              "current image at T=10; action token k at (T=2, H=k, W=0, L=0)"),
+    RecipeRow("3 positions & prompt", "Qwen chat template", "data.chat_template", True,
+              "one user message, generation prompt, thinking off; CLI --chat-template / --no-chat-template"),
+    RecipeRow("4 optimiser & normalisation", "AdamW betas", "optim.betas", (0.9, 0.95), ""),
+    RecipeRow("4 optimiser & normalisation", "Warm-up steps", "optim.warmup_steps", 2110, ""),
+    RecipeRow("4 optimiser & normalisation", "Warm-up factor offset", "optim.warmup_offset", 0,
+              "factor (step + offset) / warmup_steps: authors step / 2110"),
+    RecipeRow("4 optimiser & normalisation", "Learning rate (constant after warm-up)", "optim.lr", 1e-4, ""),
+    RecipeRow("4 optimiser & normalisation", "Weight decay", "optim.weight_decay", 0.0, ""),
+    RecipeRow("4 optimiser & normalisation", "EMA decay (every step)", "optim.ema_decay", 0.9999, ""),
+    RecipeRow("4 optimiser & normalisation", "Normaliser rules", "data.normalizer", "authors",
+              "min/max to [-1, 1], clamp [-5, 5], range < 1e-4 -> x - min"),
+    RecipeRow("4 optimiser & normalisation", "Steps", "train.steps", 42210, ""),
+    RecipeRow("4 optimiser & normalisation", "Global batch", "train.batch_size", 64, ""),
+    RecipeRow("5 evaluation", "Evaluation protocol", "eval.protocol", "authors",
+              "authors: 30 settle, 400 steps (700 libero_10); standard: 10 settle, 220/280/300/520"),
+    RecipeRow("5 evaluation", "LIBERO-Plus task string", "eval.liberoplus_task_string", "verbatim",
+              "verbatim = file-name suffix kept, as the authors passed it; recorded in the report"),
+    RecipeRow("5 evaluation", "Actions executed per 16-step chunk", "eval.chunk_execute", 12, ""),
+    RecipeRow("5 evaluation", "Render flags of the training frames", "data.render_reflections", True,
+              "default MuJoCo flags (reflections on); evaluation renders like the training data"),
+    RecipeRow("5 evaluation", "Camera image size", "data.image_size", 224, "each camera; 224 x 448 side by side"),
+)
+
+#: fields that change what a trained policy expects (stored in the bundle, checked on load)
+POLICY_FIELDS: tuple[str, ...] = (
+    "model.backbone", "model.head", "model.expert_style", "model.rope_slots", "model.chunk_size",
+    "model.action_dim", "model.state_dim", "data.chat_template", "data.normalizer", "data.image_size",
+    "data.render_reflections",
+)
+
+
+class RecipeMismatchError(ValueError):
+    """A policy is used with a recipe field that differs from the one it was trained with."""
+
+
+def resolve(cfg: ExperimentConfig, field: str) -> Any:
+    """The value of ``section.field`` in ``cfg``."""
+    section, name = field.split(".")
+    return getattr(getattr(cfg, section), name)
+
+
+def check_recipe(stored: dict[str, Any], requested: dict[str, Any], *, where: str = "policy bundle") -> None:
+    """Raise :class:`RecipeMismatchError` naming every requested field that differs from the stored one.
+
+    Examples:
+        >>> check_recipe({"data.image_size": 224}, {"data.image_size": 224})
+        >>> check_recipe({"data.image_size": 224}, {"data.image_size": 64})
+        Traceback (most recent call last):
+        ...
+        nowwam.training.recipe.RecipeMismatchError: the policy bundle was trained with data.image_size=224 but 64 was requested; drop the option to use the trained value
+    """
+    diffs = [f"{k}={stored[k]!r} but {v!r} was requested" for k, v in requested.items()
+             if v is not None and k in stored and _norm(stored[k]) != _norm(v)]
+    if diffs:
+        raise RecipeMismatchError(f"the {where} was trained with " + "; ".join(diffs)
+                                  + "; drop the option to use the trained value")
+
+
+def _norm(v: Any) -> Any:
+    return tuple(v) if isinstance(v, list) else v
+
+
+def _fmt(v: Any) -> str:
+    return f"`{v!r}`" if not isinstance(v, str) else f"`{v}`"
+
+
+def render_markdown() -> str:
+    """``docs/recipe.md``: the table with the authors', library-default and ``cpu_default`` values."""
+    default, cpu, authors = ExperimentConfig(), PRESETS["cpu_default"](), PRESETS["libero_authors"]()
+    lines = [
+        "# The authors' recipe, detail by detail",
+        "",
+        "<!-- generated by `python scripts/render_recipe.py` from nowwam/training/recipe.py; do not edit -->",
+        "",
+        "`--preset libero_authors` (tutorials/train_libero.py) resolves to the authors' column; a test",
+        "(tests/training/test_recipe.py) checks that, the library defaults, and that this file is up to date.",
+        "Each option is a config field, set on the command line as `section.field=value`.",
+        "Sources: `../shared/reference/FACTS.md`, section \"Authors' recipe, detail by detail\".",
+        "",
+        "| # | item | authors' value | library default | `cpu_default` | option | notes |",
+        "|---|---|---|---|---|---|---|",
+    ]
+    for r in RECIPE:
+        assert resolve(authors, r.field) == r.authors, r.field
+        lines.append(f"| {r.group.split()[0]} | {r.item} | {_fmt(r.authors)} | {_fmt(resolve(default, r.field))} | "
+                     f"{_fmt(resolve(cpu, r.field))} | `{r.field}` | {r.note} |")
+    lines += ["", "## Stored in the policy bundle and checked on load", "",
+              "These fields change what a trained policy expects; `from_pretrained` / `load_policy_bundle` refuse",
+              "a requested value that differs from the stored one:", "",
+              ", ".join(f"`{f}`" for f in POLICY_FIELDS) + ", and the dataset's gripper convention.", ""]
+    return "\n".join(lines)
