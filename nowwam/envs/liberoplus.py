@@ -74,6 +74,7 @@ __all__ = [
     "runnable_tasks",
     "strip_instruction_suffix",
     "task_instruction",
+    "verbatim_instruction",
 ]
 
 #: Environment variable naming the asset tree LIBERO-Plus should load from.
@@ -225,6 +226,16 @@ def task_instruction(task: LiberoPlusTask) -> str:
             raise ValueError(f"no (:language ...) in {path}")
         return match.group(1).strip()
     return _language_from_name(task.base)
+
+
+def verbatim_instruction(task: LiberoPlusTask) -> str:
+    """The package's own instruction, as the authors passed it: the file name, suffix included.
+
+    Language tasks get their rewritten instruction either way.
+    """
+    if task.category == "language":
+        return task_instruction(task)
+    return _language_from_name(task.name)
 
 
 def liberoplus_protocol(
@@ -547,6 +558,7 @@ def make_liberoplus_env(
     check_assets: bool = True,
     env_kwargs: dict | None = None,
     device=None,
+    task_string: str = "stripped",
 ):
     """Build one LIBERO-Plus task with the same observation pipeline as :func:`~nowwam.envs.make_libero_env`.
 
@@ -558,6 +570,9 @@ def make_liberoplus_env(
             which sample their own placement).
         check_assets: check asset files first and raise
             :class:`~nowwam.envs.paths.MissingAssetsError` naming them.
+        task_string: ``"stripped"`` (:func:`task_instruction`, file-name suffix
+            removed) or ``"verbatim"`` (:func:`verbatim_instruction`, as the
+            authors passed it).
         Other args: as in :func:`~nowwam.envs.make_libero_env`.
     """
     import torch
@@ -566,6 +581,8 @@ def make_liberoplus_env(
     from nowwam.envs.libero import step_limit, wrap_observation_pipeline
     from nowwam.envs.paths import missing_file_from_error
 
+    if task_string not in ("stripped", "verbatim"):
+        raise ValueError(f"task_string must be 'stripped' or 'verbatim', got {task_string!r}")
     ensure_headless_gl()
     task = _resolve(suite, task)
     if task.category == "noise" and task.params["noise_type"] in ("fog", "glass_blur") and render_size != 256:
@@ -608,7 +625,7 @@ def make_liberoplus_env(
     sim_env = HookedSimEnv(raw, hooks, seed=seed, obs_postprocess=_noise_postprocess(raw) if task.category == "noise" else None)
     base = LiberoWrapper(
         env=sim_env,
-        instruction=task_instruction(task),
+        instruction=task_instruction(task) if task_string == "stripped" else verbatim_instruction(task),
         init_states=init_states,
         init_state_mode="fixed" if init_states is not None else "random",
         camera="agentview",

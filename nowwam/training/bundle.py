@@ -17,7 +17,7 @@ import torch
 from nowwam.training.checkpoint import latest_checkpoint, load_checkpoint
 from nowwam.training.config import ExperimentConfig
 
-__all__ = ["EncoderSpec", "write_policy_bundle", "load_policy_bundle"]
+__all__ = ["EncoderSpec", "write_policy_bundle", "load_policy_bundle", "bundle_recipe"]
 
 
 @dataclass
@@ -34,6 +34,7 @@ class EncoderSpec:
     text_encoder: str | None = None
     text_hidden_layers: tuple[int, ...] = (9, 18, 27)
     tiny_text: dict[str, Any] = field(default_factory=dict)
+    use_chat_template: bool = False  #: Qwen chat template around the prompt (the authors': on)
 
     def build(self):
         from nowwam.modules.encoders import Flux2LatentEncoder, Qwen3TextEncoder, ZImageLatentEncoder
@@ -41,16 +42,34 @@ class EncoderSpec:
         image_cls = Flux2LatentEncoder if self.backbone == "flux2" else ZImageLatentEncoder
         image = image_cls.from_pretrained(self.vae) if self.vae else image_cls.tiny()
         layers = tuple(self.text_hidden_layers)
+        chat = {"use_chat_template": bool(self.use_chat_template)}
         if self.text_encoder:
-            text = Qwen3TextEncoder.from_pretrained(self.text_encoder, hidden_layers=layers)
+            text = Qwen3TextEncoder.from_pretrained(self.text_encoder, hidden_layers=layers, **chat)
         else:
-            text = Qwen3TextEncoder.tiny(hidden_layers=layers, **self.tiny_text)
+            text = Qwen3TextEncoder.tiny(hidden_layers=layers, **self.tiny_text, **chat)
         return image, text
 
 
-def write_policy_bundle(run_dir: str | os.PathLike, cfg: ExperimentConfig, encoders: EncoderSpec) -> Path:
+def bundle_recipe(cfg: ExperimentConfig, encoders: EncoderSpec, gripper: str | None = None) -> dict[str, Any]:
+    """The recipe fields a trained policy expects (:data:`~nowwam.training.recipe.POLICY_FIELDS`).
+
+    The encoder spec's image size and chat template are what the policy was
+    trained with; ``gripper`` is the dataset's gripper convention, if known.
+    """
+    from nowwam.training.recipe import POLICY_FIELDS, resolve
+
+    out = {f: resolve(cfg, f) for f in POLICY_FIELDS}
+    out["data.image_size"] = encoders.image_size
+    out["data.chat_template"] = bool(encoders.use_chat_template)
+    out["data.gripper"] = gripper
+    return {k: list(v) if isinstance(v, tuple) else v for k, v in out.items()}
+
+
+def write_policy_bundle(run_dir: str | os.PathLike, cfg: ExperimentConfig, encoders: EncoderSpec,
+                        gripper: str | None = None) -> Path:
     path = Path(run_dir) / "policy.json"
-    path.write_text(json.dumps({"config": cfg.to_dict(), "encoders": asdict(encoders)}, indent=2))
+    path.write_text(json.dumps({"config": cfg.to_dict(), "encoders": asdict(encoders),
+                                "recipe": bundle_recipe(cfg, encoders, gripper)}, indent=2))
     return path
 
 
@@ -60,13 +79,18 @@ def load_policy_bundle(
     checkpoint: str | os.PathLike | None = None,
     use_ema: bool = True,
     seed: int = 0,
+    expect: dict[str, Any] | None = None,
 ):
     """Rebuild ``(policy, info)`` from a training run folder.
 
     The policy is ``images + instruction + state -> ("vla_action", "chunk")``
     (encoders chained before a :class:`~nowwam.modules.policy.NowWAMActor`),
     with the checkpoint's normaliser. ``info`` holds the config, the encoder
-    spec and the checkpoint path.
+    spec, the recipe fields and the checkpoint path.
+
+    ``expect`` (``{"data.image_size": 224, ...}``, None values ignored) is
+    checked against the stored recipe: a difference raises
+    :class:`~nowwam.training.recipe.RecipeMismatchError` naming the fields.
     """
     from nowwam.data import MinMaxNormalize
     from nowwam.modules.encoders import LatentEncoderModule, TextEncoderModule
@@ -79,6 +103,13 @@ def load_policy_bundle(
         raise FileNotFoundError(f"{meta_path} not found: is {run_dir} a training run folder (train_libero.py --out)?")
     meta = json.loads(meta_path.read_text())
     cfg = ExperimentConfig.from_dict(meta["config"])
+    recipe = meta.get("recipe")
+    if expect:
+        from nowwam.training.recipe import check_recipe
+
+        if recipe is None:
+            raise ValueError(f"{meta_path} predates recipe fields; it cannot be checked against {sorted(expect)}")
+        check_recipe(recipe, expect, where=f"policy in {run_dir}")
     spec = EncoderSpec(**{**meta["encoders"], "text_hidden_layers": tuple(meta["encoders"]["text_hidden_layers"])})
     ckpt_path = Path(checkpoint) if checkpoint else latest_checkpoint(run_dir / "checkpoints")
     if ckpt_path is None:
@@ -99,4 +130,4 @@ def load_policy_bundle(
         normalizer = None
     actor = NowWAMActor(model, normalizer=normalizer, generator=torch.Generator().manual_seed(seed))
     policy = make_nowwam_policy(actor, LatentEncoderModule(image, size=spec.image_size), TextEncoderModule(text))
-    return policy, {"config": cfg, "encoders": spec, "checkpoint": ckpt_path}
+    return policy, {"config": cfg, "encoders": spec, "checkpoint": ckpt_path, "recipe": recipe}
