@@ -18,10 +18,11 @@ from __future__ import annotations
 
 import argparse
 import functools
+import json
 from pathlib import Path
 
 from nowwam.envs.liberoplus import CATEGORIES, LIBEROPLUS_SUITES, liberoplus_eval_tasks
-from nowwam.envs.sim_hooks import RenderOptions
+from nowwam.eval.protocol import protocol_env_options
 from nowwam.eval.runner import evaluate
 from nowwam.eval.table import save_table
 from nowwam.training.bundle import load_policy_bundle
@@ -35,9 +36,15 @@ def main() -> None:
     p.add_argument("--per-category", type=int, default=None, help="first N tasks of each category and suite")
     p.add_argument("--all-tasks", action="store_true", help="also try tasks whose assets are missing (recorded as errors)")
     p.add_argument("--workers", type=int, default=0, help="parallel simulator processes")
-    p.add_argument("--max-steps", default="standard", help="'standard', 'authors' or an int")
+    p.add_argument("--protocol", choices=["standard", "authors"], default=None,
+                   help="evaluation protocol (default: the run's eval.protocol)")
+    p.add_argument("--max-steps", default=None, help="override the protocol's step limit: 'standard', 'authors' or an int")
+    p.add_argument("--task-string", choices=["stripped", "verbatim"], default=None,
+                   help="LIBERO-Plus instruction: file-name suffix stripped, or verbatim as the authors passed it "
+                        "(default: the run's eval.liberoplus_task_string)")
     p.add_argument("--render-size", type=int, default=256, help="LIBERO-Plus noise (fog, glass blur) is defined at 256")
-    p.add_argument("--full-render", action="store_true", help="reflections on (use what the policy was trained with)")
+    p.add_argument("--full-render", action=argparse.BooleanOptionalAction, default=None,
+                   help="reflections on/off (default: what the policy's training frames were rendered with)")
     p.add_argument("--out", default=None, help="default: the run folder")
     p.add_argument("--videos", action="store_true")
     args = p.parse_args()
@@ -52,16 +59,25 @@ def main() -> None:
                                            limit=args.per_category, seed=len(tasks))
     print(f"[eval] {len(tasks)} LIBERO-Plus episodes; checkpoint {info['checkpoint']}")
     max_steps = int(args.max_steps) if str(args.max_steps).isdigit() else args.max_steps
+    cfg = info["config"]
+    reflections = cfg.data.render_reflections if args.full_render is None else args.full_render
+    protocol = args.protocol or cfg.eval.protocol
+    task_string = args.task_string or cfg.eval.liberoplus_task_string
+    options = protocol_env_options(protocol, render_reflections=reflections, max_steps=max_steps)
+    report = {"protocol": protocol, "settle_steps": options["settle_steps"], "max_steps": options["max_steps"],
+              "task_string": task_string, "render_reflections": reflections, "image_size": image_size}
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "liberoplus_protocol.json").write_text(json.dumps(report, indent=2))
+    print(f"[eval] protocol {report}")
     policy_fn = functools.partial(_policy, str(args.run))  # picklable: each worker rebuilds the policy
     records = evaluate(
         tasks,
         out / "liberoplus_records.jsonl",
         **({"policy_fn": policy_fn} if args.workers else {"policy": policy_fn()}),
-        env_options={"image_size": image_size, "render_size": args.render_size, "max_steps": max_steps,
-                     "render": RenderOptions(reflections=args.full_render)},
+        env_options={"image_size": image_size, "render_size": args.render_size, "task_string": task_string, **options},
         num_workers=args.workers,
         chunk_size=info["config"].model.chunk_size,
-        execute=12,
+        execute=cfg.eval.chunk_execute,
         video_dir=out / "liberoplus_videos" if args.videos else None,
         verbose=True,
     )

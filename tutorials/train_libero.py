@@ -43,20 +43,25 @@ from torchrl.envs.transforms import Compose
 from torchrl.record.loggers import CSVLogger
 
 from nowwam.data import MinMaxNormalize, build_cache, load_libero_hdf5, load_lerobot
+from nowwam.data.normalize import NORMALIZER_RULES
 from nowwam.data.cache import GatherFromTable, frame_pixels
 from nowwam.keys import (
     ACTION_CHUNK_KEY,
     ACTION_DIM_MASK_KEY,
     ACTION_IS_PAD_KEY,
     ACTION_KEY,
+    IMAGE_KEY,
+    LATENT_KEY,
     STATE_KEY,
     TEXT_EMBEDS_KEY,
     TEXT_MASK_KEY,
+    WRIST_IMAGE_KEY,
 )
 from nowwam.modules.encoders import LatentEncoderModule, TextEncoderModule
 from nowwam.modules.policy import NowWAMActor, make_nowwam_policy
 from nowwam.training import PRESETS, EpochShuffleSampler, Trainer, apply_overrides, build_loss, build_model
 from nowwam.training.bundle import EncoderSpec, write_policy_bundle
+from nowwam.training.export import export_policy
 
 DEFAULT_CACHE = Path(os.environ.get("NOWWAM_CACHE", Path.home() / ".cache" / "nowwam"))
 
@@ -69,9 +74,16 @@ def parse_args() -> tuple[argparse.Namespace, list[str]]:
     src.add_argument("--suite", default="libero_object")
     src.add_argument("--tasks", type=int, nargs="+", default=[0], help="task ids (scripted demos and evaluation)")
     src.add_argument("--demos", type=int, default=12, help="scripted demonstrations per task")
-    src.add_argument("--image-size", type=int, default=64, help="side of each camera image")
-    src.add_argument("--full-render", action="store_true",
-                     help="render reflections (about 2x slower on CPU); default: off, identically for demos and eval")
+    src.add_argument("--image-size", type=int, default=None,
+                     help="side of each camera image (default: the preset's data.image_size: 64 cpu_default, 224 authors)")
+    src.add_argument("--full-render", action=argparse.BooleanOptionalAction, default=None,
+                     help="render reflections (about 2x slower on CPU); default: the preset's data.render_reflections "
+                          "(off for cpu_default, on for the authors'), identically for demos and eval")
+    src.add_argument("--augment", choices=["none", "online", "cached"], default=None,
+                     help="image augmentation (default: the preset's data.augment): online = augment + VAE-encode "
+                          "every batch (the authors'), cached = data.augment_variants seeded variants per frame")
+    src.add_argument("--chat-template", action=argparse.BooleanOptionalAction, default=None,
+                     help="wrap prompts in the Qwen chat template (default: the preset's data.chat_template)")
     mdl = p.add_argument_group("model")
     mdl.add_argument("--preset", default="cpu_default", choices=sorted(PRESETS))
     mdl.add_argument("--backbone", choices=["flux2", "zimage"], help="backbone family (overrides the preset)")
@@ -81,7 +93,10 @@ def parse_args() -> tuple[argparse.Namespace, list[str]]:
     ev = p.add_argument_group("evaluation")
     ev.add_argument("--eval-episodes", type=int, default=10, help="episodes per task (0 skips evaluation)")
     ev.add_argument("--eval-workers", type=int, default=0)
-    ev.add_argument("--max-steps", default="standard", help="'standard', 'authors' or an int")
+    ev.add_argument("--protocol", choices=["standard", "authors"], default=None,
+                    help="evaluation protocol (default: the preset's eval.protocol): standard = 10 settle steps, "
+                         "220/280/300/520 steps; authors = 30 settle, 400 (700 for libero_10)")
+    ev.add_argument("--max-steps", default=None, help="override the protocol's step limit: 'standard', 'authors' or an int")
     p.add_argument("--out", default="outputs/train_libero")
     p.add_argument("--cache", default=str(DEFAULT_CACHE))
     return p.parse_known_args()
@@ -100,7 +115,16 @@ def make_config(args, overrides):
         cfg.model.backbone = args.backbone
     if args.pretrained:
         cfg.model.pretrained = args.pretrained
-    return apply_overrides(cfg, overrides)
+    cfg = apply_overrides(cfg, overrides)
+    # explicit flags win over the preset; the resolved values go back into args for the data/eval helpers
+    for flag, field in (("image_size", "image_size"), ("full_render", "render_reflections"), ("augment", "augment"),
+                        ("chat_template", "chat_template")):
+        if getattr(args, flag) is not None:
+            setattr(cfg.data, field, getattr(args, flag))
+    if args.protocol is not None:
+        cfg.eval.protocol = args.protocol
+    args.image_size, args.full_render = cfg.data.image_size, cfg.data.render_reflections
+    return cfg
 
 
 def scripted_dataset(args) -> Path:
@@ -121,14 +145,15 @@ def scripted_dataset(args) -> Path:
     return folder
 
 
-def encoder_spec(args, backbone: str) -> EncoderSpec:
+def encoder_spec(args, backbone: str, chat_template: bool = False) -> EncoderSpec:
     """FLUX.2: Qwen3 layers 9/18/27 (1/2/3 of the tiny one); Z-Image: the second-to-last layer."""
     if backbone == "flux2":
         layers = (9, 18, 27) if args.text_encoder else (1, 2, 3)
     else:
         layers = (-2,)
     return EncoderSpec(backbone=backbone, image_size=args.image_size, vae=args.vae, text_encoder=args.text_encoder,
-                       text_hidden_layers=layers, tiny_text={"hidden_size": 16, "head_dim": 8, "max_length": 32})
+                       text_hidden_layers=layers, tiny_text={"hidden_size": 16, "head_dim": 8, "max_length": 32},
+                       use_chat_template=chat_template)
 
 
 def main() -> None:
@@ -151,23 +176,13 @@ def main() -> None:
     print(f"[data] {len(ds)} frames, {len(ds.tasks)} task(s): {ds.tasks}")
 
     # 3. cached latents and text features (re-used on the next run, rebuilt if the encoder changes)
-    spec = encoder_spec(args, cfg.model.backbone)
+    spec = encoder_spec(args, cfg.model.backbone, cfg.data.chat_template)
     image_enc, text_enc = spec.build()
-    size = args.image_size
-    enc_id = f"{type(image_enc).__name__}:{args.vae or 'tiny-seed0'}"
-    latents = build_cache(Path(args.cache) / "latents", frame_pixels(ds, size), image_enc.encode, cache_id=enc_id,
-                          dataset_fingerprint=ds.fingerprint, resolution=(size, 2 * size), num_items=len(ds))
     embeds, mask = text_enc.encode(list(ds.tasks))
     text_table = TensorDict({TEXT_EMBEDS_KEY: embeds, TEXT_MASK_KEY: mask}, [len(ds.tasks)])
-    normalizer = MinMaxNormalize.from_dataset(ds, {ACTION_CHUNK_KEY: ACTION_KEY, STATE_KEY: STATE_KEY})
-    rb = ds.replay_buffer(
-        cfg.train.batch_size,
-        sampler=EpochShuffleSampler(seed=cfg.train.seed),
-        keys=[STATE_KEY, ACTION_CHUNK_KEY, ACTION_IS_PAD_KEY, ACTION_DIM_MASK_KEY],
-        extra=latents.data,
-        transform=Compose(GatherFromTable(text_table), normalizer),
-        attach_instruction=False,
-    )
+    normalizer = MinMaxNormalize.from_dataset(ds, {ACTION_CHUNK_KEY: ACTION_KEY, STATE_KEY: STATE_KEY},
+                                              **NORMALIZER_RULES[cfg.data.normalizer])
+    rb, batch_transform = training_buffer(args, cfg, ds, image_enc, text_table, normalizer)
 
     # 4. model + objective + trainer
     model = build_model(cfg.model, text_dim=text_enc.embed_dim if cfg.model.pretrained is None else None)
@@ -176,26 +191,74 @@ def main() -> None:
     print(f"[model] {cfg.model.backbone} backbone ({model.backbone.num_layers} attention layers), "
           f"{n_params / 1e6:.2f} M parameters, head={cfg.model.head}")
     (out / "config.json").write_text(cfg.to_json())
-    write_policy_bundle(out, cfg, spec)  # lets eval_libero_plus.py rebuild this exact policy
+    gripper = getattr(ds, "gripper_convention", None)
+    write_policy_bundle(out, cfg, spec, gripper=gripper)  # lets eval_libero_plus.py rebuild this exact policy
     logger = CSVLogger(exp_name="train", log_dir=str(out / "logs"))
     eval_fn = None
     if cfg.train.eval_every:  # periodic check in the simulator during training (train.eval_every=N)
         def eval_fn(ema_model, step):
             records = evaluate_policy(args, ema_model, image_enc, text_enc, normalizer, out / f"eval_step{step:08d}",
-                                      episodes=2)
+                                      episodes=2, cfg=cfg)
             return {"success_rate": sum(bool(r.get("success")) for r in records) / max(len(records), 1)}
-    trainer = Trainer(loss, rb, cfg, logger=logger, eval_fn=eval_fn, extra_state={"normalizer": normalizer})
+    trainer = Trainer(loss, rb, cfg, logger=logger, eval_fn=eval_fn, extra_state={"normalizer": normalizer},
+                      batch_transform=batch_transform)
+    if batch_transform is not None:
+        image_enc.to(trainer.device)  # online augmentation: augment and encode on the training device
     trainer.train()
     ckpt = trainer.save()
     if trainer.rank != 0:
         return
+    image_enc.to("cpu")
     print(f"[train] done in {time.perf_counter() - t_start:.0f} s; checkpoint {ckpt}")
+    folder = export_policy(out / "policy", trainer.eval_model, cfg, spec, normalizer, gripper=gripper)
+    print(f"[train] policy folder {folder} (NowWAMPolicy.from_pretrained)")
     plot_losses(trainer.history, out / "loss_curve.png")
 
     # 5. evaluation of the EMA weights in the simulator
     if args.eval_episodes > 0:
-        evaluate_policy(args, trainer.eval_model, image_enc, text_enc, normalizer, out)
+        evaluate_policy(args, trainer.eval_model, image_enc, text_enc, normalizer, out, cfg=cfg)
     print(f"[done] total {time.perf_counter() - t_start:.0f} s; outputs in {out}")
+
+
+def training_buffer(args, cfg, ds, image_enc, text_table, normalizer):
+    """The replay buffer (and the trainer's batch transform) for ``cfg.data.augment``."""
+    from nowwam.data import ImageAugment
+    from nowwam.data.online_augment import (
+        LATENT_VARIANTS_KEY,
+        AugmentAndEncode,
+        PickAugmentedVariant,
+        augmented_frame_pixels,
+    )
+
+    size, mode = cfg.data.image_size, cfg.data.augment
+    keys = [STATE_KEY, ACTION_CHUNK_KEY, ACTION_IS_PAD_KEY, ACTION_DIM_MASK_KEY]
+    rb_kw = dict(sampler=EpochShuffleSampler(seed=cfg.train.seed), attach_instruction=False)
+    enc_id = f"{type(image_enc).__name__}:{args.vae or 'tiny-seed0'}"
+    augment = ImageAugment(p=cfg.data.augment_p, generator=torch.Generator().manual_seed(cfg.train.seed + 17))
+    lat_root = Path(args.cache) / "latents"
+    print(f"[data] image augmentation: {mode}")
+    if mode == "online":  # raw frames in the buffer; augment + encode each batch in the trainer
+        rb = ds.replay_buffer(cfg.train.batch_size, keys=keys + [IMAGE_KEY, WRIST_IMAGE_KEY],
+                              transform=Compose(GatherFromTable(text_table), normalizer), **rb_kw)
+        return rb, AugmentAndEncode(image_enc, augment, size=size)
+    if mode == "cached":
+        k = cfg.data.augment_variants
+        cache = build_cache(lat_root, augmented_frame_pixels(ds, size, augment, k, seed=cfg.train.seed),
+                            image_enc.encode, cache_id=f"{enc_id}:{augment.fingerprint()}:K{k}:seed{cfg.train.seed}",
+                            dataset_fingerprint=ds.fingerprint, resolution=(size, 2 * size), num_items=len(ds) * k)
+        lat = cache.data[LATENT_KEY]
+        extra = TensorDict({LATENT_VARIANTS_KEY: lat.reshape(len(ds), k, *lat.shape[1:])}, [len(ds)])
+        pick = PickAugmentedVariant(generator=torch.Generator().manual_seed(cfg.train.seed + 29))
+        rb = ds.replay_buffer(cfg.train.batch_size, keys=keys, extra=extra,
+                              transform=Compose(pick, GatherFromTable(text_table), normalizer), **rb_kw)
+        return rb, None
+    if mode != "none":
+        raise ValueError(f"data.augment must be 'none', 'online' or 'cached', got {mode!r}")
+    latents = build_cache(lat_root, frame_pixels(ds, size), image_enc.encode, cache_id=enc_id,
+                          dataset_fingerprint=ds.fingerprint, resolution=(size, 2 * size), num_items=len(ds))
+    rb = ds.replay_buffer(cfg.train.batch_size, keys=keys, extra=latents.data,
+                          transform=Compose(GatherFromTable(text_table), normalizer), **rb_kw)
+    return rb, None
 
 
 def plot_losses(history, path: Path) -> None:
@@ -221,8 +284,9 @@ def plot_losses(history, path: Path) -> None:
     print(f"[train] loss curve {path}")
 
 
-def evaluate_policy(args, model, image_enc, text_enc, normalizer, out: Path, episodes: int | None = None) -> list:
-    from nowwam.envs.sim_hooks import RenderOptions
+def evaluate_policy(args, model, image_enc, text_enc, normalizer, out: Path, episodes: int | None = None,
+                    cfg=None) -> list:
+    from nowwam.eval.protocol import protocol_env_options
     from nowwam.eval.runner import evaluate
     from nowwam.eval.table import save_table
     from nowwam.eval.tasks import libero_tasks
@@ -233,21 +297,28 @@ def evaluate_policy(args, model, image_enc, text_enc, normalizer, out: Path, epi
     policy = make_nowwam_policy(actor, LatentEncoderModule(image_enc, size=args.image_size), TextEncoderModule(text_enc))
     tasks = libero_tasks([args.suite], task_ids=args.tasks, episodes=episodes or args.eval_episodes, seed=1000)
     max_steps = int(args.max_steps) if str(args.max_steps).isdigit() else args.max_steps
-    print(f"[eval] {len(tasks)} episodes of {args.suite} {args.tasks} in the simulator")
+    protocol = cfg.eval.protocol if cfg is not None else "standard"
+    # render flags: what the training frames were rendered with
+    options = protocol_env_options(protocol, render_reflections=args.full_render, max_steps=max_steps)
+    print(f"[eval] {len(tasks)} episodes of {args.suite} {args.tasks} in the simulator "
+          f"(protocol {protocol}: {options['settle_steps']} settle steps, max_steps={options['max_steps']}, "
+          f"reflections={'on' if args.full_render else 'off'})")
     records = evaluate(
         tasks,
         out / "eval_records.jsonl",
         policy=policy,
-        env_options={"image_size": args.image_size, "render_size": args.image_size, "max_steps": max_steps,
-                     "render": RenderOptions(reflections=args.full_render)},
+        env_options={"image_size": args.image_size, "render_size": args.image_size, **options},
         chunk_size=model.chunk_size,
-        execute=12,
+        execute=cfg.eval.chunk_execute if cfg is not None else 12,
         video_dir=out / "videos",
         verbose=True,
     )
     save_table(records, out)
     ok = sum(bool(r.get("success")) for r in records)
-    (out / "eval_summary.json").write_text(json.dumps({"episodes": len(records), "successes": ok}, indent=2))
+    summary = {"episodes": len(records), "successes": ok, "protocol": protocol,
+               "settle_steps": options["settle_steps"], "max_steps": options["max_steps"],
+               "render_reflections": bool(args.full_render), "image_size": args.image_size}
+    (out / "eval_summary.json").write_text(json.dumps(summary, indent=2))
     print(f"[eval] success {ok}/{len(records)} = {ok / max(len(records), 1):.0%}")
     return records
 

@@ -112,10 +112,10 @@ def augmented_frame_pixels(
 ) -> Callable[[int, int], torch.Tensor]:
     """Cache inputs of ``variants`` augmented copies of every frame (item ``m`` = frame ``m // K``, copy ``m % K``).
 
-    Each item's draws come from a generator seeded with ``(seed, m)``, so a
-    rebuilt or resumed cache is identical. Use ``num_items=len(dataset) *
-    variants`` and put :meth:`ImageAugment.fingerprint` and ``K`` in the
-    cache id.
+    The draws of items ``i:j`` come from a generator seeded with ``(seed, i)``,
+    so a cache rebuilt or resumed with the same ``batch_size`` is identical.
+    Use ``num_items=len(dataset) * variants`` and put
+    :meth:`ImageAugment.fingerprint` and ``K`` in the cache id.
     """
     from nowwam.modules.encoders.image import concat_cameras
 
@@ -125,17 +125,14 @@ def augmented_frame_pixels(
         if k not in dataset.data.keys(True, True):
             raise KeyError(f"augmented_frame_pixels: dataset {dataset.path} has no camera {k!r}.")
     agent, wrist = (dataset.data.get(k).as_subclass(torch.Tensor) for k in keys)
+    params = _params(augment)
 
     def _get(i: int, j: int) -> torch.Tensor:
-        out = []
-        for m in range(i, j):
-            frame = m // variants
-            gen = torch.Generator().manual_seed(seed * 1_000_003 + m)
-            aug = ImageAugment(**{**_params(augment), "generator": gen})
-            coin = aug.draw_coin(1)
-            a, w = (aug.augment(c[frame : frame + 1], coin) for c in (agent, wrist))
-            out.append(concat_cameras(a, w, size=size))
-        return torch.cat(out)
+        frames = torch.arange(i, j) // variants
+        aug = ImageAugment(**params, generator=torch.Generator().manual_seed(seed * 1_000_003 + i))
+        coin = aug.draw_coin(j - i)
+        a, w = (aug.augment(c[frames], coin) for c in (agent, wrist))
+        return concat_cameras(a, w, size=size)
 
     return _get
 

@@ -58,3 +58,21 @@ def test_compute_min_max_and_errors():
         norm.normalize("x", torch.zeros(3))
     with pytest.raises(KeyError, match="no statistics"):
         MinMaxNormalize.from_dataset(type("D", (), {"stats": {}})(), {"x": "x"})
+
+
+def test_authors_rules_clamp_and_offset_constant_dims():
+    from nowwam.data.normalize import NORMALIZER_RULES
+
+    lo, hi = torch.tensor([0.0, 1.0, 2.0]), torch.tensor([1.0, 1.00005, 2.0])  # dim 1: range 5e-5 < 1e-4
+    norm = MinMaxNormalize({"a": (lo, hi)}, **NORMALIZER_RULES["authors"])
+    x = torch.tensor([[10.0, 1.00002, 2.5], [-10.0, 1.0, 2.0]])
+    y = norm.normalize("a", x)
+    assert y[:, 0].tolist() == [5.0, -5.0]  # clamped to [-5, 5]
+    assert torch.allclose(y[:, 1], x[:, 1] - 1.0) and torch.allclose(y[:, 2], x[:, 2] - 2.0)  # x - min
+    assert torch.allclose(norm.unnormalize("a", y)[:, 1:], x[:, 1:])
+    # the default rules: no clamp, constant dims -> 0 (dim 1 is not constant for eps 1e-8)
+    plain = MinMaxNormalize({"a": (lo, hi)})
+    assert plain.normalize("a", x)[0, 0] == 19.0 and plain.normalize("a", x)[0, 2] == 0.0
+    fresh = MinMaxNormalize()
+    fresh.load_state_dict(norm.state_dict())
+    assert fresh.clamp == 5.0 and fresh.constant == "offset"

@@ -46,7 +46,15 @@ def test_train_libero_end_to_end_shortened(tmp_path):
     plus = run("eval_libero_plus.py", "--run", str(tmp_path / "out"), "--suites", "libero_object",
                "--categories", "camera", "--per-category", "1", "--max-steps", "12")
     assert "Camera" in plus and (tmp_path / "out" / "liberoplus_table.txt").exists()
-    # a second run reuses the demonstrations and the latent cache
+    # the exported policy folder loads in one call into a ready actor, with its recipe
+    from nowwam.training.export import NowWAMPolicy
+
+    policy = NowWAMPolicy.from_pretrained(tmp_path / "out" / "policy", expect={"data.image_size": 64})
+    assert policy.recipe["data.render_reflections"] is False and policy.recipe["data.normalizer"] == "minmax"
+    # a second run reuses the demonstrations; online and cached augmentation run in the training path
     again = run("train_libero.py", "--demos", "1", "--eval-episodes", "0", "--cache", str(tmp_path / "cache"),
-                "--out", str(tmp_path / "out2"), "train.steps=2")
-    assert "reusing scripted demonstrations" in again
+                "--out", str(tmp_path / "out2"), "train.steps=2", "--augment", "online")
+    assert "reusing scripted demonstrations" in again and "image augmentation: online" in again
+    cached = run("train_libero.py", "--demos", "1", "--eval-episodes", "0", "--cache", str(tmp_path / "cache"),
+                 "--out", str(tmp_path / "out3"), "train.steps=2", "--augment", "cached", "data.augment_variants=2")
+    assert "image augmentation: cached" in cached

@@ -1,0 +1,39 @@
+"""train_libero.py resolves image size, render flags, augmentation and protocol from the preset, never silently."""
+import importlib.util
+import sys
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[2]
+
+
+@pytest.fixture(scope="module")
+def tutorial():
+    spec = importlib.util.spec_from_file_location("train_libero_tutorial", ROOT / "tutorials" / "train_libero.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+def _config(tutorial, monkeypatch, *argv):
+    monkeypatch.setattr(sys, "argv", ["train_libero.py", *argv])
+    args, overrides = tutorial.parse_args()
+    return args, tutorial.make_config(args, overrides)
+
+
+def test_defaults_come_from_the_preset(tutorial, monkeypatch):
+    args, cfg = _config(tutorial, monkeypatch)
+    assert (args.image_size, args.full_render, cfg.data.augment, cfg.eval.protocol) == (64, False, "none", "standard")
+    args, cfg = _config(tutorial, monkeypatch, "--preset", "libero_authors")
+    assert (args.image_size, args.full_render, cfg.data.augment, cfg.eval.protocol) == (224, True, "online", "authors")
+    assert cfg.data.chat_template and cfg.model.expert_style == "mirrored" and cfg.optim.betas == (0.9, 0.95)
+    spec = tutorial.encoder_spec(args, cfg.model.backbone, cfg.data.chat_template)
+    assert spec.image_size == 224 and spec.use_chat_template
+
+
+def test_flags_override_the_preset(tutorial, monkeypatch):
+    args, cfg = _config(tutorial, monkeypatch, "--preset", "libero_authors", "--image-size", "128", "--no-full-render",
+                        "--augment", "cached", "--no-chat-template", "--protocol", "standard", "data.augment_variants=2")
+    assert (args.image_size, cfg.data.image_size, args.full_render, cfg.data.render_reflections) == (128, 128, False, False)
+    assert (cfg.data.augment, cfg.data.augment_variants, cfg.data.chat_template, cfg.eval.protocol) == ("cached", 2, False, "standard")
