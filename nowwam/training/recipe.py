@@ -87,6 +87,24 @@ POLICY_FIELDS: tuple[str, ...] = (
 )
 
 
+#: free-text notes rendered under the table
+NOTES: tuple[str, ...] = (
+    "- **Z-Image flavour.** FACTS.md documents only the Z-Image expert's width (1280, 30 x 128 heads): "
+    "`--preset libero_zimage_authors` uses the generic expert at that width. The mirrored style, its backbone "
+    "initialisation and the authors' RoPE slots are FLUX.2-only (a Z-Image backbone with them is refused).",
+    "- **Augmentation primitives.** Plain torch (`nowwam/data/augment_ops.py`), not `torchvision.transforms.v2`: "
+    "`pip install torch==2.13.0 torchvision==0.28.0` resolves the CPU torch beside a CUDA-linked torchvision "
+    "whose `import` fails (`operator torchvision::nms does not exist`); v2's ColorJitter also draws one order and "
+    "one parameter set per call, not per sample, and rotates with a constant fill, not the image mean.",
+    "- **CPU default.** `cpu_default` keeps `data.augment=none`: online augmentation re-encodes every batch "
+    "(+~150 ms per step at 64 px on one core, about +8 min over the tutorial's 3,000 steps). "
+    "`--augment cached` (K = `data.augment_variants` seeded variants per frame, cached like the latents) is the "
+    "cheap alternative for CPU runs.",
+    "- **`cpu_default` column.** The preset's values; `tutorials/train_libero.py` further shrinks the model for "
+    "the CPU tutorial (expert width 64, 3,000 steps).",
+)
+
+
 class RecipeMismatchError(ValueError):
     """A policy is used with a recipe field that differs from the one it was trained with."""
 
@@ -145,5 +163,6 @@ def render_markdown() -> str:
     lines += ["", "## Stored in the policy bundle and checked on load", "",
               "These fields change what a trained policy expects; `from_pretrained` / `load_policy_bundle` refuse",
               "a requested value that differs from the stored one:", "",
-              ", ".join(f"`{f}`" for f in POLICY_FIELDS) + ", and the dataset's gripper convention.", ""]
+              ", ".join(f"`{f}`" for f in POLICY_FIELDS) + ", and the dataset's gripper convention.", "",
+              "## Notes", "", *NOTES, ""]
     return "\n".join(lines)
