@@ -45,12 +45,16 @@ def main() -> None:
     p.add_argument("--render-size", type=int, default=256, help="LIBERO-Plus noise (fog, glass blur) is defined at 256")
     p.add_argument("--full-render", action=argparse.BooleanOptionalAction, default=None,
                    help="reflections on/off (default: what the policy's training frames were rendered with)")
+    p.add_argument("--allow-recipe-mismatch", action="store_true",
+                   help="evaluate with render flags other than the training frames' (otherwise an error)")
     p.add_argument("--out", default=None, help="default: the run folder")
     p.add_argument("--videos", action="store_true")
     args = p.parse_args()
 
     out = Path(args.out or args.run)
-    _, info = load_policy_bundle(args.run)  # fail early, with a clear message, on a bad run folder
+    # fail early, with a clear message, on a bad run folder or render flags unlike the training frames'
+    expect = None if args.allow_recipe_mismatch else {"data.render_reflections": args.full_render}
+    _, info = load_policy_bundle(args.run, expect=expect)
     image_size = info["encoders"].image_size
     tasks = []
     for suite in args.suites:

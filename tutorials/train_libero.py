@@ -182,7 +182,7 @@ def main() -> None:
     text_table = TensorDict({TEXT_EMBEDS_KEY: embeds, TEXT_MASK_KEY: mask}, [len(ds.tasks)])
     normalizer = MinMaxNormalize.from_dataset(ds, {ACTION_CHUNK_KEY: ACTION_KEY, STATE_KEY: STATE_KEY},
                                               **NORMALIZER_RULES[cfg.data.normalizer])
-    rb, batch_transform = training_buffer(args, cfg, ds, image_enc, text_table, normalizer)
+    rb, batch_transform, rng_state = training_buffer(args, cfg, ds, image_enc, text_table, normalizer)
 
     # 4. model + objective + trainer
     model = build_model(cfg.model, text_dim=text_enc.embed_dim if cfg.model.pretrained is None else None)
@@ -200,7 +200,7 @@ def main() -> None:
             records = evaluate_policy(args, ema_model, image_enc, text_enc, normalizer, out / f"eval_step{step:08d}",
                                       episodes=2, cfg=cfg)
             return {"success_rate": sum(bool(r.get("success")) for r in records) / max(len(records), 1)}
-    trainer = Trainer(loss, rb, cfg, logger=logger, eval_fn=eval_fn, extra_state={"normalizer": normalizer},
+    trainer = Trainer(loss, rb, cfg, logger=logger, eval_fn=eval_fn, extra_state={"normalizer": normalizer, **rng_state},
                       batch_transform=batch_transform)
     if batch_transform is not None:
         image_enc.to(trainer.device)  # online augmentation: augment and encode on the training device
@@ -221,7 +221,7 @@ def main() -> None:
 
 
 def training_buffer(args, cfg, ds, image_enc, text_table, normalizer):
-    """The replay buffer (and the trainer's batch transform) for ``cfg.data.augment``."""
+    """The replay buffer, the trainer's batch transform and the random state to checkpoint, for ``cfg.data.augment``."""
     from nowwam.data import ImageAugment
     from nowwam.data.online_augment import (
         LATENT_VARIANTS_KEY,
@@ -240,7 +240,7 @@ def training_buffer(args, cfg, ds, image_enc, text_table, normalizer):
     if mode == "online":  # raw frames in the buffer; augment + encode each batch in the trainer
         rb = ds.replay_buffer(cfg.train.batch_size, keys=keys + [IMAGE_KEY, WRIST_IMAGE_KEY],
                               transform=Compose(GatherFromTable(text_table), normalizer), **rb_kw)
-        return rb, AugmentAndEncode(image_enc, augment, size=size)
+        return rb, AugmentAndEncode(image_enc, augment, size=size), {"augment": augment}
     if mode == "cached":
         k = cfg.data.augment_variants
         cache = build_cache(lat_root, augmented_frame_pixels(ds, size, augment, k, seed=cfg.train.seed),
@@ -251,14 +251,14 @@ def training_buffer(args, cfg, ds, image_enc, text_table, normalizer):
         pick = PickAugmentedVariant(generator=torch.Generator().manual_seed(cfg.train.seed + 29))
         rb = ds.replay_buffer(cfg.train.batch_size, keys=keys, extra=extra,
                               transform=Compose(pick, GatherFromTable(text_table), normalizer), **rb_kw)
-        return rb, None
+        return rb, None, {"augment_variant": pick}
     if mode != "none":
         raise ValueError(f"data.augment must be 'none', 'online' or 'cached', got {mode!r}")
     latents = build_cache(lat_root, frame_pixels(ds, size), image_enc.encode, cache_id=enc_id,
                           dataset_fingerprint=ds.fingerprint, resolution=(size, 2 * size), num_items=len(ds))
     rb = ds.replay_buffer(cfg.train.batch_size, keys=keys, extra=latents.data,
                           transform=Compose(GatherFromTable(text_table), normalizer), **rb_kw)
-    return rb, None
+    return rb, None, {}
 
 
 def plot_losses(history, path: Path) -> None:

@@ -150,6 +150,16 @@ class ImageAugment(Transform):
         return (f"authors-aug(p={self.p},b={self.brightness},c={self.contrast},s={self.saturation},h={self.hue},"
                 f"g={self.gamma},ev={self.exposure_ev},n={self.noise_std},crop={self.crop_side},rot={self.rotation_deg})")
 
+    # the generator's state travels with checkpoints (Trainer extra_state): exact resume
+    def get_extra_state(self) -> dict:
+        return {"generator": self.generator.get_state()} if self.generator is not None else {}
+
+    def set_extra_state(self, state: dict) -> None:
+        if state.get("generator") is not None:
+            if self.generator is None:
+                self.generator = torch.Generator()
+            self.generator.set_state(state["generator"])
+
     # -- random draws (CPU generator) -------------------------------------------
     def _u(self, n: int, low: float, high: float) -> torch.Tensor:
         return low + (high - low) * torch.rand(n, generator=self.generator)

@@ -159,6 +159,14 @@ class PickAugmentedVariant(Transform):
         super().__init__(in_keys=[in_key], out_keys=[out_key])
         self.generator = generator
 
+    def get_extra_state(self) -> dict:
+        return {"generator": self.generator.get_state()} if self.generator is not None else {}
+
+    def set_extra_state(self, state: dict) -> None:
+        if state.get("generator") is not None:
+            self.generator = self.generator or torch.Generator()
+            self.generator.set_state(state["generator"])
+
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         v = tensordict.get(self.in_keys[0], None)
         if v is None:

@@ -104,6 +104,7 @@ def load_policy_bundle(
     meta = json.loads(meta_path.read_text())
     cfg = ExperimentConfig.from_dict(meta["config"])
     recipe = meta.get("recipe")
+    expect = {k: v for k, v in (expect or {}).items() if v is not None}
     if expect:
         from nowwam.training.recipe import check_recipe
 

@@ -52,3 +52,13 @@ def test_cached_variants_are_seeded_fingerprinted_and_picked(tmp_path):
     td = TensorDict({LATENT_VARIANTS_KEY: variants}, [len(ds)])
     picked = PickAugmentedVariant(generator=torch.Generator().manual_seed(0))(td)[LATENT_KEY]
     assert all(any(torch.equal(picked[i], variants[i, j]) for j in range(k)) for i in range(len(ds)))
+
+
+def test_augmentation_random_state_round_trips_through_a_state_dict():
+    aug = ImageAugment(generator=torch.Generator().manual_seed(0))
+    aug.draw(5)
+    state = aug.state_dict()
+    a = aug.draw(7).side
+    fresh = ImageAugment(generator=torch.Generator().manual_seed(123))
+    fresh.load_state_dict(state)
+    assert torch.equal(fresh.draw(7).side, a)  # resumed draws continue exactly

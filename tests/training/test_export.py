@@ -67,3 +67,18 @@ def test_recipe_mismatch_and_incomplete_folder_are_clear_errors(tmp_path):
         NowWAMPolicy.from_pretrained(path)
     with pytest.raises(FileNotFoundError, match="config.json not found"):
         NowWAMPolicy.from_pretrained(tmp_path)
+
+
+def test_run_folder_bundle_stores_and_checks_the_recipe(tmp_path):
+    from nowwam.training.bundle import load_policy_bundle, write_policy_bundle
+    from nowwam.training.checkpoint import save_checkpoint
+
+    cfg, spec, _, _, model, norm = _setup(["model.rope_slots=authors"])
+    write_policy_bundle(tmp_path, cfg, spec, gripper="pm1")
+    state = {"loss": {f"model.{k}": v for k, v in model.state_dict().items()}, "ema": None,
+             "extra": {"normalizer": norm.state_dict()}}
+    save_checkpoint(state, tmp_path / "checkpoints", 1, 2)
+    policy, info = load_policy_bundle(tmp_path, expect={"data.image_size": None})
+    assert info["recipe"]["model.rope_slots"] == "authors" and info["recipe"]["data.gripper"] == "pm1"
+    with pytest.raises(RecipeMismatchError, match="data.render_reflections=True but False was requested"):
+        load_policy_bundle(tmp_path, expect={"data.render_reflections": False})
