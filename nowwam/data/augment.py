@@ -246,12 +246,14 @@ class ImageAugment(Transform):
         return y.reshape(*batch, *y.shape[-3:])
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
-        coin = self.draw_coin(max(tensordict.numel(), 1) if tensordict.batch_dims else 1)
+        coin = None
         for key in self.in_keys:
             value = tensordict.get(key, None)
             if value is None:
                 raise KeyError(f"ImageAugment: missing image key {key!r}; available: {sorted(map(str, tensordict.keys(True, True)))}.")
             lead = value.shape[:-3].numel()
+            if coin is None:  # one coin per sample, shared by all cameras
+                coin = self.draw_coin(lead)
             if lead != coin.numel():
                 raise ValueError(f"ImageAugment: {key!r} has {lead} images but the batch has {coin.numel()} samples.")
             tensordict.set(key, self.augment(value, coin))
