@@ -104,7 +104,7 @@ def test_train_libero_uses_the_stack_by_default_and_says_when_it_falls_back(tmp_
     meta = module.use_pocket_stack(args)
     assert meta is not None and args.pretrained == args.vae == args.text_encoder == str(folder)
     assert "adapting the pocket-pretrained" in capsys.readouterr().out
-    spec = module.encoder_spec(args, "flux2", meta)
+    spec = module.encoder_spec(args, "flux2", pocket=meta)
     assert spec.text_hidden_layers == (1, 2, 3) and spec.text_max_length == 32
 
     # explicit weights, --no-pocket, or another resolution leave it alone
