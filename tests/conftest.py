@@ -1,6 +1,10 @@
 """Shared fixtures: tiny models and batches built locally (no downloads)."""
 from __future__ import annotations
 
+import importlib.util
+from pathlib import Path
+from types import ModuleType
+
 import pytest
 import torch
 from tensordict import TensorDict
@@ -10,6 +14,22 @@ from nowwam.modules.backbones import BACKBONES
 # The test models are tiny: intra-op threading only adds synchronisation
 # overhead (10x slower on a loaded 2-core machine), so run them single-threaded.
 torch.set_num_threads(1)
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def load_tutorial(name: str) -> ModuleType:
+    """``tutorials/<name>.py`` as a module, so its functions and ``main()`` run in the test process."""
+    spec = importlib.util.spec_from_file_location(f"{name}_under_test", ROOT / "tutorials" / f"{name}.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+@pytest.fixture(scope="module")
+def train_libero() -> ModuleType:
+    """The LIBERO tutorial as a module (no second interpreter start)."""
+    return load_tutorial("train_libero")
 
 
 @pytest.fixture(autouse=True)

@@ -489,7 +489,7 @@ def _run_parallel(todo, policy_fn, runner_kwargs, num_workers, episode_timeout, 
             dispatch(worker)
         while any(w.task is not None for w in workers):
             busy = [w for w in workers if w.task is not None]
-            ready = wait([w.conn for w in busy] + [w.process.sentinel for w in busy], timeout=1.0)
+            wait([w.conn for w in busy] + [w.process.sentinel for w in busy], timeout=1.0)  # wake on a result or a death
             now = time.monotonic()
             for i, worker in enumerate(workers):
                 if worker.task is None:

@@ -11,8 +11,6 @@ and the velocity ``e - z``.
 from __future__ import annotations
 
 import copy
-import math
-import time
 from dataclasses import dataclass
 
 import torch
@@ -21,6 +19,7 @@ from diffusers import Flux2Transformer2DModel
 from torch import Tensor
 
 from nowwam.modules.backbones.flux2 import TINY_FLUX2_CONFIG, Flux2Backbone
+from nowwam.pocket.budget import Budget, cosine_to_tenth
 
 __all__ = ["T2IConfig", "make_transformer", "flow_loss", "train_t2i", "sample_latents"]
 
@@ -143,7 +142,6 @@ def train_t2i(
     z_ho, task_ho = latents[held_out], task_index[held_out]
     g = torch.Generator().manual_seed(cfg.seed)
     opt = torch.optim.AdamW(backbone.parameters(), lr=cfg.lr, weight_decay=0.0)
-    budget = cfg.minutes * 60.0 if cfg.minutes > 0 else math.inf
     backbone.eval()
     best = _held_out_loss(backbone, z_ho, text, mask, task_ho, cfg.seed + 1)
     initial, best_step, best_state = best, 0, copy.deepcopy(backbone.state_dict())
@@ -151,16 +149,14 @@ def train_t2i(
     backbone.train()
     bar = tqdm(total=cfg.max_steps, desc="[pocket] dit", unit="step", disable=not progress, dynamic_ncols=True,
                mininterval=5.0)
-    t0 = time.perf_counter()
+    budget = Budget(cfg.minutes, cfg.max_steps)
     step = 0
     while True:
-        elapsed = time.perf_counter() - t0
-        if elapsed >= budget or (cfg.max_steps is not None and step >= cfg.max_steps):
+        frac = budget.progress(step)
+        if frac is None:
             break
-        frac = min(1.0, max(elapsed / budget if budget < math.inf else 0.0,
-                            step / cfg.max_steps if cfg.max_steps else 0.0))
         for group in opt.param_groups:
-            group["lr"] = cfg.lr * (0.1 + 0.45 * (1 + math.cos(math.pi * frac))) * min(1.0, (step + 1) / 50)
+            group["lr"] = cosine_to_tenth(cfg.lr, frac) * min(1.0, (step + 1) / 50)
         idx = train_idx[torch.randint(len(train_idx), (cfg.batch_size,), generator=g)]
         z = latents[idx]
         t = task_index[idx]
@@ -170,7 +166,7 @@ def train_t2i(
         torch.nn.utils.clip_grad_norm_(backbone.parameters(), 1.0)
         opt.step()
         step += 1
-        entry = {"step": step, "seconds": round(time.perf_counter() - t0, 1), "loss": loss.item()}
+        entry = {"step": step, "seconds": round(budget.elapsed(), 1), "loss": loss.item()}
         if step % cfg.eval_every == 0:
             backbone.eval()
             entry["held_out_loss"] = _held_out_loss(backbone, z_ho, text, mask, task_ho, cfg.seed + 1)
@@ -183,7 +179,7 @@ def train_t2i(
     bar.close()
     backbone.load_state_dict(best_state)
     backbone.eval()
-    return {"steps": step, "seconds": round(time.perf_counter() - t0, 1), "best_step": best_step,
+    return {"steps": step, "seconds": round(budget.elapsed(), 1), "best_step": best_step,
             "held_out_loss_initial": initial, "held_out_loss_best": best, "history": history}
 
 

@@ -9,7 +9,6 @@ apply to the 2x2-patchified latent) is set from the training frames' latents.
 from __future__ import annotations
 
 import math
-import time
 from dataclasses import dataclass
 
 import torch
@@ -18,6 +17,7 @@ from diffusers import AutoencoderKLFlux2
 from torch import Tensor
 
 from nowwam.modules.encoders import Flux2LatentEncoder
+from nowwam.pocket.budget import Budget, cosine_to_tenth
 
 __all__ = ["VAEConfig", "make_vae", "train_vae", "set_latent_stats", "reconstruction_psnr", "save_reconstructions"]
 
@@ -136,22 +136,19 @@ def train_vae(
         raise ValueError("train_vae: need at least one training and one held-out image")
     g = torch.Generator().manual_seed(cfg.seed)
     opt = torch.optim.Adam(vae.parameters(), lr=cfg.lr)
-    budget = cfg.minutes * 60.0 if cfg.minutes > 0 else math.inf
     psnr0 = reconstruction_psnr(vae, held_out_images)
     history: list[dict] = []
     vae.train()
-    t0 = time.perf_counter()
+    budget = Budget(cfg.minutes, cfg.max_steps)
     step = 0
     bar = tqdm(total=cfg.max_steps, desc="[pocket] vae", unit="step", disable=not progress, dynamic_ncols=True,
                mininterval=5.0)
     while True:
-        elapsed = time.perf_counter() - t0
-        if elapsed >= budget or (cfg.max_steps is not None and step >= cfg.max_steps):
+        frac = budget.progress(step)
+        if frac is None:
             break
-        frac = min(1.0, max(elapsed / budget if budget < math.inf else 0.0,
-                            step / cfg.max_steps if cfg.max_steps else 0.0))
         for group in opt.param_groups:
-            group["lr"] = cfg.lr * (0.1 + 0.45 * (1 + math.cos(math.pi * frac)))
+            group["lr"] = cosine_to_tenth(cfg.lr, frac)
         x = _signed(_random_crops(train_images, cfg.crop, cfg.batch_size, g))
         posterior = vae.encode(x).latent_dist
         z = posterior.mean + posterior.std * torch.randn(posterior.mean.shape, generator=g)
@@ -163,7 +160,7 @@ def train_vae(
         loss.backward()
         opt.step()
         step += 1
-        entry = {"step": step, "seconds": round(time.perf_counter() - t0, 1), "loss": loss.item(), "mse": mse.item(),
+        entry = {"step": step, "seconds": round(budget.elapsed(), 1), "loss": loss.item(), "mse": mse.item(),
                  "kl": kl.item()}
         if step % eval_every == 0:
             entry["psnr_held_out"] = reconstruction_psnr(vae, held_out_images)
@@ -174,7 +171,7 @@ def train_vae(
     vae.eval()
     return {
         "steps": step,
-        "seconds": round(time.perf_counter() - t0, 1),
+        "seconds": round(budget.elapsed(), 1),
         "psnr_initial": psnr0,
         "psnr_held_out": reconstruction_psnr(vae, held_out_images),
         "psnr_mean_image": mean_image_psnr(train_images, held_out_images),

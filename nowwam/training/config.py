@@ -163,7 +163,7 @@ class ExperimentConfig(_Checked):
 
     def check(self) -> "ExperimentConfig":
         """Checks that involve several fields (each field is checked when set)."""
-        tc, lc, mc = self.train, self.loss, self.model
+        tc, lc = self.train, self.loss
         if tc.batch_size % tc.grad_accum:
             raise ConfigError(f"train.batch_size={tc.batch_size} must be divisible by train.grad_accum={tc.grad_accum}")
         if lc.visual_target in ("future", "past") and lc.target_offset is None:

@@ -8,7 +8,7 @@ from nowwam.eval import ConstantChunkPolicy, EvalTask, evaluate, libero_tasks, r
 from nowwam.eval.tasks import reused_training_states
 
 sys.path.insert(0, str(Path(__file__).parent))
-from fake_env import cli_env_fn, fake_env_fn  # noqa: E402
+from fake_env import cli_env_fn  # noqa: E402
 
 
 def test_keys_and_seeds_do_not_depend_on_list_position():

@@ -1,9 +1,7 @@
 """The pocket stack round-trips through the loaders a user points at the real FLUX.2 klein."""
-import importlib.util
 import sys
 from pathlib import Path
 
-import pytest
 import torch
 
 from nowwam.modules.encoders import Flux2LatentEncoder
@@ -20,9 +18,9 @@ from nowwam.pocket.t2i import T2IConfig, make_transformer
 from nowwam.pocket.vae import VAEConfig, make_vae, set_latent_stats
 from nowwam.training.bundle import EncoderSpec
 
+from tests.conftest import load_tutorial
 from tests.pocket.test_vae import SMALL, smooth_images
 
-ROOT = Path(__file__).resolve().parents[2]
 
 
 def write_stack(cache: Path, seed: int = 0) -> tuple[Path, object, object, object]:
@@ -80,20 +78,13 @@ def test_rebuilding_the_stack_changes_the_latent_cache_tag(tmp_path):
     assert not folder.with_name(folder.name + ".partial").exists()
 
 
-def _train_libero():
-    spec = importlib.util.spec_from_file_location("train_libero_under_test", ROOT / "tutorials" / "train_libero.py")
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
-
-
 def _args(module, monkeypatch, *argv):
     monkeypatch.setattr(sys, "argv", ["train_libero.py", *argv])
     return module.parse_args()[0]
 
 
 def test_train_libero_uses_the_stack_by_default_and_says_when_it_falls_back(tmp_path, monkeypatch, capsys):
-    module = _train_libero()
+    module = load_tutorial("train_libero")
     args = _args(module, monkeypatch, "--cache", str(tmp_path), "--image-size", "32")
     assert module.use_pocket_stack(args) is None and args.pretrained is None
     said = capsys.readouterr().out

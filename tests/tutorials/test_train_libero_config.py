@@ -1,19 +1,11 @@
 """train_libero.py resolves image size, render flags, augmentation and protocol from the preset, never silently."""
-import importlib.util
 import sys
-from pathlib import Path
 
 import pytest
 
-ROOT = Path(__file__).resolve().parents[2]
-
-
 @pytest.fixture(scope="module")
-def tutorial():
-    spec = importlib.util.spec_from_file_location("train_libero_tutorial", ROOT / "tutorials" / "train_libero.py")
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
+def tutorial(train_libero):
+    return train_libero
 
 
 def _config(tutorial, monkeypatch, *argv):

@@ -1,5 +1,4 @@
 """The tutorials' command lines: --help does not train, bad values stop before any work, --hdf5 takes folders."""
-import importlib.util
 import json
 import os
 import subprocess
@@ -13,15 +12,6 @@ from tests.data.data_helpers import make_demo, write_libero_hdf5
 
 ROOT = Path(__file__).resolve().parents[2]
 ENV = {**os.environ, "PYTHONPATH": str(ROOT), "OMP_NUM_THREADS": "1"}
-
-
-@pytest.fixture(scope="module")
-def train_libero():
-    """The tutorial as a module, so its main() runs in this process (no second interpreter start)."""
-    spec = importlib.util.spec_from_file_location("train_libero_tutorial", ROOT / "tutorials" / "train_libero.py")
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
 
 
 def _main(module, monkeypatch, *args):

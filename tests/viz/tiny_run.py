@@ -7,7 +7,7 @@ import sys
 from pathlib import Path
 
 import torch
-from torchrl.data import Composite, Unbounded
+from torchrl.data import Unbounded
 
 sys.path.insert(0, str(Path(__file__).parents[1] / "eval"))
 from fake_env import FakeLiberoEnv  # noqa: E402
