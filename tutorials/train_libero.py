@@ -240,7 +240,7 @@ def main() -> None:
     ds = load_datasets(sources, frames_root / conversion_name(sources), key_map=args.features, gripper=gripper,
                        chunk_size=cfg.model.chunk_size)
     print(f"[data] {len(ds)} frames from {len(sources)} dataset(s), {len(ds.tasks)} task(s): {ds.tasks}; "
-          f"gripper {ds.info.get('gripper', {}).get('convention')}")
+          f"gripper {(ds.info.get('gripper') or {}).get('convention')}")
 
     # 3. cached latents and text features (re-used on the next run, rebuilt if the encoder changes)
     spec = encoder_spec(args, cfg.model.backbone, cfg.data.chat_template, pocket)
@@ -366,7 +366,7 @@ def evaluate_policy(args, model, image_enc, text_enc, normalizer, out: Path, epi
                     gripper: dict | None = None, attention: bool = False, cfg=None) -> list:
     from nowwam.eval.protocol import protocol_env_options
     from nowwam.eval.runner import evaluate
-    from nowwam.eval.table import save_table
+    from nowwam.eval.table import save_report
     from nowwam.eval.policies import with_gripper_convention
     from nowwam.eval.tasks import libero_tasks
 
@@ -407,10 +407,7 @@ def evaluate_policy(args, model, image_enc, text_enc, normalizer, out: Path, epi
         verbose=True,
         train_init_states=train_states,  # warns if an evaluation episode starts from a demonstration's state
     )
-    save_table(records, out)
-    from nowwam.viz import save_eval_plots
-
-    save_eval_plots(records, out)  # PNGs beside the table
+    save_report(records, out)  # the success table and the evaluation plots beside it
     if recorder is not None:
         recorder.save(out / "attention")
     ok = sum(bool(r.get("success")) for r in records)

@@ -38,7 +38,6 @@ Pitfalls handled here (each has a test):
 """
 from __future__ import annotations
 
-import difflib
 import functools
 import hashlib
 import importlib.util
@@ -54,6 +53,7 @@ from typing import Any
 
 import numpy as np
 
+from nowwam._hints import did_you_mean
 from nowwam.envs._mujoco_gl import ensure_headless_gl
 from nowwam.envs.paths import MissingAssetsError, default_libero_paths
 from nowwam.envs.sim_hooks import HookedSimEnv, RenderOptions, SimHook
@@ -578,9 +578,8 @@ def _resolve(suite: str, task: str | int | LiberoPlusTask) -> LiberoPlusTask:
     if isinstance(task, LiberoPlusTask):
         return task
     if suite not in LIBEROPLUS_SUITES:
-        close = difflib.get_close_matches(str(suite), LIBEROPLUS_SUITES, n=1)
-        hint = f"; did you mean {close[0]!r}?" if close else ""
-        raise ValueError(f"unknown LIBERO-Plus suite {suite!r}{hint} (suites: {', '.join(LIBEROPLUS_SUITES)})")
+        raise ValueError(f"unknown LIBERO-Plus suite {suite!r}{did_you_mean(suite, LIBEROPLUS_SUITES)} "
+                         f"(suites: {', '.join(LIBEROPLUS_SUITES)})")
     names = _task_map()[suite]
     if isinstance(task, (int, np.integer)) and not isinstance(task, bool):
         index = int(task)
@@ -588,9 +587,7 @@ def _resolve(suite: str, task: str | int | LiberoPlusTask) -> LiberoPlusTask:
             raise ValueError(f"LIBERO-Plus task index {index} out of range for {suite} (0..{len(names) - 1})")
     elif isinstance(task, str):
         if task not in names:
-            close = difflib.get_close_matches(task, names, n=1)
-            hint = f"; did you mean {close[0]!r}?" if close else ""
-            raise ValueError(f"{task!r} is not a LIBERO-Plus task of {suite}{hint}")
+            raise ValueError(f"{task!r} is not a LIBERO-Plus task of {suite}{did_you_mean(task, names)}")
         index = names.index(task)
     else:
         raise TypeError(f"task must be a task name, an index or a LiberoPlusTask, got {type(task).__name__}")

@@ -8,6 +8,8 @@ from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import asdict, dataclass, field
 from typing import Any
 
+from nowwam._hints import did_you_mean
+
 __all__ = [
     "LIBERO_SUITES",
     "EvalTask",
@@ -94,14 +96,11 @@ class EvalTask:
 
 
 def _check_suites(suites: Sequence[str], known: Iterable[str], benchmark: str) -> None:
-    import difflib
-
     known = list(known)
     for suite in suites:
         if suite not in known:
-            close = difflib.get_close_matches(str(suite), known, n=1)
-            hint = f"; did you mean {close[0]!r}?" if close else ""
-            raise ValueError(f"unknown {benchmark} suite {suite!r}{hint} (suites: {', '.join(known)})")
+            raise ValueError(f"unknown {benchmark} suite {suite!r}{did_you_mean(suite, known)} "
+                             f"(suites: {', '.join(known)})")
 
 
 def libero_tasks(
