@@ -147,7 +147,7 @@ class Trainer:
         self.optimizer = torch.optim.AdamW(params, lr=oc.lr, betas=tuple(oc.betas), weight_decay=oc.weight_decay)
         self.scheduler = torch.optim.lr_scheduler.LambdaLR(
             self.optimizer, lr_lambda(oc.warmup_steps, tc.steps, oc.schedule, oc.min_lr_ratio,
-                                      getattr(oc, "warmup_offset", 1))
+                                      oc.warmup_offset)
         )
         self.ema = None
         if oc.ema_decay is not None:
