@@ -38,7 +38,8 @@ OBJECTIVES = {
     "uniform": ["loss.sigma_sampling=uniform"],
     "novisual": ["loss.visual_loss=false"],
     "clean": ["loss.sigma_sampling=clean"],
-    "future16": None,  # see the module docstring
+    # ImageWAM-style: denoise the latent 16 frames ahead (clamped to the episode), actions read the clean current frame
+    "future16": ["loss.visual_target=future", "loss.target_offset=16"],
 }
 BACKBONES = {"random": ["--no-pocket"], "pocket": []}
 #: the paper's LIBERO-Plus success (%) for the matching ablation rows (FACTS.md). Its random-init rows
@@ -69,9 +70,6 @@ def wilson(k: int, n: int, z: float = 1.96) -> tuple[float, float]:
 def run_cell(cell: str, seed: int, args, extra: list[str]) -> Path:
     backbone, objective = cell.split("-", 1)
     overrides = OBJECTIVES[objective]
-    if overrides is None:
-        raise SystemExit(f"cell {cell}: the future-target objective needs a future-latent target that "
-                         "tutorials/train_libero.py does not build yet")
     out = Path(args.out) / cell / f"seed{seed}"
     if (out / "eval_summary.json").exists():
         print(f"[ablation] {cell} seed {seed}: done, skipped")

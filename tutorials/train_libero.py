@@ -50,7 +50,15 @@ from tensordict import TensorDict
 from torchrl.envs.transforms import Compose
 from torchrl.record.loggers import CSVLogger
 
-from nowwam.data import GRIPPER_CONVENTIONS, LAYOUTS, MinMaxNormalize, build_cache, conversion_name, load_datasets
+from nowwam.data import (
+    GRIPPER_CONVENTIONS,
+    LAYOUTS,
+    MinMaxNormalize,
+    build_cache,
+    conversion_name,
+    load_datasets,
+    offset_frame_index,
+)
 from nowwam.data.normalize import NORMALIZER_RULES
 from nowwam.data.cache import GatherFromTable, frame_pixels
 from nowwam.keys import (
@@ -61,6 +69,7 @@ from nowwam.keys import (
     IMAGE_KEY,
     LATENT_KEY,
     STATE_KEY,
+    TARGET_LATENT_KEY,
     TEXT_EMBEDS_KEY,
     TEXT_MASK_KEY,
     WRIST_IMAGE_KEY,
@@ -309,6 +318,11 @@ def training_buffer(args, cfg, ds, image_enc, text_table, normalizer):
     )
 
     size, mode = cfg.data.image_size, cfg.data.augment
+    if cfg.loss.visual_target in ("future", "past") and mode != "none":
+        # the target table is gathered from the un-augmented latent cache; an augmented target would need the
+        # other frame's pixels through the same augmentation, which this tutorial does not build
+        raise SystemExit(f"loss.visual_target={cfg.loss.visual_target!r} needs data.augment=none in this tutorial "
+                         f"(got {mode!r}): pass --augment none")
     keys = [STATE_KEY, ACTION_CHUNK_KEY, ACTION_IS_PAD_KEY, ACTION_DIM_MASK_KEY]
     rb_kw = dict(sampler=EpochShuffleSampler(seed=cfg.train.seed), attach_instruction=False)
     enc_id = f"{type(image_enc).__name__}:{args.vae or 'tiny-seed0'}{pocket_weights_tag(args.vae)}"
@@ -334,7 +348,14 @@ def training_buffer(args, cfg, ds, image_enc, text_table, normalizer):
         raise ValueError(f"data.augment must be 'none', 'online' or 'cached', got {mode!r}")
     latents = build_cache(lat_root, frame_pixels(ds, size), image_enc.encode, cache_id=enc_id,
                           dataset_fingerprint=ds.fingerprint, resolution=(size, 2 * size), num_items=len(ds))
-    rb = ds.replay_buffer(cfg.train.batch_size, keys=keys, extra=latents.data,
+    extra = latents.data
+    if cfg.loss.visual_target in ("future", "past"):  # the other frame's latent, from the same cache
+        offset = cfg.loss.target_offset if cfg.loss.visual_target == "future" else -cfg.loss.target_offset
+        rows = offset_frame_index(ds.episodes, offset, len(ds))
+        extra = TensorDict({LATENT_KEY: extra[LATENT_KEY], TARGET_LATENT_KEY: extra[LATENT_KEY][rows]}, [len(ds)])
+        print(f"[data] visual target: the latent {abs(offset)} frames {'ahead' if offset > 0 else 'behind'} "
+              "(clamped to the episode)")
+    rb = ds.replay_buffer(cfg.train.batch_size, keys=keys, extra=extra,
                           transform=Compose(GatherFromTable(text_table), normalizer), **rb_kw)
     return rb, None, {}
 
@@ -404,6 +425,7 @@ def evaluate_policy(args, model, image_enc, text_enc, normalizer, out: Path, epi
         chunk_size=model.chunk_size,
         execute=cfg.eval.chunk_execute if cfg is not None else 12,
         video_dir=out / "videos",
+        videos_per_task=1,  # one video per task; the other episodes render only the frames the policy reads
         verbose=True,
         train_init_states=train_states,  # warns if an evaluation episode starts from a demonstration's state
     )

@@ -31,8 +31,10 @@ from nowwam.data.lerobot import LIBERO_LEROBOT_KEY_MAP, LeRobotFormatError, LeRo
 from nowwam.data.libero_hdf5 import LIBERO_HDF5_KEY_MAP, load_libero_hdf5, resolve_hdf5_files
 from nowwam.data.sources import DatasetSpec, conversion_name, load_datasets, resolve_sources
 from nowwam.data.normalize import MinMaxNormalize, compute_min_max
+from nowwam.data.offset_frames import offset_frame_index
 
 __all__ = [
+    "offset_frame_index",
     "ConcatCameras",
     "ImageAugment",
     "CacheMismatchError",

@@ -75,6 +75,9 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--render-size", type=int_at_least(8), default=256)
     parser.add_argument("--no-reflections", action="store_true")
     parser.add_argument("--video-dir", default=None)
+    parser.add_argument("--videos-per-task", type=int_at_least(0), default=None,
+                        help="with --video-dir: film only the first N episodes of each task (default: all); "
+                             "the others render only what the policy reads")
     parser.add_argument("--episode-timeout", type=positive_float, default=None)
     parser.add_argument("--retry-errors", action="store_true")
     parser.add_argument("--rerun-changed", action="store_true",
@@ -147,6 +150,7 @@ def main(argv: list[str] | None = None) -> int:
             chunk_size=args.chunk_size,
             execute=args.execute,
             video_dir=args.video_dir,
+            videos_per_task=args.videos_per_task,
             retry_errors=args.retry_errors,
             episode_timeout=args.episode_timeout,
             verbose=True,

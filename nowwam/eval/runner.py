@@ -28,6 +28,7 @@
 from __future__ import annotations
 
 import hashlib
+import json
 import multiprocessing as mp
 import os
 import re
@@ -51,7 +52,7 @@ from nowwam.eval.shard import parse_shard, shard_results_path, shard_tasks, writ
 from nowwam.eval.tasks import EvalTask, make_task_env, reused_training_states
 from nowwam.keys import IMAGE_KEY, INSTRUCTION_KEY, WRIST_IMAGE_KEY
 
-__all__ = ["EpisodeRunner", "WorkerStartupError", "chunked", "evaluate"]
+__all__ = ["EpisodeRunner", "WorkerStartupError", "chunked", "evaluate", "video_keys"]
 
 
 class WorkerStartupError(RuntimeError):
@@ -134,6 +135,9 @@ class EpisodeRunner:
         chunk_size / execute: chunk execution (``chunk_size=None``: policy
             returns single actions).
         video_dir: if set, write ``<video_dir>/<key>.mp4`` (or ``.gif``).
+        video_keys: with ``video_dir``, record only the episodes with these
+            keys (``None``: every episode). Episodes without a video keep
+            render-only-when-read, so a few videos do not slow the whole run.
         max_steps: rollout cap when the env has no ``max_episode_steps``.
         render_every_step: render the cameras at every step even when no
             video is recorded (default: only at the steps the policy reads).
@@ -148,6 +152,7 @@ class EpisodeRunner:
         chunk_size: int | None = 16,
         execute: int | None = 12,
         video_dir: str | os.PathLike | None = None,
+        video_keys: Iterable[str] | None = None,
         max_steps: int = 1000,
         render_every_step: bool = False,
     ):
@@ -160,6 +165,7 @@ class EpisodeRunner:
         self.env_fn = env_fn
         self.env_options = dict(env_options or {})
         self.video_dir = None if video_dir is None else Path(video_dir)
+        self.video_keys = None if video_keys is None else frozenset(video_keys)
         self.max_steps = max_steps
         self._env = None
         self._env_key = None
@@ -178,16 +184,19 @@ class EpisodeRunner:
             # MultiStepActorWrapper caches chunks with a batch dim: give the env one
             env.append_transform(BatchSizeTransform(reshape_fn=_add_batch_dim))
         env.append_transform(InitTracker())
-        self._schedule_frames(env)
         self._env, self._env_key = env, task.env_key()
         return env
 
-    def _schedule_frames(self, env) -> None:
+    def _wants_video(self, task: EvalTask) -> bool:
+        return self.video_dir is not None and (self.video_keys is None or task.key in self.video_keys)
+
+    def _schedule_frames(self, env, every_step: bool) -> None:
+        # per episode: an episode with a video needs every frame, the others only the frames the policy reads
         from nowwam.envs.frame_gate import schedule_frame_reads
 
         if self._frame_check is None:
             return
-        on_read = self.video_dir is None and schedule_frame_reads(env, self._read_every)
+        on_read = schedule_frame_reads(env, None if every_step else self._read_every)
         self._frame_check.gate = env.base_env.sim_env.frames if on_read else None
 
     def close(self) -> None:
@@ -219,6 +228,8 @@ class EpisodeRunner:
         }
         try:
             env = self._get_env(task)
+            video = self._wants_video(task)
+            self._schedule_frames(env, every_step=video)
             env.set_seed(task.seed)
             torch.manual_seed(task.seed)
             limit = getattr(env.base_env, "max_episode_steps", None) or self.max_steps
@@ -235,7 +246,7 @@ class EpisodeRunner:
             record["error"] = _error_text(err)
             self.close()
         else:
-            if self.video_dir is not None:
+            if video:
                 self._record_video(task, rollout, record)
         record["time_s"] = round(time.perf_counter() - start, 3)
         return record
@@ -328,6 +339,7 @@ def evaluate(
     chunk_size: int | None = 16,
     execute: int | None = 12,
     video_dir: str | os.PathLike | None = None,
+    videos_per_task: int | None = None,
     retry_errors: bool = False,
     episode_timeout: float | None = None,
     verbose: bool = False,
@@ -358,6 +370,9 @@ def evaluate(
         num_workers: worker processes (0: run here).
         chunk_size / execute: chunk execution (16 / 12 for NowWAM).
         video_dir: save one video per episode (a failed write is a warning on the record).
+        videos_per_task: with ``video_dir``, only the first ``n`` episodes (by
+            init state) of each task and perturbation get a video (``None``:
+            all); the others render only what the policy reads.
         retry_errors: re-run episodes recorded with an error.
         episode_timeout: seconds after which a worker's episode is killed and
             recorded as an error (workers only).
@@ -414,7 +429,8 @@ def evaluate(
         )
     done = {r["key"] for r in recorded if (not retry_errors or r.get("error") is None) and r["key"] not in changed}
     todo = [task for task in tasks if task.key not in done]
-    runner_kwargs = dict(env_fn=env_fn, env_options=env_options, chunk_size=chunk_size, execute=execute, video_dir=video_dir)
+    runner_kwargs = dict(env_fn=env_fn, env_options=env_options, chunk_size=chunk_size, execute=execute, video_dir=video_dir,
+                         video_keys=None if video_dir is None or videos_per_task is None else video_keys(tasks, videos_per_task))
     runner_kwargs["render_every_step"] = render_every_step
     bar = _Progress(len(todo), len(tasks) - len(todo), progress, verbose)
 
@@ -437,6 +453,28 @@ def evaluate(
         bar.close()
     by_key = {r["key"]: r for r in log.records()}
     return [by_key[t.key] for t in tasks if t.key in by_key]
+
+
+def video_keys(tasks: Iterable[EvalTask], per_task: int) -> set[str]:
+    """Keys of the first ``per_task`` episodes (lowest init state, then seed) of each task and perturbation.
+
+    Defined by the episodes themselves, not by list order or shard, so a
+    resumed or sharded run films the same episodes.
+
+    Examples:
+        >>> from nowwam.eval.tasks import libero_tasks
+        >>> keys = video_keys(libero_tasks(["libero_goal"], task_ids=[0, 1], episodes=3), 1)
+        >>> sorted(k.split("/")[2:4] for k in keys)
+        [['0', '-'], ['1', '-']]
+    """
+    if isinstance(per_task, bool) or not isinstance(per_task, int) or per_task < 0:
+        raise ValueError(f"videos_per_task must be an int >= 0, got {per_task!r}")
+    groups: dict[tuple, list[EvalTask]] = {}
+    for task in tasks:
+        name = task.name or str(task.task_id)
+        groups.setdefault((task.benchmark, task.suite, name, task.category, json.dumps(task.options, sort_keys=True, default=str)),
+                          []).append(task)
+    return {t.key for group in groups.values() for t in sorted(group, key=lambda t: (t.episode, t.seed, t.key))[:per_task]}
 
 
 class _Worker:

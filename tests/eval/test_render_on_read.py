@@ -77,3 +77,30 @@ def test_on_read_env_specs_and_schedule():
         assert [bool(m > 10) for m in means] == [False, False, True, False, False, True]
     finally:
         env.close()
+
+
+def test_videos_of_the_first_episode_only_keep_the_others_on_read(tmp_path):
+    """``videos_per_task=1``: one episode per task films every frame, the next renders only what it reads."""
+    from nowwam.eval.runner import video_keys
+
+    tasks = [EvalTask("libero_goal", 0, episode=e, seed=3 + e) for e in (1, 0)]  # list order is not what decides
+    policy = PixelPolicy()
+    runner = EpisodeRunner(policy, env_options=ENV_OPTIONS, video_dir=tmp_path / "videos",
+                           video_keys=video_keys(tasks, 1))
+    try:
+        gate = None
+        skipped = []
+        for task in tasks:
+            record = runner.run(task)
+            assert record["error"] is None, record["error"]
+            gate = runner._env.base_env.sim_env.frames
+            skipped.append(gate.skipped)
+            if task.episode == 0:
+                assert record.get("video") and not record.get("video_error")
+            else:
+                assert "video" not in record
+    finally:
+        runner.close()
+    filmed_after = skipped[1] - skipped[0]  # the gate's counter is cumulative over the reused env
+    assert skipped[0] > 0 and filmed_after == 0  # episode 1 (first, on read) skipped renders; episode 0 (filmed) none
+    assert list((tmp_path / "videos").glob("*")) and len(list((tmp_path / "videos").glob("*"))) == 1
