@@ -35,6 +35,7 @@ from tensordict import TensorDictBase
 from tensordict.utils import NestedKey
 from torchrl.envs.transforms import Transform
 
+from nowwam.batch_slice import current_slice, draw_global
 from nowwam.data import augment_ops as ops
 from nowwam.data.augment_ops import hsv_to_rgb, rgb_to_hsv
 from nowwam.keys import IMAGE_KEY, WRIST_IMAGE_KEY
@@ -161,12 +162,26 @@ class ImageAugment(Transform):
             self.generator.set_state(state["generator"])
 
     # -- random draws (CPU generator) -------------------------------------------
+    # inside a per-rank batch slice (nowwam.batch_slice) every per-sample draw is made for the global batch
+    # and sliced, so the generator advances as in one process and each row gets its one-process values
     def _u(self, n: int, low: float, high: float) -> torch.Tensor:
-        return low + (high - low) * torch.rand(n, generator=self.generator)
+        return draw_global(lambda k: low + (high - low) * torch.rand(k, generator=self.generator), n)
 
     def draw_coin(self, n: int) -> torch.Tensor:
         """The per-sample coin: True = augment."""
+        sl = current_slice()
+        if sl is not None and n == sl.rows and sl.rows != sl.size:
+            full = torch.rand(sl.size, generator=self.generator) < self.p
+            self._global_coin = full  # the noise draw of _apply needs the global count of augmented rows
+            return full[sl.start : sl.stop]
         return torch.rand(n, generator=self.generator) < self.p
+
+    def _noise_rows(self, n: int) -> tuple[int, int] | None:
+        """In a batch slice: (augmented rows before the slice, augmented rows of the global batch)."""
+        sl, coin = current_slice(), getattr(self, "_global_coin", None)
+        if sl is None or coin is None or n != sl.rows or coin.numel() != sl.size or sl.rows == sl.size:
+            return None
+        return int(coin[: sl.start].sum()), int(coin.sum())
 
     def draw(self, n: int, coin: torch.Tensor | None = None) -> AugmentDraws:
         """All random parameters of one camera of ``n`` samples."""
@@ -175,8 +190,8 @@ class ImageAugment(Transform):
             raise ValueError(f"ImageAugment: coin must have {n} entries, got {tuple(coin.shape)}.")
         return AugmentDraws(
             augment=coin,
-            choice=torch.randint(0, len(CHOICES), (n,), generator=self.generator),
-            order=torch.argsort(torch.rand(n, len(_JITTER), generator=self.generator), dim=1),
+            choice=draw_global(lambda k: torch.randint(0, len(CHOICES), (k,), generator=self.generator), n),
+            order=draw_global(lambda k: torch.argsort(torch.rand(k, len(_JITTER), generator=self.generator), dim=1), n),
             brightness=self._u(n, 1 - self.brightness, 1 + self.brightness),
             contrast=self._u(n, 1 - self.contrast, 1 + self.contrast),
             saturation=self._u(n, 1 - self.saturation, 1 + self.saturation),
@@ -207,7 +222,10 @@ class ImageAugment(Transform):
 
     def _apply(self, x: torch.Tensor, d: AugmentDraws) -> torch.Tensor:
         sel = d.augment.nonzero().flatten()
+        rows = self._noise_rows(d.augment.numel())
         if sel.numel() == 0:
+            if rows is not None and rows[1] and self.noise_std > 0:  # other ranks' rows draw noise in one process
+                torch.randn((rows[1], *x.shape[1:]), generator=self.generator)
             return x
         dev = x.device
         y = x[sel.to(dev)].clone()
@@ -218,7 +236,11 @@ class ImageAugment(Transform):
             y[colour.to(dev)] = self._photometric(y[colour.to(dev)], part)
         if self.noise_std > 0:
             noisy = sub.noise.to(dev, y.dtype).view(-1, 1, 1, 1)
-            noise = torch.randn(y.shape, generator=self.generator).to(dev, y.dtype)
+            if rows is None:
+                noise = torch.randn(y.shape, generator=self.generator)
+            else:  # the global batch's noise, this slice's augmented rows
+                noise = torch.randn((rows[1], *y.shape[1:]), generator=self.generator)[rows[0] : rows[0] + len(sel)]
+            noise = noise.to(dev, y.dtype)
             y = (y + noisy * self.noise_std * noise).clamp(0, 1)
         y = ops.crop_resize(y, sub.side, sub.cx, sub.cy)
         y = ops.rotate_mean_fill(y, sub.angle).clamp(0, 1)

@@ -21,6 +21,7 @@ from tensordict import TensorDictBase
 from tensordict.utils import NestedKey
 from torchrl.envs.transforms import Transform
 
+from nowwam.batch_slice import draw_global
 from nowwam.data.augment import ImageAugment
 from nowwam.keys import IMAGE_KEY, LATENT_KEY, WRIST_IMAGE_KEY
 
@@ -173,7 +174,8 @@ class PickAugmentedVariant(Transform):
             raise KeyError(f"PickAugmentedVariant: missing {self.in_keys[0]!r}.")
         v = v.as_subclass(torch.Tensor)
         b, k = v.shape[:2]
-        pick = torch.randint(0, k, (b,), generator=self.generator).to(v.device)
+        # in a per-rank slice: drawn for the global batch, this slice's picks kept (nowwam.batch_slice)
+        pick = draw_global(lambda n: torch.randint(0, k, (n,), generator=self.generator), b).to(v.device)
         tensordict.set(self.out_keys[0], v[torch.arange(b, device=v.device), pick].clone())
         return tensordict.exclude(self.in_keys[0])
 

@@ -16,6 +16,7 @@ from tensordict.utils import NestedKey
 from torchrl.data.tensor_specs import Composite, Unbounded
 from torchrl.envs.transforms import Transform
 
+from nowwam.batch_slice import draw_global
 from nowwam.keys import LATENT_KEY, NOISER_NAMESPACE
 from nowwam.modules.flow import interpolate, sample_sigma, velocity_target
 from nowwam.modules.checks import check_finite
@@ -120,12 +121,23 @@ class FlowNoiser(Transform):
         """One noise level per batch element (fixed, or drawn with the shift)."""
         if self.fixed_sigma is not None:
             return torch.full(tuple(batch_shape), self.fixed_sigma, device=device)
-        return sample_sigma(batch_shape, self.shift, generator=self.generator, device=device)
+        shape = tuple(batch_shape)
+        if not shape:
+            return sample_sigma(shape, self.shift, generator=self.generator, device=device)
+        # in a per-rank slice: drawn for the global batch, this slice's rows kept (nowwam.batch_slice)
+        return draw_global(lambda n: sample_sigma((n, *shape[1:]), self.shift, generator=self.generator,
+                                                  device=device), shape[0])
 
     def _noise_like(self, x: torch.Tensor) -> torch.Tensor:
         if self.generator is None:
-            return torch.randn_like(x)
-        return torch.randn(x.shape, generator=self.generator, device=self.generator.device, dtype=x.dtype).to(x.device)
+            if x.ndim == 0:
+                return torch.randn_like(x)
+            return draw_global(lambda n: torch.randn((n, *x.shape[1:]), device=x.device, dtype=x.dtype), x.shape[0])
+        gen = self.generator
+        if x.ndim == 0:
+            return torch.randn(x.shape, generator=gen, device=gen.device, dtype=x.dtype).to(x.device)
+        return draw_global(lambda n: torch.randn((n, *x.shape[1:]), generator=gen, device=gen.device, dtype=x.dtype),
+                           x.shape[0]).to(x.device)
 
     def _noise(self, tensordict: TensorDictBase) -> TensorDictBase:
         in_key = self.in_keys[0]

@@ -9,6 +9,7 @@ from __future__ import annotations
 import math
 import os
 import re
+import shutil
 import tempfile
 import warnings
 from pathlib import Path
@@ -25,11 +26,12 @@ __all__ = [
     "latest_valid_checkpoint",
     "load_checkpoint",
     "clean_stale_temp_files",
+    "rotate_checkpoints",
     "nonfinite_entries",
     "CheckpointError",
 ]
 
-_NAME = re.compile(r"^step_(\d+)\.pt$")
+_NAME = re.compile(r"^step_(\d+)\.(pt|dcp)$")  # .dcp: a sharded (FSDP) checkpoint folder
 _TEMP = re.compile(r"^\..+\.tmp$")
 
 
@@ -77,11 +79,21 @@ def save_checkpoint(state: dict[str, Any], directory: str | os.PathLike, step: i
     """
     directory = Path(directory)
     path = atomic_save(state, directory / f"step_{step:08d}.pt")
-    if keep_last > 0:
-        for old in _checkpoints(directory)[:-keep_last]:
-            if old != path:
-                old.unlink(missing_ok=True)
+    rotate_checkpoints(directory, keep_last, keep=path)
     return path
+
+
+def rotate_checkpoints(directory: str | os.PathLike, keep_last: int, keep: Path | None = None) -> None:
+    """Delete all but the newest ``keep_last`` checkpoints (files or sharded folders); never ``keep``."""
+    if keep_last <= 0:
+        return
+    for old in _checkpoints(Path(directory))[:-keep_last]:
+        if old == keep:
+            continue
+        if old.is_dir():
+            shutil.rmtree(old, ignore_errors=True)
+        else:
+            old.unlink(missing_ok=True)
 
 
 def _checkpoints(directory: Path) -> list[Path]:
@@ -103,9 +115,17 @@ def latest_valid_checkpoint(directory: str | os.PathLike, map_location: str | to
 
     An unreadable one is skipped with a warning naming it; with ``quarantine`` it
     is renamed ``<name>.corrupt`` so that keep-last rotation no longer counts it.
+    A sharded checkpoint (``step_<N>.dcp`` folder) is verified against its
+    manifest and its state is the small ``trainer.pt`` part, with
+    ``"sharded_checkpoint"`` naming the folder (the tensors are loaded
+    collectively by the trainer).
     """
     for path in reversed(_checkpoints(Path(directory))):
         try:
+            if path.is_dir():
+                from nowwam.training.checkpoint_sharded import check_sharded_checkpoint  # noqa: PLC0415 - cycle
+
+                return path, check_sharded_checkpoint(path)
             return path, load_checkpoint(path, map_location)
         except (CheckpointError, FileNotFoundError) as err:
             note = ""
@@ -122,13 +142,16 @@ def latest_valid_checkpoint(directory: str | os.PathLike, map_location: str | to
 
 
 def clean_stale_temp_files(directory: str | os.PathLike) -> list[Path]:
-    """Remove the ``.<name>.*.tmp`` files a killed :func:`atomic_save` left in ``directory``."""
+    """Remove the ``.<name>.*.tmp`` files (and sharded-save folders) a killed save left in ``directory``."""
     directory = Path(directory)
     if not directory.is_dir():
         return []
-    stale = [p for p in directory.iterdir() if p.is_file() and _TEMP.match(p.name)]
+    stale = [p for p in directory.iterdir() if _TEMP.match(p.name)]
     for p in stale:
-        p.unlink(missing_ok=True)
+        if p.is_dir():
+            shutil.rmtree(p, ignore_errors=True)
+        else:
+            p.unlink(missing_ok=True)
     if stale:
         warnings.warn(f"removed {len(stale)} temp file(s) left by an interrupted checkpoint write in {directory}: "
                       f"{', '.join(p.name for p in stale)}", RuntimeWarning, stacklevel=2)

@@ -125,6 +125,7 @@ class TrainConfig(_Checked):
     used_out_dir: str = "refuse"  #: resume=false in a folder with checkpoints: "refuse" | "move_aside"
     nonfinite: str = "stop"  #: on a NaN/inf loss or gradient norm: "stop" (raise) | "skip" the step
     max_nonfinite_skips: int = 10  #: with nonfinite="skip": stop after this many skipped steps in a row
+    parallel: str = "ddp"  #: with torchrun: "ddp" (replicated weights, all-reduced gradients) | "fsdp" (FSDP2, sharded)
 
 
 @dataclass
@@ -272,6 +273,9 @@ FIELD_RULES: dict[type, dict[str, FieldRule]] = {
         "used_out_dir": harmless(choice("refuse", "move_aside")),
         "nonfinite": harmless(choice("stop", "skip")),
         "max_nonfinite_skips": harmless(integer(lo=1)),
+        # fatal although the maths is the same: the checkpoint layouts differ (one .pt file vs a sharded .dcp
+        # folder) and a run is not converted from one to the other, so a change is refused instead of restarting
+        "parallel": fatal(choice("ddp", "fsdp")),
     },
     DataConfig: {
         "image_size": fatal(integer(lo=8)),

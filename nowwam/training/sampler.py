@@ -1,8 +1,10 @@
 """A replay-buffer sampler whose batches are a pure function of (seed, step).
 
 Exact resume and multi-process training both follow from that: the batch
-drawn at step ``k`` does not depend on what happened before, and every rank
-draws the same *global* batch and keeps its own slice.
+drawn at step ``k`` does not depend on what happened before. Inside
+:func:`nowwam.batch_slice.batch_slice` (the trainer opens it on every rank)
+the sampler returns only that rank's rows of the global batch, so each rank
+reads and transforms only its own slice.
 """
 from __future__ import annotations
 
@@ -10,6 +12,8 @@ from typing import Any
 
 import torch
 from torchrl.data.replay_buffers.samplers import Sampler
+
+from nowwam.batch_slice import current_slice
 
 __all__ = ["EpochShuffleSampler"]
 
@@ -51,10 +55,15 @@ class EpochShuffleSampler(Sampler):
         return torch.tensor(out, dtype=torch.long)
 
     def sample(self, storage, batch_size: int) -> tuple[torch.Tensor, dict]:
+        """The next global batch's indices, or its current slice's rows (see :mod:`nowwam.batch_slice`)."""
         n = len(storage)
         if n == 0:
             raise RuntimeError("EpochShuffleSampler: cannot sample from an empty storage.")
-        return self.global_indices(n, batch_size), {}
+        idx = self.global_indices(n, batch_size)
+        sl = current_slice()
+        if sl is not None and sl.size == batch_size:
+            idx = idx[sl.start : sl.stop]
+        return idx, {}
 
     def _empty(self) -> None:
         self.draws = 0

@@ -8,11 +8,18 @@ the evaluation hook (any callable).
 Randomness is a pure function of ``(seed, step)``: the batch comes from an
 :class:`~nowwam.training.EpochShuffleSampler` and the visual/action noise from a
 generator seeded per step. This makes resume exact and lets ``torchrun``
-processes draw the same global batch and noise, each training on its own
-slice, with gradients averaged across ranks.
+processes agree on one global batch and its noise while each rank reads,
+transforms and noises only its own slice (:mod:`nowwam.batch_slice`).
+``train.parallel="ddp"`` replicates the weights and averages gradients with
+an all-reduce; ``"fsdp"`` shards weights, gradients, optimiser state and EMA
+with FSDP2 (:mod:`nowwam.training.fsdp`) and writes sharded checkpoints
+(:mod:`nowwam.training.checkpoint_sharded`). See ``docs/distributed.md``.
 """
 from __future__ import annotations
 
+import contextlib
+import copy
+import itertools
 import math
 import os
 import random
@@ -30,15 +37,23 @@ from torch import nn
 from torch.optim.swa_utils import AveragedModel, get_ema_multi_avg_fn
 from tqdm.auto import tqdm
 
-from nowwam.training.checkpoint import latest_valid_checkpoint, nonfinite_entries, save_checkpoint
+from nowwam.batch_slice import batch_slice
+from nowwam.training.checkpoint import (
+    latest_valid_checkpoint,
+    load_checkpoint,
+    nonfinite_entries,
+    rotate_checkpoints,
+    save_checkpoint,
+)
 from nowwam.training.config import ExperimentConfig, resume_conflicts
 from nowwam.training.metrics_log import MetricsLog
 from nowwam.training.run_dir import prepare_run_dir
 
 __all__ = ["Trainer", "lr_lambda", "NonFiniteError", "ResumeConfigError"]
 
-#: what a checkpoint must hold to resume from it
+#: what a checkpoint must hold to resume from it (a sharded one keeps "loss" and "optimizer" in its DCP files)
 _STATE_KEYS = ("step", "config", "loss", "optimizer", "scheduler", "rng")
+_SHARDED_STATE_KEYS = ("step", "config", "scheduler", "rng")
 
 
 class NonFiniteError(FloatingPointError):
@@ -89,15 +104,20 @@ class Trainer:
 
     Args:
         loss: the objective (``NowWAMLoss``); its ``model`` is optimised.
-        replay_buffer: yields the *global* batch on ``sample()``; give it an
-            :class:`EpochShuffleSampler` for exact resume.
+        replay_buffer: ``sample(global_batch_size)`` yields the global batch;
+            give it an :class:`EpochShuffleSampler` for exact resume and for
+            per-rank reads (with another sampler every rank reads the whole
+            global batch and keeps its slice).
         cfg: the experiment config (``optim`` and ``train`` sections are used).
         logger: optional TorchRL logger (``CSVLogger``, ``TensorboardLogger``,
             ``WandbLogger``); rank 0 logs.
         eval_fn: optional ``eval_fn(model, step) -> dict[str, float]`` called every
             ``train.eval_every`` steps with the EMA weights (or the live ones).
-        batch_transform: optional callable applied to each sampled global
-            batch before noising (e.g. image augmentation).
+        batch_transform: optional callable applied to each sampled batch (the
+            rank's slice) before noising (e.g. image augmentation). Random
+            draws should go through :func:`nowwam.batch_slice.draw_global`
+            (as :class:`~nowwam.data.online_augment.AugmentAndEncode` does) so
+            that the slices equal the one-process batch.
         extra_state: modules saved with every checkpoint (e.g. the action/state
             normalisers, so evaluation un-normalises exactly as training did).
         data_identity: what defines the training data outside the config
@@ -119,10 +139,16 @@ class Trainer:
         data_identity: dict[str, Any] | None = None,
     ) -> None:
         self.cfg = cfg
-        self.rank, self.world_size = _dist_info()
-        if self.world_size > 1 and not dist.is_initialized():
-            dist.init_process_group("nccl" if torch.cuda.is_available() else "gloo")
         tc = cfg.check().train
+        self.parallel = tc.parallel
+        self.rank, self.world_size = _dist_info()
+        if self.parallel == "fsdp" and not dist.is_initialized() and "MASTER_ADDR" not in os.environ:
+            raise ValueError("train.parallel=fsdp needs a process group: launch with torchrun (e.g. "
+                             "`torchrun --nproc_per_node=2 train.py ...`, also for one process) or call "
+                             "torch.distributed.init_process_group first.")
+        if (self.world_size > 1 or self.parallel == "fsdp") and not dist.is_initialized():
+            dist.init_process_group("nccl" if torch.cuda.is_available() else "gloo")
+            self.rank, self.world_size = _dist_info()
         if tc.batch_size % (self.world_size * tc.grad_accum):
             raise ValueError(
                 f"train.batch_size={tc.batch_size} must be divisible by world_size ({self.world_size}) x "
@@ -134,8 +160,17 @@ class Trainer:
         if device == "cuda" and self.world_size > 1:
             device = f"cuda:{int(os.environ.get('LOCAL_RANK', 0))}"
         self.device = torch.device(device)
+        self._eval_template: nn.Module | None = None  # FSDP: rank 0's unsharded CPU copy, filled for evaluation
+        self._eval_copy: nn.Module | None = None
+        self._saved_step: int | None = None
+        if self.parallel == "fsdp" and self.rank == 0:
+            self._eval_template = copy.deepcopy(loss.model).cpu().requires_grad_(False)
         self.loss = loss.to(self.device)
         self.model = loss.model
+        if self.parallel == "fsdp":
+            from nowwam.training.fsdp import shard_nowwam  # noqa: PLC0415 - FSDP only when asked for
+
+            shard_nowwam(self.model, visual_loss=bool(getattr(loss, "visual_loss", True)))
         self.rb = replay_buffer
         self.logger = logger if self.rank == 0 else None
         self.eval_fn = eval_fn
@@ -150,7 +185,11 @@ class Trainer:
                                       oc.warmup_offset)
         )
         self.ema = None
-        if oc.ema_decay is not None:
+        if oc.ema_decay is not None and self.parallel == "fsdp":
+            from nowwam.training.fsdp import ShardedEMA  # noqa: PLC0415
+
+            self.ema = ShardedEMA(self.model, oc.ema_decay)  # each rank averages its own shards
+        elif oc.ema_decay is not None:
             self.ema = AveragedModel(self.model, multi_avg_fn=get_ema_multi_avg_fn(oc.ema_decay), use_buffers=True)
         self.step = 0
         self.skipped_steps = 0  # non-finite steps skipped (train.nonfinite="skip"), over the whole run
@@ -162,15 +201,12 @@ class Trainer:
         self.metrics_log = MetricsLog(self.out_dir / "loss_curve.csv")
 
     # -- checkpointing -----------------------------------------------------------
-    def state_dict(self) -> dict[str, Any]:
+    def _common_state(self) -> dict[str, Any]:
         sampler = getattr(self.rb, "sampler", None)
         return {
             "step": self.step,
             "config": self.cfg.to_dict(),
-            "loss": self.loss.state_dict(),
-            "optimizer": self.optimizer.state_dict(),
             "scheduler": self.scheduler.state_dict(),
-            "ema": self.ema.state_dict() if self.ema is not None else None,
             "sampler": sampler.state_dict() if sampler is not None else None,
             "extra": {k: m.state_dict() for k, m in self.extra_state.items()},
             "skipped_steps": self.skipped_steps,
@@ -183,15 +219,33 @@ class Trainer:
             },
         }
 
-    def load_state_dict(self, state: dict[str, Any]) -> None:
-        missing = [k for k in _STATE_KEYS if k not in state]
-        if missing:
-            raise KeyError(f"not a trainer checkpoint: it lacks {missing} (has {sorted(state)})")
-        self.loss.load_state_dict(state["loss"])
-        self.optimizer.load_state_dict(state["optimizer"])
+    def state_dict(self) -> dict[str, Any]:
+        """The whole state in one dict (``train.parallel="ddp"``; FSDP checkpoints are sharded, see :meth:`save`)."""
+        if self.parallel == "fsdp":
+            raise RuntimeError("Trainer.state_dict: with train.parallel=fsdp the state is sharded; use save() "
+                               "(a collective) or gather_eval_model()")
+        return {
+            **self._common_state(),
+            "loss": self.loss.state_dict(),
+            "optimizer": self.optimizer.state_dict(),
+            "ema": self.ema.state_dict() if self.ema is not None else None,
+        }
+
+    def _sharded_tensors(self) -> dict[str, Any]:
+        """What DCP saves and loads: this rank's shards of the weights, optimiser state and EMA."""
+        from torch.distributed.checkpoint.state_dict import get_model_state_dict, get_optimizer_state_dict
+
+        out = {"model": get_model_state_dict(self.model), "optim": get_optimizer_state_dict(self.model, self.optimizer)}
+        if self.ema is not None:
+            out["ema"] = self.ema.state_dict()
+        return out
+
+    def _loss_rest(self) -> dict[str, Any]:
+        """The loss module's own state, outside the model (the model is in the DCP files)."""
+        return {k: v for k, v in self.loss.state_dict().items() if not k.startswith("model.")}
+
+    def _load_common(self, state: dict[str, Any]) -> None:
         self.scheduler.load_state_dict(state["scheduler"])
-        if self.ema is not None and state.get("ema") is not None:
-            self.ema.load_state_dict(state["ema"])
         sampler = getattr(self.rb, "sampler", None)
         if sampler is not None and state.get("sampler") is not None:
             sampler.load_state_dict(state["sampler"])
@@ -207,13 +261,47 @@ class Trainer:
         self.step = int(state["step"])
         self.skipped_steps = int(state.get("skipped_steps", 0))
 
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        """Restore a checkpoint's state; for a sharded one (``"sharded_checkpoint"`` set) a collective."""
+        sharded = state.get("sharded_checkpoint")
+        need = _SHARDED_STATE_KEYS if sharded else _STATE_KEYS
+        missing = [k for k in need if k not in state]
+        if missing:
+            raise KeyError(f"not a trainer checkpoint: it lacks {missing} (has {sorted(state)})")
+        if sharded:
+            if self.parallel != "fsdp":
+                raise ValueError(f"{sharded} is a sharded (FSDP) checkpoint; resume it with train.parallel=fsdp")
+            from torch.distributed.checkpoint.state_dict import set_model_state_dict, set_optimizer_state_dict
+
+            from nowwam.training.checkpoint_sharded import load_sharded
+
+            tensors = load_sharded(self._sharded_tensors(), sharded)
+            set_model_state_dict(self.model, tensors["model"])
+            set_optimizer_state_dict(self.model, self.optimizer, tensors["optim"])
+            if self.ema is not None and "ema" in tensors:
+                self.ema.load_state_dict(tensors["ema"])
+            self.loss.load_state_dict({**self.loss.state_dict(), **state.get("loss_rest", {})})
+        else:
+            if self.parallel == "fsdp":
+                raise ValueError("a single-file checkpoint cannot be resumed with train.parallel=fsdp")
+            self.loss.load_state_dict(state["loss"])
+            self.optimizer.load_state_dict(state["optimizer"])
+            if self.ema is not None and state.get("ema") is not None:
+                self.ema.load_state_dict(state["ema"])
+        self._load_common(state)
+
     def save(self) -> Path | None:
-        """Atomically write ``out_dir/checkpoints/step_<N>.pt`` (rank 0).
+        """Atomically write ``out_dir/checkpoints/step_<N>.pt`` (rank 0), or with FSDP the sharded ``step_<N>.dcp/``.
+
+        With ``train.parallel="fsdp"`` this is a collective (every rank calls
+        it, as :meth:`train` does) and every rank returns the folder.
 
         Raises:
             NonFiniteError: the weights, EMA or optimiser state hold NaN/inf
                 (nothing is written, older checkpoints are kept).
         """
+        if self.parallel == "fsdp":
+            return self._save_sharded()
         if self.rank != 0:
             return None
         state = self.state_dict()
@@ -222,6 +310,33 @@ class Trainer:
             raise NonFiniteError(f"refusing to write the step-{self.step} checkpoint: non-finite values in "
                                  f"{', '.join(bad)}; the older checkpoints in {self.out_dir / 'checkpoints'} are kept")
         return save_checkpoint(state, self.out_dir / "checkpoints", self.step, self.cfg.train.keep_last)
+
+    def _save_sharded(self) -> Path:
+        from nowwam.training.checkpoint_sharded import SHARDED_SUFFIX, save_sharded
+        from nowwam.training.fsdp import local
+
+        directory = self.out_dir / "checkpoints"
+        if self._saved_step == self.step:  # e.g. train() saved the last step and the caller saves again
+            return directory / f"step_{self.step:08d}{SHARDED_SUFFIX}"
+        tensors = self._sharded_tensors()
+        bad = nonfinite_entries({"model": {k: local(v) for k, v in tensors["model"].items()},
+                                 "ema": {k: local(v) for k, v in tensors.get("ema", {}).items()},
+                                 "optimizer": {k: {n: local(t) if isinstance(t, torch.Tensor) else t
+                                                   for n, t in v.items()} if isinstance(v, dict) else v
+                                               for k, v in tensors["optim"]["state"].items()}})
+        flag = torch.tensor([float(bool(bad))])
+        dist.all_reduce(flag)  # every rank refuses together, or none does
+        if float(flag) > 0:
+            raise NonFiniteError(f"refusing to write the step-{self.step} checkpoint: non-finite values "
+                                 f"({', '.join(bad) or 'on another rank'}); the older checkpoints in {directory} "
+                                 "are kept")
+        state = {**self._common_state(), "loss_rest": self._loss_rest(), "format": "nowwam-fsdp"}
+        path = save_sharded(tensors, state, directory, self.step)
+        if self.rank == 0:
+            rotate_checkpoints(directory, self.cfg.train.keep_last, keep=path)
+        dist.barrier()
+        self._saved_step = self.step
+        return path
 
     def start(self) -> None:
         """Prepare ``out_dir`` once, before anything is written in it (``train()`` calls it).
@@ -243,6 +358,24 @@ class Trainer:
             self.metrics_log.truncate_after(self.step)
         self._started = True
 
+    def _find_checkpoint(self) -> tuple[Path, dict[str, Any]] | None:
+        if self.parallel != "fsdp":
+            return latest_valid_checkpoint(self.out_dir / "checkpoints", quarantine=self.rank == 0)
+        # FSDP: rank 0 verifies (and quarantines) alone, then every rank reads the chosen checkpoint's small state
+        found = latest_valid_checkpoint(self.out_dir / "checkpoints") if self.rank == 0 else None
+        box = [str(found[0]) if found is not None else None]
+        dist.broadcast_object_list(box, src=0)  # a path string, between this run's own processes
+        if box[0] is None:
+            return None
+        if self.rank == 0:
+            return found
+        path = Path(box[0])
+        if path.is_dir():
+            state = load_checkpoint(path / "trainer.pt")
+            state["sharded_checkpoint"] = str(path)
+            return path, state
+        return path, load_checkpoint(path)
+
     def maybe_resume(self) -> bool:
         """Load the newest valid checkpoint in ``out_dir`` if there is one.
 
@@ -252,7 +385,7 @@ class Trainer:
         :class:`ResumeConfigError` listing it; other differences (step budget,
         cadences, logging) are allowed and reported.
         """
-        found = latest_valid_checkpoint(self.out_dir / "checkpoints", quarantine=self.rank == 0)
+        found = self._find_checkpoint()
         if found is None:
             return False
         path, state = found
@@ -275,32 +408,89 @@ class Trainer:
             warnings.warn(f"resuming {path} with changed settings: {'; '.join(harmless)}", RuntimeWarning,
                           stacklevel=2)
         self.load_state_dict(state)
+        if self.parallel == "fsdp":
+            self._saved_step = self.step
         return True
 
     @property
     def eval_model(self) -> nn.Module:
-        """The weights to evaluate: the EMA copy when enabled."""
+        """The weights to evaluate: the EMA copy when enabled.
+
+        With ``train.parallel="fsdp"``: rank 0's unsharded copy as of the
+        last :meth:`gather_eval_model` (``train()`` gathers at its end).
+        """
+        if self.parallel == "fsdp":
+            if self._eval_copy is None:
+                raise RuntimeError("with train.parallel=fsdp the weights are sharded: call "
+                                   "trainer.gather_eval_model() on every rank first (train() does at its end); "
+                                   "the unsharded copy lives on rank 0")
+            return self._eval_copy
         return self.ema.module if self.ema is not None else self.model
 
+    def gather_eval_model(self) -> nn.Module | None:
+        """FSDP: assemble the full EMA (or live) weights into rank 0's unsharded copy; a collective.
+
+        Returns the copy on rank 0 (on the training device) and None on the
+        other ranks; without FSDP returns :attr:`eval_model`.
+        """
+        if self.parallel != "fsdp":
+            return self.eval_model
+        from nowwam.training.fsdp import gather_full_state
+
+        if self.ema is not None:
+            source = {n: t for n, t in self.ema.state.items()}
+        else:
+            source = dict(itertools.chain(self.model.named_parameters(), self.model.named_buffers()))
+        full = gather_full_state(source)
+        if self.rank != 0:
+            return None
+        model = self._eval_template
+        with torch.no_grad():
+            for name, t in itertools.chain(model.named_parameters(), model.named_buffers()):
+                if name in full:
+                    t.copy_(full[name])
+        self._eval_copy = model.to(self.device)
+        return self._eval_copy
+
     # -- one optimisation step -------------------------------------------------------
-    def _noised_global_batch(self) -> TensorDictBase:
-        batch = self.rb.sample(self.cfg.train.batch_size)
-        if self.batch_transform is not None:
-            batch = self.batch_transform(batch)
-        # noise drawn once for the global batch from a (seed, step) generator:
-        # identical on every rank and across resumes
-        gen = torch.Generator().manual_seed(self.cfg.train.seed * 1_000_003 + self.step)
-        for noiser in (self.loss.visual_noiser, self.loss.action_noiser):
-            noiser.generator = gen
-        if not self.loss.apply_noiser:
-            batch = self.loss.action_noiser(self.loss.visual_noiser(batch))
+    def local_batch(self) -> TensorDictBase:
+        """This rank's rows of step ``self.step``'s global batch, transformed and noised (advances the sampler).
+
+        The global batch is a pure function of ``(seed, step)``. Inside a
+        :func:`~nowwam.batch_slice.batch_slice` the sampler reads only this
+        rank's rows and every random draw is made for the global batch and
+        sliced, so the ranks' slices put together equal the one-process batch,
+        while reading, transforms (augmentation, VAE encode) and noising run on
+        the slice only. A sampler that ignores the slice (any other than
+        :class:`~nowwam.training.EpochShuffleSampler`) returns the global
+        batch; then it is built whole and sliced here, as before.
+        """
+        size = self.cfg.train.batch_size
+        rows = size // self.world_size
+        lo = self.rank * rows
+        scope = batch_slice(lo, lo + rows, size) if self.world_size > 1 else contextlib.nullcontext()
+        with scope:
+            batch = self.rb.sample(size)
+            if batch.shape[0] not in (rows, size):
+                raise RuntimeError(f"the replay buffer returned {batch.shape[0]} rows for a global batch of {size} "
+                                   f"(this rank's slice: {rows})")
+            if self.batch_transform is not None:
+                batch = self.batch_transform(batch)
+            # noise drawn for the global batch from a (seed, step) generator: identical on every rank and
+            # across resumes; inside the slice each rank keeps its rows' draws
+            gen = torch.Generator().manual_seed(self.cfg.train.seed * 1_000_003 + self.step)
+            for noiser in (self.loss.visual_noiser, self.loss.action_noiser):
+                noiser.generator = gen
+            if not self.loss.apply_noiser:
+                batch = self.loss.action_noiser(self.loss.visual_noiser(batch))
+        if batch.shape[0] != rows:  # the sampler returned the global batch
+            batch = batch[lo : lo + rows]
         return batch
 
     def train_step(self) -> dict[str, float]:
         tc = self.cfg.train
-        batch = self._noised_global_batch()
-        local = batch.shape[0] // self.world_size
-        shard = batch[self.rank * local : (self.rank + 1) * local].to(self.device)
+        shard = self.local_batch().to(self.device)
+        local = shard.shape[0]
         micro = local // tc.grad_accum
         self.model.train()
         self.optimizer.zero_grad(set_to_none=True)
@@ -317,6 +507,8 @@ class Trainer:
         if self.world_size > 1:
             self._average_gradients(totals)
         grad_norm = torch.nn.utils.clip_grad_norm_(self.model.parameters(), self.cfg.optim.grad_clip)
+        if hasattr(grad_norm, "full_tensor"):  # FSDP: a DTensor norm over all shards
+            grad_norm = grad_norm.full_tensor()
         lr = self.optimizer.param_groups[0]["lr"]  # the rate this step used
         totals["loss"] = sum(v for k, v in totals.items() if k.startswith("loss_"))
         totals["grad_norm"] = float(grad_norm)
@@ -355,8 +547,9 @@ class Trainer:
         )
 
     def _average_gradients(self, totals: dict[str, float]) -> None:
-        # plain data-parallel all-reduce; every rank holds every gradient (zeros if unused)
-        for p in self.model.parameters():
+        # FSDP has reduce-scattered (averaged) the gradient shards in backward; DDP: a plain all-reduce,
+        # every rank holds every gradient (zeros if unused)
+        for p in self.model.parameters() if self.parallel == "ddp" else ():
             if p.requires_grad:
                 if p.grad is None:
                     p.grad = torch.zeros_like(p)
@@ -398,16 +591,28 @@ class Trainer:
             if self.eval_fn is not None and tc.eval_every and self.step % tc.eval_every == 0:
                 self._evaluate()
         bar.close()
+        if self.parallel == "fsdp":  # so that eval_model works on rank 0 after train(), as with DDP
+            self.gather_eval_model()
         return run
 
     def _evaluate(self) -> None:
-        if self.rank != 0:
+        if self.parallel == "fsdp":
+            model = self.gather_eval_model()  # every rank takes part in the gather
+            if self.rank != 0:
+                dist.barrier()
+                return
+        elif self.rank != 0:
             return
-        model = self.eval_model
+        else:
+            model = self.eval_model
         was_training = model.training
         model.eval()
-        results = self.eval_fn(model, self.step) or {}
-        model.train(was_training)
+        try:
+            results = self.eval_fn(model, self.step) or {}
+        finally:
+            model.train(was_training)
+            if self.parallel == "fsdp":
+                dist.barrier()  # the other ranks wait for rank 0's evaluation
         if self.logger is not None:
             for k, v in results.items():
                 self.logger.log_scalar(f"eval/{k}", float(v), step=self.step)

@@ -48,7 +48,6 @@ class LayerRecord:
     output: torch.Tensor | None = None
 
 
-@dataclass
 class KVRecorder:
     """Collects one :class:`LayerRecord` per attention layer, in call order.
 
@@ -56,10 +55,18 @@ class KVRecorder:
     same index during one pass (gradient-checkpoint recomputation) is ignored,
     so the records kept are those of the original forward, which carry the
     autograd graph.
+
+    A plain class on purpose, not a dataclass: FSDP2's forward hooks rebuild
+    dataclass arguments field by field (``dataclasses.replace``), which would
+    hand every sharded block its own copy and lose the records.
     """
 
-    debug: bool = False
-    records: dict[int, LayerRecord] = field(default_factory=dict)
+    def __init__(self, debug: bool = False, records: dict[int, LayerRecord] | None = None) -> None:
+        self.debug = debug
+        self.records: dict[int, LayerRecord] = {} if records is None else records
+
+    def __repr__(self) -> str:
+        return f"KVRecorder(debug={self.debug}, layers={sorted(self.records)})"
 
     def record(self, layer_index: int, query, key, value, output) -> None:
         if layer_index in self.records:
