@@ -190,6 +190,7 @@ def save_sharded(tensors: dict[str, Any], trainer_state: dict[str, Any], directo
     if _rank() == 0:
         directory.mkdir(parents=True, exist_ok=True)
         tmp = tempfile.mkdtemp(dir=directory, prefix=f".{final.name}.", suffix=".tmp")
+        os.chmod(tmp, 0o755)  # mkdtemp's 0700 would follow the folder through the rename
     tmp = Path(_broadcast(tmp))
     try:
         dcp.save(tensors, storage_writer=FileSystemWriter(tmp, sync_files=True))

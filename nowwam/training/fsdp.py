@@ -148,6 +148,8 @@ class ShardedEMA:
             torch._foreach_lerp_(ema, new, 1.0 - self.decay)
         self.n_averaged += 1
 
+    update_parameters = update  # the name AveragedModel uses, so the trainer calls either the same way
+
     def state_dict(self) -> dict[str, torch.Tensor]:
         """Names -> (sharded) tensors, plus ``n_averaged`` as a 0-d tensor (DCP saves tensors only)."""
         return {**self.state, "n_averaged": torch.tensor(self.n_averaged)}

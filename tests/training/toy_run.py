@@ -2,10 +2,16 @@
 
 Usage: python toy_run.py OUT_DIR STEPS [CKPT_EVERY] [SLEEP_S]
 Prints one JSON line per step: {"step": k, "loss": ...} (rank 0 only).
+Environment: TOY_OVERRIDES ("train.parallel=fsdp ..."), TOY_CRASH_AT (every rank
+exits abruptly, without cleanup, after that step), TOY_CRASH_IN_SAVE (the same in the
+middle of that step's sharded save), TOY_START=1 (Trainer.start instead of
+maybe_resume), TOY_EMA=1 (print the EMA
+weights' sum and abs-sum at the end as {"ema": [...]}).
 """
 from __future__ import annotations
 
 import json
+import os
 import sys
 import time
 
@@ -57,12 +63,39 @@ if __name__ == "__main__":
     out, steps = sys.argv[1], int(sys.argv[2])
     ckpt_every = int(sys.argv[3]) if len(sys.argv) > 3 else 0
     sleep_s = float(sys.argv[4]) if len(sys.argv) > 4 else 0.0
-    trainer = make_trainer(out, steps, ckpt_every)
-    trainer.maybe_resume()
+    torch.set_num_threads(1)
+    crash_at = int(os.environ.get("TOY_CRASH_AT", 0))
+    trainer = make_trainer(out, steps, ckpt_every, overrides=tuple(os.environ.get("TOY_OVERRIDES", "").split()))
+    crash_in_save = int(os.environ.get("TOY_CRASH_IN_SAVE", 0))
+    if crash_in_save:  # die after the shards are written, before the manifest and the rename
+        from nowwam.training import checkpoint_sharded
+
+        real_save = checkpoint_sharded.dcp.save
+
+        def dying_save(*args, **kwargs):
+            real_save(*args, **kwargs)
+            if trainer.step == crash_in_save:
+                os._exit(18)
+
+        checkpoint_sharded.dcp.save = dying_save
+    if os.environ.get("TOY_START"):
+        trainer.start()  # run-folder checks, stale temp files removed, resume
+    else:
+        trainer.maybe_resume()
     while trainer.step < steps:
         m = trainer.train_step()
         if ckpt_every and trainer.step % ckpt_every == 0:
             trainer.save()
         if trainer.rank == 0:
             print(json.dumps({"step": trainer.step, "loss": m["loss"]}), flush=True)
+        if trainer.step == crash_at:
+            os._exit(17)  # a crash: no cleanup, no barrier, no process-group shutdown
         time.sleep(sleep_s)
+    if os.environ.get("TOY_EMA"):
+        model = trainer.gather_eval_model()  # a collective with FSDP
+        if trainer.rank == 0:
+            flat = torch.cat([p.detach().flatten().cpu() for p in model.parameters()])
+            print(json.dumps({"ema": [float(flat.sum()), float(flat.abs().sum())]}), flush=True)
+    if torch.distributed.is_initialized():
+        torch.distributed.barrier()  # gloo: no rank tears the group down while another still uses it
+        torch.distributed.destroy_process_group()
