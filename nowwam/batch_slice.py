@@ -19,7 +19,7 @@ and the random pieces of that pipeline ask :func:`draw_global`:
 Drawing the random numbers of the whole batch is cheap (a few numbers per
 row; the noise tensors are latent-sized); the expensive per-row work is not
 repeated. The concatenation of the slices of all ranks equals the
-one-process batch (``tests/training/test_batch_slice.py``).
+one-process batch (``tests/test_batch_slice.py``).
 
 Examples:
     >>> import torch

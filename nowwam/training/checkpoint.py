@@ -161,11 +161,19 @@ def clean_stale_temp_files(directory: str | os.PathLike) -> list[Path]:
 def load_checkpoint(path: str | os.PathLike, map_location: str | torch.device = "cpu") -> dict[str, Any]:
     """Load a checkpoint written by :func:`save_checkpoint` without unpickling code.
 
+    A sharded ``step_<N>.dcp`` folder is read whole in this process
+    (:func:`~nowwam.training.checkpoint_sharded.load_sharded_as_full`), in the
+    same layout, without its optimiser state.
+
     Raises:
         FileNotFoundError: no file at ``path``.
         CheckpointError: the file is corrupt, truncated, not a checkpoint, or
             holds Python objects other than tensors and plain containers.
     """
+    if Path(path).is_dir() and Path(path).name.endswith(".dcp"):  # a sharded (FSDP) checkpoint: gather it here
+        from nowwam.training.checkpoint_sharded import load_sharded_as_full  # noqa: PLC0415 - cycle
+
+        return load_sharded_as_full(path)
     if not Path(path).is_file():
         raise FileNotFoundError(f"no checkpoint file at {str(path)!r}")
     try:

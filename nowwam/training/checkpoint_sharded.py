@@ -46,7 +46,7 @@ import torch
 import torch.distributed as dist
 import torch.distributed.checkpoint as dcp
 from torch.distributed.checkpoint import FileSystemReader, FileSystemWriter
-from torch.distributed.checkpoint.default_planner import DefaultLoadPlanner
+from torch.distributed.checkpoint.default_planner import DefaultLoadPlanner, _EmptyStateDictLoadPlanner
 from torch.distributed.checkpoint._traverse import set_element  # what DefaultLoadPlanner.load_bytes uses
 from torch.distributed.checkpoint.metadata import StorageMeta
 
@@ -60,6 +60,7 @@ __all__ = [
     "load_sharded",
     "check_sharded_checkpoint",
     "read_dcp_metadata",
+    "load_sharded_as_full",
 ]
 
 SHARDED_SUFFIX = ".dcp"
@@ -255,3 +256,34 @@ def load_sharded(tensors: dict[str, Any], path: str | os.PathLike) -> dict[str, 
     """Load DCP tensors in place into ``tensors`` (same structure as saved); a collective."""
     dcp.load(tensors, storage_reader=SafeFileSystemReader(path), planner=SafeLoadPlanner())
     return tensors
+
+
+class _SafeFullPlanner(_EmptyStateDictLoadPlanner):
+    """DCP's rebuild-from-metadata planner (one process, full tensors) with the safe bytes loading."""
+
+    load_bytes = SafeLoadPlanner.load_bytes
+
+
+def load_sharded_as_full(path: str | os.PathLike) -> dict[str, Any]:
+    """One process, no process group: a sharded checkpoint as the single-file layout (for bundles, export, reports).
+
+    Verifies the folder (:func:`check_sharded_checkpoint`), then reads the
+    full weights and EMA (not the optimiser state) and returns the trainer
+    state with ``"loss"`` (``model.<name>`` keys) and ``"ema"``
+    (``module.<name>`` keys, as :class:`~torch.optim.swa_utils.AveragedModel`
+    writes them) filled in, so that code reading ``step_<N>.pt`` files reads
+    it unchanged. Uses DCP's private ``_load_state_dict`` (torch 2.13).
+    """
+    from torch.distributed.checkpoint.state_dict_loader import _load_state_dict  # noqa: PLC0415 - private API
+
+    state = check_sharded_checkpoint(path)
+    full: dict[str, Any] = {}
+    _load_state_dict(state_dict=full, storage_reader=SafeFileSystemReader(path), process_group=None, no_dist=True,
+                     planner=_SafeFullPlanner(keys={"model", "ema"}))
+    state["loss"] = {**{f"model.{k}": v for k, v in full.get("model", {}).items()}, **state.get("loss_rest", {})}
+    ema = full.get("ema")
+    state["ema"] = None if ema is None else {
+        **{f"module.{k}": v for k, v in ema.items() if k != "n_averaged"},
+        "n_averaged": ema.get("n_averaged", torch.tensor(0)),
+    }
+    return state

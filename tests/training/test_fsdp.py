@@ -16,7 +16,7 @@ import pytest
 import torch
 
 from nowwam.training import ExperimentConfig, apply_overrides
-from nowwam.training.checkpoint import CheckpointError, clean_stale_temp_files, latest_valid_checkpoint
+from nowwam.training.checkpoint import CheckpointError, clean_stale_temp_files, latest_valid_checkpoint, load_checkpoint
 from nowwam.training.checkpoint_sharded import check_sharded_checkpoint, read_dcp_metadata
 from nowwam.training.config import resume_conflicts
 from tests.training.toy_run import make_trainer
@@ -67,7 +67,7 @@ def reference(tmp_path_factory):
 def crashed_then_resumed(tmp_path_factory):
     """An FSDP run killed in the middle of its step-9 save; its newest checkpoint then corrupted; resumed."""
     out = tmp_path_factory.mktemp("fsdp") / "run"
-    fsdp = {"TOY_OVERRIDES": "train.parallel=fsdp"}
+    fsdp = {"TOY_OVERRIDES": "train.parallel=fsdp train.grad_accum=2"}  # micro-batches: same gradient
     crashed = _torchrun(HERE / "toy_run.py", str(out), str(STEPS), str(EVERY), TOY_CRASH_IN_SAVE="9", **fsdp)
     assert crashed.returncode != 0, "the run was meant to die in its step-9 save"
     names = sorted(p.name for p in (out / "checkpoints").iterdir())
@@ -104,6 +104,11 @@ def test_two_fsdp_processes_match_one_process(reference, crashed_then_resumed):
     for step, loss in {**before_crash, **after}.items():
         assert loss == pytest.approx(ref_losses[step], rel=1e-5, abs=1e-6), step
     assert _ema(resumed.stdout) == pytest.approx(ref_ema, rel=1e-5)  # the sharded EMA survived the resume
+    # the sharded checkpoint read whole in one process (bundles, export): the same EMA weights
+    state = load_checkpoint(crashed_then_resumed[0] / "checkpoints" / "step_00000012.dcp")
+    flat = torch.cat([v.flatten() for k, v in state["ema"].items() if k.startswith("module.")])
+    assert [float(flat.sum()), float(flat.abs().sum())] == pytest.approx(ref_ema, rel=1e-5)
+    assert state["step"] == STEPS and "optimizer" not in state
 
 
 @pytest.mark.slow
