@@ -184,6 +184,18 @@ def save_sharded(tensors: dict[str, Any], trainer_state: dict[str, Any], directo
 
     Returns:
         the checkpoint folder.
+
+    Examples:
+        One process (no process group), read back whole:
+
+        >>> import tempfile, warnings
+        >>> warnings.simplefilter("ignore")  # DCP notes that it saves in a single process
+        >>> lin = torch.nn.Linear(2, 1)
+        >>> folder = save_sharded({"model": lin.state_dict()}, {"step": 3, "config": {}}, tempfile.mkdtemp(), 3)
+        >>> folder.name, check_sharded_checkpoint(folder)["step"]
+        ('step_00000003.dcp', 3)
+        >>> torch.equal(load_sharded_as_full(folder)["loss"]["model.weight"], lin.weight.detach())
+        True
     """
     directory = Path(directory)
     final = directory / f"step_{step:08d}{SHARDED_SUFFIX}"

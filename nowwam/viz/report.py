@@ -70,6 +70,11 @@ def count_checkpoint_parameters(path: str | os.PathLike) -> int:
     """Parameters of the model in a trainer checkpoint (loaded with ``weights_only=True``, memory-mapped)."""
     import torch
 
+    if Path(path).is_dir():  # a sharded (FSDP) checkpoint: the sizes are in DCP's metadata, no tensor is read
+        from nowwam.training.checkpoint_sharded import read_dcp_metadata
+
+        meta = read_dcp_metadata(path).state_dict_metadata
+        return sum(m.size.numel() for k, m in meta.items() if k.startswith("model.") and hasattr(m, "size"))
     state = torch.load(path, map_location="cpu", weights_only=True, mmap=True)
     model = state.get("model", state) if isinstance(state, dict) else None
     if not isinstance(model, dict):

@@ -109,6 +109,12 @@ def test_two_fsdp_processes_match_one_process(reference, crashed_then_resumed):
     flat = torch.cat([v.flatten() for k, v in state["ema"].items() if k.startswith("module.")])
     assert [float(flat.sum()), float(flat.abs().sum())] == pytest.approx(ref_ema, rel=1e-5)
     assert state["step"] == STEPS and "optimizer" not in state
+    n_params = sum(k.startswith("model.") for k in state["loss"])
+    assert n_params == len(state["ema"]) - 1  # every weight has its EMA (plus n_averaged)
+    from nowwam.viz.report import count_checkpoint_parameters  # the run report reads DCP's metadata only
+
+    assert count_checkpoint_parameters(crashed_then_resumed[0] / "checkpoints" / "step_00000012.dcp") == sum(
+        v.numel() for k, v in state["loss"].items() if k.startswith("model."))
 
 
 @pytest.mark.slow
