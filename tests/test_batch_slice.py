@@ -51,6 +51,11 @@ def _trainer(tmp_path, mode: str, rank: int, world: int):
 def test_the_ranks_slices_put_together_equal_the_one_process_batch(tmp_path, mode):
     whole = _trainer(tmp_path, mode, 0, 1)
     ranks = [_trainer(tmp_path, mode, r, 2) for r in range(2)]
+    encoded = []  # rows each VAE call encodes: a rank encodes its slice only
+    if mode == "online":
+        for t in ranks:
+            enc = t.batch_transform.encoder
+            enc.encode = (lambda f: lambda x: (encoded.append(x.shape[0]), f(x))[1])(enc.encode)
     for step in range(3):  # several steps: the generators must advance as in one process
         expected = whole.local_batch()
         parts = [t.local_batch() for t in ranks]
@@ -66,6 +71,8 @@ def test_the_ranks_slices_put_together_equal_the_one_process_batch(tmp_path, mod
                 assert torch.equal(a, b), (step, key)
         for t in (whole, *ranks):
             t.step += 1  # the per-step noise generator follows the step
+    if mode == "online":
+        assert encoded == [BATCH // 2] * 6, encoded
 
 
 def test_each_rank_reads_only_its_rows(tmp_path):

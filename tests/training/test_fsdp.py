@@ -178,6 +178,18 @@ def test_stale_sharded_temp_folders_are_removed(tmp_path):
     assert not stale.exists()
 
 
+def test_a_ddp_trainer_refuses_a_sharded_run_folder_naming_the_field(tmp_path):
+    from nowwam.training.checkpoint_sharded import save_sharded
+    from nowwam.training.trainer import ResumeConfigError
+
+    trainer = make_trainer(str(tmp_path), 2)
+    stored = apply_overrides(ExperimentConfig.from_dict(trainer.cfg.to_dict()), ["train.parallel=fsdp"])
+    save_sharded({"model": {"w": torch.zeros(2)}}, {"step": 2, "config": stored.to_dict(), "scheduler": {},
+                                                    "rng": {}}, tmp_path / "checkpoints", 2)
+    with pytest.raises(ResumeConfigError, match="train.parallel: 'fsdp' -> 'ddp'"):
+        trainer.maybe_resume()
+
+
 def test_parallel_is_checked_and_a_change_refuses_to_resume(tmp_path):
     cfg = ExperimentConfig()
     with pytest.raises(ValueError, match="train.parallel='zero'.*'ddp', 'fsdp'"):
