@@ -160,6 +160,8 @@ class Trainer:
         if device == "cuda" and self.world_size > 1:
             device = f"cuda:{int(os.environ.get('LOCAL_RANK', 0))}"
         self.device = torch.device(device)
+        if self.device.type == "cuda" and self.device.index is not None:
+            torch.cuda.set_device(self.device)  # NCCL collectives and FSDP's default mesh use the current device
         self._eval_template: nn.Module | None = None  # FSDP: rank 0's unsharded CPU copy, filled for evaluation
         self._eval_copy: nn.Module | None = None
         self._saved_step: int | None = None
@@ -199,6 +201,11 @@ class Trainer:
         self.history: list[dict[str, float]] = []
         #: every step of the run, across resumes, once (rank 0 writes it)
         self.metrics_log = MetricsLog(self.out_dir / "loss_curve.csv")
+
+    @property
+    def _collective_device(self) -> torch.device:
+        """Where small tensors for collectives live: NCCL only reduces CUDA tensors."""
+        return self.device if dist.is_initialized() and dist.get_backend() == "nccl" else torch.device("cpu")
 
     # -- checkpointing -----------------------------------------------------------
     def _common_state(self) -> dict[str, Any]:
@@ -324,7 +331,7 @@ class Trainer:
                                  "optimizer": {k: {n: local(t) if isinstance(t, torch.Tensor) else t
                                                    for n, t in v.items()} if isinstance(v, dict) else v
                                                for k, v in tensors["optim"]["state"].items()}})
-        flag = torch.tensor([float(bool(bad))])
+        flag = torch.tensor([float(bool(bad))], device=self._collective_device)
         dist.all_reduce(flag)  # every rank refuses together, or none does
         if float(flag) > 0:
             raise NonFiniteError(f"refusing to write the step-{self.step} checkpoint: non-finite values "
@@ -555,9 +562,9 @@ class Trainer:
                     p.grad = torch.zeros_like(p)
                 dist.all_reduce(p.grad)
                 p.grad /= self.world_size
-        stats = torch.tensor(list(totals.values()), dtype=torch.float64)
+        stats = torch.tensor(list(totals.values()), dtype=torch.float64, device=self._collective_device)
         dist.all_reduce(stats)
-        for k, v in zip(list(totals), (stats / self.world_size).tolist()):
+        for k, v in zip(list(totals), (stats / self.world_size).cpu().tolist()):
             totals[k] = v
 
     # -- loop ---------------------------------------------------------------------------
