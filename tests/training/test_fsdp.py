@@ -7,6 +7,7 @@ reference runs in this process.
 import json
 import os
 import pickle
+import shutil
 import socket
 import subprocess
 import sys
@@ -33,8 +34,8 @@ def _free_port() -> int:
         return s.getsockname()[1]
 
 
-def _torchrun(script: Path, *args: str, **env: str) -> subprocess.CompletedProcess:
-    cmd = [sys.executable, "-m", "torch.distributed.run", "--nproc_per_node=2", f"--master_port={_free_port()}",
+def _torchrun(script: Path, *args: str, nproc: int = 2, **env: str) -> subprocess.CompletedProcess:
+    cmd = [sys.executable, "-m", "torch.distributed.run", f"--nproc_per_node={nproc}", f"--master_port={_free_port()}",
            str(script), *args]
     return subprocess.run(cmd, capture_output=True, text=True, env={**ENV, **env}, cwd=ROOT, timeout=300)
 
@@ -132,6 +133,22 @@ def test_a_kill_during_a_sharded_save_and_a_corrupt_newest_checkpoint_then_an_ex
         assert after[step] == before_crash[step], step
     names = sorted(p.name for p in (out / "checkpoints").iterdir())
     assert names == ["step_00000006.dcp.corrupt", "step_00000009.dcp", "step_00000012.dcp"], names
+
+
+@pytest.mark.slow
+def test_a_two_process_sharded_checkpoint_resumes_on_one_process(crashed_then_resumed, tmp_path):
+    out, _, _, resumed = crashed_then_resumed
+    copy = tmp_path / "run"
+    shutil.copytree(out, copy)
+    shutil.rmtree(copy / "checkpoints" / "step_00000012.dcp")  # resume from step 9, written by 2 ranks
+    one = _torchrun(HERE / "toy_run.py", str(copy), str(STEPS), str(EVERY), nproc=1,
+                    TOY_OVERRIDES="train.parallel=fsdp", TOY_EMA="1")
+    assert one.returncode == 0, one.stderr[-4000:]
+    redo, first = _losses(one.stdout), _losses(resumed.stdout)
+    assert sorted(redo) == [10, 11, 12]
+    for step in redo:  # DCP reshards on load; one rank builds the whole batch
+        assert redo[step] == pytest.approx(first[step], rel=1e-6, abs=1e-7), step
+    assert _ema(one.stdout) == pytest.approx(_ema(resumed.stdout), rel=1e-6)
 
 
 # -- fast checks, one process ---------------------------------------------------------------------
