@@ -7,7 +7,6 @@ as a separate process would.
 """
 import pytest
 import torch
-from tensordict import TensorDict
 from torchrl.data import LazyTensorStorage, ReplayBuffer
 
 from nowwam.batch_slice import BatchSlice, batch_slice, current_slice, draw_global

@@ -11,7 +11,7 @@ processor holds (Z-Image, whose blocks do not forward extra attention kwargs).
 """
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import torch
 from diffusers.models.attention_dispatch import dispatch_attention_fn
