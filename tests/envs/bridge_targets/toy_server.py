@@ -1,0 +1,38 @@
+"""A trivial bridge server for the bridge tests: numpy only, loaded by path by the worker."""
+import os
+import sys
+import time
+
+import numpy as np
+
+
+class Toy:
+    def __init__(self, scale=1.0, fail_init=False):
+        if fail_init:
+            raise ImportError("toy server: a module the simulator needs is missing")
+        self.scale = float(scale)
+        self.steps = 0
+        print("toy server: this print must not corrupt the message stream")
+
+    def info(self):
+        return {"kind": "toy"}
+
+    def step(self, action):
+        self.steps += 1
+        return {"obs": (action * self.scale).astype(np.float32), "steps": self.steps, "image": np.zeros((2, 3, 3), np.uint8)}
+
+    def raise_error(self):
+        raise ValueError("bad action for the toy")
+
+    def crash(self):
+        print("toy server: about to crash", file=sys.stderr, flush=True)
+        os._exit(3)
+
+    def hang(self):
+        time.sleep(600)
+
+    def pid(self):
+        return os.getpid()
+
+    def unpicklable(self):
+        return {"x": np.array([object()], dtype=object)}
