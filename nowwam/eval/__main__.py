@@ -1,7 +1,9 @@
 """Command line: ``python -m nowwam.eval --results out/r.jsonl --suites libero_goal ...``.
 
 Runs (or resumes) an evaluation and prints / saves the success table.
-``--policy`` takes ``zero``, ``random`` or ``module:factory`` (a zero-argument
+``--benchmark robocasa [--tasks NAME ...]`` runs the RoboCasa GR1 tabletop
+protocol (24 tasks x 50 seeded episodes; needs the RoboCasa interpreter,
+``$NOWWAM_ROBOCASA_PYTHON``). ``--policy`` takes ``zero``, ``random``, ``hold`` (repeat the state: RoboCasa's no-op) or ``module:factory`` (a zero-argument
 callable returning a TensorDict policy); ``--env-fn`` takes ``module:function``.
 Every argument is checked before anything runs. ``--shard K/N`` runs one block
 of the task list; ``python -m nowwam.eval merge --results out/r.jsonl`` then
@@ -19,12 +21,19 @@ import sys
 from pathlib import Path
 
 from nowwam.eval.cli import int_at_least, parse_max_steps, positive_float, shard_arg
-from nowwam.eval.policies import ConstantChunkPolicy, RandomChunkPolicy
+from nowwam.eval.policies import ConstantChunkPolicy, HoldStatePolicy, RandomChunkPolicy
 from nowwam.eval.runner import WorkerStartupError, evaluate
 from nowwam.eval.setup import SetupMismatchError
 from nowwam.eval.shard import IncompleteEvaluationError, merge_shards
 from nowwam.eval.table import save_report
-from nowwam.eval.tasks import LIBERO_INIT_STATES, LIBERO_SUITES, libero_tasks, liberoplus_eval_tasks, make_task_env
+from nowwam.eval.tasks import (
+    LIBERO_INIT_STATES,
+    LIBERO_SUITES,
+    libero_tasks,
+    liberoplus_eval_tasks,
+    make_task_env,
+    robocasa_tasks,
+)
 
 __all__ = ["build_parser", "main", "merge_main"]
 
@@ -47,6 +56,8 @@ def _policy_fn(spec: str):
         return ConstantChunkPolicy
     if spec == "random":
         return RandomChunkPolicy
+    if spec == "hold":
+        return HoldStatePolicy
     return _load(spec, "--policy")
 
 
@@ -55,7 +66,9 @@ def build_parser() -> argparse.ArgumentParser:
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--results", required=True, help="episode log (.jsonl); resumed if it exists")
     parser.add_argument("--table-dir", default=None, help="where to save the success table (default: next to --results)")
-    parser.add_argument("--benchmark", choices=["libero", "liberoplus"], default="libero")
+    parser.add_argument("--benchmark", choices=["libero", "liberoplus", "robocasa"], default="libero")
+    parser.add_argument("--tasks", nargs="+", default=None,
+                        help="RoboCasa: task names or gr1_unified/... ids (default: the 24 protocol tasks)")
     parser.add_argument("--suites", nargs="+", default=["libero_spatial", "libero_object", "libero_goal", "libero_10"])
     parser.add_argument("--task-ids", nargs="*", type=int_at_least(0), default=None, help="LIBERO task ids")
     parser.add_argument("--episodes", type=int_at_least(1, LIBERO_INIT_STATES), default=50,
@@ -70,7 +83,8 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--chunk-size", type=int_at_least(1), default=16)
     parser.add_argument("--execute", type=int_at_least(1), default=12)
     parser.add_argument("--max-steps", type=parse_max_steps, default="standard", help="standard | authors | an int")
-    parser.add_argument("--settle-steps", type=int_at_least(0), default=10)
+    parser.add_argument("--settle-steps", type=int_at_least(0), default=None,
+                        help="no-op steps after reset (default: 10 on LIBERO, 0 on RoboCasa)")
     parser.add_argument("--image-size", type=int_at_least(8), default=224)
     parser.add_argument("--render-size", type=int_at_least(8), default=256)
     parser.add_argument("--no-reflections", action="store_true")
@@ -89,6 +103,20 @@ def _check(parser: argparse.ArgumentParser, args: argparse.Namespace) -> None:
     # values argparse cannot check alone; everything is refused before any episode runs
     if args.execute > args.chunk_size:
         parser.error(f"--execute {args.execute} must be <= --chunk-size {args.chunk_size}")
+    if args.benchmark == "robocasa":
+        for flag in ("categories", "limit", "task_ids"):
+            if getattr(args, flag) is not None:
+                parser.error(f"--{flag.replace('_', '-')} does not apply to --benchmark robocasa (use --tasks)")
+        from nowwam.envs.robocasa.tasks import resolve_task
+
+        for name in args.tasks or ():
+            try:
+                resolve_task(name, strict=not name.startswith("gr1_unified/"))
+            except ValueError as err:
+                parser.error(f"--tasks: {err}")
+        return
+    if args.tasks is not None:
+        parser.error("--tasks applies to --benchmark robocasa only")
     known = LIBERO_SUITES if args.benchmark == "libero" else _LIBEROPLUS_SUITES
     bad = [s for s in args.suites if s not in known]
     if bad:
@@ -119,10 +147,12 @@ def main(argv: list[str] | None = None) -> int:
     _check(parser, args)
     env_options = {
         "max_steps": args.max_steps,
-        "settle_steps": args.settle_steps,
+        "settle_steps": (0 if args.benchmark == "robocasa" else 10) if args.settle_steps is None else args.settle_steps,
         "image_size": args.image_size,
         "render_size": args.render_size,
     }
+    if args.no_reflections and args.benchmark == "robocasa":
+        parser.error("--no-reflections applies to LIBERO / LIBERO-Plus only")
     if args.no_reflections:
         from nowwam.envs.sim_hooks import RenderOptions
 
@@ -131,6 +161,8 @@ def main(argv: list[str] | None = None) -> int:
     env_fn = _load(args.env_fn, "--env-fn") if args.env_fn else make_task_env
     if args.benchmark == "libero":
         tasks = libero_tasks(args.suites, task_ids=args.task_ids, episodes=args.episodes, seed=args.seed)
+    elif args.benchmark == "robocasa":
+        tasks = robocasa_tasks(args.tasks, episodes=args.episodes, seed=args.seed)
     else:
         tasks = liberoplus_eval_tasks(suites=args.suites, categories=args.categories, runnable_only=args.runnable_only,
                                       limit=args.limit, seed=args.seed)

@@ -8,7 +8,7 @@ from tensordict.nn import TensorDictModuleBase, TensorDictSequential
 from nowwam.data.gripper import GripperToEnv
 from nowwam.keys import ACTION_CHUNK_KEY, STATE_KEY
 
-__all__ = ["ConstantChunkPolicy", "RandomChunkPolicy", "with_gripper_convention"]
+__all__ = ["ConstantChunkPolicy", "HoldStatePolicy", "RandomChunkPolicy", "with_gripper_convention"]
 
 
 def with_gripper_convention(policy: TensorDictModuleBase, convention: str | None, gripper_index: int = -1) -> TensorDictModuleBase:
@@ -76,4 +76,29 @@ class RandomChunkPolicy(ConstantChunkPolicy):
         lead = tensordict.get(STATE_KEY).shape[:-1]
         chunk = (torch.rand(*lead, self.chunk_size, self.action.shape[-1]) * 2 - 1) * self.scale
         tensordict.set(ACTION_CHUNK_KEY, chunk)
+        return tensordict
+
+
+class HoldStatePolicy(TensorDictModuleBase):
+    """Repeats the current state as every action of the chunk: holds the pose of absolute-joint robots.
+
+    The no-op of RoboCasa GR1, whose 29-dim action is the joint targets in the
+    layout of its 29-dim state.
+
+    Examples:
+        >>> from tensordict import TensorDict
+        >>> td = TensorDict({"observation": {"state": torch.arange(3.0).expand(1, 3)}}, [1])
+        >>> HoldStatePolicy(chunk_size=2)(td)["vla_action", "chunk"].tolist()
+        [[[0.0, 1.0, 2.0], [0.0, 1.0, 2.0]]]
+    """
+
+    def __init__(self, *, chunk_size: int = 16):
+        super().__init__()
+        self.chunk_size = int(chunk_size)
+        self.in_keys = [STATE_KEY]
+        self.out_keys = [ACTION_CHUNK_KEY]
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        state = tensordict.get(STATE_KEY)
+        tensordict.set(ACTION_CHUNK_KEY, state.unsqueeze(-2).expand(*state.shape[:-1], self.chunk_size, state.shape[-1]).clone())
         return tensordict

@@ -170,6 +170,8 @@ class EpisodeRunner:
             if hasattr(base, "init_state_id"):
                 base.init_state_id = int(task.episode)
                 return self._env
+            if getattr(base, "reusable_across_episodes", False):  # episodes differ by their seed only
+                return self._env
         self.close()
         env = self.env_fn(task, **self.env_options)
         if not isinstance(env, TransformedEnv):
@@ -225,6 +227,8 @@ class EpisodeRunner:
             policy = _FitAction(self.policy, tuple(env.action_spec.shape))
             with torch.no_grad():
                 rollout = env.rollout(limit, policy, break_when_any_done=True)
+            # what the env says about itself (e.g. RoboCasa: stand_in_assets) goes into the record
+            record.update(getattr(env.base_env, "episode_record_fields", dict)())
             record["steps"] = int(rollout.shape[-1])
             record["success"] = bool(rollout["next", "success"].any()) if ("next", "success") in rollout.keys(True) else False
             if INSTRUCTION_KEY in rollout.keys():

@@ -118,16 +118,38 @@ def format_table(table: dict[str, dict[str, Any]], *, markdown: bool = False) ->
 
 
 def save_table(records: Iterable[dict[str, Any]], out_dir: str | os.PathLike, *, name: str = "success_table") -> dict[str, Path]:
-    """Compute, print and save the table as ``.txt``, ``.md`` and ``.json``."""
+    """Compute, print and save the table as ``.txt``, ``.md`` and ``.json``.
+
+    With RoboCasa records a per-task table is saved beside it
+    (``<name>.by_task.{txt,md,json}``, the protocol's per-task rates); when any
+    episode ran on stand-in assets, both tables say so in their first line and
+    the per-task JSON has ``"stand_in_assets": true``.
+    """
+    from nowwam.eval.task_table import format_task_table, stand_in_note, task_success_table
+
+    records = list(records)
     table = success_table(records)
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
+    note = stand_in_note(records)
+    head = "" if note is None else note + "\n"
     text = format_table(table)
     paths = {"txt": out_dir / f"{name}.txt", "md": out_dir / f"{name}.md", "json": out_dir / f"{name}.json"}
-    paths["txt"].write_text(text + "\n")
-    paths["md"].write_text(format_table(table, markdown=True) + "\n")
+    paths["txt"].write_text(head + text + "\n")
+    paths["md"].write_text(head + ("\n" if head else "") + format_table(table, markdown=True) + "\n")
     paths["json"].write_text(json.dumps(table, indent=2, sort_keys=True) + "\n")
-    print(text)
+    print(head + text)
+    robocasa = [r for r in records if r.get("benchmark") == "robocasa"]
+    if robocasa:
+        by_task = task_success_table(robocasa)
+        task_text = format_task_table(by_task)
+        for kind, body in (("txt", task_text), ("md", format_task_table(by_task, markdown=True))):
+            paths[f"by_task_{kind}"] = out_dir / f"{name}.by_task.{kind}"
+            paths[f"by_task_{kind}"].write_text(head + ("\n" if head and kind == "md" else "") + body + "\n")
+        paths["by_task_json"] = out_dir / f"{name}.by_task.json"
+        paths["by_task_json"].write_text(json.dumps({"stand_in_assets": note is not None, "tasks": by_task},
+                                                    indent=2, sort_keys=True) + "\n")
+        print(task_text)
     return paths
 
 

@@ -18,6 +18,7 @@ __all__ = [
     "liberoplus_eval_tasks",
     "make_task_env",
     "reused_training_states",
+    "robocasa_tasks",
 ]
 
 #: LIBERO suites and their number of tasks.
@@ -191,6 +192,54 @@ def liberoplus_eval_tasks(
     ]
 
 
+def robocasa_tasks(
+    tasks: Iterable[str] | None = None,
+    *,
+    episodes: int | Iterable[int] = 50,
+    seed: int = 0,
+    options: dict[str, Any] | None = None,
+) -> list[EvalTask]:
+    """The RoboCasa GR1 tabletop protocol: every task x ``episodes`` seeded episodes.
+
+    Episode ``k`` of a task resets the simulator with seed ``seed + k`` (the
+    protocol: seeds 0-49, ``seed=0``); the same number seeds the policy.
+
+    Args:
+        tasks: protocol task names or ``gr1_unified/...`` ids (default: the 24
+            of :data:`~nowwam.envs.robocasa.ROBOCASA_TASKS`).
+        episodes: a number ``n`` (episodes ``0..n-1``) or the episode indices.
+        seed: offset of the episode seeds.
+        options: extra options of every task (see :class:`EvalTask`).
+
+    Examples:
+        >>> eps = robocasa_tasks(["PnPCupToDrawerClose"], episodes=2)
+        >>> [(t.benchmark, t.name, t.episode, t.seed) for t in eps]
+        [('robocasa', 'PnPCupToDrawerClose', 0, 0), ('robocasa', 'PnPCupToDrawerClose', 1, 1)]
+        >>> len(robocasa_tasks(episodes=50))
+        1200
+    """
+    from nowwam.envs.robocasa.tasks import EPISODES, ROBOCASA_TASKS, SUITE, resolve_task
+
+    names = list(ROBOCASA_TASKS if tasks is None else tasks)
+    for name in names:
+        resolve_task(name, strict=not str(name).startswith("gr1_unified/"))
+    if isinstance(episodes, int):
+        if not 1 <= episodes <= EPISODES:
+            raise ValueError(f"episodes must be in 1..{EPISODES} (the RoboCasa protocol runs {EPISODES} per task), got {episodes}")
+        episode_ids = list(range(episodes))
+    else:
+        episode_ids = [int(e) for e in episodes]
+        if not episode_ids or min(episode_ids) < 0:
+            raise ValueError(f"episode indices must be >= 0, got {episode_ids or 'none'}")
+    out = []
+    for name in names:
+        index = ROBOCASA_TASKS.index(name) if name in ROBOCASA_TASKS else -1
+        for episode in episode_ids:
+            out.append(EvalTask(SUITE, index, benchmark="robocasa", name=str(name), episode=episode,
+                                seed=int(seed) + episode, options=dict(options or {})))
+    return out
+
+
 def reused_training_states(tasks: Iterable[EvalTask], train_init_states: Mapping[str, Iterable[int]]) -> dict[str, list[int]]:
     """``{"suite/task_id": [init states]}`` of evaluation episodes that start from a training init state.
 
@@ -219,8 +268,9 @@ def make_task_env(task: EvalTask, **env_options):
     """Default ``env_fn``: build the env of ``task``.
 
     ``task.options`` override ``env_options`` (both are forwarded to
-    :func:`~nowwam.envs.make_libero_env` or
-    :func:`~nowwam.envs.make_liberoplus_env`). ``options["perturbations"]``
+    :func:`~nowwam.envs.make_libero_env`,
+    :func:`~nowwam.envs.make_liberoplus_env` or
+    :func:`~nowwam.envs.robocasa.make_robocasa_env`). ``options["perturbations"]``
     may hold perturbation specs (see :func:`nowwam.envs.perturbations.build_perturbations`).
     """
     kwargs = {**env_options, **task.options}
@@ -246,4 +296,13 @@ def make_task_env(task: EvalTask, **env_options):
         from nowwam.envs.liberoplus import make_liberoplus_env
 
         return make_liberoplus_env(task.suite, task.name, seed=task.seed, **kwargs)
+    if task.benchmark == "robocasa":
+        from nowwam.envs.robocasa import make_robocasa_env
+
+        # LIBERO-only knobs of shared command lines mean nothing here
+        for name in ("render", "perturbations", "sim_hooks", "pixel_transforms"):
+            if kwargs.get(name):
+                raise ValueError(f"env option {name!r} is not supported by RoboCasa tasks ({task.key})")
+            kwargs.pop(name, None)
+        return make_robocasa_env(task.name, seed=task.seed, **kwargs)
     raise ValueError(f"unknown benchmark {task.benchmark!r} (task {task.key}); pass your own env_fn")
