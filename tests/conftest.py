@@ -32,6 +32,28 @@ def train_libero() -> ModuleType:
     return load_tutorial("train_libero")
 
 
+@pytest.fixture(scope="session")
+def robocasa_python() -> str:
+    """The RoboCasa interpreter for the simulator tests, built here when absent.
+
+    ``$NOWWAM_ROBOCASA_PYTHON`` when set; otherwise the cached venv of
+    :mod:`nowwam.envs.robocasa.venv` (``~/.cache/nowwam/robocasa-venv``), which
+    is built with stand-in assets on a fresh machine (about a minute), so
+    ``pytest`` alone exercises RoboCasa on CI.
+    """
+    import os
+
+    from nowwam.envs.robocasa.assets import check_assets, missing_assets_message
+    from nowwam.envs.robocasa.settings import PYTHON_ENV_VAR
+    from nowwam.envs.robocasa.venv import build_robocasa_venv
+
+    python = os.environ.get(PYTHON_ENV_VAR) or str(build_robocasa_venv())
+    report = check_assets(python)
+    if not report["complete"]:
+        pytest.fail(f"${PYTHON_ENV_VAR}={python} lacks RoboCasa assets:\n{missing_assets_message(report)}")
+    return python
+
+
 @pytest.fixture(autouse=True)
 def _seed():
     torch.manual_seed(0)

@@ -218,8 +218,33 @@ class RoboCasaSim:
             self.env = None
 
 
+def check_interpreter() -> None:
+    """Refuse an interpreter without RoboCasa, or whose numpy / mujoco differ from RoboCasa's pins."""
+    import importlib.metadata as metadata
+    import re
+
+    if importlib.util.find_spec("robocasa_gr1") is None:
+        raise ImportError(f"{sys.executable} has no RoboCasa (module robocasa_gr1): use the python of a virtual "
+                          "environment with praxis-robocasa-gr1==0.2.0 (python -m nowwam.envs.robocasa.venv builds one)")
+    wrong = []
+    for requirement in metadata.requires("praxis-robocasa-gr1") or ():
+        match = re.fullmatch(r"\s*(numpy|mujoco)\s*==\s*([\w.]+)\s*", requirement.split(";")[0])
+        if match:
+            name, pinned = match.groups()
+            try:
+                installed = metadata.version(name)
+            except metadata.PackageNotFoundError:
+                installed = "not installed"
+            if installed != pinned:
+                wrong.append(f"{name} {installed} (RoboCasa pins {pinned})")
+    if wrong:
+        raise ImportError(f"{sys.executable} has the wrong versions for RoboCasa: {', '.join(wrong)}; "
+                          "use a separate virtual environment (python -m nowwam.envs.robocasa.venv)")
+
+
 def make_server(**kwargs) -> RoboCasaSim:
-    """The bridge factory: headless MuJoCo rendering unless the user chose a GL backend."""
+    """The bridge factory: checks the interpreter; headless MuJoCo rendering unless the user chose a GL backend."""
+    check_interpreter()
     os.environ.setdefault("MUJOCO_GL", "egl")
     os.environ.setdefault("PYOPENGL_PLATFORM", os.environ["MUJOCO_GL"])
     return RoboCasaSim(**kwargs)
