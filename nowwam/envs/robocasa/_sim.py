@@ -157,7 +157,8 @@ class RoboCasaSim:
                 high += ranges[:, 1].tolist()
         start_of = {name: split[name][0] for name, _ in ACTION_PARTS}
         self._action_index = np.concatenate([np.arange(start_of[name], start_of[name] + n) for name, n in ACTION_PARTS])
-        obs = self._observe(self.env.reset())
+        # robosuite.make already reset the scene once: read it instead of a second (hard) reset
+        obs = self._observe(self.env._get_observations(force_update=True))
         obs["language"] = self._language()
         return {"low": np.asarray(low, np.float32), "high": np.asarray(high, np.float32),
                 "image_shape": np.asarray(obs["image"].shape), "proprio_dim": int(obs["proprio"].shape[0]),
