@@ -51,7 +51,7 @@ from torchrl.envs.transforms import Compose
 from torchrl.record.loggers import CSVLogger
 
 from nowwam.data import GRIPPER_CONVENTIONS, LAYOUTS, MinMaxNormalize, build_cache, conversion_name, load_datasets
-from nowwam.data.normalize import NORMALIZER_RULES
+from nowwam.data.normalize import NORMALIZER_RULES, NORMALIZER_STATISTIC
 from nowwam.data.cache import GatherFromTable, frame_pixels
 from nowwam.keys import (
     ACTION_CHUNK_KEY,
@@ -248,6 +248,8 @@ def main() -> None:
     embeds, mask = text_enc.encode(list(ds.tasks))
     text_table = TensorDict({TEXT_EMBEDS_KEY: embeds, TEXT_MASK_KEY: mask}, [len(ds.tasks)])
     normalizer = MinMaxNormalize.from_dataset(ds, {ACTION_CHUNK_KEY: ACTION_KEY, STATE_KEY: STATE_KEY},
+                                              statistic=NORMALIZER_STATISTIC[cfg.data.normalizer],
+                                              dims={STATE_KEY: cfg.data.state_norm_dims},
                                               **NORMALIZER_RULES[cfg.data.normalizer])
     rb, batch_transform, rng_state = training_buffer(args, cfg, ds, image_enc, text_table, normalizer)
 

@@ -25,13 +25,17 @@ from torchrl.envs.transforms import Transform
 
 from nowwam.keys import ACTION_CHUNK_KEY, ACTION_KEY, STATE_KEY
 
-__all__ = ["MinMaxNormalize", "compute_min_max", "NORMALIZER_RULES"]
+__all__ = ["MinMaxNormalize", "compute_min_max", "NORMALIZER_RULES", "NORMALIZER_STATISTIC"]
 
 #: ``data.normalizer`` values -> :class:`MinMaxNormalize` options
 NORMALIZER_RULES: dict[str, dict[str, Any]] = {
     "minmax": {"clamp": None, "constant": "zero", "eps": 1e-8},
     "authors": {"clamp": 5.0, "constant": "offset", "eps": 1e-4},
+    # (x - mean) / std through the same transform (see from_dataset(statistic="zscore")); a std-0 dim -> 0
+    "zscore": {"clamp": None, "constant": "zero", "eps": 1e-8},
 }
+#: ``data.normalizer`` values -> the statistic :meth:`MinMaxNormalize.from_dataset` reads
+NORMALIZER_STATISTIC: dict[str, str] = {"minmax": "minmax", "authors": "minmax", "zscore": "zscore"}
 
 
 def _key_str(key: NestedKey) -> str:
@@ -137,6 +141,9 @@ class MinMaxNormalize(Transform):
         cls,
         dataset: Any,
         keys: Mapping[NestedKey, NestedKey] | None = None,
+        *,
+        statistic: str = "minmax",
+        dims: Mapping[NestedKey, Sequence[int] | None] | None = None,
         **kwargs: Any,
     ) -> "MinMaxNormalize":
         """Build from a :class:`~nowwam.data.FrameDataset`'s recorded statistics.
@@ -146,15 +153,40 @@ class MinMaxNormalize(Transform):
             keys: ``{key to normalise: key whose statistics to use}``.
                 Defaults to the action chunk and the single action using the
                 action statistics, and the state using its own.
+            statistic: ``"minmax"`` (to [-1, 1] by min/max) or ``"zscore"``
+                (``(x - mean) / std``: the bounds become ``mean -+ std``, so
+                the same transform, checkpoint state and export apply).
+            dims: ``{key: indices}`` to normalise only those dims of a key
+                (the others pass unchanged: bounds ``-1, 1``); ``None`` or a
+                missing key: all dims (the authors' RoboCasa state: 0, 1, 2, 9, 10, 11).
+            **kwargs: :class:`MinMaxNormalize` options (:data:`NORMALIZER_RULES`).
         """
+        if statistic not in ("minmax", "zscore"):
+            raise ValueError(f"MinMaxNormalize.from_dataset: statistic must be 'minmax' or 'zscore', got {statistic!r}.")
         if keys is None:
             keys = {ACTION_CHUNK_KEY: ACTION_KEY, ACTION_KEY: ACTION_KEY, STATE_KEY: STATE_KEY}
+        dims = {_as_key(k): v for k, v in (dims or {}).items()}
         stats = {}
         for key, source in keys.items():
             entry = dataset.stats.get(_key_str(source))
             if entry is None:
                 raise KeyError(f"MinMaxNormalize.from_dataset: no statistics for {source!r}; recorded: {sorted(dataset.stats)}.")
-            stats[key] = (torch.tensor(entry["min"]), torch.tensor(entry["max"]))
+            if statistic == "zscore":
+                mean, std = torch.tensor(entry["mean"]), torch.tensor(entry["std"])
+                low, high = mean - std, mean + std
+            else:
+                low, high = torch.tensor(entry["min"]), torch.tensor(entry["max"])
+            chosen = dims.get(_as_key(key))
+            if chosen is not None:
+                index = torch.as_tensor(list(chosen), dtype=torch.long)
+                if index.numel() and (index.min() < 0 or index.max() >= low.numel()):
+                    raise ValueError(f"MinMaxNormalize.from_dataset: dims {list(chosen)} out of range for {source!r} "
+                                     f"({low.numel()} dims).")
+                keep = torch.zeros(low.numel(), dtype=torch.bool)
+                keep[index] = True
+                # untouched dims: bounds -1, 1 make 2 (x + 1) / 2 - 1 = x
+                low, high = torch.where(keep, low, -torch.ones_like(low)), torch.where(keep, high, torch.ones_like(high))
+            stats[key] = (low, high)
         return cls(stats, **kwargs)
 
     def _set_stats(self, stats: Mapping[NestedKey, tuple[torch.Tensor, torch.Tensor]]) -> None:

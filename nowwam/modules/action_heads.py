@@ -16,7 +16,10 @@ from nowwam.keys import ACTION_CHUNK_KEY
 from nowwam.modules.flow import euler_sigmas
 from nowwam.modules.noiser import FlowNoiser
 
-__all__ = ["ActionHead", "RegressionHead", "FlowMatchingHead", "make_action_head"]
+__all__ = ["ActionHead", "FLOW_LOSS_WEIGHTINGS", "RegressionHead", "FlowMatchingHead", "bell_weight", "make_action_head"]
+
+#: ``FlowMatchingHead(loss_weighting=...)`` values
+FLOW_LOSS_WEIGHTINGS = ("none", "bell")
 
 #: ``predict(actions_in [B,T,A], action_time [B]) -> [B,T,A]``
 Predictor = Callable[[torch.Tensor, torch.Tensor], torch.Tensor]
@@ -58,6 +61,44 @@ class ActionHead:
         """Draw a chunk shaped like ``like`` ``[B, T, A]`` by calling ``predict``."""
         raise NotImplementedError
 
+    def loss_weight(self, action_time: torch.Tensor) -> torch.Tensor | None:
+        """Per-sample weights ``[B]`` of the action loss from the action time (``None``: unweighted)."""
+        return None
+
+
+def bell_weight(sigma: torch.Tensor, shift: float = 1.0, *, grid: int = 1000) -> torch.Tensor:
+    """Bell-shaped, mean-one loss weight of a (shifted) flow time ``sigma``.
+
+    The weight is a Gaussian bump over the *unshifted* uniform draw
+    ``u`` (``sigma = s u / (1 + (s - 1) u)``, inverted here):
+    ``exp(-2 (u - 1/2)^2)`` minus its value at the ends, normalised to mean 1
+    over a ``grid``-point table of ``u``. It is the bell-shaped, mean-normalised
+    weighting of the Wan / DiffSynth flow-matching training code that
+    Fast-WAM builds on; FACTS.md says the authors' RoboCasa flow loss is
+    "weighted by a bell-shaped function of t" without the formula, so this
+    exact curve is an assumption.
+
+    Examples:
+        >>> w = bell_weight(torch.tensor([0.0, 0.5, 1.0]))
+        >>> [round(x, 3) for x in w.tolist()]
+        [0.0, 1.581, 0.0]
+        >>> u = torch.linspace(0, 1, 1001)
+        >>> round(bell_weight(u).mean().item(), 2)  # mean one under uniform u
+        1.0
+        >>> s = torch.tensor([5.0 * 0.5 / (1 + 4.0 * 0.5)])  # u = 0.5 after shift 5
+        >>> round(bell_weight(s, 5.0).item(), 3)
+        1.581
+    """
+    if shift <= 0:
+        raise ValueError(f"bell_weight: shift must be > 0, got {shift}")
+    sigma = sigma.clamp(0.0, 1.0)
+    u = sigma / (shift - (shift - 1.0) * sigma)  # inverse of the time shift
+    table = torch.linspace(0.0, 1.0, grid, dtype=torch.float64)
+    bump = lambda x: torch.exp(-2.0 * (x - 0.5) ** 2)  # noqa: E731
+    floor = bump(torch.tensor(0.0, dtype=torch.float64))
+    mean = (bump(table) - floor).mean()
+    return ((bump(u.double()) - floor) / mean).to(sigma.dtype)
+
 
 class RegressionHead(ActionHead):
     """Pure noise in at action-time 1, the clean chunk out (authors' LIBERO setting).
@@ -85,7 +126,9 @@ class RegressionHead(ActionHead):
 class FlowMatchingHead(ActionHead):
     """Rectified flow on the chunk: shifted action-time, ``K`` Euler steps at inference.
 
-    The authors' RoboCasa setting is ``num_steps=4, shift=5``.
+    The authors' RoboCasa setting is ``num_steps=4, shift=5`` with the action
+    loss weighted by a bell-shaped function of t (``loss_weighting="bell"``,
+    :func:`bell_weight`).
 
     Examples:
         >>> head = FlowMatchingHead(num_steps=4, shift=5.0)
@@ -98,13 +141,20 @@ class FlowMatchingHead(ActionHead):
 
     name = "flow"
 
-    def __init__(self, num_steps: int = 4, shift: float = 5.0) -> None:
+    def __init__(self, num_steps: int = 4, shift: float = 5.0, loss_weighting: str = "none") -> None:
         if num_steps < 1:
             raise ValueError(f"FlowMatchingHead: num_steps must be >= 1, got {num_steps}.")
         if shift <= 0:
             raise ValueError(f"FlowMatchingHead: shift must be > 0, got {shift}.")
+        if loss_weighting not in FLOW_LOSS_WEIGHTINGS:
+            raise ValueError(f"FlowMatchingHead: loss_weighting must be one of {FLOW_LOSS_WEIGHTINGS}, got {loss_weighting!r}.")
         self.num_steps = int(num_steps)
         self.shift = float(shift)
+        self.loss_weighting = loss_weighting
+
+    def loss_weight(self, action_time):
+        """``"bell"``: :func:`bell_weight` of the action time under this head's shift; ``"none"``: ``None``."""
+        return bell_weight(action_time, self.shift) if self.loss_weighting == "bell" else None
 
     def make_noiser(self, in_key=ACTION_CHUNK_KEY, namespace="action_noiser", generator=None):
         return FlowNoiser(in_key, namespace, shift=self.shift, generator=generator)

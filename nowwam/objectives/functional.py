@@ -11,6 +11,7 @@ def masked_action_mse(
     target: torch.Tensor,
     is_pad: torch.Tensor | None = None,
     dim_is_valid: torch.Tensor | None = None,
+    sample_weight: torch.Tensor | None = None,
 ) -> torch.Tensor:
     """MSE over an action chunk that ignores padded steps and invalid dims.
 
@@ -22,6 +23,10 @@ def masked_action_mse(
         prediction, target: ``[B, T, A]``.
         is_pad: ``bool [B, T]``, True for padded steps.
         dim_is_valid: ``bool [A]`` or ``[B, A]``, True for dims that count.
+        sample_weight: ``[B]`` per-sample weights (e.g. a function of the
+            flow time); the result is then the weighted mean over samples,
+            ``sum(w * mse) / n`` with ``n`` the samples that count, so weights
+            of mean 1 keep the loss's scale.
 
     Examples:
         >>> p, y = torch.zeros(1, 2, 2), torch.tensor([[[1., 3.], [5., 5.]]])
@@ -31,6 +36,8 @@ def masked_action_mse(
         5.0
         >>> masked_action_mse(p, y, dim_is_valid=torch.tensor([True, False])).item()
         13.0
+        >>> masked_action_mse(p, y, sample_weight=torch.tensor([2.0])).item()
+        30.0
     """
     if prediction.shape != target.shape or prediction.ndim != 3:
         raise ValueError(
@@ -58,6 +65,10 @@ def masked_action_mse(
     n_steps = steps.sum(-1)
     per_sample = (per_step * steps).sum(-1) / n_steps.clamp(min=1)
     has_valid = (n_steps > 0) & (dims.sum(-1) > 0)
+    if sample_weight is not None:
+        if sample_weight.shape != (b,):
+            raise ValueError(f"masked_action_mse: sample_weight must be [B={b}], got {tuple(sample_weight.shape)}.")
+        per_sample = per_sample * sample_weight.to(per_sample.dtype)
     return (per_sample * has_valid).sum() / has_valid.sum().clamp(min=1)
 
 

@@ -273,7 +273,9 @@ class NowWAMLoss(LossModule):
             out = self.model(noised["noisy"], text, text_mask, noised["sigma"], state, act["noisy"], act["sigma"],
                              compute_velocity=self.visual_loss)
         action_target = self.model.head.expert_target(actions, act)
-        action_mse = masked_action_mse(out.action_prediction, action_target, is_pad, dim_mask)
+        # the head may weight samples by their action time (RoboCasa: bell-shaped in t)
+        weight = self.model.head.loss_weight(act["sigma"])
+        action_mse = masked_action_mse(out.action_prediction, action_target, is_pad, dim_mask, sample_weight=weight)
         result = TensorDict(
             {
                 "loss_action": self.lambda_act * action_mse,

@@ -41,7 +41,8 @@ def build_model(cfg: ModelConfig, *, text_dim: int | None = None) -> NowWAM:
         if inner is None or not hasattr(inner, "enable_gradient_checkpointing"):
             raise ValueError(f"backbone {cfg.backbone!r} does not support gradient checkpointing")
         inner.enable_gradient_checkpointing()
-    head_kwargs = {"num_steps": cfg.flow_steps, "shift": cfg.flow_shift} if cfg.head == "flow" else None
+    head_kwargs = ({"num_steps": cfg.flow_steps, "shift": cfg.flow_shift,
+                    "loss_weighting": getattr(cfg, "flow_loss_weighting", "none")} if cfg.head == "flow" else None)
     return NowWAM(
         backbone,
         head=cfg.head,

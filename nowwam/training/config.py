@@ -24,6 +24,7 @@ from nowwam.training.config_rules import (
     fatal,
     harmless,
     instance_of,
+    index_list,
     integer,
     mapping,
     optional,
@@ -73,6 +74,7 @@ class ModelConfig(_Checked):
     head: str = "regression"  #: "regression" | "flow"
     flow_steps: int = 4
     flow_shift: float = 5.0
+    flow_loss_weighting: str = "none"  #: flow head: "none" | "bell" (authors' RoboCasa: bell-shaped in t)
     action_dim: int = 7
     chunk_size: int = 16
     state_dim: int = 8
@@ -135,7 +137,8 @@ class DataConfig(_Checked):
     augment: str = "none"  #: "none" | "online" (augment + encode every batch) | "cached" (K variants per frame)
     augment_variants: int = 4  #: K of augment="cached"
     augment_p: float = 0.65  #: per-sample augmentation probability
-    normalizer: str = "minmax"  #: "minmax" (constant dim -> 0, no clamp) | "authors" (clamp [-5, 5], range < 1e-4 -> x - min)
+    normalizer: str = "minmax"  #: "minmax" (constant dim -> 0, no clamp) | "authors" (clamp [-5, 5], range < 1e-4 -> x - min) | "zscore"
+    state_norm_dims: list | None = None  #: state dims the normaliser touches (None: all; authors' RoboCasa: 0, 1, 2, 9, 10, 11)
     chat_template: bool = False  #: wrap prompts in the Qwen chat template (one user message, generation prompt, no thinking)
     render_reflections: bool = True  #: MuJoCo render flags the training frames were rendered with
 
@@ -227,6 +230,7 @@ FIELD_RULES: dict[type, dict[str, FieldRule]] = {
         "head": fatal(choice("regression", "flow")),
         "flow_steps": fatal(integer(lo=1)),
         "flow_shift": fatal(real(lo=0.0, lo_open=True)),
+        "flow_loss_weighting": fatal(choice("none", "bell")),
         "action_dim": fatal(integer(lo=1)),
         "chunk_size": fatal(integer(lo=1)),
         "state_dim": fatal(optional(integer(lo=0))),
@@ -278,7 +282,8 @@ FIELD_RULES: dict[type, dict[str, FieldRule]] = {
         "augment": fatal(choice("none", "online", "cached")),
         "augment_variants": fatal(integer(lo=1)),
         "augment_p": fatal(real(lo=0.0, hi=1.0)),
-        "normalizer": fatal(choice("minmax", "authors")),
+        "normalizer": fatal(choice("minmax", "authors", "zscore")),
+        "state_norm_dims": fatal(optional(index_list())),
         "chat_template": fatal(boolean()),
         "render_reflections": fatal(boolean()),
     },
@@ -443,11 +448,26 @@ def _libero_authors() -> ExperimentConfig:
     )
 
 
+#: the authors' RoboCasa state dims that are z-scored (FACTS.md); the others pass unchanged
+ROBOCASA_AUTHORS_STATE_DIMS = [0, 1, 2, 9, 10, 11]
+
+
 def _robocasa_authors() -> ExperimentConfig:
-    # FACTS.md: RoboCasa GR1 uses flow matching on 29-dim joint actions, 4 Euler steps, shift 5.
+    # FACTS.md "Authors' recipe" (RoboCasa GR1 config): backbone NOT pruned (klein-4B: 5 double + 20 single);
+    # flow head, 4 Euler steps, shift 5, flow loss weighted by a bell-shaped function of t; z-score
+    # normalisation (state only on dims 0, 1, 2, 9, 10, 11); all 16 steps of a chunk executed; one ego-view
+    # camera at 224 x 224. Action / state layout: the authors' 47-dim action (2 x 9 wrist pose + 29 joints)
+    # and 76-dim state -- what their data holds; a run on this env's 29-dim joint data sets
+    # model.action_dim=29 model.state_dim=29 (docs/envs.md, RoboCasa).
     cfg = _libero_authors()
+    cfg.model.keep_double, cfg.model.keep_single = 5, 20
     cfg.model.head, cfg.model.flow_steps, cfg.model.flow_shift = "flow", 4, 5.0
-    cfg.model.action_dim = 29
+    cfg.model.flow_loss_weighting = "bell"
+    cfg.model.action_dim, cfg.model.state_dim = 47, 76
+    cfg.data.normalizer, cfg.data.state_norm_dims = "zscore", list(ROBOCASA_AUTHORS_STATE_DIMS)
+    cfg.data.image_size = 224
+    cfg.eval.chunk_execute = cfg.model.chunk_size  # all 16 steps executed, no replanning mid-chunk
+    cfg.eval.protocol = "authors"
     cfg.train.out_dir = "outputs/robocasa_authors"
     return cfg
 

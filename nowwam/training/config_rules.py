@@ -26,6 +26,7 @@ from dataclasses import dataclass
 from typing import Any, Callable, Iterable
 
 __all__ = [
+    "index_list",
     "ConfigError",
     "FATAL",
     "HARMLESS",
@@ -176,6 +177,26 @@ def pair(check: Check) -> Check:
         return all(ok for ok, _ in done), tuple(x for _, x in done)
 
     return Check(f"a pair of ({check.allowed})", convert)
+
+
+def index_list() -> Check:
+    """A non-empty list of distinct ints >= 0 (stored as a sorted list), e.g. the dims a normaliser touches.
+
+    Examples:
+        >>> index_list().convert([9, 0, 1])
+        (True, [0, 1, 9])
+        >>> index_list().convert([0, 0])[0], index_list().convert([-1])[0], index_list().convert("0,1")[0]
+        (False, False, False)
+    """
+
+    def convert(v):
+        if not isinstance(v, (list, tuple)) or not v:
+            return False, v
+        if not all(isinstance(x, int) and not isinstance(x, bool) and x >= 0 for x in v) or len(set(v)) != len(v):
+            return False, v
+        return True, sorted(v)
+
+    return Check("a non-empty list of distinct ints >= 0", convert)
 
 
 def instance_of(kind: type) -> Check:

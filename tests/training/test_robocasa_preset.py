@@ -1,0 +1,33 @@
+"""The authors' RoboCasa preset: what FACTS.md lists, not LIBERO's details."""
+import pytest
+
+from nowwam.training.config import PRESETS, ConfigError, ExperimentConfig, apply_overrides
+from nowwam.training.builders import build_model
+
+
+def test_robocasa_authors_preset():
+    cfg = PRESETS["robocasa_authors"]()
+    m = cfg.model
+    assert (m.keep_double, m.keep_single) == (5, 20)  # single blocks not pruned
+    assert (m.head, m.flow_steps, m.flow_shift, m.flow_loss_weighting) == ("flow", 4, 5.0, "bell")
+    assert (m.action_dim, m.state_dim, m.chunk_size) == (47, 76, 16)
+    assert cfg.data.normalizer == "zscore" and cfg.data.state_norm_dims == [0, 1, 2, 9, 10, 11]
+    assert cfg.data.image_size == 224 and cfg.eval.chunk_execute == 16
+    libero = PRESETS["libero_authors"]()
+    assert (libero.model.keep_single, libero.eval.chunk_execute, libero.data.normalizer) == (10, 12, "authors")
+
+
+def test_new_fields_are_checked():
+    cfg = ExperimentConfig()
+    with pytest.raises(ConfigError, match="flow_loss_weighting"):
+        apply_overrides(cfg, ["model.flow_loss_weighting=cosine"])
+    with pytest.raises(ConfigError, match="state_norm_dims"):
+        apply_overrides(cfg, ["data.state_norm_dims=[0,0]"])
+    assert apply_overrides(cfg, ["data.state_norm_dims=[9,0]", "data.normalizer=zscore"]).data.state_norm_dims == [0, 9]
+
+
+def test_the_env_layout_variant_builds_a_weighted_flow_model():
+    cfg = apply_overrides(ExperimentConfig(), ["model.head=flow", "model.flow_loss_weighting=bell", "model.action_dim=29",
+                                               "model.state_dim=29"])
+    model = build_model(cfg.model, text_dim=16)
+    assert model.head.loss_weighting == "bell" and model.action_dim == 29
