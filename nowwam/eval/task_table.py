@@ -60,7 +60,7 @@ def stand_in_note(records: Iterable[dict[str, Any]]) -> str | None:
     """The caveat line when any record ran on stand-in assets, else ``None``.
 
     Examples:
-        >>> stand_in_note([{"stand_in_assets": True}, {"stand_in_assets": False}])[:36]
+        >>> stand_in_note([{"stand_in_assets": True}, {"stand_in_assets": False}])[:35]
         'NOTE: 1 of 2 episodes ran on nowwam'
         >>> stand_in_note([{"success": True}]) is None
         True

@@ -26,8 +26,18 @@ import time
 
 import numpy as np
 
-sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
-import _assets  # noqa: E402  (the sibling standalone module)
+
+def _load_sibling(name: str):
+    # by path, not through sys.path: this folder's other modules (venv.py, env.py...) must not shadow anything
+    path = os.path.join(os.path.dirname(os.path.abspath(__file__)), f"{name}.py")
+    spec = importlib.util.spec_from_file_location(f"_nowwam_robocasa_{name}", path)
+    module = importlib.util.module_from_spec(spec)
+    sys.modules[spec.name] = module
+    spec.loader.exec_module(module)
+    return module
+
+
+_assets = _load_sibling("_assets")
 
 ROBOT = "GR1ArmsAndWaistFourierHands"
 #: parts of the 29-dim action, in RoboCasa's own action order

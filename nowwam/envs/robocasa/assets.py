@@ -40,7 +40,7 @@ def missing_assets_message(report: dict[str, Any]) -> str:
     Examples:
         >>> text = missing_assets_message({"root": "/a", "missing_registries": ["objaverse"], "missing_textures": [],
         ...     "missing_textures_count": 0, "missing_meshes": ["fixtures/x.obj"], "missing_meshes_count": 1})
-        >>> "objects/objaverse" in text and "fixtures/x.obj" in text and "download_kitchen_assets.py" in text
+        >>> "objects/objaverse" in text and "fixtures/x.obj" in text and "download_kitchen_assets" in text
         True
     """
     root = report.get("root", "?")
