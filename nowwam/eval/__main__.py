@@ -87,6 +87,8 @@ def build_parser() -> argparse.ArgumentParser:
                         help="no-op steps after reset (default: 10 on LIBERO, 0 on RoboCasa)")
     parser.add_argument("--image-size", type=int_at_least(8), default=224)
     parser.add_argument("--render-size", type=int_at_least(8), default=256)
+    parser.add_argument("--crop-size", type=int_at_least(8), default=None,
+                        help="RoboCasa: centre crop of the render (default: 224, or none when --render-size < 224)")
     parser.add_argument("--no-reflections", action="store_true")
     parser.add_argument("--video-dir", default=None)
     parser.add_argument("--episode-timeout", type=positive_float, default=None)
@@ -151,8 +153,15 @@ def main(argv: list[str] | None = None) -> int:
         "image_size": args.image_size,
         "render_size": args.render_size,
     }
-    if args.no_reflections and args.benchmark == "robocasa":
-        parser.error("--no-reflections applies to LIBERO / LIBERO-Plus only")
+    if args.benchmark == "robocasa":
+        if args.no_reflections:
+            parser.error("--no-reflections applies to LIBERO / LIBERO-Plus only")
+        crop = args.crop_size if args.crop_size is not None else (224 if args.render_size >= 224 else None)
+        if crop is not None and crop > args.render_size:
+            parser.error(f"--crop-size {crop} must be <= --render-size {args.render_size}")
+        env_options["crop_size"] = crop
+    elif args.crop_size is not None:
+        parser.error("--crop-size applies to --benchmark robocasa only")
     if args.no_reflections:
         from nowwam.envs.sim_hooks import RenderOptions
 
