@@ -91,3 +91,22 @@ def test_specs_episode_and_seeds(robocasa_python):
     finally:
         env.close()
     assert not base._bridge.alive
+
+
+@pytest.mark.slow
+def test_asset_folder_setting_is_what_robocasa_reads(robocasa_python, tmp_path):
+    # a copy of the (complete) asset folder elsewhere: RoboCasa must read that copy, not the package's
+    import shutil
+
+    from nowwam.envs.robocasa import check_assets
+
+    root = tmp_path / "my_assets"
+    shutil.copytree(check_assets(robocasa_python)["root"], root)
+    env = make_robocasa_env("PnPCanToDrawerClose", python=robocasa_python, assets=root, image_size=None,
+                            render_size=32, crop_size=None, max_steps=2)
+    try:
+        used = env.base_env._bridge.call("asset_usage")
+        assert used["assets_root"] == str(root) and env.base_env.assets_root == str(root.resolve())
+        assert used["object_paths"] and all(p.startswith(str(root)) for p in used["object_paths"]), used
+    finally:
+        env.close()

@@ -207,6 +207,13 @@ class RoboCasaSim:
         obs = self._observe(self.env.reset())
         return {**obs, "success": False, "reward": 0.0, "language": self._language()}
 
+    def asset_usage(self) -> dict:
+        """The asset root RoboCasa reads and the object model files of the current scene."""
+        import robocasa_gr1.models
+
+        paths = [str(cfg.get("info", {}).get("mjcf_path", "")) for cfg in getattr(self.env, "object_cfgs", [])]
+        return {"assets_root": str(robocasa_gr1.models.assets_root), "object_paths": [p for p in paths if p]}
+
     def _language(self) -> str:
         return str(self.env.get_ep_meta().get("lang", ""))
 

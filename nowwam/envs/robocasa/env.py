@@ -114,7 +114,7 @@ class RoboCasaGR1Env(EnvBase):
             raise ValueError(f"crop_size must be None or an int in 8..render_size={render_size}, got {crop_size!r}")
         super().__init__(device=device, batch_size=torch.Size([]))
         self.max_episode_steps, self.settle_steps, self.wrist = max_steps, settle_steps, bool(wrist)
-        self._step_timeout = float(timeout)
+        self._build_timeout = float(build_timeout)
         self._seed: int | None = None
         self._steps = 0
         self._instruction = ""
@@ -191,7 +191,8 @@ class RoboCasaGR1Env(EnvBase):
         seed = self._seed
         if self._seed is not None:
             self._seed += 1  # the next reset is the next episode
-        out = self._bridge.call("reset", seed=seed)
+        # a reset rebuilds RoboCasa's scene (a hard reset): as slow as a build on a busy machine
+        out = self._bridge.call("reset", seed=seed, timeout=self._build_timeout)
         self._instruction = str(out["language"])
         for _ in range(self.settle_steps):
             out = self._bridge.call("step", action=out["state"].astype(np.float64))
