@@ -82,7 +82,10 @@ def build_robocasa_venv(folder: str | os.PathLike | None = None, *, stand_in_ass
             _say(f"{step}: {' '.join(args)}")
             start = time.perf_counter()
             env = {k: v for k, v in os.environ.items() if k not in ("PYTHONPATH", "PYTHONHOME", "VIRTUAL_ENV")}
-            done = subprocess.run(args, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+            try:
+                done = subprocess.run(args, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+            except OSError as err:  # e.g. the base interpreter does not exist
+                raise RuntimeError(f"building the RoboCasa venv at {folder} failed at '{step}': {err}") from None
             timings[step] = round(time.perf_counter() - start, 1)
             if done.returncode:
                 raise RuntimeError(f"building the RoboCasa venv at {folder} failed at '{step}' (exit {done.returncode}):\n"
