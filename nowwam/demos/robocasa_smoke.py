@@ -22,7 +22,7 @@ import torch
 from tensordict import NonTensorStack, TensorDict, TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 
-from nowwam.keys import ACTION_CHUNK_KEY, ACTION_IS_PAD_KEY, ACTION_KEY, IMAGE_KEY, INSTRUCTION_KEY, STATE_KEY
+from nowwam.keys import ACTION_CHUNK_KEY, ACTION_IS_PAD_KEY, ACTION_KEY, INSTRUCTION_KEY, STATE_KEY
 
 __all__ = ["SMOKE_NOTE", "JointJitterPolicy", "record_smoke_dataset", "smoke_training_batch", "train_smoke_policy"]
 

@@ -21,6 +21,7 @@ garbage-collected, and at interpreter exit (:func:`weakref.finalize`).
 from __future__ import annotations
 
 import collections
+import io
 import os
 import select
 import subprocess
@@ -79,6 +80,8 @@ class _StderrTail:
     def __init__(self, stream, lines: int = 40, echo: bool = False):
         self.lines: collections.deque[str] = collections.deque(maxlen=lines)
         self.echo = echo
+        if isinstance(stream, io.RawIOBase):  # unbuffered pipe: readline would read byte by byte
+            stream = io.BufferedReader(stream)
         self.thread = threading.Thread(target=self._drain, args=(stream,), daemon=True)
         self.thread.start()
 

@@ -47,7 +47,6 @@ __all__ = ["SIM_TARGET", "RoboCasaGR1Env", "make_robocasa_env"]
 
 #: the bridge target: the standalone simulator server
 SIM_TARGET = f"{Path(__file__).with_name('_sim.py')}:make_server"
-PROPRIO_KEY = ("observation", "proprio")
 
 
 def _image(array: np.ndarray) -> torch.Tensor:
