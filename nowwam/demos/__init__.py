@@ -5,6 +5,9 @@ privileged simulator state; :func:`generate_demos` (CLI:
 ``python -m nowwam.demos.generate``) keeps the successful episodes and writes
 them with :class:`nowwam.data.LeRobotWriter`. Needs LIBERO (``libero``,
 ``robosuite``, ``mujoco``) at call time only.
+
+:mod:`nowwam.demos.robocasa_smoke` records a RoboCasa GR1 SMOKE dataset (hold
+pose + small random joint motions through the bridge; not demonstrations).
 """
 from nowwam.demos.scripted_expert import ExpertConfig, Phase, PickPlaceExpert, PickPlaceGoal, UnsupportedTaskError, parse_pick_place_goal
 

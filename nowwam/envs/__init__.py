@@ -1,7 +1,9 @@
 """LIBERO / LIBERO-Plus TorchRL environments, observation transforms and perturbations.
 
 Nothing here imports ``libero`` until an environment is built, so the package
-imports in environments without the simulator.
+imports in environments without the simulator. RoboCasa GR1 tabletop envs live
+in :mod:`nowwam.envs.robocasa` (simulated in another interpreter through
+:mod:`nowwam.envs.bridge`).
 """
 from nowwam.envs._mujoco_gl import ensure_headless_gl
 from nowwam.envs.image import ResizeImages, SideBySideImages, resize_uint8
