@@ -59,7 +59,7 @@ from nowwam.data import (
     load_datasets,
     offset_frame_index,
 )
-from nowwam.data.normalize import NORMALIZER_RULES
+from nowwam.data.normalize import NORMALIZER_RULES, NORMALIZER_STATISTIC
 from nowwam.data.cache import GatherFromTable, frame_pixels
 from nowwam.keys import (
     ACTION_CHUNK_KEY,
@@ -257,6 +257,8 @@ def main() -> None:
     embeds, mask = text_enc.encode(list(ds.tasks))
     text_table = TensorDict({TEXT_EMBEDS_KEY: embeds, TEXT_MASK_KEY: mask}, [len(ds.tasks)])
     normalizer = MinMaxNormalize.from_dataset(ds, {ACTION_CHUNK_KEY: ACTION_KEY, STATE_KEY: STATE_KEY},
+                                              statistic=NORMALIZER_STATISTIC[cfg.data.normalizer],
+                                              dims={STATE_KEY: cfg.data.state_norm_dims},
                                               **NORMALIZER_RULES[cfg.data.normalizer])
     rb, batch_transform, rng_state = training_buffer(args, cfg, ds, image_enc, text_table, normalizer)
 

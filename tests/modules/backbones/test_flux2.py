@@ -94,12 +94,18 @@ def test_save_pretrained_round_trip(tmp_path, layout):
     ref = Flux2Backbone(prune_flux2(copy.deepcopy(full), 2, [1, 2]), state_dim=None)
     lat, txt, mask = torch.randn(1, 128, 2, 4), torch.randn(1, 4, 48), torch.ones(1, 4, dtype=torch.bool)
     sigma = torch.tensor([0.3])
-    assert torch.equal(loaded(lat, txt, mask, sigma).velocity, ref(lat, txt, mask, sigma).velocity)
+    torch.testing.assert_close(loaded(lat, txt, mask, sigma).velocity, ref(lat, txt, mask, sigma).velocity,
+                               rtol=1e-5, atol=1e-6)
     # the pruned model saves and reloads as a pruned model
     loaded.save_pretrained(tmp_path / "pruned")
     again = Flux2Backbone.from_pretrained(tmp_path / "pruned", state_dim=None)
     assert again.num_layers == 4
-    assert torch.equal(again(lat, txt, mask, sigma).velocity, ref(lat, txt, mask, sigma).velocity)
+    # same weights (checked exactly), same config; the forward may differ in the last bits, as reloaded tensors can
+    # sit at other alignments and take other SIMD paths (seen: 2.4e-7 with safetensors 0.8)
+    for key, value in ref.state_dict().items():
+        assert torch.equal(again.state_dict()[key], value), key
+    torch.testing.assert_close(again(lat, txt, mask, sigma).velocity, ref(lat, txt, mask, sigma).velocity,
+                               rtol=1e-5, atol=1e-6)
 
 
 def test_state_token_is_inserted_after_valid_text():
