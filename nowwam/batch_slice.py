@@ -34,7 +34,6 @@ Examples:
 from __future__ import annotations
 
 import contextlib
-import contextvars
 from dataclasses import dataclass
 from typing import Callable, Iterator
 
@@ -61,22 +60,25 @@ class BatchSlice:
         return self.stop - self.start
 
 
-_CURRENT: contextvars.ContextVar[BatchSlice | None] = contextvars.ContextVar("nowwam_batch_slice", default=None)
+# A plain module global, not a ContextVar: torch.compile(fullgraph=True) traces a global read (and guards on it),
+# but cannot trace ContextVar.get, and the noisers call draw_global inside the compiled training step.
+_CURRENT: BatchSlice | None = None
 
 
 def current_slice() -> BatchSlice | None:
     """The slice being built (None outside :func:`batch_slice`: the whole batch)."""
-    return _CURRENT.get()
+    return _CURRENT
 
 
 @contextlib.contextmanager
 def batch_slice(start: int, stop: int, size: int) -> Iterator[BatchSlice]:
-    """Build rows ``[start, stop)`` of a ``size``-row global batch inside this block."""
-    token = _CURRENT.set(BatchSlice(start, stop, size))
+    """Build rows ``[start, stop)`` of a ``size``-row global batch inside this block (nestable; one per process)."""
+    global _CURRENT
+    previous, _CURRENT = _CURRENT, BatchSlice(start, stop, size)
     try:
-        yield _CURRENT.get()
+        yield _CURRENT
     finally:
-        _CURRENT.reset(token)
+        _CURRENT = previous
 
 
 def draw_global(draw: Callable[[int], torch.Tensor], n: int) -> torch.Tensor:
@@ -86,7 +88,7 @@ def draw_global(draw: Callable[[int], torch.Tensor], n: int) -> torch.Tensor:
     another row count than the slice's (e.g. a batch that is not the sliced
     one) is left alone.
     """
-    sl = _CURRENT.get()
+    sl = _CURRENT
     if sl is None or n != sl.rows or sl.rows == sl.size:
         return draw(n)
     return draw(sl.size)[sl.start : sl.stop]

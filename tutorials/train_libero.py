@@ -61,6 +61,7 @@ from nowwam.data import (
 )
 from nowwam.data.normalize import NORMALIZER_RULES, NORMALIZER_STATISTIC
 from nowwam.data.cache import GatherFromTable, frame_pixels
+from nowwam.data.file_lock import exclusive
 from nowwam.keys import (
     ACTION_CHUNK_KEY,
     ACTION_DIM_MASK_KEY,
@@ -172,13 +173,14 @@ def scripted_dataset(args) -> Path:
     tag += ("_full" if args.full_render else "_fast") + f"_init{states[-1]}-{states[0]}"
     folder = Path(args.cache) / "demos" / tag
     done = folder / "generation_report.json"
-    if done.exists() and (folder / "meta" / "info.json").exists():
-        print(f"[data] reusing scripted demonstrations in {folder}")
-        return folder
-    print(f"[data] generating {args.demos} scripted demonstrations per task of {args.suite} {args.tasks} -> {folder}")
-    report = generate_demos(args.suite, args.tasks, args.demos, folder, image_size=args.image_size, init_states=states,
-                            fast_render=not args.full_render, mode="overwrite", verbose=True)
-    print(report.summary())
+    with exclusive(folder, "scripted demonstrations"):  # torchrun ranks: one generates, the others reuse
+        if done.exists() and (folder / "meta" / "info.json").exists():
+            print(f"[data] reusing scripted demonstrations in {folder}")
+            return folder
+        print(f"[data] generating {args.demos} scripted demonstrations per task of {args.suite} {args.tasks} -> {folder}")
+        report = generate_demos(args.suite, args.tasks, args.demos, folder, image_size=args.image_size, init_states=states,
+                                fast_render=not args.full_render, mode="overwrite", verbose=True)
+        print(report.summary())
     return folder
 
 

@@ -35,6 +35,7 @@ from tensordict import TensorDict, TensorDictBase
 from tensordict.utils import NestedKey
 from torchrl.envs.transforms import Transform
 
+from nowwam.data.file_lock import exclusive
 from nowwam.data.dataset import memmap_file_sizes, verify_memmap
 from nowwam.keys import IMAGE_KEY, LATENT_KEY, WRIST_IMAGE_KEY
 
@@ -227,6 +228,12 @@ def build_cache(
         raise ValueError(f"build_cache: batch_size must be >= 1, got {batch_size}.")
     key = CacheKey(dataset_fingerprint, cache_id, tuple(int(r) for r in resolution), int(num_items))
     path = Path(root) / key.folder_name()
+    with exclusive(path, "latent cache"):  # torchrun ranks / concurrent runs: one encodes, the rest reuse
+        return _build_cache(path, key, inputs, encode, num_items=num_items, batch_size=batch_size, out_key=out_key,
+                            cache_id=cache_id, rebuild=rebuild, progress=progress)
+
+
+def _build_cache(path, key, inputs, encode, *, num_items, batch_size, out_key, cache_id, rebuild, progress) -> LatentCache:
     if rebuild and path.exists():
         shutil.rmtree(path)
     done = 0

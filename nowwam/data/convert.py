@@ -27,6 +27,7 @@ from typing import Any
 
 import torch
 
+from nowwam.data.file_lock import exclusive
 from nowwam.data.dataset import (
     FrameDataset,
     SOURCE_KEY,
@@ -144,14 +145,15 @@ def convert_sources(
         for p in plans:
             h.update(p.fingerprint().encode())
         fingerprint = h.hexdigest()[:20]
-    if overwrite:
-        remove_conversion(out_dir)
-    ds = FrameDataset.check_existing(out_dir, fingerprint)
-    if ds is None:
-        ds = _build(plans, out_dir, fingerprint, grippers, target, chunk_size=chunk_size, pad=pad,
-                    pad_action_dim=pad_action_dim, gripper_index=gripper_index, progress=progress)
-    if any(g is not None for g in grippers):
-        _record_gripper(ds, plans, grippers, target, gripper_index)
+    with exclusive(out_dir, "dataset conversion"):  # torchrun ranks / concurrent runs: one converts, the rest reuse
+        if overwrite:
+            remove_conversion(out_dir)
+        ds = FrameDataset.check_existing(out_dir, fingerprint)
+        if ds is None:
+            ds = _build(plans, out_dir, fingerprint, grippers, target, chunk_size=chunk_size, pad=pad,
+                        pad_action_dim=pad_action_dim, gripper_index=gripper_index, progress=progress)
+        if any(g is not None for g in grippers):
+            _record_gripper(ds, plans, grippers, target, gripper_index)
     return ds
 
 

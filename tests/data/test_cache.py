@@ -58,7 +58,7 @@ def test_reused_on_second_run_and_rebuilt_for_new_encoder(tmp_path, dataset):
 def test_resume_after_interruption(tmp_path, dataset):
     with pytest.raises(KeyboardInterrupt):
         _build(tmp_path / "cache", dataset, CountingEncoder(fail_after=2))
-    (path,) = (tmp_path / "cache").iterdir()
+    (path,) = [p for p in (tmp_path / "cache").iterdir() if not p.name.startswith(".")]  # not the builder lock
     assert json.loads((path / "progress.json").read_text()) == {"done": 20}
     with pytest.raises(CacheMismatchError, match="unfinished"):
         LatentCache(path)

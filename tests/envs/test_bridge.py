@@ -55,7 +55,11 @@ def test_arrays_and_values_round_trip(toy):
     assert out["steps"] == 1 and out["image"].shape == (2, 3, 3) and out["image"].dtype == np.uint8
     assert toy.call("step", action=np.ones(1))["steps"] == 2  # the same server object answers
     assert toy.info["kind"] == "toy" and toy.info["numpy"] == np.__version__
-    assert "must not corrupt" in toy.stderr_tail()  # its print went to stderr, not into the stream
+    # its print went to stderr, not into the stream; stderr is read by a thread, so give it a moment on a busy machine
+    deadline = time.monotonic() + 10
+    while "must not corrupt" not in toy.stderr_tail() and time.monotonic() < deadline:
+        time.sleep(0.05)
+    assert "must not corrupt" in toy.stderr_tail()
 
 
 def test_remote_exception_keeps_the_worker(toy):
