@@ -1,7 +1,8 @@
 """The paper's visual-objective ablation at pocket scale: a resumable runner and its table.
 
 Cells: backbone {random, pocket-pretrained} x objective {current denoising
-s = 0.25, uniform sigma, no visual loss, clean-only, future target t+16}. Each
+s = 0.25, uniform sigma, no visual loss, clean-only, future target t+16, and
+(not in the paper) current denoising at a 10x smaller weight}. Each
 cell is trained and evaluated by ``tutorials/train_libero.py`` (the same scripted
 demonstrations, the same held-out evaluation init states and seeds for every
 cell) for one or more training seeds; ``--perturb`` then evaluates the cell's
@@ -42,6 +43,9 @@ OBJECTIVES = {
     "clean": ["loss.sigma_sampling=clean"],
     # ImageWAM-style: denoise the latent 16 frames ahead (clamped to the episode), actions read the clean current frame
     "future16": ["loss.visual_target=future", "loss.target_offset=16"],
+    # not in the paper: NowWAM with a 10x smaller denoising weight, to tell "denoising hurts" from "its weight is
+    # too large for a model this small" (the denoising MSE is ~40x the action MSE here)
+    "lowvis": ["loss.lambda_vis=0.05"],
 }
 BACKBONES = {"random": ["--no-pocket"], "pocket": []}
 #: offline perturbation category -> the spec every episode of that category gets (mid-range levels)
@@ -112,7 +116,7 @@ def perturb_cell(run: Path, category: str, args) -> Path | None:
 
     policy, info = load_policy_bundle(run)
     cfg = info["config"]
-    tasks = libero_tasks([args.suite], task_ids=args.tasks, episodes=args.episodes, seed=1000,
+    tasks = libero_tasks([args.suite], task_ids=args.tasks, episodes=args.perturb_episodes or args.episodes, seed=1000,
                          options={"perturbations": [PERTURBATIONS[category]]})
     options = protocol_env_options(cfg.eval.protocol, render_reflections=cfg.data.render_reflections)
     size = info["encoders"].image_size
@@ -145,7 +149,7 @@ def table(args, markdown: bool = False) -> str:
         if not n:
             return "-"
         lo, hi = wilson(k, n)
-        return f"{100 * k / n:.0f}% ({k}/{n}) [{100 * lo:.0f}, {100 * hi:.0f}]"
+        return f"{100 * k / n:.0f}% ({k}/{n}) [{max(0.0, 100 * lo):.0f}, {min(100.0, 100 * hi):.0f}]"
 
     head = ["cell", "seeds", "clean LIBERO", *[f"{c}" for c in PERTURBATIONS], "paper (LIBERO-Plus)"]
     rows = []
@@ -179,6 +183,8 @@ def main(argv=None) -> int:
                    "(init states 0..N-1, never used by the demonstrations)")
     p.add_argument("--perturb", nargs="*", default=[], choices=sorted(PERTURBATIONS),
                    help="also evaluate each run under these offline perturbations")
+    p.add_argument("--perturb-episodes", type=int, default=None,
+                   help="episodes per task and perturbation (default: --episodes; the same init states, first N)")
     p.add_argument("--out", default="outputs/ablation_pocket")
     p.add_argument("--cache", default=str(Path.home() / ".cache" / "nowwam"))
     p.add_argument("--dry-run", action="store_true", help="print the runs, run nothing")

@@ -12,13 +12,15 @@ from nowwam.training.config import ExperimentConfig  # noqa: E402
 
 
 def test_every_cell_is_a_valid_config_of_the_tutorial():
-    assert len(study.cells()) == 10
+    assert len(study.cells()) == 12
     for objective, overrides in study.OBJECTIVES.items():
         cfg = apply_overrides(ExperimentConfig(), list(overrides))  # a typo in an override fails here
         if objective == "future16":
             assert (cfg.loss.visual_target, cfg.loss.target_offset) == ("future", 16)
         if objective == "clean":
             assert cfg.loss.sigma_sampling == "clean"
+        if objective == "lowvis":
+            assert cfg.loss.lambda_vis == 0.05 and cfg.loss.visual_target == "current"
 
 
 def test_perturbation_specs_build():
@@ -52,6 +54,7 @@ def test_table_pools_seeds_with_wilson_intervals(tmp_path):
     assert row[0] == "pocket-current" and row[1] == "2 (12/20, 16/20)"
     lo, hi = study.wilson(28, 40)
     assert row[2] == f"70% (28/40) [{100 * lo:.0f}, {100 * hi:.0f}]"
+    assert study.table(type("A", (), {"out": str(tmp_path / "none")})()).count("\n") == 0  # header only
     assert row[3].startswith("25% (10/40)") and row[4] == "-" and row[-1] == "84.97"
 
 
