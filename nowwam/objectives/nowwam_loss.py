@@ -69,7 +69,9 @@ class NowWAMLoss(LossModule):
         apply_noiser: draw the visual and action noise here (default). If
             False the batch must already carry both noisers' outputs (e.g. from
             ``loss.visual_noiser`` / ``loss.action_noiser`` used as replay-buffer
-            transforms, or applied once per global batch by the trainer).
+            transforms, or applied once per global batch by the trainer);
+            ``loss.visual_noiser`` is built with ``sigma_sampling`` / ``shift``
+            either way, so those options hold as long as it is the noiser used.
         generator: optional ``torch.Generator`` for the noise and action heads.
 
     Returns (forward): a TensorDict with ``loss_action``, ``loss_denoise`` (when
@@ -198,10 +200,6 @@ class NowWAMLoss(LossModule):
             raise ValueError(
                 "NowWAMLoss: loss weights must be finite numbers >= 0, "
                 f"got lambda_vis={lambda_vis}, lambda_act={lambda_act}."
-            )
-        if not apply_noiser and sigma_sampling != "shifted":
-            raise ValueError(
-                "NowWAMLoss: with apply_noiser=False the batch's noiser decides sigma; drop sigma_sampling."
             )
 
     @property

@@ -13,8 +13,13 @@ from nowwam.training.config import ExperimentConfig  # noqa: E402
 
 def test_every_cell_is_a_valid_config_of_the_tutorial():
     assert len(study.cells()) == 12
+    from nowwam.modules import NowWAM
+    from nowwam.training import build_loss
+
+    model = NowWAM.tiny(chunk_size=4)
     for objective, overrides in study.OBJECTIVES.items():
         cfg = apply_overrides(ExperimentConfig(), list(overrides))  # a typo in an override fails here
+        build_loss(model, cfg.loss, apply_noiser=False)  # as train_libero.py builds it (the trainer noises the batch)
         if objective == "future16":
             assert (cfg.loss.visual_target, cfg.loss.target_offset) == ("future", 16)
         if objective == "clean":

@@ -160,6 +160,22 @@ def test_noisers_in_replay_buffer_feed_the_loss():
         loss(make_batch(model))
 
 
+@pytest.mark.parametrize("sampling", ["clean", "uniform"])
+def test_precomputed_noise_keeps_the_sigma_option(sampling):
+    """apply_noiser=False (the trainer noises each global batch with loss.visual_noiser): the ablations still hold."""
+    model = NowWAM.tiny(chunk_size=4)
+    loss = NowWAMLoss(model, sigma_sampling=sampling, apply_noiser=False)
+    torch.manual_seed(0)
+    batch = loss.action_noiser(loss.visual_noiser(make_batch(model, batch=64, valid=[3] * 64).clone()))
+    sigma = batch["noiser", "sigma"]
+    if sampling == "clean":
+        assert torch.all(sigma == 0)
+    else:  # uniform: about half the draws above 0.5; shifted with s = 0.25 puts ~80 % below 0.2
+        assert 0.3 < (sigma > 0.5).float().mean() < 0.7
+    out = loss(batch)
+    torch.testing.assert_close(out["sigma_mean"], sigma.mean())
+
+
 def test_set_keys_renames_inputs():
     model = NowWAM.tiny(chunk_size=4)
     td = make_batch(model)
@@ -199,7 +215,6 @@ def test_nan_and_shape_errors():
         (dict(sigma_sampling="uniform", shift=0.5), "shift"),
         (dict(visual_target="future", target_offset=16, visual_loss=False), "without a visual loss"),
         (dict(lambda_vis=-1.0), "weights"),
-        (dict(apply_noiser=False, sigma_sampling="clean"), "apply_noiser"),
     ],
 )
 def test_invalid_options_fail_at_construction(kwargs, match):
