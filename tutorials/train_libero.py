@@ -77,7 +77,7 @@ from nowwam.keys import (
 )
 from nowwam.modules.encoders import LatentEncoderModule, TextEncoderModule
 from nowwam.modules.policy import NowWAMActor, make_nowwam_policy
-from nowwam.pocket.build import BUILD_COMMAND, default_stack_dir, find_pocket_stack, pocket_weights_tag
+from nowwam.pocket.build import TINY_TEXT, BUILD_COMMAND, default_stack_dir, find_pocket_stack, pocket_weights_tag
 from nowwam.training import PRESETS, EpochShuffleSampler, Trainer, apply_overrides, build_loss, build_model
 from nowwam.training.bundle import EncoderSpec, write_policy_bundle
 from nowwam.training.export import export_policy
@@ -221,7 +221,7 @@ def encoder_spec(args, backbone: str, chat_template: bool = False, pocket: dict 
     else:
         layers = (-2,)
     return EncoderSpec(backbone=backbone, image_size=args.image_size, vae=args.vae, text_encoder=args.text_encoder,
-                       text_hidden_layers=layers, tiny_text={"hidden_size": 16, "head_dim": 8, "max_length": 32},
+                       text_hidden_layers=layers, tiny_text={k: TINY_TEXT[k] for k in ("hidden_size", "head_dim", "max_length")},
                        use_chat_template=chat_template)
 
 

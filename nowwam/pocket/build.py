@@ -38,8 +38,10 @@ __all__ = ["PocketConfig", "TINY_TEXT", "BUILD_COMMAND", "build_pocket", "defaul
 
 _FORMAT = 1
 _META = "pocket.json"
-#: The frozen tiny text encoder the pocket DiT is conditioned on (the tutorial's tiny one).
-TINY_TEXT = {"hidden_size": 16, "head_dim": 8, "max_length": 32, "hidden_layers": (1, 2, 3), "seed": 0}
+#: The frozen tiny text encoder the pocket DiT is conditioned on (the tutorial's tiny one). A context of 48
+#: tokens keeps all 1,885 LIBERO / LIBERO-Plus prompts apart (the longest is 70 tokens; at 32, 49 of them were
+#: cut to the same prefix as another; tests/pocket/test_vocab.py).
+TINY_TEXT = {"hidden_size": 16, "head_dim": 8, "max_length": 48, "hidden_layers": (1, 2, 3), "seed": 0}
 #: The command that builds the stack at its default location.
 BUILD_COMMAND = "python tutorials/pretrain_pocket.py"
 #: Instructions shown in ``samples.png`` (one per suite when present).

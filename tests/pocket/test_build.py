@@ -55,7 +55,7 @@ def test_stack_loads_through_the_user_facing_from_pretrained_paths(tmp_path):
     assert torch.allclose(image_enc.encode(pixels), Flux2LatentEncoder(vae.eval()).encode(pixels), atol=1e-6)
     words = ["put the ketchup in the basket", "put the butter in the basket"]
     (a, ma), (b, mb) = loaded_text.encode(words), text_enc.encode(words)
-    assert torch.equal(ma, mb) and torch.allclose(a, b, atol=1e-6) and loaded_text.max_length == 32
+    assert torch.equal(ma, mb) and torch.allclose(a, b, atol=1e-6) and loaded_text.max_length == TINY_TEXT["max_length"]
     # what --pretrained builds (Flux2Backbone.from_pretrained, pipeline layout)
     model = build_model(ModelConfig(backbone="flux2", pretrained=str(folder), chunk_size=4, expert_width=32))
     for name, p in transformer.state_dict().items():
@@ -96,7 +96,7 @@ def test_train_libero_uses_the_stack_by_default_and_says_when_it_falls_back(tmp_
     assert meta is not None and args.pretrained == args.vae == args.text_encoder == str(folder)
     assert "adapting the pocket-pretrained" in capsys.readouterr().out
     spec = module.encoder_spec(args, "flux2", pocket=meta)
-    assert spec.text_hidden_layers == (1, 2, 3) and spec.text_max_length == 32
+    assert spec.text_hidden_layers == (1, 2, 3) and spec.text_max_length == TINY_TEXT["max_length"]
 
     # explicit weights, --no-pocket, or another resolution leave it alone
     for argv in (["--no-pocket"], ["--image-size", "64"], ["--vae", str(folder)]):

@@ -30,10 +30,12 @@ def test_no_libero_or_liberoplus_word_is_unknown(instructions):
 
 @needs_tasks
 def test_distinct_instructions_give_distinct_text_features(instructions):
-    tok = build_tiny_tokenizer()
-    enc = Qwen3TextEncoder.tiny(hidden_size=16, head_dim=8, max_length=80, cache=False)
-    longest = max(len(tok(enc.format_prompt(t))["input_ids"]) for t in instructions)
-    assert longest <= enc.max_length  # nothing truncated, so only the vocabulary can merge two prompts
+    # the encoder the pocket stack and the tutorial really use: its context length truncates the longest prompts,
+    # so both the vocabulary and the truncation could merge two of them
+    from nowwam.pocket.build import TINY_TEXT
+
+    enc = Qwen3TextEncoder.tiny(hidden_size=TINY_TEXT["hidden_size"], head_dim=TINY_TEXT["head_dim"],
+                                max_length=TINY_TEXT["max_length"], cache=False)
     embeds, _ = enc.encode(instructions)
     distinct = torch.unique(embeds.flatten(1), dim=0)
     assert len(distinct) == len(instructions)
