@@ -559,14 +559,15 @@ def _run_parallel(todo, policy_fn, runner_kwargs, num_workers, episode_timeout, 
                     dispatch(worker)
                     continue
                 elapsed = 0.0 if worker.started is None else now - worker.started
-                if not worker.process.is_alive() and not worker.ready:
+                alive = worker.process.is_alive()  # read once: a worker dying between two reads was a lost episode
+                if not alive and not worker.ready:
                     # died before building its policy (e.g. the factory could not be unpickled/imported)
                     raise WorkerStartupError(
                         f"an evaluation worker exited (code {worker.process.exitcode}) before it was ready; "
                         "no episode was run by it. Its traceback is on stderr above; check that policy_fn and "
                         "env_fn are importable, picklable callables."
                     )
-                if not worker.process.is_alive():
+                if not alive:
                     reason = f"worker process died (exit code {worker.process.exitcode}) during the episode"
                 elif episode_timeout is not None and worker.started is not None and elapsed > episode_timeout:
                     reason = f"episode exceeded episode_timeout={episode_timeout}s; worker killed"
