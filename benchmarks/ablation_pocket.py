@@ -154,13 +154,11 @@ def table(args, markdown: bool = False) -> str:
     head = ["cell", "seeds", "clean LIBERO", *[f"{c}" for c in PERTURBATIONS], "paper (LIBERO-Plus)"]
     rows = []
     for cell in cells():
-        k, n, seeds = _pooled(sorted((Path(args.out) / cell).glob("seed*/eval_summary.json")))
-        if not seeds:
+        summaries = [json.loads(p.read_text()) for p in sorted((Path(args.out) / cell).glob("seed*/eval_summary.json"))]
+        if not summaries:
             continue
-        per_seed = []
-        for summary in sorted((Path(args.out) / cell).glob("seed*/eval_summary.json")):
-            s = json.loads(summary.read_text())
-            per_seed.append(f"{s['successes']}/{s['episodes']}")
+        k, n, seeds = sum(s["successes"] for s in summaries), sum(s["episodes"] for s in summaries), len(summaries)
+        per_seed = [f"{s['successes']}/{s['episodes']}" for s in summaries]
         cols = [fmt(*_pooled(sorted((Path(args.out) / cell).glob(f"seed*/perturb_{c}/summary.json")))[:2])
                 for c in PERTURBATIONS]
         rows.append([cell, f"{seeds} ({', '.join(per_seed)})", fmt(k, n), *cols,

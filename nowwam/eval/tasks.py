@@ -104,6 +104,20 @@ def _check_suites(suites: Sequence[str], known: Iterable[str], benchmark: str) -
                              f"(suites: {', '.join(known)})")
 
 
+def _episode_ids(episodes: int | Iterable[int], count: int, why: str, indices_below: int | None = None) -> list[int]:
+    """``n`` -> ``0..n-1`` (``1 <= n <= count``), or the given indices checked (``>= 0``, ``< indices_below``)."""
+    if isinstance(episodes, int):
+        if not 1 <= episodes <= count:
+            raise ValueError(f"episodes must be in 1..{count} ({why}), got {episodes}")
+        return list(range(episodes))
+    ids = [int(e) for e in episodes]
+    bad = [e for e in ids if e < 0 or (indices_below is not None and e >= indices_below)]
+    if bad or not ids:
+        rule = "episode indices must be >= 0" if indices_below is None else f"init states must be in 0..{indices_below - 1}"
+        raise ValueError(f"{rule}, got {bad or 'none'}")
+    return ids
+
+
 def libero_tasks(
     suites: Sequence[str] = ("libero_spatial", "libero_object", "libero_goal", "libero_10"),
     *,
@@ -134,15 +148,8 @@ def libero_tasks(
     """
     suites = list(suites)
     _check_suites(suites, LIBERO_SUITES, "LIBERO")
-    if isinstance(episodes, int):
-        if not 1 <= episodes <= LIBERO_INIT_STATES:
-            raise ValueError(f"episodes must be in 1..{LIBERO_INIT_STATES} (LIBERO stores {LIBERO_INIT_STATES} init states per task), got {episodes}")
-        episode_ids = list(range(episodes))
-    else:
-        episode_ids = [int(e) for e in episodes]
-        bad = [e for e in episode_ids if not 0 <= e < LIBERO_INIT_STATES]
-        if bad or not episode_ids:
-            raise ValueError(f"init states must be in 0..{LIBERO_INIT_STATES - 1}, got {bad or 'none'}")
+    episode_ids = _episode_ids(episodes, LIBERO_INIT_STATES, f"LIBERO stores {LIBERO_INIT_STATES} init states per task",
+                               indices_below=LIBERO_INIT_STATES)
     out: list[EvalTask] = []
     for suite in suites:
         count = LIBERO_SUITES[suite]
@@ -223,14 +230,8 @@ def robocasa_tasks(
     names = list(ROBOCASA_TASKS if tasks is None else tasks)
     for name in names:
         resolve_task(name, strict=not str(name).startswith("gr1_unified/"))
-    if isinstance(episodes, int):
-        if not 1 <= episodes <= EPISODES:
-            raise ValueError(f"episodes must be in 1..{EPISODES} (the RoboCasa protocol runs {EPISODES} per task), got {episodes}")
-        episode_ids = list(range(episodes))
-    else:
-        episode_ids = [int(e) for e in episodes]
-        if not episode_ids or min(episode_ids) < 0:
-            raise ValueError(f"episode indices must be >= 0, got {episode_ids or 'none'}")
+    # any seed is an episode of RoboCasa, so explicit indices may go past the protocol's 50
+    episode_ids = _episode_ids(episodes, EPISODES, f"the RoboCasa protocol runs {EPISODES} per task")
     out = []
     for name in names:
         index = ROBOCASA_TASKS.index(name) if name in ROBOCASA_TASKS else -1
