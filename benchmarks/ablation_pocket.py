@@ -90,7 +90,7 @@ def run_cell(cell: str, seed: int, args, extra: list[str]) -> Path:
         return out
     cmd = [sys.executable, str(ROOT / "tutorials" / "train_libero.py"), "--out", str(out), "--cache", args.cache,
            "--suite", args.suite, "--tasks", *map(str, args.tasks), "--eval-episodes", str(args.episodes),
-           *BACKBONES[backbone], f"train.seed={seed}", *OBJECTIVES[objective], *extra]
+           *(["--demos", str(args.demos)] if args.demos is not None else []), *BACKBONES[backbone], f"train.seed={seed}", *OBJECTIVES[objective], *extra]
     print("[ablation] " + " ".join(cmd), flush=True)
     if not args.dry_run:
         t0 = time.perf_counter()
@@ -135,6 +135,35 @@ def perturb_cell(run: Path, category: str, args) -> Path | None:
     return folder
 
 
+def check_study_settings(args, extra: list[str]) -> None:
+    """Record what every run of ``--out`` shares; refuse to mix runs made with other settings.
+
+    Finished runs are skipped by name (cell and seed), so rerunning into the same
+    folder with, say, other ``--demos`` or overrides would silently pool
+    incomparable runs in one table. ``study.json`` holds the settings of the first
+    call; a later call with different ones stops and names the difference.
+    """
+    settings = {"suite": args.suite, "tasks": list(args.tasks), "episodes": args.episodes, "demos": args.demos,
+                "overrides": sorted(extra)}
+    path = Path(args.out) / "study.json"
+    if path.exists():
+        try:
+            recorded = json.loads(path.read_text())
+        except (OSError, ValueError) as exc:
+            raise SystemExit(f"{path} is unreadable ({exc}); fix or remove it") from exc
+        diff = {k: (recorded.get(k), v) for k, v in settings.items() if recorded.get(k) != v}
+        if diff:
+            detail = ", ".join(f"{k}: {old!r} there, {new!r} now" for k, (old, new) in diff.items())
+            raise SystemExit(f"{args.out} holds runs made with other settings ({detail}); "
+                             "use another --out for these")
+        return
+    if not args.dry_run:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        tmp = path.with_suffix(".json.tmp")
+        tmp.write_text(json.dumps(settings, indent=2))
+        tmp.replace(path)
+
+
 def _pooled(paths) -> tuple[int, int, int]:
     k = n = runs = 0
     for path in paths:
@@ -177,6 +206,8 @@ def main(argv=None) -> int:
     p.add_argument("--seeds", type=int, nargs="+", default=[0, 1])
     p.add_argument("--suite", default="libero_object")
     p.add_argument("--tasks", type=int, nargs="+", default=[0])
+    p.add_argument("--demos", type=int, default=None,
+                   help="scripted demonstrations per task (default: the tutorial's)")
     p.add_argument("--episodes", type=int, default=20, help="evaluation episodes per task and run "
                    "(init states 0..N-1, never used by the demonstrations)")
     p.add_argument("--perturb", nargs="*", default=[], choices=sorted(PERTURBATIONS),
@@ -195,6 +226,7 @@ def main(argv=None) -> int:
     if bad:
         p.error(f"unknown arguments {bad} (config overrides look like section.field=value)")
     if not args.table:
+        check_study_settings(args, extra)
         for cell in args.cells:
             for seed in args.seeds:
                 run = run_cell(cell, seed, args, extra)

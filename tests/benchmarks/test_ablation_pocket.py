@@ -69,3 +69,30 @@ def test_bad_arguments_are_refused(tmp_path, argv, message, capsys):
     with pytest.raises(SystemExit):
         study.main(["--dry-run", "--out", str(tmp_path), *argv])
     assert message in capsys.readouterr().err
+
+
+def test_demos_and_overrides_reach_the_tutorial(tmp_path, capsys):
+    study.main(["--dry-run", "--out", str(tmp_path), "--demos", "24", "optim.schedule=cosine",
+                "--cells", "pocket-current", "--seeds", "3"])
+    line = next(x for x in capsys.readouterr().out.splitlines() if "train_libero.py" in x)
+    assert "--demos 24" in line and "train.seed=3" in line and line.endswith("optim.schedule=cosine")
+
+
+def test_a_folder_of_runs_made_with_other_settings_is_refused(tmp_path, capsys):
+    (tmp_path / "study.json").write_text(json.dumps({"suite": "libero_object", "tasks": [0], "episodes": 20,
+                                                     "demos": None, "overrides": []}))
+    study.main(["--dry-run", "--out", str(tmp_path), "--cells", "pocket-current", "--seeds", "0"])  # same: accepted
+    with pytest.raises(SystemExit, match=r"other settings \(demos: None there, 24 now"):
+        study.main(["--dry-run", "--out", str(tmp_path), "--demos", "24", "--cells", "pocket-current"])
+    (tmp_path / "study.json").write_text("{not json")
+    with pytest.raises(SystemExit, match="unreadable"):
+        study.main(["--dry-run", "--out", str(tmp_path), "--cells", "pocket-current"])
+
+
+def test_the_first_real_call_records_its_settings(tmp_path):
+    args = type("A", (), {"suite": "libero_object", "tasks": [1], "episodes": 20, "demos": 24, "out": str(tmp_path),
+                          "dry_run": False})()
+    study.check_study_settings(args, ["loss.lambda_vis=0.05"])
+    assert json.loads((tmp_path / "study.json").read_text()) == {
+        "suite": "libero_object", "tasks": [1], "episodes": 20, "demos": 24, "overrides": ["loss.lambda_vis=0.05"]}
+    study.check_study_settings(args, ["loss.lambda_vis=0.05"])  # the same settings again: fine
