@@ -19,8 +19,10 @@ downloaded offline, so this builds a pocket-sized one from LIBERO renders:
 
     python tutorials/train_libero.py --pretrained DIR --vae DIR --text-encoder DIR
 
-The training stages stop at wall-clock budgets (``--vae-minutes 9``,
-``--dit-minutes 6``); rendering (70 tasks x 24 two-camera frames by default) is
+The training stages stop at a step budget (``--vae-steps 2500``,
+``--dit-steps 4000``) or at a wall-clock cap (``--vae-minutes 14``,
+``--dit-minutes 10``), whichever comes first; the script warns when the cap cut a
+stage short (a slow or busy machine gives a weaker stack). Rendering (70 tasks x 24 two-camera frames by default) is
 fixed-size and is the part that grows on a busy machine -- shrink it with
 ``--libero90-stride``, ``--episodes-per-task`` or ``--frames-per-episode``. Every
 finished stage (and every rendered task) is cached and reused on the next run.
@@ -71,12 +73,14 @@ def parse_args(argv=None) -> argparse.Namespace:
     d.add_argument("--image-size", type=_positive(int), default=64, help="camera side (the tutorial's default)")
     d.add_argument("--workers", type=int, default=2, help="simulator processes (0: in this process)")
     t = p.add_argument_group("training budgets")
-    t.add_argument("--vae-minutes", type=float, default=9.0)
-    t.add_argument("--vae-steps", type=_positive(int), help="stop the VAE after this many steps (also)")
-    t.add_argument("--dit-minutes", type=float, default=6.0)
-    t.add_argument("--dit-steps", type=_positive(int), help="stop the DiT after this many steps (also)")
-    t.add_argument("--threads", type=_positive(int), default=1,
-                   help="torch CPU threads (1: on a shared 2-core machine two threads were ~10x slower per step)")
+    t.add_argument("--vae-steps", type=_positive(int), default=VAEConfig.max_steps, help="VAE step budget")
+    t.add_argument("--vae-minutes", type=float, default=VAEConfig.minutes,
+                   help="VAE wall-clock cap (0: none); the stage stops at whichever comes first")
+    t.add_argument("--dit-steps", type=_positive(int), default=T2IConfig.max_steps, help="DiT step budget")
+    t.add_argument("--dit-minutes", type=float, default=T2IConfig.minutes, help="DiT wall-clock cap (0: none)")
+    t.add_argument("--threads", type=_positive(int), default=None,
+                   help="torch CPU threads (default: torch's, all cores); on a machine shared with other jobs use 1 "
+                        "(two threads per job on 2 shared cores were ~10x slower per step)")
     t.add_argument("--seed", type=int, default=0)
     p.add_argument("--quiet", action="store_true", help="no progress bars")
     args = p.parse_args(argv)
@@ -104,7 +108,8 @@ def make_config(args: argparse.Namespace) -> PocketConfig:
 
 def main(argv=None) -> int:
     args = parse_args(argv)
-    torch.set_num_threads(args.threads)
+    if args.threads:
+        torch.set_num_threads(args.threads)
     cfg = make_config(args)
     t0 = time.perf_counter()
     out = build_pocket(cfg, args.cache, out=args.out, workers=args.workers, progress=not args.quiet)

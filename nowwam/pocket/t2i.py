@@ -33,8 +33,8 @@ class T2IConfig:
             transformer size (the tutorial's ``cpu_default`` backbone).
         batch_size: latents per step.
         lr: AdamW learning rate (cosine decay to 10 % over the budget).
-        minutes: wall-clock training budget.
-        max_steps: optional step cap (tests).
+        minutes: wall-clock cap (0: none).
+        max_steps: step budget; training stops at whichever comes first.
         eval_every: steps between held-out evaluations; the weights with the
             best held-out loss are kept.
         sample_steps: Euler steps of :func:`sample_latents`.
@@ -47,15 +47,17 @@ class T2IConfig:
     num_single_layers: int = 2
     batch_size: int = 64
     lr: float = 1e-3
-    minutes: float = 6.0
-    max_steps: int | None = None
+    minutes: float = 10.0
+    max_steps: int | None = 4000
     eval_every: int = 100
     sample_steps: int = 30
     seed: int = 0
 
     def __post_init__(self) -> None:
+        if self.max_steps is not None and self.max_steps <= 0:
+            raise ValueError(f"T2IConfig.max_steps must be positive or None (no step budget), got {self.max_steps}")
         if self.minutes <= 0 and not self.max_steps:
-            raise ValueError("T2IConfig: give a positive time budget (minutes) or max_steps")
+            raise ValueError("T2IConfig: give a step budget (max_steps) or a positive wall-clock cap (minutes)")
         if self.attention_head_dim != sum(TINY_FLUX2_CONFIG["axes_dims_rope"]):
             raise ValueError(f"T2IConfig.attention_head_dim must equal the RoPE size "
                              f"{sum(TINY_FLUX2_CONFIG['axes_dims_rope'])}, got {self.attention_head_dim}")

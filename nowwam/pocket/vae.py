@@ -35,8 +35,8 @@ class VAEConfig:
         batch_size: crops per step.
         lr: Adam learning rate (cosine decay to 10 % over the budget).
         kl_weight: weight of the per-element KL term.
-        minutes: wall-clock training budget.
-        max_steps: optional step cap (tests); training stops at whichever comes first.
+        minutes: wall-clock cap (0: none).
+        max_steps: step budget; training stops at whichever comes first.
         seed: initialisation and crop seed.
     """
 
@@ -48,13 +48,15 @@ class VAEConfig:
     batch_size: int = 32
     lr: float = 1e-3
     kl_weight: float = 1e-4
-    minutes: float = 9.0
-    max_steps: int | None = None
+    minutes: float = 14.0
+    max_steps: int | None = 2500
     seed: int = 0
 
     def __post_init__(self) -> None:
+        if self.max_steps is not None and self.max_steps <= 0:
+            raise ValueError(f"VAEConfig.max_steps must be positive or None (no step budget), got {self.max_steps}")
         if self.minutes <= 0 and not self.max_steps:
-            raise ValueError("VAEConfig: give a positive time budget (minutes) or max_steps")
+            raise ValueError("VAEConfig: give a step budget (max_steps) or a positive wall-clock cap (minutes)")
         if self.crop % 16:
             raise ValueError(f"VAEConfig.crop must be a multiple of 16, got {self.crop}")
         if any(c % self.norm_num_groups for c in self.block_out_channels):

@@ -58,6 +58,16 @@ def test_render_two_tasks_then_build_a_tiny_stack(tmp_path):
     meta = read_pocket_meta(stack)
     assert meta["frames"] == 6 and meta["vae"]["steps"] == 3 and meta["dit"]["steps"] == 3
     assert (stack / "samples.png").exists() and (stack / "reconstructions.png").exists()
+    assert not any("warning" in line for line in logs)  # both stages ran their full step budgets
     logs.clear()
     build_pocket(cfg, tmp_path / "cache", out=tmp_path / "stack", progress=False, log=logs.append)
     assert any("up to date" in line for line in logs)
+
+    # a wall-clock cap that ends the DiT before its step budget: the build says the stack is weaker
+    short = PocketConfig(render=render, vae=cfg.vae, t2i=T2IConfig(minutes=1e-7, max_steps=1000, batch_size=4,
+                                                                   eval_every=1, sample_steps=2), held_out=0.5)
+    logs.clear()
+    build_pocket(short, tmp_path / "cache", out=tmp_path / "short", progress=False, log=logs.append)
+    assert any("reusing the VAE" in line for line in logs)
+    warning = next(line for line in logs if "warning" in line)
+    assert "DiT stopped at its" in warning and "of 1000 steps" in warning and "--dit-minutes" in warning

@@ -1,4 +1,5 @@
 """Pocket DiT: rectified-flow text-to-image training lowers the held-out loss."""
+import pytest
 import torch
 
 from nowwam.modules.backbones import Flux2Backbone
@@ -21,3 +22,10 @@ def test_training_lowers_held_out_flow_loss_and_samples():
     assert report["held_out_loss_best"] < 0.8 * report["held_out_loss_initial"]
     z = sample_latents(backbone, text, mask, (8, 2, 4), steps=4, generator=g)
     assert z.shape == (3, 8, 2, 4) and torch.isfinite(z).all()
+
+
+@pytest.mark.parametrize("bad", [dict(minutes=0, max_steps=None), dict(max_steps=-1), dict(attention_head_dim=8)])
+def test_bad_config_is_refused(bad):
+    with pytest.raises(ValueError, match="T2IConfig"):
+        T2IConfig(**bad)
+

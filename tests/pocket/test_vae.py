@@ -57,7 +57,8 @@ def test_psnr_and_reconstruction_png(tmp_path):
     assert Image.open(tmp_path / "rec.png").size == (2 * 128, 2 * 64)  # 2x upscaled [frame | reconstruction] x 2
 
 
-@pytest.mark.parametrize("bad", [dict(crop=20), dict(minutes=0), dict(norm_num_groups=7)])
+@pytest.mark.parametrize("bad", [dict(crop=20), dict(minutes=0, max_steps=None), dict(max_steps=0),
+                                 dict(norm_num_groups=7)])
 def test_bad_config_is_refused(bad):
     with pytest.raises(ValueError):
         VAEConfig(**bad)
