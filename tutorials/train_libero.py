@@ -7,7 +7,7 @@ With no arguments this runs the *embedded default*, offline, on a CPU:
 2. they are read back as a LeRobot dataset into a memory-mapped replay buffer,
 3. VAE latents and text features are precomputed once (cached, verified) with
    the pocket-pretrained FLUX.2-shaped stack when it is built
-   (``python tutorials/pretrain_pocket.py``, ~25 min), else with tiny *random*
+   (``python tutorials/pretrain_pocket.py``, ~35 min), else with tiny *random*
    encoders (the script says which),
 4. a tiny FLUX.2-shaped NowWAM is trained (current-frame denoising + action
    regression, EMA), adapting the pocket DiT when it is there,
