@@ -151,6 +151,8 @@ def check_study_settings(args, extra: list[str]) -> None:
             recorded = json.loads(path.read_text())
         except (OSError, ValueError) as exc:
             raise SystemExit(f"{path} is unreadable ({exc}); fix or remove it") from exc
+        if not isinstance(recorded, dict):
+            raise SystemExit(f"{path} is unreadable (a JSON {type(recorded).__name__}, not an object); fix or remove it")
         diff = {k: (recorded.get(k), v) for k, v in settings.items() if recorded.get(k) != v}
         if diff:
             detail = ", ".join(f"{k}: {old!r} there, {new!r} now" for k, (old, new) in diff.items())

@@ -84,9 +84,10 @@ def test_a_folder_of_runs_made_with_other_settings_is_refused(tmp_path, capsys):
     study.main(["--dry-run", "--out", str(tmp_path), "--cells", "pocket-current", "--seeds", "0"])  # same: accepted
     with pytest.raises(SystemExit, match=r"other settings \(demos: None there, 24 now"):
         study.main(["--dry-run", "--out", str(tmp_path), "--demos", "24", "--cells", "pocket-current"])
-    (tmp_path / "study.json").write_text("{not json")
-    with pytest.raises(SystemExit, match="unreadable"):
-        study.main(["--dry-run", "--out", str(tmp_path), "--cells", "pocket-current"])
+    for bad in ("{not json", "[1, 2]"):
+        (tmp_path / "study.json").write_text(bad)
+        with pytest.raises(SystemExit, match="unreadable"):
+            study.main(["--dry-run", "--out", str(tmp_path), "--cells", "pocket-current"])
 
 
 def test_the_first_real_call_records_its_settings(tmp_path):
