@@ -90,7 +90,8 @@ def run_cell(cell: str, seed: int, args, extra: list[str]) -> Path:
         return out
     cmd = [sys.executable, str(ROOT / "tutorials" / "train_libero.py"), "--out", str(out), "--cache", args.cache,
            "--suite", args.suite, "--tasks", *map(str, args.tasks), "--eval-episodes", str(args.episodes),
-           *(["--demos", str(args.demos)] if args.demos is not None else []), *BACKBONES[backbone], f"train.seed={seed}", *OBJECTIVES[objective], *extra]
+           *(["--demos", str(args.demos)] if args.demos is not None else []),
+           *BACKBONES[backbone], f"train.seed={seed}", *OBJECTIVES[objective], *extra]
     print("[ablation] " + " ".join(cmd), flush=True)
     if not args.dry_run:
         t0 = time.perf_counter()

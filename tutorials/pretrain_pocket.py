@@ -22,8 +22,8 @@ downloaded offline, so this builds a pocket-sized one from LIBERO renders:
 The training stages stop at a step budget (``--vae-steps 2500``,
 ``--dit-steps 4000``) or at a wall-clock cap (``--vae-minutes 14``,
 ``--dit-minutes 10``), whichever comes first; the script warns when the cap cut a
-stage short (a slow or busy machine gives a weaker stack). Rendering (70 tasks x 24 two-camera frames by default) is
-fixed-size and is the part that grows on a busy machine -- shrink it with
+stage short (a slow or busy machine gives a weaker stack). Rendering (70 tasks x
+24 two-camera frames by default) is fixed-size and is the part that grows on a busy machine -- shrink it with
 ``--libero90-stride``, ``--episodes-per-task`` or ``--frames-per-episode``. Every
 finished stage (and every rendered task) is cached and reused on the next run.
 """
@@ -84,10 +84,6 @@ def parse_args(argv=None) -> argparse.Namespace:
     t.add_argument("--seed", type=int, default=0)
     p.add_argument("--quiet", action="store_true", help="no progress bars")
     args = p.parse_args(argv)
-    if args.vae_minutes <= 0 and args.vae_steps is None:
-        p.error("--vae-minutes must be > 0 unless --vae-steps is given")
-    if args.dit_minutes <= 0 and args.dit_steps is None:
-        p.error("--dit-minutes must be > 0 unless --dit-steps is given")
     if args.image_size % 16:
         p.error(f"--image-size must be a multiple of 16, got {args.image_size}")
     return args

@@ -126,11 +126,12 @@ def _text_encoder():
     return Qwen3TextEncoder.tiny(hidden_layers=tuple(kw.pop("hidden_layers")), **kw)
 
 
-def _warn_if_cut_short(stage: str, steps: int, max_steps: int | None, minutes: float, flag: str, log) -> None:
+def _warn_if_cut_short(stage: str, steps: int, budget: VAEConfig | T2IConfig, flag: str, log) -> None:
     # the wall-clock cap only bounds a slow machine's wait; hitting it means a weaker stack than the step
-    # budget was chosen for (the study in docs/ablation.md used the full budgets), so say so
-    if max_steps and steps < max_steps:
-        log(f"[pocket] warning: the {stage} stopped at its {minutes:g}-minute cap after {steps} of {max_steps} "
+    # budget was chosen for, so say so
+    if budget.max_steps and steps < budget.max_steps:
+        log(f"[pocket] warning: the {stage} stopped at its {budget.minutes:g}-minute cap after {steps} of "
+            f"{budget.max_steps} "
             f"steps (a slow or busy machine); the stack is weaker than the default one. Rerun with a larger "
             f"{flag} for the full budget (the stages before it are reused).")
 
@@ -162,7 +163,7 @@ def _vae_stage(cfg: PocketConfig, frames: PocketFrames, folder: Path, log, progr
     log(f"[pocket] VAE: held-out PSNR {report['psnr_held_out']:.2f} dB after {report['steps']} steps "
         f"({report['seconds']:.0f} s); random init {report['psnr_initial']:.2f} dB, mean image "
         f"{report['psnr_mean_image']:.2f} dB")
-    _warn_if_cut_short("VAE", report["steps"], cfg.vae.max_steps, cfg.vae.minutes, "--vae-minutes", log)
+    _warn_if_cut_short("VAE", report["steps"], cfg.vae, "--vae-minutes", log)
     return vae, report
 
 
@@ -229,7 +230,7 @@ def _dit_stage(cfg: PocketConfig, frames: PocketFrames, vae, text_enc, folder: P
     _write_json(report_path, report)
     log(f"[pocket] DiT: held-out flow loss {report['held_out_loss_initial']:.4f} -> {report['held_out_loss_best']:.4f} "
         f"(best at step {report['best_step']} of {report['steps']}, {report['seconds']:.0f} s)")
-    _warn_if_cut_short("DiT", report["steps"], cfg.t2i.max_steps, cfg.t2i.minutes, "--dit-minutes", log)
+    _warn_if_cut_short("DiT", report["steps"], cfg.t2i, "--dit-minutes", log)
     return transformer, report
 
 
