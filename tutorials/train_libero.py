@@ -61,7 +61,7 @@ from nowwam.data import (
 )
 from nowwam.data.normalize import NORMALIZER_RULES, NORMALIZER_STATISTIC
 from nowwam.data.cache import GatherFromTable, frame_pixels
-from nowwam.data.file_lock import exclusive
+from nowwam.folder_lock import exclusive
 from nowwam.keys import (
     ACTION_CHUNK_KEY,
     ACTION_DIM_MASK_KEY,

@@ -35,7 +35,7 @@ from tensordict import TensorDict, TensorDictBase
 from tensordict.utils import NestedKey
 from torchrl.envs.transforms import Transform
 
-from nowwam.data.file_lock import exclusive
+from nowwam.folder_lock import exclusive
 from nowwam.data.dataset import memmap_file_sizes, verify_memmap
 from nowwam.keys import IMAGE_KEY, LATENT_KEY, WRIST_IMAGE_KEY
 

@@ -27,7 +27,7 @@ from typing import Any
 
 import torch
 
-from nowwam.data.file_lock import exclusive
+from nowwam.folder_lock import exclusive
 from nowwam.data.dataset import (
     FrameDataset,
     SOURCE_KEY,

@@ -5,7 +5,7 @@ import time
 import torch
 
 from nowwam.data import build_cache
-from nowwam.data.file_lock import exclusive
+from nowwam.folder_lock import exclusive
 
 
 def _slow_encode(x):

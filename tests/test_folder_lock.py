@@ -1,0 +1,62 @@
+"""FolderLock: a second process is refused by name, a dead holder's lock is taken over, links are refused."""
+import json
+import os
+import subprocess
+import sys
+import textwrap
+
+import pytest
+
+from nowwam.folder_lock import FolderBusyError, FolderLock
+
+
+def _hold(lock_file, seconds):
+    code = textwrap.dedent(f"""
+        import sys, time
+        from nowwam.folder_lock import FolderLock
+        lock = FolderLock({str(lock_file)!r}, "run folder").acquire()
+        print("held", flush=True)
+        time.sleep({seconds})
+    """)
+    proc = subprocess.Popen([sys.executable, "-c", code], stdout=subprocess.PIPE, text=True)
+    assert proc.stdout.readline().strip() == "held"
+    return proc
+
+
+def test_a_second_process_is_refused_with_the_holders_pid(tmp_path):
+    proc = _hold(tmp_path / ".lock", 30)
+    try:
+        with pytest.raises(FolderBusyError, match=rf"in use by pid {proc.pid} on "):
+            FolderLock(tmp_path / ".lock", "run folder").acquire()
+    finally:
+        proc.kill()
+        proc.wait()
+
+
+def test_the_lock_of_a_killed_process_is_taken_over(tmp_path, caplog):
+    proc = _hold(tmp_path / ".lock", 30)
+    proc.kill()
+    proc.wait()
+    assert json.loads((tmp_path / ".lock").read_text())["pid"] == proc.pid  # the stale record is still there
+    with caplog.at_level("INFO", logger="nowwam.folder_lock"):
+        with FolderLock(tmp_path / ".lock", "run folder") as lock:
+            assert lock.holder()["pid"] == os.getpid()
+    assert f"from pid {proc.pid}, which died" in caplog.text
+
+
+def test_a_symlink_at_the_lock_name_is_refused_not_truncated(tmp_path):
+    victim = tmp_path / "victim.txt"
+    victim.write_text("precious")
+    run = tmp_path / "run"
+    run.mkdir()
+    (run / ".lock").symlink_to(victim)
+    with pytest.raises(FolderBusyError, match="symlink"):
+        FolderLock(run / ".lock").acquire()
+    assert victim.read_text() == "precious"
+
+
+def test_release_lets_the_next_holder_in(tmp_path):
+    first = FolderLock(tmp_path / ".lock").acquire()
+    first.release()
+    with FolderLock(tmp_path / ".lock") as second:
+        assert second.held
