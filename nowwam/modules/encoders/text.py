@@ -198,6 +198,29 @@ class Qwen3TextEncoder(nn.Module):
         # instruction -> embeddings of its valid tokens only [n, D]; padding is rebuilt on read.
         self._cache: dict[str, Tensor] = {}
 
+    # -- pickling -----------------------------------------------------------
+    # A policy sent to a spawned worker (MultiSyncCollector, a `spawn` pool) is pickled. transformers
+    # installs its hidden-state capturing hooks as local closures on the first forward, which pickle
+    # cannot serialise; so the language model travels as (class, config, weights) and is rebuilt on
+    # arrival, hooks re-installed lazily by transformers as on any fresh model.
+    def __getstate__(self) -> dict[str, Any]:
+        state = self.__dict__.copy()
+        modules = dict(state["_modules"])
+        model = modules.pop("model")
+        state["_modules"] = modules
+        state["_language_model"] = (type(model), model.config, model.state_dict(), model.dtype, model.training)
+        return state
+
+    def __setstate__(self, state: dict[str, Any]) -> None:
+        cls, config, weights, dtype, training = state.pop("_language_model")
+        self.__dict__.update(state)
+        model = cls(config).to(dtype)
+        # assign: the tensors arrive as pickled (a collector may ship them on the meta device and
+        # send the weights afterwards); copying would fail on meta and double the memory otherwise.
+        model.load_state_dict(weights, assign=True)
+        model.train(training)
+        self._modules["model"] = model
+
     # -- shape contract -----------------------------------------------------
     @property
     def hidden_size(self) -> int:
