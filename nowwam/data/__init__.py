@@ -21,10 +21,9 @@ from nowwam.data.dataset import (
     DatasetMismatchError,
     FrameDataset,
     TaskToInstruction,
-    build_frame_dataset,
-    files_fingerprint,
-    remove_conversion,
 )
+from nowwam.data.fingerprint import files_fingerprint
+from nowwam.data.frame_writer import build_frame_dataset, remove_conversion
 from nowwam.data.gripper import GRIPPER_CONVENTIONS, GripperToEnv, gripper_to_env, infer_gripper_convention
 from nowwam.data.layouts import LAYOUTS, LEROBOT_LAYOUT, PHYSICAL_INTELLIGENCE_LAYOUT, parse_key_map
 from nowwam.data.lerobot import LIBERO_LEROBOT_KEY_MAP, LeRobotFormatError, LeRobotWriter, load_lerobot, read_lerobot_episode

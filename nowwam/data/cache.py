@@ -36,7 +36,7 @@ from tensordict.utils import NestedKey
 from torchrl.envs.transforms import Transform
 
 from nowwam.folder_lock import exclusive
-from nowwam.data.dataset import memmap_file_sizes, verify_memmap
+from nowwam.data.memmap_storage import memmap_file_sizes, verify_memmap
 from nowwam.keys import IMAGE_KEY, LATENT_KEY, WRIST_IMAGE_KEY
 
 __all__ = ["CacheKey", "CacheMismatchError", "LatentCache", "build_cache", "frame_pixels", "GatherFromTable"]

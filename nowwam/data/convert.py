@@ -28,13 +28,9 @@ from typing import Any
 import torch
 
 from nowwam.folder_lock import exclusive
-from nowwam.data.dataset import (
-    FrameDataset,
-    SOURCE_KEY,
-    build_frame_dataset,
-    files_fingerprint,
-    remove_conversion,
-)
+from nowwam.data.dataset import SOURCE_KEY, FrameDataset
+from nowwam.data.fingerprint import files_fingerprint
+from nowwam.data.frame_writer import build_frame_dataset, remove_conversion
 from nowwam.data.gripper import check_gripper_convention, convert_gripper, infer_gripper_convention
 from nowwam.keys import ACTION_KEY
 
@@ -106,17 +102,17 @@ def convert_sources(
     """Convert ``plans`` into one memory-mapped dataset at ``out_dir`` (once).
 
     A second call with the same source files (see
-    :func:`~nowwam.data.dataset.files_fingerprint` for exactly what is
+    :func:`~nowwam.data.fingerprint.files_fingerprint` for exactly what is
     checked) and options reopens ``out_dir``; a different source or options
     raise :class:`~nowwam.data.DatasetMismatchError` unless ``overwrite``
     (which deletes only the conversion, see
-    :func:`~nowwam.data.dataset.remove_conversion`).
+    :func:`~nowwam.data.frame_writer.remove_conversion`).
 
     Args:
         plans: the sources, from the readers.
         out_dir: destination folder.
         chunk_size / pad / pad_action_dim: see
-            :func:`~nowwam.data.dataset.build_frame_dataset`.
+            :func:`~nowwam.data.frame_writer.build_frame_dataset`.
         gripper_index: position of the gripper in each source's action
             (before ``pad_action_dim``).
         overwrite: replace a conversion of other sources / options.

@@ -307,7 +307,7 @@ def load_lerobot(
 
     The conversion runs once: a second call with the same source files and
     options reopens ``out_dir`` without reading the source again (see
-    :func:`~nowwam.data.dataset.files_fingerprint` for exactly what is
+    :func:`~nowwam.data.fingerprint.files_fingerprint` for exactly what is
     checked). Several datasets at once: :func:`nowwam.data.load_datasets`.
 
     Args:
@@ -319,7 +319,7 @@ def load_lerobot(
         episodes: subset of ``episode_index`` values (default: all); each
             episode keeps its index as ``"source_episode"``.
         chunk_size / pad / pad_action_dim: see
-            :func:`~nowwam.data.dataset.build_frame_dataset`.
+            :func:`~nowwam.data.frame_writer.build_frame_dataset`.
         gripper: the gripper convention (``"pm1"``, ``"unit"``, ``"auto"`` to
             infer it, see :mod:`nowwam.data.gripper`); ``None`` records none.
         overwrite: replace a conversion of another source / other options

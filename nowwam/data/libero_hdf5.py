@@ -283,7 +283,7 @@ def load_libero_hdf5(
         rotate_180: rotate camera frames by 180 degrees (see module docs).
         max_demos_per_file: keep only the first demos of each file.
         chunk_size / pad / pad_action_dim: see
-            :func:`~nowwam.data.dataset.build_frame_dataset`.
+            :func:`~nowwam.data.frame_writer.build_frame_dataset`.
         gripper: the gripper convention (``"pm1"``, ``"unit"``, ``"auto"``,
             see :mod:`nowwam.data.gripper`); ``None`` records none.
         overwrite: replace a conversion of another source / other options

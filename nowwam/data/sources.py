@@ -185,7 +185,7 @@ def load_datasets(
         key_map / gripper / rotate_180: see :func:`resolve_sources`.
         gripper_index: the gripper's position in the action (before padding).
         chunk_size / pad / pad_action_dim: see
-            :func:`~nowwam.data.dataset.build_frame_dataset`.
+            :func:`~nowwam.data.frame_writer.build_frame_dataset`.
         overwrite: replace a conversion of other sources / options.
         progress: tqdm bar.
 

@@ -19,7 +19,7 @@ from PIL import Image
 
 from data_helpers import make_demo, make_episode, write_lerobot, write_libero_hdf5
 from nowwam.data import DatasetMismatchError, LeRobotFormatError, files_fingerprint, load_lerobot, load_libero_hdf5
-from nowwam.data.dataset import _EDGE_BLOCK, _SAMPLE_BLOCK, _SAMPLES
+from nowwam.data.fingerprint import _EDGE_BLOCK, _SAMPLE_BLOCK, _SAMPLES
 from nowwam.keys import ACTION_KEY, IMAGE_KEY, STATE_KEY, WRIST_IMAGE_KEY
 
 

@@ -1,0 +1,288 @@
+"""Writing episodes into a converted :class:`~nowwam.data.FrameDataset` folder.
+
+:func:`build_frame_dataset` turns each episode's arrays into the frame layout
+described in :mod:`nowwam.data.dataset` (chunks, masks, bookkeeping keys),
+writes them into one pre-allocated memory-mapped TensorDict and records the
+task table, the per-key statistics and the sizes of the data files in the JSON
+sidecar; :func:`remove_conversion` deletes such a folder's conversion and
+nothing else.
+"""
+from __future__ import annotations
+
+import json
+import os
+import shutil
+from collections.abc import Iterable, Mapping, Sequence
+from pathlib import Path
+from typing import Any
+
+import torch
+from tensordict import TensorDict, TensorDictBase
+from tensordict.utils import NestedKey
+
+from nowwam.data.chunking import action_chunks
+from nowwam.data.dataset import (
+    _DATA_DIR,
+    _FORMAT_VERSION,
+    _META_NAME,
+    DONE_KEY,
+    EPISODE_KEY,
+    FRAME_KEY,
+    SOURCE_EPISODE_KEY,
+    SOURCE_KEY,
+    TASK_INDEX_KEY,
+    FrameDataset,
+)
+from nowwam.data.memmap_storage import _str_to_key, key_to_str, memmap_file_sizes
+from nowwam.keys import ACTION_CHUNK_KEY, ACTION_DIM_MASK_KEY, ACTION_IS_PAD_KEY, ACTION_KEY
+
+__all__ = ["build_frame_dataset", "remove_conversion"]
+
+
+def remove_conversion(out_dir: str | os.PathLike) -> None:
+    """Delete a conversion written by :func:`build_frame_dataset`, and nothing else.
+
+    Removes only ``frames/``, an interrupted ``frames.tmp/`` and the
+    ``nowwam_dataset.json`` sidecar, so an ``out_dir`` that also holds other
+    files (a cache, a user's notes) keeps them.
+
+    Examples:
+        >>> import tempfile, pathlib
+        >>> d = pathlib.Path(tempfile.mkdtemp())
+        >>> _ = (d / "notes.txt").write_text("keep me"); (d / "frames").mkdir()
+        >>> remove_conversion(d)
+        >>> sorted(p.name for p in d.iterdir())
+        ['notes.txt']
+    """
+    out_dir = Path(out_dir)
+    for name in (_DATA_DIR, f"{_DATA_DIR}.tmp"):
+        if (out_dir / name).is_dir():
+            shutil.rmtree(out_dir / name)
+    for name in (_META_NAME, _META_NAME + ".tmp"):
+        if (out_dir / name).exists():
+            (out_dir / name).unlink()
+
+
+
+def _running_stats(x: torch.Tensor) -> dict[str, torch.Tensor]:
+    x = x.reshape(x.shape[0], -1).double()
+    return {"min": x.min(0).values, "max": x.max(0).values, "sum": x.sum(0), "sumsq": (x * x).sum(0), "count": torch.tensor(x.shape[0])}
+
+
+def _merge_stats(a: dict | None, b: dict) -> dict:
+    if a is None:
+        return b
+    return {
+        "min": torch.minimum(a["min"], b["min"]),
+        "max": torch.maximum(a["max"], b["max"]),
+        "sum": a["sum"] + b["sum"],
+        "sumsq": a["sumsq"] + b["sumsq"],
+        "count": a["count"] + b["count"],
+    }
+
+
+def _finish_stats(s: dict) -> dict[str, list[float]]:
+    n = float(s["count"])
+    mean = s["sum"] / n
+    var = (s["sumsq"] / n - mean * mean).clamp_min(0.0)
+    return {"min": s["min"].tolist(), "max": s["max"].tolist(), "mean": mean.tolist(), "std": var.sqrt().tolist(), "count": int(n)}
+
+
+def _episode_frames(
+    episode: Mapping[NestedKey, torch.Tensor],
+    *,
+    episode_index: int,
+    task_index: int,
+    name: str,
+    source_index: int = 0,
+    source_episode: int | None = None,
+    chunk_size: int | None,
+    pad: str,
+    pad_action_dim: int | None,
+    source: str,
+) -> TensorDict:
+    """Turn one episode's mapped arrays into the frame layout.
+
+    ``name`` says where the episode comes from (file, episode / demo) in error
+    messages.
+    """
+    if ACTION_KEY not in episode:
+        raise KeyError(f"{source}: {name} has no {ACTION_KEY!r} entry; got {list(episode)}.")
+    lengths = {key_to_str(k): int(v.shape[0]) for k, v in episode.items()}
+    if len(set(lengths.values())) != 1:
+        raise ValueError(f"{source}: {name} has entries of different lengths: {lengths}.")
+    t = next(iter(lengths.values()))
+    if t == 0:
+        raise ValueError(f"{source}: {name} is empty (0 frames).")
+    td = TensorDict({}, batch_size=[t])
+    for key, value in episode.items():
+        if torch.is_floating_point(value):
+            value = value.float()
+            if not torch.isfinite(value).all():
+                raise ValueError(f"{source}: {name}, key {key!r} contains NaN or inf.")
+        td.set(key, value)
+    action = td.get(ACTION_KEY)
+    if action.ndim != 2:
+        raise ValueError(f"{source}: actions must be [T, A], got shape {tuple(action.shape)} in {name}.")
+    a = action.shape[-1]
+    valid = torch.ones(t, a, dtype=torch.bool)
+    if pad_action_dim is not None:
+        if pad_action_dim < a:
+            raise ValueError(f"{source}: pad_action_dim={pad_action_dim} is smaller than the action dim {a}.")
+        extra = pad_action_dim - a
+        action = torch.cat([action, action.new_zeros(t, extra)], -1)
+        valid = torch.cat([valid, torch.zeros(t, extra, dtype=torch.bool)], -1)
+        td.set(ACTION_KEY, action)
+    td.set(ACTION_DIM_MASK_KEY, valid)
+    if chunk_size is not None:
+        chunk, is_pad = action_chunks(action, chunk_size, pad=pad)
+        td.set(ACTION_CHUNK_KEY, chunk)
+        td.set(ACTION_IS_PAD_KEY, is_pad)
+    td.set(EPISODE_KEY, torch.full((t,), episode_index, dtype=torch.long))
+    td.set(FRAME_KEY, torch.arange(t))
+    td.set(TASK_INDEX_KEY, torch.full((t,), task_index, dtype=torch.long))
+    td.set(SOURCE_KEY, torch.full((t,), source_index, dtype=torch.long))
+    td.set(SOURCE_EPISODE_KEY, torch.full((t,), episode_index if source_episode is None else source_episode, dtype=torch.long))
+    done = torch.zeros(t, 1, dtype=torch.bool)
+    done[-1] = True
+    td.set(DONE_KEY, done)
+    return td
+
+
+def build_frame_dataset(
+    episodes: Iterable[tuple],
+    *,
+    total_frames: int,
+    out_dir: str | os.PathLike,
+    tasks: Sequence[str],
+    fingerprint: str,
+    info: Mapping[str, Any] | None = None,
+    chunk_size: int | None = 16,
+    pad: str = "repeat",
+    pad_action_dim: int | None = None,
+    stats_keys: Sequence[NestedKey] | None = None,
+    progress: bool = False,
+    source: str = "dataset",
+    sources: Sequence[Mapping[str, Any]] | None = None,
+) -> "FrameDataset":
+    """Write episodes into a memory-mapped :class:`FrameDataset` folder.
+
+    The frames are written into ``out_dir/frames.tmp`` and the folder is
+    renamed, and the JSON sidecar written, only once every episode is in: an
+    interrupted conversion never leaves a folder that looks complete.
+
+    Args:
+        episodes: iterable of ``(arrays, task_index)`` or
+            ``(arrays, task_index, about)`` where ``arrays`` maps nowwam keys
+            to tensors with a leading time dim (images ``uint8 [T, 3, H, W]``;
+            they must include ``"action"``) and ``about`` is a dict with any of
+            ``"name"`` (where the episode comes from, for error messages, e.g.
+            ``"episode 2 (data/chunk-000/episode_000002.parquet)"``),
+            ``"source"`` (index into ``sources``) and ``"source_episode"``
+            (the episode's own index in its source).
+        total_frames: the sum of the episode lengths (used to pre-allocate).
+        out_dir: destination folder.
+        tasks: the task table (instruction strings) indexed by ``task_index``.
+        fingerprint: the source fingerprint recorded in the sidecar.
+        info: extra JSON-serialisable metadata (fps, source stats, ...).
+        chunk_size: action-chunk length; ``None`` skips the chunk.
+        pad: chunk padding at episode ends, ``"repeat"`` or ``"zero"``.
+        pad_action_dim: zero-pad actions to this many dims, marking the extra
+            dims invalid in ``"action_dim_is_valid"``.
+        stats_keys: keys whose per-dim min/max/mean/std are recorded.
+            Defaults to every floating-point key except the chunk.
+        progress: show a tqdm bar.
+        source: a name for error messages.
+        sources: one JSON-serialisable description per source of a
+            multi-source conversion (recorded in the sidecar).
+
+    Returns:
+        the opened :class:`FrameDataset`.
+    """
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    tmp = out_dir / f"{_DATA_DIR}.tmp"
+    if tmp.exists():
+        shutil.rmtree(tmp)
+    meta_path = out_dir / _META_NAME
+    if meta_path.exists():
+        meta_path.unlink()
+    data: TensorDictBase | None = None
+    cursor = 0
+    stats: dict[str, dict | None] = {}
+    episode_rows = []
+    it: Iterable = episodes
+    if progress:
+        from tqdm.auto import tqdm
+
+        it = tqdm(episodes, desc=f"converting {source}", unit="episode")
+    for ep_idx, item in enumerate(it):
+        arrays, task_index = item[0], item[1]
+        about = dict(item[2]) if len(item) > 2 else {}
+        name = about.get("name", f"episode {ep_idx}")
+        if not 0 <= int(task_index) < len(tasks):
+            raise ValueError(f"{source}: {name} has task_index {task_index} outside the task table of size {len(tasks)}.")
+        td = _episode_frames(
+            arrays, episode_index=ep_idx, task_index=int(task_index), chunk_size=chunk_size,
+            pad=pad, pad_action_dim=pad_action_dim, source=source, name=name,
+            source_index=int(about.get("source", 0)), source_episode=about.get("source_episode"),
+        )
+        t = td.shape[0]
+        if data is None:
+            # pre-allocate every key from the first episode's shapes and dtypes
+            data = td[0].expand(total_frames).memmap_like(tmp)
+            if stats_keys is None:
+                stats_keys = [
+                    k for k, v in td.items(True, True)
+                    if torch.is_floating_point(v) and k != ACTION_CHUNK_KEY
+                ]
+            stats = {key_to_str(k): None for k in stats_keys}
+        if cursor + t > total_frames:
+            raise ValueError(f"{source}: episodes hold more frames than the declared total of {total_frames}.")
+        for key, value in td.items(True, True):
+            if key not in data.keys(True, True):
+                raise KeyError(f"{source}: {name} has key {key!r} that the first episode lacks.")
+            target = data.get(key)
+            if value.shape[1:] != target.shape[1:] or value.dtype != target.dtype:
+                raise ValueError(
+                    f"{source}: {name}, key {key!r} has shape {tuple(value.shape[1:])} / {value.dtype}, "
+                    f"but the first episode had {tuple(target.shape[1:])} / {target.dtype}."
+                )
+        missing = set(data.keys(True, True)) - set(td.keys(True, True))
+        if missing:
+            raise KeyError(f"{source}: {name} lacks keys {sorted(map(str, missing))}.")
+        data[cursor : cursor + t] = td
+        for name in stats:
+            stats[name] = _merge_stats(stats[name], _running_stats(td.get(_str_to_key(name))))
+        episode_rows.append({"episode": ep_idx, "start": cursor, "length": t, "task_index": int(task_index),
+                             "source": int(about.get("source", 0)),
+                             "source_episode": int(about.get("source_episode", ep_idx)), "name": name})
+        cursor += t
+    if data is None:
+        raise ValueError(f"{source}: no episodes to convert.")
+    if cursor != total_frames:
+        raise ValueError(f"{source}: episodes hold {cursor} frames but {total_frames} were declared.")
+    del data
+    final = out_dir / _DATA_DIR
+    if final.exists():
+        shutil.rmtree(final)
+    os.replace(tmp, final)
+    meta = {
+        "format_version": _FORMAT_VERSION,
+        "fingerprint": fingerprint,
+        "source": source,
+        "tasks": list(tasks),
+        "episodes": episode_rows,
+        "num_frames": total_frames,
+        "chunk_size": chunk_size,
+        "pad": pad,
+        "pad_action_dim": pad_action_dim,
+        "stats": {k: _finish_stats(v) for k, v in stats.items()},
+        "files": memmap_file_sizes(final),
+        "info": dict(info or {}),
+        "sources": [dict(x) for x in (sources or [])],
+    }
+    tmp_meta = meta_path.with_suffix(".json.tmp")
+    tmp_meta.write_text(json.dumps(meta, indent=1))
+    os.replace(tmp_meta, meta_path)
+    return FrameDataset(out_dir)
