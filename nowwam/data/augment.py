@@ -38,6 +38,7 @@ from torchrl.envs.transforms import Transform
 from nowwam.batch_slice import current_slice, draw_global
 from nowwam.data import augment_ops as ops
 from nowwam.data.augment_ops import hsv_to_rgb, rgb_to_hsv
+from nowwam.camera_images import concat_cameras
 from nowwam.keys import IMAGE_KEY, WRIST_IMAGE_KEY
 
 __all__ = ["ImageAugment", "AugmentDraws", "ConcatCameras", "rgb_to_hsv", "hsv_to_rgb"]
@@ -290,7 +291,7 @@ class ImageAugment(Transform):
 class ConcatCameras(Transform):
     """Resize the two cameras and place them side by side (agent view left).
 
-    A transform around :func:`nowwam.modules.encoders.image.concat_cameras`:
+    A transform around :func:`nowwam.camera_images.concat_cameras`:
     writes float ``[*B, 3, size, 2 * size]`` in ``[-1, 1]`` at ``out_key``,
     the VAE's pixel input (e.g. for building the latent cache).
 
@@ -320,8 +321,6 @@ class ConcatCameras(Transform):
         self.size = size
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
-        from nowwam.modules.encoders.image import concat_cameras
-
         agent, wrist = (tensordict.get(k, None) for k in self.in_keys)
         for k, v in zip(self.in_keys, (agent, wrist)):
             if v is None:

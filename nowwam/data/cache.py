@@ -37,6 +37,7 @@ from torchrl.envs.transforms import Transform
 
 from nowwam.folder_lock import exclusive
 from nowwam.data.memmap_storage import memmap_file_sizes, verify_memmap
+from nowwam.camera_images import concat_cameras
 from nowwam.keys import IMAGE_KEY, LATENT_KEY, WRIST_IMAGE_KEY
 
 __all__ = ["CacheKey", "CacheMismatchError", "LatentCache", "build_cache", "frame_pixels", "GatherFromTable"]
@@ -293,11 +294,9 @@ def frame_pixels(dataset: Any, size: int = 224, keys: Sequence[NestedKey] = (IMA
 
     Returns a callable ``(i, j) -> float [j - i, 3, size, 2 * size]`` in
     ``[-1, 1]`` (the two cameras resized and side by side, via
-    :func:`nowwam.modules.encoders.image.concat_cameras`); the matching
+    :func:`nowwam.camera_images.concat_cameras`); the matching
     ``resolution`` for :func:`build_cache` is ``(size, 2 * size)``.
     """
-    from nowwam.modules.encoders.image import concat_cameras
-
     for k in keys:
         if k not in dataset.data.keys(True, True):
             raise KeyError(f"frame_pixels: dataset {dataset.path} has no camera {k!r}.")

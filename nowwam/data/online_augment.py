@@ -23,6 +23,7 @@ from torchrl.envs.transforms import Transform
 
 from nowwam.batch_slice import draw_global
 from nowwam.data.augment import ImageAugment
+from nowwam.camera_images import concat_cameras
 from nowwam.keys import IMAGE_KEY, LATENT_KEY, WRIST_IMAGE_KEY
 
 __all__ = ["AugmentAndEncode", "augmented_frame_pixels", "PickAugmentedVariant", "LATENT_VARIANTS_KEY"]
@@ -46,12 +47,17 @@ class AugmentAndEncode(Transform):
 
     Examples:
         >>> from tensordict import TensorDict
-        >>> from nowwam.modules.encoders import Flux2LatentEncoder
-        >>> t = AugmentAndEncode(Flux2LatentEncoder.tiny(), ImageAugment(generator=torch.Generator().manual_seed(0)), size=32)
+        >>> class Pool8(torch.nn.Module):  # stands in for the VAE (e.g. nowwam's Flux2LatentEncoder)
+        ...     def __init__(self):
+        ...         super().__init__()
+        ...         self.scale = torch.nn.Parameter(torch.ones(()))
+        ...     def encode(self, pixels):
+        ...         return torch.nn.functional.avg_pool2d(pixels, 8) * self.scale
+        >>> t = AugmentAndEncode(Pool8(), ImageAugment(generator=torch.Generator().manual_seed(0)), size=32)
         >>> td = TensorDict({IMAGE_KEY: torch.zeros(2, 3, 40, 40, dtype=torch.uint8),
         ...                  WRIST_IMAGE_KEY: torch.zeros(2, 3, 40, 40, dtype=torch.uint8)}, [2])
         >>> t(td)[LATENT_KEY].shape
-        torch.Size([2, 128, 2, 4])
+        torch.Size([2, 3, 4, 8])
     """
 
     def __init__(
@@ -75,8 +81,6 @@ class AugmentAndEncode(Transform):
         self.drop_images = drop_images
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
-        from nowwam.modules.encoders.image import concat_cameras
-
         cams = []
         for key in self.in_keys:
             v = tensordict.get(key, None)
@@ -118,8 +122,6 @@ def augmented_frame_pixels(
     Use ``num_items=len(dataset) * variants`` and put
     :meth:`ImageAugment.fingerprint` and ``K`` in the cache id.
     """
-    from nowwam.modules.encoders.image import concat_cameras
-
     if variants < 1:
         raise ValueError(f"augmented_frame_pixels: variants must be >= 1, got {variants}.")
     for k in keys:
