@@ -36,7 +36,7 @@ from tensordict.utils import NestedKey
 from torchrl.envs.transforms import Transform
 
 from nowwam.folder_lock import exclusive
-from nowwam.data.memmap_storage import memmap_file_sizes, verify_memmap
+from nowwam.data.memmap_storage import DatasetMismatchError, load_memmap_checked, memmap_file_sizes, verify_memmap
 from nowwam.camera_images import concat_cameras
 from nowwam.keys import IMAGE_KEY, LATENT_KEY, WRIST_IMAGE_KEY
 
@@ -148,7 +148,9 @@ class LatentCache:
             raise CacheMismatchError(f"LatentCache: {meta_path} records no data files; the build did not finish.")
         try:
             verify_memmap(self.path / _DATA, meta["files"], f"LatentCache {self.path}")
-            self.data = TensorDict.load_memmap(self.path / _DATA)
+            self.data = load_memmap_checked(self.path / _DATA, f"LatentCache {self.path}")
+        except DatasetMismatchError as err:  # already names the file and what is wrong with it
+            raise CacheMismatchError(f"LatentCache: cannot load {self.path / _DATA}: {err}") from err
         except Exception as err:
             raise CacheMismatchError(f"LatentCache: cannot load {self.path / _DATA} (damaged?): {type(err).__name__}: {err}") from err
         if self.data.batch_size[:1] != torch.Size([self.key.num_items]):
@@ -257,7 +259,12 @@ def _build_cache(path, key, inputs, encode, *, num_items, batch_size, out_key, c
     def _slice(i: int, j: int) -> Any:
         return inputs(i, j) if callable(inputs) and not isinstance(inputs, torch.Tensor) else inputs[i:j]
 
-    data = TensorDict.load_memmap(path / _DATA) if done > 0 else None
+    data = None
+    if done > 0:
+        try:
+            data = load_memmap_checked(path / _DATA, f"build_cache: the unfinished cache {path}")
+        except DatasetMismatchError as err:
+            raise CacheMismatchError(f"{err}. Pass rebuild=True to start it over.") from err
     bar = None
     if progress:
         from tqdm.auto import tqdm

@@ -40,7 +40,7 @@ from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
-from tensordict import NonTensorStack, TensorDict, TensorDictBase
+from tensordict import NonTensorStack, TensorDictBase
 from tensordict.utils import NestedKey
 from torchrl.data import (
     ImmutableDatasetWriter,
@@ -53,7 +53,13 @@ from torchrl.data.replay_buffers.samplers import Sampler
 from torchrl.envs.transforms import Compose, Transform
 
 from nowwam.data.fingerprint import files_fingerprint
-from nowwam.data.memmap_storage import DatasetMismatchError, key_to_str, memmap_file_sizes, verify_memmap
+from nowwam.data.memmap_storage import (
+    DatasetMismatchError,
+    key_to_str,
+    load_memmap_checked,
+    memmap_file_sizes,
+    verify_memmap,
+)
 from nowwam.keys import INSTRUCTION_KEY
 
 __all__ = [
@@ -186,10 +192,7 @@ class FrameDataset:
                 f"expected {_FORMAT_VERSION}; re-convert the dataset."
             )
         verify_memmap(self.path / _DATA_DIR, self.meta.get("files", {}), f"FrameDataset {self.path}")
-        try:
-            self.data = TensorDict.load_memmap(self.path / _DATA_DIR)
-        except Exception as err:
-            raise DatasetMismatchError(f"FrameDataset: cannot load {self.path / _DATA_DIR} (damaged?): {type(err).__name__}: {err}") from err
+        self.data = load_memmap_checked(self.path / _DATA_DIR, f"FrameDataset {self.path}")
         if self.data.shape[0] != self.meta["num_frames"]:
             raise DatasetMismatchError(
                 f"FrameDataset: {self.path / _DATA_DIR} holds {self.data.shape[0]} frames but "
