@@ -231,9 +231,31 @@ def build_cache(
         raise ValueError(f"build_cache: batch_size must be >= 1, got {batch_size}.")
     key = CacheKey(dataset_fingerprint, cache_id, tuple(int(r) for r in resolution), int(num_items))
     path = Path(root) / key.folder_name()
+    if not rebuild:
+        # A finished cache is read without the lock, so one on read-only storage (or another
+        # user's) is reusable; only building takes the lock, and looks again inside it.
+        finished = _finished_cache(path, key)
+        if finished is not None:
+            return finished
     with exclusive(path, "latent cache"):  # torchrun ranks / concurrent runs: one encodes, the rest reuse
         return _build_cache(path, key, inputs, encode, num_items=num_items, batch_size=batch_size, out_key=out_key,
                             cache_id=cache_id, rebuild=rebuild, progress=progress)
+
+
+def _finished_cache(path: Path, key: CacheKey) -> LatentCache | None:
+    """The cache at ``path`` if its build finished (verified for ``key``), else ``None``."""
+    try:
+        meta = json.loads((path / _META).read_text())
+    except (OSError, ValueError):
+        return None  # absent, or being written: the locked path decides
+    if not isinstance(meta, dict) or "files" not in meta:
+        return None
+    try:
+        if _read_done(path) < key.num_items:
+            return None
+    except CacheMismatchError:
+        return None
+    return LatentCache(path, expect=key)  # a cache of another key is refused here as inside the lock
 
 
 def _build_cache(path, key, inputs, encode, *, num_items, batch_size, out_key, cache_id, rebuild, progress) -> LatentCache:

@@ -141,6 +141,13 @@ def convert_sources(
         for p in plans:
             h.update(p.fingerprint().encode())
         fingerprint = h.hexdigest()[:20]
+    if not overwrite:
+        # A finished conversion is read without the lock, so one on read-only storage (or another
+        # user's) is reusable; only converting (or recording the gripper) takes the lock, and looks again.
+        ds = FrameDataset.check_existing(out_dir, fingerprint)
+        if ds is not None and (all(g is None for g in grippers)
+                               or ds.info.get("gripper") == _gripper_record(ds, plans, grippers, target, gripper_index)):
+            return ds
     with exclusive(out_dir, "dataset conversion"):  # torchrun ranks / concurrent runs: one converts, the rest reuse
         if overwrite:
             remove_conversion(out_dir)
@@ -191,6 +198,15 @@ def _build(plans, out_dir, fingerprint, grippers, target, *, chunk_size, pad, pa
 
 def _record_gripper(ds: FrameDataset, plans, grippers, target, gripper_index: int) -> None:
     """Declare or infer each source's convention from the converted actions, and write it to the sidecar."""
+    record = _gripper_record(ds, plans, grippers, target, gripper_index)
+    if ds.info.get("gripper") == record:
+        return
+    ds.update_meta(info={"gripper": record},
+                   sources=[dict(d, gripper=c) for d, c in zip(ds.sources, record["per_source"])])
+
+
+def _gripper_record(ds: FrameDataset, plans, grippers, target, gripper_index: int) -> dict[str, Any]:
+    """``{"convention", "index", "per_source"}``: each source's convention, declared or read off the actions."""
     action = ds.data.get(ACTION_KEY)
     dims = int(ds.data["action_dim_is_valid"][0].sum()) if "action_dim_is_valid" in ds.data.keys() else action.shape[-1]
     index = gripper_index if gripper_index >= 0 else dims + gripper_index
@@ -237,7 +253,4 @@ def _record_gripper(ds: FrameDataset, plans, grippers, target, gripper_index: in
                          "while converting.")
     else:
         convention = known[0] if known else None
-    record = {"convention": convention, "index": index, "per_source": per_source}
-    if ds.info.get("gripper") == record:
-        return
-    ds.update_meta(info={"gripper": record}, sources=[dict(d, gripper=c) for d, c in zip(ds.sources, per_source)])
+    return {"convention": convention, "index": index, "per_source": per_source}
