@@ -35,10 +35,11 @@ from tensordict import TensorDict, TensorDictBase
 from tensordict.utils import NestedKey
 from torchrl.envs.transforms import Transform
 
-from nowwam.folder_lock import exclusive
-from nowwam.data.memmap_storage import DatasetMismatchError, load_memmap_checked, memmap_file_sizes, verify_memmap
 from nowwam.camera_images import concat_cameras
+from nowwam.data.memmap_storage import DatasetMismatchError, load_memmap_checked, memmap_file_sizes, verify_memmap
+from nowwam.folder_lock import exclusive
 from nowwam.keys import IMAGE_KEY, LATENT_KEY, WRIST_IMAGE_KEY
+from nowwam.safe_write import atomic_write, resolve_inside
 
 __all__ = ["CacheKey", "CacheMismatchError", "LatentCache", "build_cache", "frame_pixels", "GatherFromTable"]
 
@@ -92,9 +93,8 @@ class CacheKey:
 
 
 def _write_json_atomic(path: Path, obj: Any) -> None:
-    tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text(json.dumps(obj, indent=1))
-    os.replace(tmp, path)
+    # a unique temp file and a rename: a link planted in a shared cache folder is never written through
+    atomic_write(path, json.dumps(obj, indent=1), root=path.parent)
 
 
 def _as_td(out: Any, n: int, out_key: NestedKey, cache_id: str) -> TensorDict:
@@ -167,6 +167,7 @@ def _read_done(path: Path) -> int:
     p = path / _PROGRESS
     if not p.is_file():
         return 0
+    resolve_inside(p, path, "cache progress file")
     try:
         return int(json.loads(p.read_text())["done"])
     except (json.JSONDecodeError, KeyError, TypeError, ValueError) as err:
@@ -277,6 +278,10 @@ def _build_cache(path, key, inputs, encode, *, num_items, batch_size, out_key, c
             shutil.rmtree(path)  # leftovers of a build that never wrote its metadata
         path.mkdir(parents=True)
         _write_json_atomic(path / _META, {"format_version": _FORMAT_VERSION, "key": key.to_json()})
+    if (path / _DATA).is_symlink():
+        # the encoder's outputs are written into these files: never into a folder a link points to
+        raise CacheMismatchError(f"build_cache: {path / _DATA} is a symlink (to {os.readlink(path / _DATA)}); "
+                                 "an unfinished cache must hold its own files. Pass rebuild=True to start it over.")
 
     def _slice(i: int, j: int) -> Any:
         return inputs(i, j) if callable(inputs) and not isinstance(inputs, torch.Tensor) else inputs[i:j]

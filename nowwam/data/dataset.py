@@ -61,6 +61,7 @@ from nowwam.data.memmap_storage import (
     verify_memmap,
 )
 from nowwam.keys import INSTRUCTION_KEY
+from nowwam.safe_write import atomic_write
 
 __all__ = [
     "EPISODE_KEY",
@@ -221,9 +222,7 @@ class FrameDataset:
             meta["info"].update(info)
         if sources is not None:
             meta["sources"] = [dict(x) for x in sources]
-        tmp = meta_path.with_suffix(".json.tmp")
-        tmp.write_text(json.dumps(meta, indent=1))
-        os.replace(tmp, meta_path)
+        atomic_write(meta_path, json.dumps(meta, indent=1), root=self.path)
         self.meta, self.info, self.sources = meta, meta["info"], meta["sources"]
 
     def __repr__(self) -> str:

@@ -12,6 +12,7 @@ from __future__ import annotations
 import json
 import os
 import shutil
+import tempfile
 from collections.abc import Iterable, Mapping, Sequence
 from pathlib import Path
 from typing import Any
@@ -35,6 +36,7 @@ from nowwam.data.dataset import (
 )
 from nowwam.data.memmap_storage import _str_to_key, key_to_str, memmap_file_sizes
 from nowwam.keys import ACTION_CHUNK_KEY, ACTION_DIM_MASK_KEY, ACTION_IS_PAD_KEY, ACTION_KEY
+from nowwam.safe_write import atomic_write
 
 __all__ = ["build_frame_dataset", "remove_conversion"]
 
@@ -42,9 +44,11 @@ __all__ = ["build_frame_dataset", "remove_conversion"]
 def remove_conversion(out_dir: str | os.PathLike) -> None:
     """Delete a conversion written by :func:`build_frame_dataset`, and nothing else.
 
-    Removes only ``frames/``, an interrupted ``frames.tmp/`` and the
+    Removes only ``frames/``, the hidden ``.frames.*.tmp/`` of an interrupted
+    conversion (and ``frames.tmp/`` of older versions) and the
     ``nowwam_dataset.json`` sidecar, so an ``out_dir`` that also holds other
-    files (a cache, a user's notes) keeps them.
+    files (a cache, a user's notes) keeps them. A symlink at one of these names
+    is removed, never followed.
 
     Examples:
         >>> import tempfile, pathlib
@@ -55,12 +59,18 @@ def remove_conversion(out_dir: str | os.PathLike) -> None:
         ['notes.txt']
     """
     out_dir = Path(out_dir)
-    for name in (_DATA_DIR, f"{_DATA_DIR}.tmp"):
-        if (out_dir / name).is_dir():
-            shutil.rmtree(out_dir / name)
-    for name in (_META_NAME, _META_NAME + ".tmp"):
-        if (out_dir / name).exists():
-            (out_dir / name).unlink()
+    for name in (_DATA_DIR, f"{_DATA_DIR}.tmp", _META_NAME, _META_NAME + ".tmp"):
+        _remove(out_dir / name)
+    for leftover in out_dir.glob(f".{_DATA_DIR}.*.tmp"):
+        _remove(leftover)
+
+
+def _remove(path: Path) -> None:
+    """Delete ``path``; a symlink is unlinked, never followed (what it points to stays)."""
+    if path.is_symlink() or path.is_file():
+        path.unlink()
+    elif path.is_dir():
+        shutil.rmtree(path)
 
 
 
@@ -167,9 +177,10 @@ def build_frame_dataset(
 ) -> "FrameDataset":
     """Write episodes into a memory-mapped :class:`FrameDataset` folder.
 
-    The frames are written into ``out_dir/frames.tmp`` and the folder is
-    renamed, and the JSON sidecar written, only once every episode is in: an
-    interrupted conversion never leaves a folder that looks complete.
+    The frames are written into a fresh hidden ``out_dir/.frames.<random>.tmp``
+    and the folder is renamed, and the JSON sidecar written (atomically, see
+    :func:`~nowwam.safe_write.atomic_write`), only once every episode is in:
+    an interrupted conversion never leaves a folder that looks complete.
 
     Args:
         episodes: iterable of ``(arrays, task_index)`` or
@@ -201,12 +212,23 @@ def build_frame_dataset(
     """
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
-    tmp = out_dir / f"{_DATA_DIR}.tmp"
-    if tmp.exists():
-        shutil.rmtree(tmp)
+    # callers hold the conversion's lock, so what an earlier build left is stale
+    remove_conversion(out_dir)
     meta_path = out_dir / _META_NAME
-    if meta_path.exists():
-        meta_path.unlink()
+    # a fresh, uniquely named folder (mkdtemp: O_EXCL semantics), so a link planted at a fixed
+    # name cannot send the frames elsewhere
+    tmp = Path(tempfile.mkdtemp(dir=out_dir, prefix=f".{_DATA_DIR}.", suffix=".tmp"))
+    try:
+        return _write_frames(episodes, tmp, out_dir, meta_path, total_frames=total_frames, tasks=tasks,
+                             fingerprint=fingerprint, info=info, chunk_size=chunk_size, pad=pad,
+                             pad_action_dim=pad_action_dim, stats_keys=stats_keys, progress=progress,
+                             source=source, sources=sources)
+    finally:
+        _remove(tmp)  # renamed to frames/ on success; a failed build's partial frames go
+
+
+def _write_frames(episodes, tmp: Path, out_dir: Path, meta_path: Path, *, total_frames, tasks, fingerprint, info,
+                  chunk_size, pad, pad_action_dim, stats_keys, progress, source, sources) -> "FrameDataset":
     data: TensorDictBase | None = None
     cursor = 0
     stats: dict[str, dict | None] = {}
@@ -264,8 +286,7 @@ def build_frame_dataset(
         raise ValueError(f"{source}: episodes hold {cursor} frames but {total_frames} were declared.")
     del data
     final = out_dir / _DATA_DIR
-    if final.exists():
-        shutil.rmtree(final)
+    _remove(final)
     os.replace(tmp, final)
     meta = {
         "format_version": _FORMAT_VERSION,
@@ -282,7 +303,5 @@ def build_frame_dataset(
         "info": dict(info or {}),
         "sources": [dict(x) for x in (sources or [])],
     }
-    tmp_meta = meta_path.with_suffix(".json.tmp")
-    tmp_meta.write_text(json.dumps(meta, indent=1))
-    os.replace(tmp_meta, meta_path)
+    atomic_write(meta_path, json.dumps(meta, indent=1), root=out_dir)
     return FrameDataset(out_dir)

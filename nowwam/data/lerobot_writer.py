@@ -22,18 +22,13 @@ from tensordict.utils import NestedKey
 from nowwam.data.layouts import PHYSICAL_INTELLIGENCE_LAYOUT
 from nowwam.data.lerobot_meta import LeRobotMeta, _pq, _read_jsonl
 from nowwam.data.video import VIDEO_CODECS, encode_video
+from nowwam.safe_write import atomic_write, resolve_inside
 
 __all__ = ["LeRobotWriter"]
 
 _DATA_PATH = "data/chunk-{episode_chunk:03d}/episode_{episode_index:06d}.parquet"
 _VIDEO_PATH = "videos/chunk-{episode_chunk:03d}/{video_key}/episode_{episode_index:06d}.mp4"
 _BOOKKEEPING = ("timestamp", "frame_index", "episode_index", "index", "task_index")
-
-
-def _write_atomic(path: Path, text: str) -> None:
-    tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text(text)
-    os.replace(tmp, path)
 
 
 def _to_numpy(value: Any) -> np.ndarray:
@@ -238,7 +233,10 @@ class LeRobotWriter:
         for name, arr in cols.items():
             if name in self.camera_features:
                 if self.video:
-                    encode_video(arr, self.root / _VIDEO_PATH.format(episode_chunk=chunk, video_key=name, episode_index=ep), self.fps, self.video_codec)
+                    video_path = self.root / _VIDEO_PATH.format(episode_chunk=chunk, video_key=name, episode_index=ep)
+                    video_path.parent.mkdir(parents=True, exist_ok=True)
+                    resolve_inside(video_path.parent, self.root, "video folder")
+                    encode_video(arr, video_path, self.fps, self.video_codec)
                 else:
                     arrays[name] = pa.array([{"bytes": _png_bytes(img), "path": None} for img in arr],
                                             type=pa.struct([("bytes", pa.binary()), ("path", pa.string())]))
@@ -253,9 +251,9 @@ class LeRobotWriter:
         arrays["task_index"] = pa.array(np.full(t, self.tasks[task], dtype=np.int64))
         path = self.root / _DATA_PATH.format(episode_chunk=chunk, episode_index=ep)
         path.parent.mkdir(parents=True, exist_ok=True)
-        tmp = path.with_name(path.name + ".tmp")
-        pq.write_table(pa.table(arrays), tmp)
-        os.replace(tmp, path)
+        buffer = pa.BufferOutputStream()
+        pq.write_table(pa.table(arrays), buffer)
+        atomic_write(path, buffer.getvalue().to_pybytes(), root=self.root)
         self.episodes.append({"episode_index": ep, "tasks": [task], "length": t})
         self.total_frames += t
         self._frames = []
@@ -303,11 +301,11 @@ class LeRobotWriter:
             "fps": self.fps, "splits": {"train": f"0:{n_ep}"}, "data_path": _DATA_PATH,
             "video_path": _VIDEO_PATH if n_video else None, "features": features,
         }
-        _write_atomic(meta / "tasks.jsonl", "".join(json.dumps({"task_index": i, "task": t}) + "\n" for t, i in sorted(self.tasks.items(), key=lambda x: x[1])))
-        _write_atomic(meta / "episodes.jsonl", "".join(json.dumps(r) + "\n" for r in self.episodes))
-        _write_atomic(meta / "stats.json", json.dumps(stats, indent=1))
+        atomic_write(meta / "tasks.jsonl", "".join(json.dumps({"task_index": i, "task": t}) + "\n" for t, i in sorted(self.tasks.items(), key=lambda x: x[1])), root=self.root)
+        atomic_write(meta / "episodes.jsonl", "".join(json.dumps(r) + "\n" for r in self.episodes), root=self.root)
+        atomic_write(meta / "stats.json", json.dumps(stats, indent=1), root=self.root)
         # info.json last: it is what readers open first
-        _write_atomic(meta / "info.json", json.dumps(info, indent=1))
+        atomic_write(meta / "info.json", json.dumps(info, indent=1), root=self.root)
 
     def close(self) -> None:
         """Finish; raises if frames of an unsaved episode are still buffered."""

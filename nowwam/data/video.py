@@ -13,11 +13,14 @@ one spot:
 """
 from __future__ import annotations
 
+import io
 import os
 from fractions import Fraction
 from pathlib import Path
 
 import numpy as np
+
+from nowwam.safe_write import atomic_write
 
 __all__ = ["VIDEO_CODECS", "encode_video", "decode_video", "decode_video_at"]
 
@@ -40,6 +43,11 @@ def _av():
 def encode_video(frames: np.ndarray, path: str | os.PathLike, fps: float, codec: str = "libx264rgb", options: dict[str, str] | None = None) -> None:
     """Write ``frames`` ``uint8 [T, H, W, 3]`` to an MP4 file.
 
+    The file is encoded in memory and written with
+    :func:`~nowwam.safe_write.atomic_write`: a crash never leaves half a video,
+    and a symlink planted at ``path`` is replaced, never written through (one
+    pointing out of its folder is refused).
+
     Examples:
         >>> import tempfile, os
         >>> frames = np.random.default_rng(0).integers(0, 256, (3, 8, 8, 3), dtype=np.uint8)
@@ -58,8 +66,8 @@ def encode_video(frames: np.ndarray, path: str | os.PathLike, fps: float, codec:
     if pix_fmt == "yuv420p" and (h % 2 or w % 2):
         raise ValueError(f"encode_video: codec {codec!r} (yuv420p) needs even height and width, got {h}x{w} for {path}.")
     av = _av()
-    Path(path).parent.mkdir(parents=True, exist_ok=True)
-    with av.open(str(path), mode="w") as container:
+    buffer = io.BytesIO()
+    with av.open(buffer, mode="w", format="mp4") as container:
         stream = container.add_stream(codec, rate=Fraction(fps).limit_denominator(1000))
         stream.width, stream.height, stream.pix_fmt = w, h, pix_fmt
         stream.options = {**default_opts, **(options or {})}
@@ -69,6 +77,7 @@ def encode_video(frames: np.ndarray, path: str | os.PathLike, fps: float, codec:
                 container.mux(packet)
         for packet in stream.encode():
             container.mux(packet)
+    atomic_write(path, buffer.getbuffer())
 
 
 def decode_video(path: str | os.PathLike) -> np.ndarray:
