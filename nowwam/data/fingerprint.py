@@ -27,13 +27,20 @@ def _relative_to(path: Path, root: Path) -> Path:
     ``root`` if that file exists, else relative to the working directory (a
     reader given the relative root ``"data/libero"`` passes
     ``"data/libero/meta/info.json"``).
+
+    The path is compared with ``root`` as written first, links not followed:
+    in the hub's cache (``snapshot_download()`` without ``local_dir``) every
+    file under ``snapshots/<rev>/`` is a symlink into ``blobs/``, outside the
+    root. Only then are both resolved (a root given through a link).
     """
     if not path.is_absolute() and (root / path).is_file():
         return path
-    try:
-        return path.resolve().relative_to(root.resolve())
-    except ValueError as err:
-        raise ValueError(f"files_fingerprint: {path} is not under the dataset root {root}.") from err
+    for candidate, base in ((Path(os.path.abspath(path)), Path(os.path.abspath(root))), (path.resolve(), root.resolve())):
+        try:
+            return candidate.relative_to(base)
+        except ValueError:
+            continue
+    raise ValueError(f"files_fingerprint: {path} is not under the dataset root {root}.")
 
 
 def files_fingerprint(root: str | os.PathLike, files: Iterable[str | os.PathLike], extra: Any = None) -> str:
@@ -42,8 +49,11 @@ def files_fingerprint(root: str | os.PathLike, files: Iterable[str | os.PathLike
     For every file, exactly this is hashed:
 
     * its path relative to ``root`` (``root`` and the files may be given as
-      absolute paths or relative to the working directory),
-    * its size in bytes and its modification time ``st_mtime_ns``,
+      absolute paths or relative to the working directory; a file may be a
+      symlink, as in the hub's cache layout, and then the file it points to
+      is read, as below),
+    * its size in bytes and its modification time ``st_mtime_ns`` (of the
+      file a symlink points to: a new revision's blob changes them),
     * its content: in full for a file under 1 MiB (metadata such as
       ``info.json``); for a larger file (parquet, mp4, hdf5) the first and the
       last 64 KiB plus 16 blocks of 4 KiB at evenly spaced offsets.
