@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import logging
 import os
 import re
 import shutil
@@ -42,6 +43,8 @@ from nowwam.keys import IMAGE_KEY, LATENT_KEY, WRIST_IMAGE_KEY
 from nowwam.safe_write import atomic_write, resolve_inside
 
 __all__ = ["CacheKey", "CacheMismatchError", "LatentCache", "build_cache", "frame_pixels", "GatherFromTable"]
+
+log = logging.getLogger(__name__)
 
 _FORMAT_VERSION = 1
 _META = "cache_meta.json"
@@ -237,6 +240,7 @@ def build_cache(
         # user's) is reusable; only building takes the lock, and looks again inside it.
         finished = _finished_cache(path, key)
         if finished is not None:
+            log.info("reusing the latent cache %s (%d items)", path, len(finished))
             return finished
     with exclusive(path, "latent cache"):  # torchrun ranks / concurrent runs: one encodes, the rest reuse
         return _build_cache(path, key, inputs, encode, num_items=num_items, batch_size=batch_size, out_key=out_key,
@@ -272,7 +276,9 @@ def _build_cache(path, key, inputs, encode, *, num_items, batch_size, out_key, c
             if "files" not in json.loads((path / _META).read_text()):
                 # killed after the last chunk but before the final metadata
                 _write_json_atomic(path / _META, {"format_version": _FORMAT_VERSION, "key": key.to_json(), "files": memmap_file_sizes(path / _DATA)})
+            log.info("reusing the latent cache %s (%d items)", path, num_items)
             return LatentCache(path, expect=key)
+        log.info("resuming the latent cache %s at item %d of %d", path, done, num_items)
     else:
         if path.exists():
             shutil.rmtree(path)  # leftovers of a build that never wrote its metadata
@@ -320,6 +326,7 @@ def _build_cache(path, key, inputs, encode, *, num_items, batch_size, out_key, c
             bar.close()
     del data
     _write_json_atomic(path / _META, {"format_version": _FORMAT_VERSION, "key": key.to_json(), "files": memmap_file_sizes(path / _DATA)})
+    log.info("built the latent cache %s (%d items of %r)", path, num_items, cache_id)
     return LatentCache(path, expect=key)
 
 

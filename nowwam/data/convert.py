@@ -18,8 +18,8 @@ from __future__ import annotations
 
 import hashlib
 import json
+import logging
 import os
-import warnings
 from collections.abc import Callable, Iterator, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -35,6 +35,8 @@ from nowwam.data.gripper import check_gripper_convention, convert_gripper, infer
 from nowwam.keys import ACTION_KEY
 
 __all__ = ["SourcePlan", "convert_sources", "GRIPPER_AUTO", "GRIPPER_NONE"]
+
+log = logging.getLogger(__name__)
 
 _KIND_NAMES = {"lerobot": "LeRobot dataset", "libero_hdf5": "LIBERO HDF5"}
 
@@ -147,6 +149,7 @@ def convert_sources(
         ds = FrameDataset.check_existing(out_dir, fingerprint)
         if ds is not None and (all(g is None for g in grippers)
                                or ds.info.get("gripper") == _gripper_record(ds, plans, grippers, target, gripper_index)):
+            log.info("reusing the conversion in %s (%d frames, fingerprint %s)", out_dir, len(ds), fingerprint)
             return ds
     with exclusive(out_dir, "dataset conversion"):  # torchrun ranks / concurrent runs: one converts, the rest reuse
         if overwrite:
@@ -155,6 +158,10 @@ def convert_sources(
         if ds is None:
             ds = _build(plans, out_dir, fingerprint, grippers, target, chunk_size=chunk_size, pad=pad,
                         pad_action_dim=pad_action_dim, gripper_index=gripper_index, progress=progress)
+            log.info("converted %s into %s (%d episodes, %d frames)", ", ".join(p.path for p in plans), out_dir,
+                     len(ds.episodes), len(ds))
+        else:
+            log.info("reusing the conversion in %s (%d frames, fingerprint %s)", out_dir, len(ds), fingerprint)
         if any(g is not None for g in grippers):
             _record_gripper(ds, plans, grippers, target, gripper_index)
     return ds
@@ -242,7 +249,7 @@ def _gripper_record(ds: FrameDataset, plans, grippers, target, gripper_index: in
         if len(set(known)) != 1:
             raise err
         # a gripper held at 1 throughout reads the same in both conventions: take the other sources' one, loudly
-        warnings.warn(f"{err}; assuming {known[0]!r} like the other sources.", stacklevel=3)
+        log.warning("%s; assuming %r like the other sources.", err, known[0])
         per_source[s] = known[0]
     if target is not None:
         convention = target
