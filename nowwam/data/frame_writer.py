@@ -227,8 +227,11 @@ def build_frame_dataset(
         _remove(tmp)  # renamed to frames/ on success; a failed build's partial frames go
 
 
-def _write_frames(episodes, tmp: Path, out_dir: Path, meta_path: Path, *, total_frames, tasks, fingerprint, info,
-                  chunk_size, pad, pad_action_dim, stats_keys, progress, source, sources) -> "FrameDataset":
+def _write_frames(episodes: Iterable[tuple], tmp: Path, out_dir: Path, meta_path: Path, *, total_frames: int,
+                  tasks: Sequence[str], fingerprint: str, info: Mapping[str, Any] | None, chunk_size: int | None,
+                  pad: str, pad_action_dim: int | None, stats_keys: Sequence[NestedKey] | None, progress: bool,
+                  source: str, sources: Sequence[Mapping[str, Any]] | None) -> FrameDataset:
+    """:func:`build_frame_dataset`'s work: fill ``tmp``, rename it to ``frames/``, then write the sidecar."""
     data: TensorDictBase | None = None
     cursor = 0
     stats: dict[str, dict | None] = {}
