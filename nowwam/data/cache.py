@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import logging
 import os
 import re
 import shutil
@@ -35,11 +36,15 @@ from tensordict import TensorDict, TensorDictBase
 from tensordict.utils import NestedKey
 from torchrl.envs.transforms import Transform
 
+from nowwam.camera_images import concat_cameras
+from nowwam.data.memmap_storage import DatasetMismatchError, load_memmap_checked, memmap_file_sizes, verify_memmap
 from nowwam.folder_lock import exclusive
-from nowwam.data.dataset import memmap_file_sizes, verify_memmap
 from nowwam.keys import IMAGE_KEY, LATENT_KEY, WRIST_IMAGE_KEY
+from nowwam.safe_write import atomic_write, resolve_inside
 
 __all__ = ["CacheKey", "CacheMismatchError", "LatentCache", "build_cache", "frame_pixels", "GatherFromTable"]
+
+log = logging.getLogger(__name__)
 
 _FORMAT_VERSION = 1
 _META = "cache_meta.json"
@@ -91,9 +96,8 @@ class CacheKey:
 
 
 def _write_json_atomic(path: Path, obj: Any) -> None:
-    tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text(json.dumps(obj, indent=1))
-    os.replace(tmp, path)
+    # a unique temp file and a rename: a link planted in a shared cache folder is never written through
+    atomic_write(path, json.dumps(obj, indent=1), root=path.parent)
 
 
 def _as_td(out: Any, n: int, out_key: NestedKey, cache_id: str) -> TensorDict:
@@ -147,7 +151,9 @@ class LatentCache:
             raise CacheMismatchError(f"LatentCache: {meta_path} records no data files; the build did not finish.")
         try:
             verify_memmap(self.path / _DATA, meta["files"], f"LatentCache {self.path}")
-            self.data = TensorDict.load_memmap(self.path / _DATA)
+            self.data = load_memmap_checked(self.path / _DATA, f"LatentCache {self.path}")
+        except DatasetMismatchError as err:  # already names the file and what is wrong with it
+            raise CacheMismatchError(f"LatentCache: cannot load {self.path / _DATA}: {err}") from err
         except Exception as err:
             raise CacheMismatchError(f"LatentCache: cannot load {self.path / _DATA} (damaged?): {type(err).__name__}: {err}") from err
         if self.data.batch_size[:1] != torch.Size([self.key.num_items]):
@@ -164,6 +170,7 @@ def _read_done(path: Path) -> int:
     p = path / _PROGRESS
     if not p.is_file():
         return 0
+    resolve_inside(p, path, "cache progress file")
     try:
         return int(json.loads(p.read_text())["done"])
     except (json.JSONDecodeError, KeyError, TypeError, ValueError) as err:
@@ -228,9 +235,32 @@ def build_cache(
         raise ValueError(f"build_cache: batch_size must be >= 1, got {batch_size}.")
     key = CacheKey(dataset_fingerprint, cache_id, tuple(int(r) for r in resolution), int(num_items))
     path = Path(root) / key.folder_name()
+    if not rebuild:
+        # A finished cache is read without the lock, so one on read-only storage (or another
+        # user's) is reusable; only building takes the lock, and looks again inside it.
+        finished = _finished_cache(path, key)
+        if finished is not None:
+            log.info("reusing the latent cache %s (%d items)", path, len(finished))
+            return finished
     with exclusive(path, "latent cache"):  # torchrun ranks / concurrent runs: one encodes, the rest reuse
         return _build_cache(path, key, inputs, encode, num_items=num_items, batch_size=batch_size, out_key=out_key,
                             cache_id=cache_id, rebuild=rebuild, progress=progress)
+
+
+def _finished_cache(path: Path, key: CacheKey) -> LatentCache | None:
+    """The cache at ``path`` if its build finished (verified for ``key``), else ``None``."""
+    try:
+        meta = json.loads((path / _META).read_text())
+    except (OSError, ValueError):
+        return None  # absent, or being written: the locked path decides
+    if not isinstance(meta, dict) or "files" not in meta:
+        return None
+    try:
+        if _read_done(path) < key.num_items:
+            return None
+    except CacheMismatchError:
+        return None
+    return LatentCache(path, expect=key)  # a cache of another key is refused here as inside the lock
 
 
 def _build_cache(path, key, inputs, encode, *, num_items, batch_size, out_key, cache_id, rebuild, progress) -> LatentCache:
@@ -246,17 +276,28 @@ def _build_cache(path, key, inputs, encode, *, num_items, batch_size, out_key, c
             if "files" not in json.loads((path / _META).read_text()):
                 # killed after the last chunk but before the final metadata
                 _write_json_atomic(path / _META, {"format_version": _FORMAT_VERSION, "key": key.to_json(), "files": memmap_file_sizes(path / _DATA)})
+            log.info("reusing the latent cache %s (%d items)", path, num_items)
             return LatentCache(path, expect=key)
+        log.info("resuming the latent cache %s at item %d of %d", path, done, num_items)
     else:
         if path.exists():
             shutil.rmtree(path)  # leftovers of a build that never wrote its metadata
         path.mkdir(parents=True)
         _write_json_atomic(path / _META, {"format_version": _FORMAT_VERSION, "key": key.to_json()})
+    if (path / _DATA).is_symlink():
+        # the encoder's outputs are written into these files: never into a folder a link points to
+        raise CacheMismatchError(f"build_cache: {path / _DATA} is a symlink (to {os.readlink(path / _DATA)}); "
+                                 "an unfinished cache must hold its own files. Pass rebuild=True to start it over.")
 
     def _slice(i: int, j: int) -> Any:
         return inputs(i, j) if callable(inputs) and not isinstance(inputs, torch.Tensor) else inputs[i:j]
 
-    data = TensorDict.load_memmap(path / _DATA) if done > 0 else None
+    data = None
+    if done > 0:
+        try:
+            data = load_memmap_checked(path / _DATA, f"build_cache: the unfinished cache {path}")
+        except DatasetMismatchError as err:
+            raise CacheMismatchError(f"{err}. Pass rebuild=True to start it over.") from err
     bar = None
     if progress:
         from tqdm.auto import tqdm
@@ -285,6 +326,7 @@ def _build_cache(path, key, inputs, encode, *, num_items, batch_size, out_key, c
             bar.close()
     del data
     _write_json_atomic(path / _META, {"format_version": _FORMAT_VERSION, "key": key.to_json(), "files": memmap_file_sizes(path / _DATA)})
+    log.info("built the latent cache %s (%d items of %r)", path, num_items, cache_id)
     return LatentCache(path, expect=key)
 
 
@@ -293,11 +335,9 @@ def frame_pixels(dataset: Any, size: int = 224, keys: Sequence[NestedKey] = (IMA
 
     Returns a callable ``(i, j) -> float [j - i, 3, size, 2 * size]`` in
     ``[-1, 1]`` (the two cameras resized and side by side, via
-    :func:`nowwam.modules.encoders.image.concat_cameras`); the matching
+    :func:`nowwam.camera_images.concat_cameras`); the matching
     ``resolution`` for :func:`build_cache` is ``(size, 2 * size)``.
     """
-    from nowwam.modules.encoders.image import concat_cameras
-
     for k in keys:
         if k not in dataset.data.keys(True, True):
             raise KeyError(f"frame_pixels: dataset {dataset.path} has no camera {k!r}.")

@@ -18,8 +18,8 @@ from __future__ import annotations
 
 import hashlib
 import json
+import logging
 import os
-import warnings
 from collections.abc import Callable, Iterator, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -28,17 +28,15 @@ from typing import Any
 import torch
 
 from nowwam.folder_lock import exclusive
-from nowwam.data.dataset import (
-    FrameDataset,
-    SOURCE_KEY,
-    build_frame_dataset,
-    files_fingerprint,
-    remove_conversion,
-)
+from nowwam.data.dataset import SOURCE_KEY, FrameDataset
+from nowwam.data.fingerprint import files_fingerprint
+from nowwam.data.frame_writer import build_frame_dataset, remove_conversion
 from nowwam.data.gripper import check_gripper_convention, convert_gripper, infer_gripper_convention
 from nowwam.keys import ACTION_KEY
 
 __all__ = ["SourcePlan", "convert_sources", "GRIPPER_AUTO", "GRIPPER_NONE"]
+
+log = logging.getLogger(__name__)
 
 _KIND_NAMES = {"lerobot": "LeRobot dataset", "libero_hdf5": "LIBERO HDF5"}
 
@@ -106,17 +104,17 @@ def convert_sources(
     """Convert ``plans`` into one memory-mapped dataset at ``out_dir`` (once).
 
     A second call with the same source files (see
-    :func:`~nowwam.data.dataset.files_fingerprint` for exactly what is
+    :func:`~nowwam.data.fingerprint.files_fingerprint` for exactly what is
     checked) and options reopens ``out_dir``; a different source or options
     raise :class:`~nowwam.data.DatasetMismatchError` unless ``overwrite``
     (which deletes only the conversion, see
-    :func:`~nowwam.data.dataset.remove_conversion`).
+    :func:`~nowwam.data.frame_writer.remove_conversion`).
 
     Args:
         plans: the sources, from the readers.
         out_dir: destination folder.
         chunk_size / pad / pad_action_dim: see
-            :func:`~nowwam.data.dataset.build_frame_dataset`.
+            :func:`~nowwam.data.frame_writer.build_frame_dataset`.
         gripper_index: position of the gripper in each source's action
             (before ``pad_action_dim``).
         overwrite: replace a conversion of other sources / options.
@@ -145,6 +143,14 @@ def convert_sources(
         for p in plans:
             h.update(p.fingerprint().encode())
         fingerprint = h.hexdigest()[:20]
+    if not overwrite:
+        # A finished conversion is read without the lock, so one on read-only storage (or another
+        # user's) is reusable; only converting (or recording the gripper) takes the lock, and looks again.
+        ds = FrameDataset.check_existing(out_dir, fingerprint)
+        if ds is not None and (all(g is None for g in grippers)
+                               or ds.info.get("gripper") == _gripper_record(ds, plans, grippers, target, gripper_index)):
+            log.info("reusing the conversion in %s (%d frames, fingerprint %s)", out_dir, len(ds), fingerprint)
+            return ds
     with exclusive(out_dir, "dataset conversion"):  # torchrun ranks / concurrent runs: one converts, the rest reuse
         if overwrite:
             remove_conversion(out_dir)
@@ -152,6 +158,10 @@ def convert_sources(
         if ds is None:
             ds = _build(plans, out_dir, fingerprint, grippers, target, chunk_size=chunk_size, pad=pad,
                         pad_action_dim=pad_action_dim, gripper_index=gripper_index, progress=progress)
+            log.info("converted %s into %s (%d episodes, %d frames)", ", ".join(p.path for p in plans), out_dir,
+                     len(ds.episodes), len(ds))
+        else:
+            log.info("reusing the conversion in %s (%d frames, fingerprint %s)", out_dir, len(ds), fingerprint)
         if any(g is not None for g in grippers):
             _record_gripper(ds, plans, grippers, target, gripper_index)
     return ds
@@ -195,6 +205,15 @@ def _build(plans, out_dir, fingerprint, grippers, target, *, chunk_size, pad, pa
 
 def _record_gripper(ds: FrameDataset, plans, grippers, target, gripper_index: int) -> None:
     """Declare or infer each source's convention from the converted actions, and write it to the sidecar."""
+    record = _gripper_record(ds, plans, grippers, target, gripper_index)
+    if ds.info.get("gripper") == record:
+        return
+    ds.update_meta(info={"gripper": record},
+                   sources=[dict(d, gripper=c) for d, c in zip(ds.sources, record["per_source"])])
+
+
+def _gripper_record(ds: FrameDataset, plans, grippers, target, gripper_index: int) -> dict[str, Any]:
+    """``{"convention", "index", "per_source"}``: each source's convention, declared or read off the actions."""
     action = ds.data.get(ACTION_KEY)
     dims = int(ds.data["action_dim_is_valid"][0].sum()) if "action_dim_is_valid" in ds.data.keys() else action.shape[-1]
     index = gripper_index if gripper_index >= 0 else dims + gripper_index
@@ -230,7 +249,7 @@ def _record_gripper(ds: FrameDataset, plans, grippers, target, gripper_index: in
         if len(set(known)) != 1:
             raise err
         # a gripper held at 1 throughout reads the same in both conventions: take the other sources' one, loudly
-        warnings.warn(f"{err}; assuming {known[0]!r} like the other sources.", stacklevel=3)
+        log.warning("%s; assuming %r like the other sources.", err, known[0])
         per_source[s] = known[0]
     if target is not None:
         convention = target
@@ -241,7 +260,4 @@ def _record_gripper(ds: FrameDataset, plans, grippers, target, gripper_index: in
                          "while converting.")
     else:
         convention = known[0] if known else None
-    record = {"convention": convention, "index": index, "per_source": per_source}
-    if ds.info.get("gripper") == record:
-        return
-    ds.update_meta(info={"gripper": record}, sources=[dict(d, gripper=c) for d, c in zip(ds.sources, per_source)])
+    return {"convention": convention, "index": index, "per_source": per_source}
