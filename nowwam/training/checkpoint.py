@@ -1,8 +1,10 @@
-"""Crash-safe checkpoints: atomic writes, keep-last-N, newest-valid lookup, pickle-free loading.
+"""The checkpoint folder's policy: keep-last-N rotation, newest-valid lookup, one reader for both formats.
 
-Checkpoints are read with ``torch.load(weights_only=True)``: tensors, numbers,
-strings, plain containers and numeric numpy arrays only, so a file someone sent
-you cannot run code when it is opened.
+A checkpoint is a ``step_<N>.pt`` file or a sharded ``step_<N>.dcp`` folder
+(:mod:`nowwam.training.checkpoint_sharded`); the single-file I/O below both
+(atomic write, pickle-free reader, :class:`CheckpointError`) is in
+:mod:`nowwam.training.checkpoint_io`. :func:`read_checkpoint_state` is the one
+place that tells the two formats apart.
 """
 from __future__ import annotations
 
@@ -10,14 +12,14 @@ import math
 import os
 import re
 import shutil
-import tempfile
 import warnings
 from pathlib import Path
-from typing import Any, Iterator
+from typing import Any, Callable, Iterator
 
 import torch
 
-from nowwam.safe_load import NUMPY_ARRAY_GLOBALS
+from nowwam.training.checkpoint_io import CheckpointError, atomic_save, read_checkpoint_file
+from nowwam.training.checkpoint_sharded import check_sharded_checkpoint, load_sharded_as_full, read_trainer_state
 
 __all__ = [
     "atomic_save",
@@ -25,6 +27,7 @@ __all__ = [
     "latest_checkpoint",
     "latest_valid_checkpoint",
     "load_checkpoint",
+    "read_checkpoint_state",
     "clean_stale_temp_files",
     "rotate_checkpoints",
     "nonfinite_entries",
@@ -33,43 +36,6 @@ __all__ = [
 
 _NAME = re.compile(r"^step_(\d+)\.(pt|dcp)$")  # .dcp: a sharded (FSDP) checkpoint folder
 _TEMP = re.compile(r"^\..+\.tmp$")
-
-
-class CheckpointError(RuntimeError):
-    """A checkpoint that cannot be read (corrupt, truncated, not a checkpoint, or holding pickled code)."""
-
-
-def atomic_save(obj: Any, path: str | os.PathLike) -> Path:
-    """``torch.save`` to a temp file in the same folder, fsync, then rename.
-
-    A crash at any point leaves either the old file or the new one, never a
-    half-written file under ``path`` (a leftover ``.<name>.*.tmp`` is removed by
-    :func:`clean_stale_temp_files`). A write error (e.g. a full disk) is raised
-    as an ``OSError`` naming ``path``.
-    """
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "wb") as f:
-            torch.save(obj, f)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except OSError as err:
-        _unlink_quietly(tmp)
-        raise OSError(err.errno, f"could not write {path}: {err.strerror or err}") from err
-    except BaseException:
-        _unlink_quietly(tmp)
-        raise
-    return path
-
-
-def _unlink_quietly(path: str | Path) -> None:
-    try:
-        os.unlink(path)
-    except OSError:
-        pass
 
 
 def save_checkpoint(state: dict[str, Any], directory: str | os.PathLike, step: int, keep_last: int = 3) -> Path:
@@ -110,7 +76,8 @@ def latest_checkpoint(directory: str | os.PathLike) -> Path | None:
 
 
 def latest_valid_checkpoint(directory: str | os.PathLike, map_location: str | torch.device = "cpu",
-                            *, quarantine: bool = True) -> tuple[Path, dict[str, Any]] | None:
+                            *, quarantine: bool = True,
+                            check: Callable[[dict[str, Any]], None] | None = None) -> tuple[Path, dict[str, Any]] | None:
     """The newest readable checkpoint in ``directory`` and its state (None when there is none).
 
     An unreadable one is skipped with a warning naming it; with ``quarantine`` it
@@ -118,15 +85,17 @@ def latest_valid_checkpoint(directory: str | os.PathLike, map_location: str | to
     A sharded checkpoint (``step_<N>.dcp`` folder) is verified against its
     manifest and its state is the small ``trainer.pt`` part, with
     ``"sharded_checkpoint"`` naming the folder (the tensors are loaded
-    collectively by the trainer).
+    collectively by the trainer). ``check(state)`` may raise
+    :class:`CheckpointError` for a file that loads but holds a broken block
+    (the trainer checks its RNG and sampler states so): that checkpoint is
+    skipped the same way.
     """
     for path in reversed(_checkpoints(Path(directory))):
         try:
-            if path.is_dir():
-                from nowwam.training.checkpoint_sharded import check_sharded_checkpoint  # noqa: PLC0415 - cycle
-
-                return path, check_sharded_checkpoint(path)
-            return path, load_checkpoint(path, map_location)
+            state = read_checkpoint_state(path, map_location)
+            if check is not None:
+                check(state)
+            return path, state
         except (CheckpointError, FileNotFoundError) as err:
             note = ""
             if quarantine and path.exists():
@@ -139,6 +108,23 @@ def latest_valid_checkpoint(directory: str | os.PathLike, map_location: str | to
             warnings.warn(f"skipping unreadable checkpoint {path}{note} ({err.__cause__ or err}); "
                           f"falling back to an older one", RuntimeWarning, stacklevel=2)
     return None
+
+
+def read_checkpoint_state(path: str | os.PathLike, map_location: str | torch.device = "cpu", *,
+                          verify: bool = True) -> dict[str, Any]:
+    """The state to resume from: a ``.pt`` file's dict, or a ``.dcp`` folder's ``trainer.pt`` part.
+
+    The sharded state carries ``"sharded_checkpoint"`` (the folder); its
+    tensors are loaded collectively later. ``verify=False`` skips the manifest
+    check of a folder another process has verified already.
+
+    Raises:
+        FileNotFoundError, CheckpointError: as :func:`load_checkpoint`.
+    """
+    path = Path(path)
+    if path.is_dir() and path.name.endswith(".dcp"):
+        return check_sharded_checkpoint(path) if verify else read_trainer_state(path)
+    return read_checkpoint_file(path, map_location)
 
 
 def clean_stale_temp_files(directory: str | os.PathLike) -> list[Path]:
@@ -171,22 +157,8 @@ def load_checkpoint(path: str | os.PathLike, map_location: str | torch.device = 
             holds Python objects other than tensors and plain containers.
     """
     if Path(path).is_dir() and Path(path).name.endswith(".dcp"):  # a sharded (FSDP) checkpoint: gather it here
-        from nowwam.training.checkpoint_sharded import load_sharded_as_full  # noqa: PLC0415 - cycle
-
         return load_sharded_as_full(path)
-    if not Path(path).is_file():
-        raise FileNotFoundError(f"no checkpoint file at {str(path)!r}")
-    try:
-        # numeric numpy arrays allowed (exactly those classes): older checkpoints stored numpy's RNG state so
-        with torch.serialization.safe_globals(NUMPY_ARRAY_GLOBALS):
-            state = torch.load(path, map_location=map_location, weights_only=True)
-    except Exception as err:  # noqa: BLE001 - re-raised with the path
-        what = str(err).splitlines()
-        reason = next((line.strip() for line in what if "Unsupported global" in line), what[0] if what else repr(err))
-        raise CheckpointError(f"could not read checkpoint {str(path)!r}: {reason}") from err
-    if not isinstance(state, dict):
-        raise CheckpointError(f"{str(path)!r} is not a checkpoint: it holds a {type(state).__name__}, not a dict")
-    return state
+    return read_checkpoint_file(path, map_location)
 
 
 def _tensors(obj: Any, prefix: str = "") -> Iterator[tuple[str, torch.Tensor]]:

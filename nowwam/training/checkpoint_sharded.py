@@ -27,7 +27,7 @@ Pickle: DCP stores its ``.metadata`` with :mod:`pickle` and loads it with
 with ``weights_only=False``. Here the metadata is read by
 :class:`SafeFileSystemReader` with an unpickler that only resolves DCP's own
 metadata classes, ``torch.Size``, dtypes and ``pathlib`` paths (anything else
-raises :class:`~nowwam.training.checkpoint.CheckpointError`), and the bytes
+raises :class:`~nowwam.training.checkpoint_io.CheckpointError`), and the bytes
 leaves by :class:`SafeLoadPlanner` with ``weights_only=True``.
 """
 from __future__ import annotations
@@ -50,7 +50,7 @@ from torch.distributed.checkpoint.default_planner import DefaultLoadPlanner, _Em
 from torch.distributed.checkpoint._traverse import set_element  # what DefaultLoadPlanner.load_bytes uses
 from torch.distributed.checkpoint.metadata import StorageMeta
 
-from nowwam.training.checkpoint import CheckpointError, load_checkpoint
+from nowwam.training.checkpoint_io import CheckpointError, atomic_save, read_checkpoint_file
 
 __all__ = [
     "SHARDED_SUFFIX",
@@ -60,6 +60,7 @@ __all__ = [
     "load_sharded",
     "check_sharded_checkpoint",
     "read_dcp_metadata",
+    "read_trainer_state",
     "load_sharded_as_full",
 ]
 
@@ -209,8 +210,6 @@ def save_sharded(tensors: dict[str, Any], trainer_state: dict[str, Any], directo
         dcp.save(tensors, storage_writer=FileSystemWriter(tmp, sync_files=True))
         _barrier()  # every rank's shards are on disk
         if _rank() == 0:
-            from nowwam.training.checkpoint import atomic_save  # noqa: PLC0415
-
             atomic_save(trainer_state, tmp / _TRAINER_FILE)
             files = sorted(p for p in tmp.iterdir() if p.is_file() and p.name != _MANIFEST)
             manifest = {p.name: {"size": p.stat().st_size, "crc32": _crc32(p)} for p in files}
@@ -259,7 +258,12 @@ def check_sharded_checkpoint(path: str | os.PathLike) -> dict[str, Any]:
     if ".metadata" not in files or _TRAINER_FILE not in files:
         raise CheckpointError(f"sharded checkpoint {str(path)!r}: the manifest lists no .metadata or {_TRAINER_FILE}")
     read_dcp_metadata(path)
-    state = load_checkpoint(path / _TRAINER_FILE)
+    return read_trainer_state(path)
+
+
+def read_trainer_state(path: str | os.PathLike) -> dict[str, Any]:
+    """The ``trainer.pt`` part of a ``step_<N>.dcp`` folder, unverified, with ``"sharded_checkpoint"`` naming it."""
+    state = read_checkpoint_file(Path(path) / _TRAINER_FILE)
     state["sharded_checkpoint"] = str(path)
     return state
 

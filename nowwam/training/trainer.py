@@ -40,8 +40,8 @@ from tqdm.auto import tqdm
 from nowwam.batch_slice import batch_slice
 from nowwam.training.checkpoint import (
     latest_valid_checkpoint,
-    load_checkpoint,
     nonfinite_entries,
+    read_checkpoint_state,
     rotate_checkpoints,
     save_checkpoint,
 )
@@ -377,11 +377,7 @@ class Trainer:
         if self.rank == 0:
             return found
         path = Path(box[0])
-        if path.is_dir():
-            state = load_checkpoint(path / "trainer.pt")
-            state["sharded_checkpoint"] = str(path)
-            return path, state
-        return path, load_checkpoint(path)
+        return path, read_checkpoint_state(path, verify=False)
 
     def maybe_resume(self) -> bool:
         """Load the newest valid checkpoint in ``out_dir`` if there is one.
