@@ -91,12 +91,15 @@ def latest_valid_checkpoint(directory: str | os.PathLike, map_location: str | to
     skipped the same way.
     """
     for path in reversed(_checkpoints(Path(directory))):
+        checked = False
         try:
             state = read_checkpoint_state(path, map_location)
-            if check is not None:
+            checked = check is not None
+            if checked:
                 check(state)
             return path, state
         except (CheckpointError, FileNotFoundError) as err:
+            reason = err if checked else (err.__cause__ or err)  # the check's own message names the block
             note = ""
             if quarantine and path.exists():
                 aside = path.with_name(path.name + ".corrupt")
@@ -105,7 +108,7 @@ def latest_valid_checkpoint(directory: str | os.PathLike, map_location: str | to
                     note = f"; renamed it to {aside.name}"
                 except OSError:
                     pass
-            warnings.warn(f"skipping unreadable checkpoint {path}{note} ({err.__cause__ or err}); "
+            warnings.warn(f"skipping unreadable checkpoint {path}{note} ({reason}); "
                           f"falling back to an older one", RuntimeWarning, stacklevel=2)
     return None
 

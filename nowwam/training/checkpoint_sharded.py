@@ -50,6 +50,7 @@ from torch.distributed.checkpoint.default_planner import DefaultLoadPlanner, _Em
 from torch.distributed.checkpoint._traverse import set_element  # what DefaultLoadPlanner.load_bytes uses
 from torch.distributed.checkpoint.metadata import StorageMeta
 
+from nowwam.safe_write import UnsafePathError, resolve_inside
 from nowwam.training.checkpoint_io import CheckpointError, atomic_save, read_checkpoint_file
 
 __all__ = [
@@ -96,17 +97,36 @@ class _MetadataUnpickler(pickle.Unpickler):
 def read_dcp_metadata(path: str | os.PathLike):
     """DCP's ``.metadata`` of the checkpoint folder ``path``, unpickled with the allow-list above.
 
+    The result must be a DCP ``Metadata`` whose storage entries all name
+    files inside ``path`` (a forged ``relative_path`` such as
+    ``../../x.distcp`` would make the load read any file you can read).
+
     Raises:
-        CheckpointError: missing, corrupt, or naming any other Python object.
+        CheckpointError: missing, corrupt, not DCP metadata, naming any other
+            Python object, or pointing outside the folder.
     """
+    from torch.distributed.checkpoint.metadata import Metadata  # noqa: PLC0415
+
     file = Path(path) / ".metadata"
     try:
         with open(file, "rb") as f:
-            return _MetadataUnpickler(f).load()
+            metadata = _MetadataUnpickler(f).load()
     except CheckpointError:
         raise
     except Exception as err:  # noqa: BLE001 - re-raised with the path
         raise CheckpointError(f"could not read DCP metadata {str(file)!r}: {err}") from err
+    if not isinstance(metadata, Metadata) or not isinstance(metadata.storage_data or {}, dict):
+        raise CheckpointError(f"{str(file)!r} is not DCP metadata: it holds a {type(metadata).__name__}")
+    for info in (metadata.storage_data or {}).values():
+        relative = getattr(info, "relative_path", None)
+        if not isinstance(relative, str):
+            raise CheckpointError(f"{str(file)!r} is not DCP metadata: a storage entry has no relative_path")
+        try:
+            resolve_inside(Path(path) / relative, path, "DCP shard file")
+        except UnsafePathError as err:
+            raise CheckpointError(f"{str(file)!r} names the shard file {relative!r}, outside the checkpoint "
+                                  f"folder: {err}") from err
+    return metadata
 
 
 class SafeFileSystemReader(FileSystemReader):
@@ -230,6 +250,27 @@ def save_sharded(tensors: dict[str, Any], trainer_state: dict[str, Any], directo
     return final
 
 
+def _read_manifest(path: Path) -> dict[str, dict[str, int]]:
+    """``manifest.json``'s ``files``: plain names of this folder -> ``{"size": int, "crc32": int}``."""
+    try:
+        manifest = json.loads((path / _MANIFEST).read_text())
+        files = manifest["files"]
+    except (OSError, ValueError, KeyError, TypeError) as err:
+        raise CheckpointError(f"sharded checkpoint {str(path)!r} has no readable {_MANIFEST} ({err}); it was not "
+                              "completely written") from err
+    if not isinstance(files, dict):
+        raise CheckpointError(f"sharded checkpoint {str(path)!r}: {_MANIFEST} 'files' is a {type(files).__name__}, "
+                              "not a mapping")
+    for name, want in files.items():
+        if not isinstance(name, str) or name in ("", ".", "..") or "/" in name or "\\" in name:
+            raise CheckpointError(f"sharded checkpoint {str(path)!r}: {_MANIFEST} names {name!r}, not a file of "
+                                  "the folder")
+        if not (isinstance(want, dict) and all(type(want.get(k)) is int for k in ("size", "crc32"))):
+            raise CheckpointError(f"sharded checkpoint {str(path)!r}: {_MANIFEST} entry {name!r} is {want!r}, "
+                                  "not {'size': int, 'crc32': int}")
+    return files
+
+
 def check_sharded_checkpoint(path: str | os.PathLike) -> dict[str, Any]:
     """Verify a ``step_<N>.dcp`` folder against its manifest and return its ``trainer.pt`` state.
 
@@ -240,12 +281,7 @@ def check_sharded_checkpoint(path: str | os.PathLike) -> dict[str, Any]:
     path = Path(path)
     if not path.is_dir():
         raise CheckpointError(f"{str(path)!r} is not a sharded checkpoint folder")
-    try:
-        manifest = json.loads((path / _MANIFEST).read_text())
-        files = manifest["files"]
-    except (OSError, ValueError, KeyError, TypeError) as err:
-        raise CheckpointError(f"sharded checkpoint {str(path)!r} has no readable {_MANIFEST} ({err}); it was not "
-                              "completely written") from err
+    files = _read_manifest(path)
     for name, want in files.items():
         file = path / name
         if not file.is_file():

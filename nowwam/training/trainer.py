@@ -47,6 +47,7 @@ from nowwam.training.checkpoint import (
 )
 from nowwam.training.config import ExperimentConfig, resume_conflicts
 from nowwam.training.metrics_log import MetricsLog
+from nowwam.training.resume_state import check_resume_state
 from nowwam.training.run_dir import prepare_run_dir
 
 __all__ = ["Trainer", "lr_lambda", "NonFiniteError", "ResumeConfigError"]
@@ -366,10 +367,13 @@ class Trainer:
         self._started = True
 
     def _find_checkpoint(self) -> tuple[Path, dict[str, Any]] | None:
+        def check(state):
+            check_resume_state(state, sampler=getattr(self.rb, "sampler", None))
+
         if self.parallel != "fsdp":
-            return latest_valid_checkpoint(self.out_dir / "checkpoints", quarantine=self.rank == 0)
+            return latest_valid_checkpoint(self.out_dir / "checkpoints", quarantine=self.rank == 0, check=check)
         # FSDP: rank 0 verifies (and quarantines) alone, then every rank reads the chosen checkpoint's small state
-        found = latest_valid_checkpoint(self.out_dir / "checkpoints") if self.rank == 0 else None
+        found = latest_valid_checkpoint(self.out_dir / "checkpoints", check=check) if self.rank == 0 else None
         box = [str(found[0]) if found is not None else None]
         dist.broadcast_object_list(box, src=0)  # a path string, between this run's own processes
         if box[0] is None:

@@ -267,6 +267,37 @@ def test_a_checkpoint_from_before_tensor_rng_states_still_resumes(tmp_path):
     assert resumed.maybe_resume() and resumed.step == 2
 
 
+@pytest.mark.parametrize("block, value", [
+    ("rng.torch", torch.zeros(3)), ("rng.numpy", {"name": "MT19937", "keys": torch.zeros(2)}),
+    ("rng.python", "not a state"), ("rng", [1, 2]), ("sampler", {"seed": "seven"}), ("sampler", {"draws": 1}),
+    ("step", "two"), ("scheduler", None),
+])
+def test_a_bad_rng_or_sampler_block_falls_back_to_the_previous_checkpoint(tmp_path, block, value):
+    make_trainer(str(tmp_path), steps=4, ckpt_every=2).train()
+    newest = tmp_path / "checkpoints" / "step_00000004.pt"
+    state = torch.load(newest, weights_only=True)
+    *parents, leaf = block.split(".")
+    node = state
+    for key in parents:
+        node = node[key]
+    node[leaf] = value
+    torch.save(state, newest)  # loadable, but one block is broken
+    resumed = make_trainer(str(tmp_path), steps=4, ckpt_every=2)
+    with pytest.warns(RuntimeWarning, match=rf"step_00000004.pt.*{leaf}"):
+        assert resumed.maybe_resume()
+    assert resumed.step == 2
+    assert _names(tmp_path / "checkpoints") == ["step_00000002.pt", "step_00000004.pt.corrupt"]
+
+
+def test_a_checkpoint_lacking_trainer_state_falls_back_to_the_previous_one(tmp_path):
+    make_trainer(str(tmp_path), steps=4, ckpt_every=2).train()
+    torch.save({"step": 4}, tmp_path / "checkpoints" / "step_00000004.pt")
+    resumed = make_trainer(str(tmp_path), steps=4, ckpt_every=2)
+    with pytest.warns(RuntimeWarning, match=r"step_00000004.pt.*lacks \['config'"):
+        assert resumed.maybe_resume()
+    assert resumed.step == 2
+
+
 def test_rows_of_a_run_killed_before_its_first_checkpoint_are_dropped(tmp_path):
     from nowwam.training.metrics_log import MetricsLog
 

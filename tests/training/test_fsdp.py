@@ -186,6 +186,65 @@ def test_dcp_metadata_naming_other_code_is_refused_without_running_it(tmp_path):
     assert not marker.exists()
 
 
+def _rewrite(folder: Path, name: str, data: bytes) -> None:
+    """Replace one file of a sharded checkpoint and update its manifest entry, so only the content is wrong."""
+    from nowwam.training.checkpoint_sharded import _crc32
+
+    (folder / name).write_bytes(data)
+    manifest = json.loads((folder / "manifest.json").read_text())
+    manifest["files"][name] = {"size": len(data), "crc32": _crc32(folder / name)}
+    (folder / "manifest.json").write_text(json.dumps(manifest))
+
+
+def test_a_forged_dcp_relative_path_outside_the_folder_is_refused(tmp_path):
+    folder = _sharded_folder(tmp_path)
+    metadata = read_dcp_metadata(folder)
+    shard = next(iter(metadata.storage_data.values())).relative_path
+    shutil.copy(folder / shard, tmp_path / "outside.distcp")  # a readable file outside the checkpoint
+    for info in metadata.storage_data.values():
+        info.relative_path = "../../outside.distcp"
+    _rewrite(folder, ".metadata", pickle.dumps(metadata))
+    with pytest.raises(CheckpointError, match="outside.distcp"):
+        read_dcp_metadata(folder)
+    with pytest.raises(CheckpointError, match="outside"):
+        load_checkpoint(folder)
+    with pytest.warns(RuntimeWarning, match="step_00000001.dcp"):
+        assert latest_valid_checkpoint(tmp_path / "checkpoints") is None
+
+
+@pytest.mark.parametrize("payload", [{"not": "metadata"}, [1, 2], 3])
+def test_a_wrong_type_dcp_metadata_falls_back_to_the_previous_checkpoint(tmp_path, payload):
+    from nowwam.training.checkpoint_sharded import save_sharded
+
+    older = _sharded_folder(tmp_path)
+    newer = save_sharded({"model": torch.nn.Linear(3, 2).state_dict()}, {"step": 2, "config": {}},
+                         tmp_path / "checkpoints", 2)
+    _rewrite(newer, ".metadata", pickle.dumps(payload))
+    with pytest.raises(CheckpointError, match="not DCP metadata"):
+        check_sharded_checkpoint(newer)
+    with pytest.warns(RuntimeWarning, match="step_00000002.dcp"):
+        path, state = latest_valid_checkpoint(tmp_path / "checkpoints")
+    assert path == older and state["step"] == 1
+    assert (tmp_path / "checkpoints" / "step_00000002.dcp.corrupt").is_dir()
+
+
+@pytest.mark.parametrize("manifest", [{"files": ["a"]}, {"files": {".metadata": 5}}, {"files": {".metadata": {}}},
+                                      {"files": {"../x": {"size": 1, "crc32": 0}}}, [], {"files": {".metadata": {
+                                          "size": "12", "crc32": None}}}])
+def test_a_badly_structured_manifest_falls_back_to_the_previous_checkpoint(tmp_path, manifest):
+    from nowwam.training.checkpoint_sharded import save_sharded
+
+    older = _sharded_folder(tmp_path)
+    newer = save_sharded({"model": torch.nn.Linear(3, 2).state_dict()}, {"step": 2, "config": {}},
+                         tmp_path / "checkpoints", 2)
+    (newer / "manifest.json").write_text(json.dumps(manifest))
+    with pytest.raises(CheckpointError, match="manifest"):
+        check_sharded_checkpoint(newer)
+    with pytest.warns(RuntimeWarning, match="step_00000002.dcp"):
+        path, _ = latest_valid_checkpoint(tmp_path / "checkpoints")
+    assert path == older
+
+
 def test_stale_sharded_temp_folders_are_removed(tmp_path):
     stale = tmp_path / ".step_00000004.dcp.x1y2.tmp"
     stale.mkdir()
