@@ -5,6 +5,14 @@ fresh run (``train.resume=false``) in a folder that already holds checkpoints
 would mix two runs (keep-last rotation would then delete the new run's files),
 so it is refused, or, with ``train.used_out_dir=move_aside``, the old run is
 first moved to ``<out_dir>.old-<time>``.
+
+Two processes in one folder (orphaned ``torchrun`` workers of a killed launcher
+still writing checkpoints while a resume starts) are kept apart by
+:func:`lock_run_dir`: an exclusive :class:`~nowwam.folder_lock.FolderLock` on
+``<out_dir>/.lock`` held for the whole run, which names its holder to the
+second process and is taken over once its holder has died. The lock file is
+no part of a run: a folder holding only it is not a used folder, and moving a
+run aside leaves it in place (still held).
 """
 from __future__ import annotations
 
@@ -12,10 +20,18 @@ import os
 import time
 import warnings
 from pathlib import Path
+from typing import Callable, TypeVar
 
+import torch.distributed as dist
+
+from nowwam.folder_lock import FolderBusyError, FolderLock
 from nowwam.training.checkpoint import _checkpoints, clean_stale_temp_files
 
-__all__ = ["RunFolderInUseError", "check_writable", "prepare_run_dir"]
+__all__ = ["RunFolderInUseError", "LOCK_NAME", "check_writable", "lock_run_dir", "on_main_rank", "prepare_run_dir"]
+
+#: the run folder's lock file (see :func:`lock_run_dir`)
+LOCK_NAME = ".lock"
+T = TypeVar("T")
 
 
 class RunFolderInUseError(FileExistsError):
@@ -80,7 +96,62 @@ def prepare_run_dir(out_dir: str | os.PathLike, *, resume: bool, used_out_dir: s
         n = 1
         while moved.exists():
             moved, n = out.with_name(f"{out.name}.old-{time.strftime('%Y%m%d-%H%M%S')}-{n}"), n + 1
-        os.replace(out, moved)
+        moved.mkdir()
+        for child in out.iterdir():  # all but the lock, which this process holds in place
+            if child.name != LOCK_NAME:
+                os.replace(child, moved / child.name)
         warnings.warn(f"moved the previous run in {out} to {moved}", RuntimeWarning, stacklevel=2)
     check_writable(ckpt_dir)
     return moved
+
+
+def lock_run_dir(out_dir: str | os.PathLike) -> FolderLock:
+    """Take the run folder's exclusive lock, or raise :class:`~nowwam.folder_lock.FolderBusyError` naming the holder.
+
+    Call on one process per run (under ``torchrun`` rank 0, through
+    :func:`on_main_rank`); hold it until the run ends (``release()``).
+
+    Examples:
+        >>> import tempfile
+        >>> run = Path(tempfile.mkdtemp())
+        >>> lock = lock_run_dir(run)
+        >>> lock.held, (run / LOCK_NAME).is_file()
+        (True, True)
+        >>> lock.release()
+    """
+    out = check_writable(out_dir)
+    return FolderLock(out / LOCK_NAME, f"run folder {out}").acquire(wait=False)
+
+
+#: errors of rank 0 that every rank raises as such (others become RuntimeError naming rank 0)
+_SHARED_ERRORS = {e.__name__: e for e in (FolderBusyError, RunFolderInUseError, PermissionError, FileExistsError)}
+
+
+def on_main_rank(fn: Callable[[], T]) -> T | None:
+    """Run ``fn`` on rank 0 only; if it fails, every rank raises (no rank waits forever in a later collective).
+
+    Without a process group (one process) this is ``fn()``. With one, rank 0's
+    outcome is broadcast (a short message, between this run's own processes):
+    rank 0 re-raises its error, the other ranks raise one of the same type
+    with the same message. Returns ``fn()``'s result on rank 0, None elsewhere.
+
+    Examples:
+        >>> on_main_rank(lambda: 3)
+        3
+    """
+    if not (dist.is_available() and dist.is_initialized()) or dist.get_world_size() == 1:
+        return fn()
+    result, failure, box = None, None, [None]
+    if dist.get_rank() == 0:
+        try:
+            result = fn()
+        except Exception as err:  # noqa: BLE001 - shared with the other ranks, then re-raised
+            failure = err
+            box = [(type(err).__name__, str(err))]
+    dist.broadcast_object_list(box, src=0)
+    if failure is not None:
+        raise failure
+    if box[0] is not None:
+        name, message = box[0]
+        raise _SHARED_ERRORS.get(name, RuntimeError)(message if name in _SHARED_ERRORS else f"rank 0: {name}: {message}")
+    return result

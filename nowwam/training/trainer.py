@@ -48,7 +48,7 @@ from nowwam.training.checkpoint import (
 from nowwam.training.config import ExperimentConfig, resume_conflicts
 from nowwam.training.metrics_log import MetricsLog
 from nowwam.training.resume_state import check_resume_state
-from nowwam.training.run_dir import prepare_run_dir
+from nowwam.training.run_dir import lock_run_dir, on_main_rank, prepare_run_dir
 
 __all__ = ["Trainer", "lr_lambda", "NonFiniteError", "ResumeConfigError"]
 
@@ -198,6 +198,7 @@ class Trainer:
         self.skipped_steps = 0  # non-finite steps skipped (train.nonfinite="skip"), over the whole run
         self._skips_in_a_row = 0
         self._started = False
+        self._lock = None  # the run folder's lock (rank 0), taken by start()
         self.out_dir = Path(tc.out_dir)
         self.history: list[dict[str, float]] = []
         #: every step of the run, across resumes, once (rank 0 writes it)
@@ -353,13 +354,12 @@ class Trainer:
         refuses a fresh run in a used folder (or moves the old run aside, by
         ``train.used_out_dir``) and, with ``train.resume``, resumes.
         """
+        if self._lock is None:  # the run folder is this run's alone, until train() ends or close()
+            self._lock = on_main_rank(lambda: lock_run_dir(self.out_dir))
         if self._started:
             return
         tc = self.cfg.train
-        if self.rank == 0:
-            prepare_run_dir(self.out_dir, resume=tc.resume, used_out_dir=tc.used_out_dir)
-        if dist.is_available() and dist.is_initialized():
-            dist.barrier()
+        on_main_rank(lambda: prepare_run_dir(self.out_dir, resume=tc.resume, used_out_dir=tc.used_out_dir))
         if tc.resume:
             self.maybe_resume()
         if self.rank == 0:  # drop rows logged after the checkpoint we start from (all of them when fresh)
@@ -570,6 +570,18 @@ class Trainer:
     # -- loop ---------------------------------------------------------------------------
     def train(self) -> list[dict[str, float]]:
         """Run until ``train.steps``; returns the per-step metrics of this call."""
+        try:
+            return self._train()
+        finally:
+            self.close()
+
+    def close(self) -> None:
+        """Release the run folder (``train()`` does when it ends); a later ``start()`` or ``train()`` takes it again."""
+        if self._lock is not None:
+            self._lock.release()
+            self._lock = None
+
+    def _train(self) -> list[dict[str, float]]:
         tc = self.cfg.train
         self.start()
         # in a log file (no TTY) refresh rarely instead of writing a line per step
