@@ -299,7 +299,7 @@ def main() -> None:
     print(f"[train] done in {time.perf_counter() - t_start:.0f} s; checkpoint {ckpt}")
     folder = export_policy(out / "policy", trainer.eval_model, cfg, spec, normalizer, gripper=ds.info.get("gripper"))
     print(f"[train] policy folder {folder} (NowWAMPolicy.from_pretrained)")
-    plot_losses(trainer.metrics_log.read(), out / "loss_curve.png")  # the whole run, across resumes
+    plot_losses(trainer.metrics.read(), out / "loss_curve.png")  # the whole run, across resumes
 
     # 5. evaluation of the EMA weights in the simulator
     if args.eval_episodes > 0:

@@ -72,7 +72,8 @@ class NowWAMLoss(LossModule):
             transforms, or applied once per global batch by the trainer);
             ``loss.visual_noiser`` is built with ``sigma_sampling`` / ``shift``
             either way, so those options hold as long as it is the noiser used.
-        generator: optional ``torch.Generator`` for the noise and action heads.
+        generator: optional ``torch.Generator`` for the noise and action heads
+            (the loss owns its randomness; see :meth:`set_generator`).
 
     Returns (forward): a TensorDict with ``loss_action``, ``loss_denoise`` (when
     ``visual_loss``), and diagnostics ``sigma_mean``, ``denoise_mse``,
@@ -167,6 +168,24 @@ class NowWAMLoss(LossModule):
         self.visual_noiser = FlowNoiser(stream_key, k.noiser, generator=self.generator, **self._noise_level)
         #: draws the action expert's input and time for the model's head
         self.action_noiser = self.model.head.make_noiser(k.action, k.action_noiser, generator=self.generator)
+
+    def set_generator(self, generator: torch.Generator | None) -> None:
+        """Draw all of this loss's randomness (visual and action noise) from ``generator``.
+
+        The noisers keep it, so re-seeding ``generator`` (as the trainer does
+        at every step, from ``(seed, step)``) makes the next draws a pure
+        function of the seed.
+
+        Examples:
+            >>> from nowwam.modules import NowWAM
+            >>> loss, g = NowWAMLoss(NowWAM.tiny(chunk_size=4)), torch.Generator()
+            >>> loss.set_generator(g)
+            >>> loss.visual_noiser.generator is g and loss.action_noiser.generator is g
+            True
+        """
+        self.generator = generator
+        self.visual_noiser.generator = generator
+        self.action_noiser.generator = generator
 
     def set_keys(self, **kwargs) -> None:
         super().set_keys(**kwargs)

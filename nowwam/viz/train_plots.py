@@ -1,16 +1,21 @@
-"""Training curves from a run folder's TorchRL ``CSVLogger`` output.
+"""Training curves from a run folder's metrics sink.
 
-The tutorial's trainer logs through ``CSVLogger(exp_name="train", log_dir=RUN/logs)``,
-which writes one ``step,value`` file per scalar under
-``RUN/logs/train/scalars/``: ``train/<metric>.csv`` (``loss``, ``action_mse``,
-``denoise_mse``, ``lr``, ...) and, when the periodic evaluation ran,
-``eval/<metric>.csv`` (``success_rate``).
+The trainer's :class:`~nowwam.training.metrics_log.MetricsSink` writes
+``RUN/loss_curve.csv`` (every step: ``loss``, ``action_mse``, ``denoise_mse``,
+``lr``, ...) and, when the periodic evaluation ran, ``RUN/eval_curve.csv``
+(``success_rate``); :func:`~nowwam.training.metrics_log.read_metrics` reads
+them, as the tutorial's ``loss_curve.png`` does. Runs without those files
+(older ones) are read from TorchRL ``CSVLogger`` output instead
+(``RUN/logs/<exp>/scalars/{train,eval}/<metric>.csv``, one ``step,value`` file
+per scalar).
 """
 from __future__ import annotations
 
 import math
 import os
 from pathlib import Path
+
+from nowwam.training.metrics_log import read_metrics
 
 __all__ = ["find_scalars", "plot_training", "read_scalar_csv", "smooth"]
 
@@ -36,11 +41,15 @@ def read_scalar_csv(path: str | os.PathLike) -> tuple[list[int], list[float]]:
 def find_scalars(run_dir: str | os.PathLike) -> dict[str, tuple[list[int], list[float]]]:
     """All logged scalars of a run, ``{"train/loss": (steps, values), ...}``; raises if there are none."""
     run_dir = Path(run_dir)
+    sink = read_metrics(run_dir) if run_dir.is_dir() else {}
+    if sink:  # the trainer's own files: the whole run, across resumes
+        return sink
     # the run folder, its logs/ folder or one experiment's folder
     roots = sorted(run_dir.glob("logs/*/scalars")) or sorted(run_dir.glob("*/scalars")) or sorted(run_dir.glob("scalars"))
     if not roots:
         raise FileNotFoundError(
-            f"no training logs under {run_dir} (expected CSVLogger output at {run_dir}/logs/<exp>/scalars/*/*.csv)"
+            f"no training logs under {run_dir} (expected the trainer's {run_dir}/loss_curve.csv, or CSVLogger output "
+            f"at {run_dir}/logs/<exp>/scalars/*/*.csv)"
         )
     out = {}
     for root in roots:

@@ -250,7 +250,7 @@ def test_the_loss_csv_covers_the_whole_run_across_a_resume_without_duplicate_ste
     second = make_trainer(str(tmp_path), steps=6, ckpt_every=2)
     with pytest.warns(RuntimeWarning, match="train.steps: 5 -> 6"):
         second.train()
-    rows = second.metrics_log.read()
+    rows = second.metrics.read()
     assert [r["step"] for r in rows] == [1, 2, 3, 4, 5, 6]
     assert rows[4]["loss"] == pytest.approx(before[5], rel=1e-6)  # step 5 redone identically
 
@@ -299,15 +299,15 @@ def test_a_checkpoint_lacking_trainer_state_falls_back_to_the_previous_one(tmp_p
 
 
 def test_rows_of_a_run_killed_before_its_first_checkpoint_are_dropped(tmp_path):
-    from nowwam.training.metrics_log import MetricsLog
+    from nowwam.training.metrics_log import MetricsSink
 
-    log = MetricsLog(tmp_path / "loss_curve.csv")
+    log = MetricsSink(tmp_path)
     for step in (1, 2, 3):
-        log.append({"step": step, "loss": 9.0})
+        log.log_train({"step": step, "loss": 9.0})
     trainer = make_trainer(str(tmp_path), steps=2, ckpt_every=2)
     trainer.train()
-    assert [r["step"] for r in trainer.metrics_log.read()] == [1, 2]
-    assert all(r["loss"] != 9.0 for r in trainer.metrics_log.read())
+    assert [r["step"] for r in trainer.metrics.read()] == [1, 2]
+    assert all(r["loss"] != 9.0 for r in trainer.metrics.read())
 
 
 def test_resume_with_other_data_is_refused(tmp_path):

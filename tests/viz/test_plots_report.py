@@ -82,6 +82,11 @@ def test_missing_and_corrupt_records_give_clear_errors(run, tmp_path, capsys):
     (copy / "eval_records.jsonl").write_text("{broken\n")
     with pytest.raises(ValueError, match="corrupt record"):
         write_report(copy)
+    (copy / "loss_curve.csv").write_text("step,lr\n1,0.1\noops\n2,0.1\n")  # the trainer's metrics file
+    assert main(["training", str(copy)]) == 2
+    assert "loss_curve.csv:3: corrupt metrics line" in capsys.readouterr().err
+    for name in ("loss_curve.csv", "eval_curve.csv"):  # an older run: CSVLogger output only
+        (copy / name).unlink(missing_ok=True)
     scalar = next((copy / "logs").rglob("lr.csv"))
     scalar.write_text("1,0.1\noops\n")
     assert main(["training", str(copy)]) == 2

@@ -1,0 +1,12 @@
+"""The trainer's own errors, apart so that the loop and the parallel strategies both raise them."""
+from __future__ import annotations
+
+__all__ = ["NonFiniteError", "ResumeConfigError"]
+
+
+class NonFiniteError(FloatingPointError):
+    """A NaN/inf loss or gradient norm (``train.nonfinite="stop"``) or a checkpoint that would hold one."""
+
+
+class ResumeConfigError(ValueError):
+    """The run folder's checkpoint was trained with a config that differs in a fatal field."""
