@@ -77,7 +77,8 @@ def latest_checkpoint(directory: str | os.PathLike) -> Path | None:
 
 def latest_valid_checkpoint(directory: str | os.PathLike, map_location: str | torch.device = "cpu",
                             *, quarantine: bool = True,
-                            check: Callable[[dict[str, Any]], None] | None = None) -> tuple[Path, dict[str, Any]] | None:
+                            check: Callable[[dict[str, Any]], None] | None = None,
+                            ) -> tuple[Path, dict[str, Any]] | None:
     """The newest readable checkpoint in ``directory`` and its state (None when there is none).
 
     An unreadable one is skipped with a warning naming it; with ``quarantine`` it

@@ -52,7 +52,8 @@ class _Table:
                     row["step"] = int(row["step"])
                 except (KeyError, ValueError, TypeError) as err:  # a half-written last line from a kill
                     if strict:
-                        bad = f"{self.path}:{reader.line_num}: corrupt metrics line ({err!r}); expected step,<metric>..."
+                        bad = (f"{self.path}:{reader.line_num}: corrupt metrics line ({err!r}); "
+                               "expected step,<metric>...")
                     continue
                 rows.append(row)
         return rows

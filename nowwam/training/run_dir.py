@@ -153,5 +153,7 @@ def on_main_rank(fn: Callable[[], T]) -> T | None:
         raise failure
     if box[0] is not None:
         name, message = box[0]
-        raise _SHARED_ERRORS.get(name, RuntimeError)(message if name in _SHARED_ERRORS else f"rank 0: {name}: {message}")
+        if name in _SHARED_ERRORS:
+            raise _SHARED_ERRORS[name](message)
+        raise RuntimeError(f"rank 0: {name}: {message}")
     return result
