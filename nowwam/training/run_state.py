@@ -32,7 +32,7 @@ class RunStateMixin:
 
     The trainer provides ``cfg``, ``strategy``, ``rb``, ``scheduler``,
     ``extra_state``, ``data_identity``, ``metrics``, ``out_dir``, ``rank``,
-    ``step``, ``skipped_steps`` and the flags ``_started`` / ``_lock``.
+    ``step``, ``skipped_steps`` and the fields ``_started``, ``_locked`` and ``_lock``.
     """
 
     # -- checkpoints ---------------------------------------------------------------------------
@@ -95,8 +95,10 @@ class RunStateMixin:
         fresh run in a used folder (or moves the old run aside, by
         ``train.used_out_dir``) and, with ``train.resume``, resumes.
         """
-        if self._lock is None:  # the run folder is this run's alone, until train() ends or close()
+        if not self._locked:  # the run folder is this run's alone, until train() ends or close()
+            # every rank takes part (a collective), so all ranks must agree on _locked, not only rank 0
             self._lock = on_main_rank(lambda: lock_run_dir(self.out_dir))
+            self._locked = True
         if self._started:
             return
         tc = self.cfg.train
@@ -110,7 +112,7 @@ class RunStateMixin:
         """Release the run folder (``train()`` does when it ends); a later ``start()`` or ``train()`` takes it again."""
         if self._lock is not None:
             self._lock.release()
-            self._lock = None
+        self._lock, self._locked = None, False
 
     def maybe_resume(self) -> bool:
         """Load the newest valid checkpoint in ``out_dir`` if there is one.

@@ -114,7 +114,8 @@ class Trainer(RunStateMixin):
         self.skipped_steps = 0  # non-finite steps skipped (train.nonfinite="skip"), over the whole run
         self._skips_in_a_row = 0
         self._started = False
-        self._lock = None  # the run folder's lock (rank 0), taken by start()
+        self._lock = None  # the run folder's lock (held by rank 0), taken by start()
+        self._locked = False  # start() has taken it (on every rank: the taking is a collective)
         self.out_dir = Path(tc.out_dir)
         #: every step's metrics and every evaluation of the run, across resumes, once (rank 0 writes)
         self.metrics = MetricsSink(self.out_dir, logger=logger, log_every=tc.log_every, enabled=self.rank == 0)

@@ -93,3 +93,14 @@ def test_under_torchrun_every_rank_is_refused_without_a_hang(holder):
     assert done.returncode != 0
     assert done.stderr.count(f"in use by pid {proc.pid}") >= 2, done.stderr[-3000:]  # both ranks name the holder
     assert not (run / "checkpoints").exists()
+
+
+def test_under_torchrun_start_then_train_takes_the_lock_once_and_releases_it(tmp_path):
+    run = tmp_path / "run"
+    cmd = [sys.executable, "-m", "torch.distributed.run", "--nproc_per_node=2", f"--master_port={_free_port()}",
+           str(HERE / "toy_run.py"), str(run), "2", "2"]
+    done = subprocess.run(cmd, capture_output=True, text=True, env={**ENV, "TOY_START": "1", "TOY_TRAIN": "1"},
+                          cwd=ROOT, timeout=120)
+    assert done.returncode == 0, done.stderr[-3000:]
+    assert (run / "checkpoints" / "step_00000002.pt").exists()
+    make_trainer(str(run), steps=3, ckpt_every=3).train()  # released: this process takes it

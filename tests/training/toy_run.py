@@ -5,7 +5,7 @@ Prints one JSON line per step: {"step": k, "loss": ...} (rank 0 only).
 Environment: TOY_OVERRIDES ("train.parallel=fsdp ..."), TOY_CRASH_AT (every rank
 exits abruptly, without cleanup, after that step), TOY_CRASH_IN_SAVE (the same in the
 middle of that step's sharded save), TOY_START=1 (Trainer.start instead of
-maybe_resume), TOY_EMA=1 (print the EMA
+maybe_resume), TOY_TRAIN=1 (then Trainer.train() instead of the step loop), TOY_EMA=1 (print the EMA
 weights' sum and abs-sum at the end as {"ema": [...]}).
 """
 from __future__ import annotations
@@ -82,6 +82,10 @@ if __name__ == "__main__":
         trainer.start()  # run-folder checks, stale temp files removed, resume
     else:
         trainer.maybe_resume()
+    if os.environ.get("TOY_TRAIN"):
+        for m in trainer.train():
+            if trainer.rank == 0:
+                print(json.dumps({"step": m["step"], "loss": m["loss"]}), flush=True)
     while trainer.step < steps:
         m = trainer.train_step()
         if ckpt_every and trainer.step % ckpt_every == 0:
