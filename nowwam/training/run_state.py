@@ -93,7 +93,8 @@ class RunStateMixin:
         name, :class:`~nowwam.folder_lock.FolderBusyError`), checks it is
         writable, removes temp files of a killed checkpoint write, refuses a
         fresh run in a used folder (or moves the old run aside, by
-        ``train.used_out_dir``) and, with ``train.resume``, resumes.
+        ``train.used_out_dir``) and, with ``train.resume``, resumes. If any of
+        that fails the folder is released again (the run did not start).
         """
         if not self._locked:  # the run folder is this run's alone, until train() ends or close()
             # every rank takes part (a collective), so all ranks must agree on _locked, not only rank 0
@@ -102,10 +103,14 @@ class RunStateMixin:
         if self._started:
             return
         tc = self.cfg.train
-        on_main_rank(lambda: prepare_run_dir(self.out_dir, resume=tc.resume, used_out_dir=tc.used_out_dir))
-        if tc.resume:
-            self.maybe_resume()
-        self.metrics.truncate_after(self.step)  # drop rows logged after the checkpoint we start from
+        try:
+            on_main_rank(lambda: prepare_run_dir(self.out_dir, resume=tc.resume, used_out_dir=tc.used_out_dir))
+            if tc.resume:
+                self.maybe_resume()
+            self.metrics.truncate_after(self.step)  # drop rows logged after the checkpoint we start from
+        except BaseException:
+            self.close()
+            raise
         self._started = True
 
     def close(self) -> None:

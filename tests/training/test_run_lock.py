@@ -15,6 +15,7 @@ from pathlib import Path
 import pytest
 
 from nowwam.folder_lock import FolderBusyError
+from nowwam.training import ResumeConfigError
 from tests.training.toy_run import make_trainer
 
 HERE = Path(__file__).parent
@@ -104,3 +105,11 @@ def test_under_torchrun_start_then_train_takes_the_lock_once_and_releases_it(tmp
     assert done.returncode == 0, done.stderr[-3000:]
     assert (run / "checkpoints" / "step_00000002.pt").exists()
     make_trainer(str(run), steps=3, ckpt_every=3).train()  # released: this process takes it
+
+
+def test_a_start_that_fails_releases_the_folder(tmp_path):
+    make_trainer(str(tmp_path), steps=2, ckpt_every=2).train()
+    other = make_trainer(str(tmp_path), steps=2, ckpt_every=2, overrides=("model.expert_width=16",))
+    with pytest.raises(ResumeConfigError):
+        other.start()
+    make_trainer(str(tmp_path), steps=3, ckpt_every=3).train()  # not left locked by the refused run
