@@ -18,6 +18,7 @@ from nowwam.training.config import (
     ConfigError,
     apply_overrides,
 )
+from nowwam.training.metrics_log import MetricsSink
 from nowwam.training.run_dir import RunFolderInUseError
 from nowwam.training.sampler import EpochShuffleSampler
 from nowwam.training.trainer import NonFiniteError, ResumeConfigError, Trainer, lr_lambda
@@ -32,6 +33,7 @@ __all__ = [
     "EpochShuffleSampler",
     "ExperimentConfig",
     "LossConfig",
+    "MetricsSink",
     "ModelConfig",
     "OptimConfig",
     "TrainConfig",
