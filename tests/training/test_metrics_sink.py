@@ -37,3 +37,19 @@ def test_a_resume_drops_the_rows_logged_after_its_checkpoint_from_both_files(tmp
     assert [r["step"] for r in resumed.metrics.read()] == [1, 2]
     assert [r["step"] for r in resumed.metrics.read_eval()] == [1, 2]
     resumed.close()
+
+
+def test_the_metrics_files_are_never_written_through_a_planted_link(tmp_path):
+    run, outside = tmp_path / "run", tmp_path / "precious.txt"
+    outside.write_text("precious")
+    make_trainer(str(run), steps=4, ckpt_every=2).train()
+    (run / "checkpoints" / "step_00000004.pt").unlink()  # the resume rewrites the CSV without step 4's row
+    (run / ".loss_curve.csv.tmp").symlink_to(outside)  # a fixed temp name, planted in a shared run folder
+    (run / "eval_curve.csv").symlink_to(outside)  # and a link at a file the sink appends to
+    resumed = make_trainer(str(run), steps=4, ckpt_every=2, overrides=("train.eval_every=1",))
+    resumed.eval_fn = lambda model, step: {"score": 1.0}
+    try:
+        resumed.train()
+    except OSError:
+        pass  # refusing the link is fine too; writing through it is not
+    assert outside.read_text() == "precious"
