@@ -55,12 +55,17 @@ def check_writable(folder: str | os.PathLike) -> Path:
     return folder
 
 
-def prepare_run_dir(out_dir: str | os.PathLike, *, resume: bool, used_out_dir: str = "refuse") -> Path | None:
+def prepare_run_dir(out_dir: str | os.PathLike, *, resume: bool, used_out_dir: str = "refuse",
+                    locked: bool = False) -> Path | None:
     """Get ``out_dir`` ready for a run (call before writing anything in it).
 
     Checks that it is writable, removes temp files of an interrupted checkpoint
     write and, for a fresh run, refuses a folder holding checkpoints or moves
-    the old run aside (``used_out_dir="move_aside"``).
+    the old run aside (``used_out_dir="move_aside"``). Unless the caller holds
+    the folder's lock (``locked=True``, as the trainer does), the lock is
+    taken for the preparation: a folder a live run holds is refused
+    (:class:`~nowwam.folder_lock.FolderBusyError`) before its in-flight temp
+    files could be removed.
 
     Returns:
         where the old run was moved, or None.
@@ -78,6 +83,12 @@ def prepare_run_dir(out_dir: str | os.PathLike, *, resume: bool, used_out_dir: s
         >>> (moved / "checkpoints" / "step_00000001.pt").exists(), list((out / "checkpoints").iterdir())
         (True, [])
     """
+    if not locked:
+        lock = lock_run_dir(out_dir)
+        try:
+            return prepare_run_dir(out_dir, resume=resume, used_out_dir=used_out_dir, locked=True)
+        finally:
+            lock.release()
     out = Path(out_dir)
     ckpt_dir = out / "checkpoints"
     check_writable(out)

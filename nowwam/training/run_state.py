@@ -104,7 +104,8 @@ class RunStateMixin:
             return
         tc = self.cfg.train
         try:
-            on_main_rank(lambda: prepare_run_dir(self.out_dir, resume=tc.resume, used_out_dir=tc.used_out_dir))
+            on_main_rank(lambda: prepare_run_dir(self.out_dir, resume=tc.resume, used_out_dir=tc.used_out_dir,
+                                                 locked=True))
             if tc.resume:
                 self.maybe_resume()
             self.metrics.truncate_after(self.step)  # drop rows logged after the checkpoint we start from

@@ -113,3 +113,15 @@ def test_a_start_that_fails_releases_the_folder(tmp_path):
     with pytest.raises(ResumeConfigError):
         other.start()
     make_trainer(str(tmp_path), steps=3, ckpt_every=3).train()  # not left locked by the refused run
+
+
+def test_preparing_a_folder_another_run_holds_is_refused_and_its_temp_files_survive(holder):
+    from nowwam.training.run_dir import prepare_run_dir
+
+    run, proc = holder
+    in_flight = run / "checkpoints" / ".step_00000002.pt.x1y2.tmp"  # the live run's checkpoint being written
+    in_flight.parent.mkdir(parents=True)
+    in_flight.write_bytes(b"half")
+    with pytest.raises(FolderBusyError, match=f"in use by pid {proc.pid}"):
+        prepare_run_dir(run, resume=True)  # as the tutorial does before it builds its trainer
+    assert in_flight.exists()
