@@ -250,7 +250,7 @@ def test_the_loss_csv_covers_the_whole_run_across_a_resume_without_duplicate_ste
     second = make_trainer(str(tmp_path), steps=6, ckpt_every=2)
     with pytest.warns(RuntimeWarning, match="train.steps: 5 -> 6"):
         second.train()
-    rows = second.metrics_log.read()
+    rows = second.metrics.read()
     assert [r["step"] for r in rows] == [1, 2, 3, 4, 5, 6]
     assert rows[4]["loss"] == pytest.approx(before[5], rel=1e-6)  # step 5 redone identically
 
@@ -267,16 +267,47 @@ def test_a_checkpoint_from_before_tensor_rng_states_still_resumes(tmp_path):
     assert resumed.maybe_resume() and resumed.step == 2
 
 
-def test_rows_of_a_run_killed_before_its_first_checkpoint_are_dropped(tmp_path):
-    from nowwam.training.metrics_log import MetricsLog
+@pytest.mark.parametrize("block, value", [
+    ("rng.torch", torch.zeros(3)), ("rng.numpy", {"name": "MT19937", "keys": torch.zeros(2)}),
+    ("rng.python", "not a state"), ("rng", [1, 2]), ("sampler", {"seed": "seven"}), ("sampler", {"draws": 1}),
+    ("step", "two"), ("scheduler", None),
+])
+def test_a_bad_rng_or_sampler_block_falls_back_to_the_previous_checkpoint(tmp_path, block, value):
+    make_trainer(str(tmp_path), steps=4, ckpt_every=2).train()
+    newest = tmp_path / "checkpoints" / "step_00000004.pt"
+    state = torch.load(newest, weights_only=True)
+    *parents, leaf = block.split(".")
+    node = state
+    for key in parents:
+        node = node[key]
+    node[leaf] = value
+    torch.save(state, newest)  # loadable, but one block is broken
+    resumed = make_trainer(str(tmp_path), steps=4, ckpt_every=2)
+    with pytest.warns(RuntimeWarning, match=rf"step_00000004.pt.*{leaf}"):
+        assert resumed.maybe_resume()
+    assert resumed.step == 2
+    assert _names(tmp_path / "checkpoints") == ["step_00000002.pt", "step_00000004.pt.corrupt"]
 
-    log = MetricsLog(tmp_path / "loss_curve.csv")
+
+def test_a_checkpoint_lacking_trainer_state_falls_back_to_the_previous_one(tmp_path):
+    make_trainer(str(tmp_path), steps=4, ckpt_every=2).train()
+    torch.save({"step": 4}, tmp_path / "checkpoints" / "step_00000004.pt")
+    resumed = make_trainer(str(tmp_path), steps=4, ckpt_every=2)
+    with pytest.warns(RuntimeWarning, match=r"step_00000004.pt.*lacks \['config'"):
+        assert resumed.maybe_resume()
+    assert resumed.step == 2
+
+
+def test_rows_of_a_run_killed_before_its_first_checkpoint_are_dropped(tmp_path):
+    from nowwam.training.metrics_log import MetricsSink
+
+    log = MetricsSink(tmp_path)
     for step in (1, 2, 3):
-        log.append({"step": step, "loss": 9.0})
+        log.log_train({"step": step, "loss": 9.0})
     trainer = make_trainer(str(tmp_path), steps=2, ckpt_every=2)
     trainer.train()
-    assert [r["step"] for r in trainer.metrics_log.read()] == [1, 2]
-    assert all(r["loss"] != 9.0 for r in trainer.metrics_log.read())
+    assert [r["step"] for r in trainer.metrics.read()] == [1, 2]
+    assert all(r["loss"] != 9.0 for r in trainer.metrics.read())
 
 
 def test_resume_with_other_data_is_refused(tmp_path):
