@@ -22,7 +22,7 @@ from collections.abc import Sequence
 
 import torch
 from tensordict import TensorDictBase
-from tensordict.nn import TensorDictModuleBase
+from tensordict.nn import TensorDictModuleBase, TensorDictSequential
 from tensordict.utils import NestedKey
 
 from nowwam.keys import ACTION_CHUNK_KEY, ACTION_KEY
@@ -34,6 +34,7 @@ __all__ = [
     "gripper_to_env",
     "infer_gripper_convention",
     "check_gripper_convention",
+    "with_gripper_convention",
 ]
 
 #: convention -> description (used in messages and ``--help``).
@@ -121,7 +122,7 @@ class GripperToEnv(TensorDictModuleBase):
     """Post-process a policy's actions for the simulator: map + binarise the gripper.
 
     Chained after a policy (``TensorDictSequential(policy, GripperToEnv(...))``,
-    see :func:`nowwam.eval.policies.with_gripper_convention`), it rewrites the
+    see :func:`with_gripper_convention`), it rewrites the
     gripper dim of every key in ``action_keys`` (by default the predicted
     chunk ``("vla_action", "chunk")``, before a
     :class:`~torchrl.modules.MultiStepActorWrapper` hands it out step by step,
@@ -164,3 +165,26 @@ class GripperToEnv(TensorDictModuleBase):
 
     def extra_repr(self) -> str:
         return f"convention={self.convention!r}, gripper_index={self.gripper_index}, keys={self.in_keys}"
+
+
+def with_gripper_convention(policy: TensorDictModuleBase, convention: str | None,
+                            gripper_index: int = -1) -> TensorDictModuleBase:
+    """Chain :class:`GripperToEnv` after ``policy`` (``None``: ``policy`` unchanged).
+
+    The policy predicts the gripper in its training data's convention; the
+    simulator must get exactly ``-1`` (open) / ``+1`` (close). It lives here,
+    beside :class:`GripperToEnv`, so that training (the policy loaders) and
+    evaluation both reach it without importing each other.
+
+    Examples:
+        >>> from tensordict import TensorDict
+        >>> from tensordict.nn import TensorDictModule
+        >>> chunk = torch.zeros(1, 2, 7); chunk[..., -1] = 0.9          # "open" in the [0, 1] convention
+        >>> policy = TensorDictModule(lambda s: chunk.expand(s.shape[0], 2, 7), ["state"], [("vla_action", "chunk")])
+        >>> p = with_gripper_convention(policy, "unit")
+        >>> p(TensorDict({"state": torch.zeros(1, 8)}, [1]))["vla_action", "chunk"][0, :, -1].tolist()
+        [-1.0, -1.0]
+    """
+    if convention is None:
+        return policy
+    return TensorDictSequential(policy, GripperToEnv(convention, gripper_index=gripper_index))

@@ -3,30 +3,13 @@ from __future__ import annotations
 
 import torch
 from tensordict import TensorDictBase
-from tensordict.nn import TensorDictModuleBase, TensorDictSequential
+from tensordict.nn import TensorDictModuleBase
 
-from nowwam.data.gripper import GripperToEnv
+# re-exported: the wrapper moved down to data/gripper.py so training need not import eval
+from nowwam.data.gripper import with_gripper_convention
 from nowwam.keys import ACTION_CHUNK_KEY, STATE_KEY
 
 __all__ = ["ConstantChunkPolicy", "HoldStatePolicy", "RandomChunkPolicy", "with_gripper_convention"]
-
-
-def with_gripper_convention(policy: TensorDictModuleBase, convention: str | None, gripper_index: int = -1) -> TensorDictModuleBase:
-    """Chain :class:`~nowwam.data.gripper.GripperToEnv` after ``policy`` (``None``: ``policy`` unchanged).
-
-    The policy predicts the gripper in its training data's convention; the
-    simulator must get exactly ``-1`` (open) / ``+1`` (close).
-
-    Examples:
-        >>> from tensordict import TensorDict
-        >>> chunk = torch.zeros(7); chunk[-1] = 0.9          # "open" in the [0, 1] convention
-        >>> p = with_gripper_convention(ConstantChunkPolicy(chunk, chunk_size=2), "unit")
-        >>> p(TensorDict({"observation": {"state": torch.zeros(1, 8)}}, [1]))["vla_action", "chunk"][0, :, -1].tolist()
-        [-1.0, -1.0]
-    """
-    if convention is None:
-        return policy
-    return TensorDictSequential(policy, GripperToEnv(convention, gripper_index=gripper_index))
 
 
 class ConstantChunkPolicy(TensorDictModuleBase):

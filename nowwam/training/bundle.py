@@ -161,7 +161,7 @@ def load_policy_bundle(
     policy = make_nowwam_policy(actor, LatentEncoderModule(image, size=spec.image_size), TextEncoderModule(text))
     gripper = read_gripper_convention(run_dir)
     if gripper is not None:  # the simulator gets exactly -1 / +1 whatever the training data's convention
-        from nowwam.eval.policies import with_gripper_convention
+        from nowwam.data.gripper import with_gripper_convention
 
         policy = with_gripper_convention(policy, gripper["convention"], gripper["index"])
     return policy, {"config": cfg, "encoders": spec, "checkpoint": ckpt_path, "gripper": gripper,

@@ -51,3 +51,19 @@ def test_a_checkpoint_without_loss_weights_gives_a_clear_error(run_dir):
     torch.save({"step": 1}, ckpt)
     with pytest.raises(KeyError, match="holds no 'loss' weights"):
         load_policy_bundle(run_dir)
+
+
+def test_training_imports_nothing_from_eval():
+    """Issue 22.1: the bundle reached up into ``eval`` for a two-line gripper wrapper."""
+    import ast
+    from pathlib import Path
+
+    import nowwam.training
+
+    arrows = []
+    for path in Path(nowwam.training.__file__).parent.glob("*.py"):
+        for node in ast.walk(ast.parse(path.read_text())):
+            names = ([a.name for a in node.names] if isinstance(node, ast.Import)
+                     else [node.module or ""] if isinstance(node, ast.ImportFrom) else [])
+            arrows += [f"{path.name}: {n}" for n in names if n == "nowwam.eval" or n.startswith("nowwam.eval.")]
+    assert not arrows, arrows
