@@ -30,7 +30,7 @@ from nowwam.data.layouts import LAYOUTS, LEROBOT_LAYOUT, PHYSICAL_INTELLIGENCE_L
 from nowwam.data.lerobot import LIBERO_LEROBOT_KEY_MAP, LeRobotFormatError, LeRobotWriter, load_lerobot, read_lerobot_episode
 from nowwam.data.libero_hdf5 import LIBERO_HDF5_KEY_MAP, load_libero_hdf5, resolve_hdf5_files
 from nowwam.data.sources import DatasetSpec, conversion_name, load_datasets, resolve_sources
-from nowwam.data.normalize import MinMaxNormalize, compute_min_max
+from nowwam.data.normalize import BoundsNormalize, MinMaxNormalize, compute_min_max
 from nowwam.data.offset_frames import offset_frame_index
 
 __all__ = [
@@ -74,6 +74,7 @@ __all__ = [
     "read_lerobot_episode",
     "LIBERO_HDF5_KEY_MAP",
     "load_libero_hdf5",
+    "BoundsNormalize",
     "MinMaxNormalize",
     "compute_min_max",
 ]

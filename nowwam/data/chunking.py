@@ -78,7 +78,7 @@ class DeltaActions(Transform):
     LIBERO the stored actions are already deltas, so the mask is off by default
     in the training config; this transform is for absolute-action datasets.
 
-    Statistics for :class:`~nowwam.data.normalize.MinMaxNormalize` must be
+    Statistics for :class:`~nowwam.data.normalize.BoundsNormalize` must be
     computed on the delta actions when this transform runs before it (see
     :func:`~nowwam.data.normalize.compute_min_max`).
 

@@ -1,11 +1,15 @@
-"""Min/max normalisation to ``[-1, 1]`` that travels with the checkpoint.
+"""Per-dimension bounds to ``[-1, 1]`` (min/max or mean -+ std) that travel with the checkpoint.
 
 The authors normalise actions and proprio state per dimension with the
-dataset's min/max. Evaluation must un-normalise with *exactly* the training
-statistics, so :class:`MinMaxNormalize` keeps them in its ``state_dict``
-(as module "extra state", together with the keys): a bare
-``MinMaxNormalize()`` restored with ``load_state_dict`` is the same
-normaliser, without access to the dataset.
+dataset's min/max; the z-score rule uses the same affine map with the bounds
+``mean -+ std``, hence the name :class:`BoundsNormalize` (``MinMaxNormalize``
+is its former name, kept as an alias). Evaluation must un-normalise with
+*exactly* the training statistics, so the normaliser keeps them in its
+``state_dict`` (as module "extra state", together with the keys): a bare
+``BoundsNormalize()`` restored with ``load_state_dict`` is the same
+normaliser, without access to the dataset. A stored state (a checkpoint's,
+a policy folder's ``normalizer.json``) goes through the same checks as fresh
+statistics (:meth:`BoundsNormalize.set_extra_state`).
 
 A dimension with ``max == min`` (e.g. a gripper that never moves in a small
 dataset, or a padded action dim) maps to ``0`` and un-normalises back to
@@ -25,17 +29,32 @@ from torchrl.envs.transforms import Transform
 
 from nowwam.keys import ACTION_CHUNK_KEY, ACTION_KEY, STATE_KEY
 
-__all__ = ["MinMaxNormalize", "compute_min_max", "NORMALIZER_RULES", "NORMALIZER_STATISTIC"]
+__all__ = ["BoundsNormalize", "MinMaxNormalize", "compute_min_max", "NORMALIZER_RULES", "NORMALIZER_STATISTIC"]
 
-#: ``data.normalizer`` values -> :class:`MinMaxNormalize` options
+#: ``data.normalizer`` values -> :class:`BoundsNormalize` options
 NORMALIZER_RULES: dict[str, dict[str, Any]] = {
     "minmax": {"clamp": None, "constant": "zero", "eps": 1e-8},
     "authors": {"clamp": 5.0, "constant": "offset", "eps": 1e-4},
     # (x - mean) / std through the same transform (see from_dataset(statistic="zscore")); a std-0 dim -> 0
     "zscore": {"clamp": None, "constant": "zero", "eps": 1e-8},
 }
-#: ``data.normalizer`` values -> the statistic :meth:`MinMaxNormalize.from_dataset` reads
+#: ``data.normalizer`` values -> the statistic :meth:`BoundsNormalize.from_dataset` reads
 NORMALIZER_STATISTIC: dict[str, str] = {"minmax": "minmax", "authors": "minmax", "zscore": "zscore"}
+
+
+def _count(value: Any) -> Any:
+    return len(value) if isinstance(value, (list, tuple)) else repr(value)
+
+
+def _numbers(value: Any, name: str, where: str) -> torch.Tensor:
+    """A JSON list of numbers as a float tensor; anything else (strings, dicts) is refused by name."""
+    def flat(v):
+        return [x for item in v for x in flat(item)] if isinstance(v, (list, tuple)) else [v]
+
+    if not isinstance(value, (list, tuple)) or not all(
+            isinstance(x, (int, float)) and not isinstance(x, bool) for x in flat(value)):
+        raise ValueError(f"the stored {name} must be lists of numbers, got {str(value)[:80]}")
+    return torch.tensor(value, dtype=torch.float32)
 
 
 def _key_str(key: NestedKey) -> str:
@@ -71,8 +90,11 @@ def compute_min_max(td: TensorDictBase, keys: Sequence[NestedKey]) -> dict[Neste
     return out
 
 
-class MinMaxNormalize(Transform):
-    """Map each key's values from ``[min, max]`` to ``[-1, 1]`` per last-dim entry.
+class BoundsNormalize(Transform):
+    """Map each key's values from per-dimension bounds ``[low, high]`` to ``[-1, 1]``.
+
+    The bounds are the data's min/max (:data:`NORMALIZER_RULES` ``"minmax"``,
+    ``"authors"``) or ``mean -+ std`` (``"zscore"``, see :meth:`from_dataset`).
 
     ``forward`` normalises (data side: replay-buffer batches), ``inv``
     un-normalises (policy side: the predicted chunk back to env actions), and
@@ -92,7 +114,7 @@ class MinMaxNormalize(Transform):
 
     Examples:
         >>> from tensordict import TensorDict
-        >>> norm = MinMaxNormalize({"action": (torch.tensor([0.0, 5.0]), torch.tensor([2.0, 5.0]))})
+        >>> norm = BoundsNormalize({"action": (torch.tensor([0.0, 5.0]), torch.tensor([2.0, 5.0]))})
         >>> td = norm(TensorDict({"action": torch.tensor([[1.0, 5.0]])}, [1]))
         >>> td["action"].tolist()                 # constant dim -> 0
         [[0.0, 0.0]]
@@ -101,14 +123,14 @@ class MinMaxNormalize(Transform):
 
         Restore from a checkpoint without the dataset:
 
-        >>> fresh = MinMaxNormalize()
+        >>> fresh = BoundsNormalize()
         >>> _ = fresh.load_state_dict(norm.state_dict())
         >>> fresh.unnormalize("action", torch.tensor([-1.0, 1.0])).tolist()
         [0.0, 5.0]
 
         The authors' rules: clamp to [-5, 5], a constant dim keeps ``x - min``:
 
-        >>> auth = MinMaxNormalize({"a": (torch.tensor([0.0, 5.0]), torch.tensor([2.0, 5.0]))}, **NORMALIZER_RULES["authors"])
+        >>> auth = BoundsNormalize({"a": (torch.tensor([0.0, 5.0]), torch.tensor([2.0, 5.0]))}, **NORMALIZER_RULES["authors"])
         >>> auth.normalize("a", torch.tensor([100.0, 5.5])).tolist()
         [5.0, 0.5]
         >>> auth.unnormalize("a", torch.tensor([0.0, 0.5])).tolist()
@@ -126,9 +148,9 @@ class MinMaxNormalize(Transform):
     ) -> None:
         super().__init__(in_keys=[], out_keys=[])
         if constant not in ("zero", "offset"):
-            raise ValueError(f"MinMaxNormalize: constant must be 'zero' or 'offset', got {constant!r}.")
+            raise ValueError(f"BoundsNormalize: constant must be 'zero' or 'offset', got {constant!r}.")
         if clamp is not None and not clamp > 0:
-            raise ValueError(f"MinMaxNormalize: clamp must be > 0 or None, got {clamp!r}.")
+            raise ValueError(f"BoundsNormalize: clamp must be > 0 or None, got {clamp!r}.")
         self.clip = clip
         self.eps = float(eps)
         self.clamp = None if clamp is None else float(clamp)
@@ -145,7 +167,7 @@ class MinMaxNormalize(Transform):
         statistic: str = "minmax",
         dims: Mapping[NestedKey, Sequence[int] | None] | None = None,
         **kwargs: Any,
-    ) -> "MinMaxNormalize":
+    ) -> "BoundsNormalize":
         """Build from a :class:`~nowwam.data.FrameDataset`'s recorded statistics.
 
         Args:
@@ -159,10 +181,10 @@ class MinMaxNormalize(Transform):
             dims: ``{key: indices}`` to normalise only those dims of a key
                 (the others pass unchanged: bounds ``-1, 1``); ``None`` or a
                 missing key: all dims (the authors' RoboCasa state: 0, 1, 2, 9, 10, 11).
-            **kwargs: :class:`MinMaxNormalize` options (:data:`NORMALIZER_RULES`).
+            **kwargs: :class:`BoundsNormalize` options (:data:`NORMALIZER_RULES`).
         """
         if statistic not in ("minmax", "zscore"):
-            raise ValueError(f"MinMaxNormalize.from_dataset: statistic must be 'minmax' or 'zscore', got {statistic!r}.")
+            raise ValueError(f"BoundsNormalize.from_dataset: statistic must be 'minmax' or 'zscore', got {statistic!r}.")
         if keys is None:
             keys = {ACTION_CHUNK_KEY: ACTION_KEY, ACTION_KEY: ACTION_KEY, STATE_KEY: STATE_KEY}
         dims = {_as_key(k): v for k, v in (dims or {}).items()}
@@ -170,7 +192,7 @@ class MinMaxNormalize(Transform):
         for key, source in keys.items():
             entry = dataset.stats.get(_key_str(source))
             if entry is None:
-                raise KeyError(f"MinMaxNormalize.from_dataset: no statistics for {source!r}; recorded: {sorted(dataset.stats)}.")
+                raise KeyError(f"BoundsNormalize.from_dataset: no statistics for {source!r}; recorded: {sorted(dataset.stats)}.")
             if statistic == "zscore":
                 mean, std = torch.tensor(entry["mean"]), torch.tensor(entry["std"])
                 low, high = mean - std, mean + std
@@ -180,7 +202,7 @@ class MinMaxNormalize(Transform):
             if chosen is not None:
                 index = torch.as_tensor(list(chosen), dtype=torch.long)
                 if index.numel() and (index.min() < 0 or index.max() >= low.numel()):
-                    raise ValueError(f"MinMaxNormalize.from_dataset: dims {list(chosen)} out of range for {source!r} "
+                    raise ValueError(f"BoundsNormalize.from_dataset: dims {list(chosen)} out of range for {source!r} "
                                      f"({low.numel()} dims).")
                 keep = torch.zeros(low.numel(), dtype=torch.bool)
                 keep[index] = True
@@ -197,11 +219,11 @@ class MinMaxNormalize(Transform):
             low = torch.as_tensor(low, dtype=torch.float32).reshape(-1)
             high = torch.as_tensor(high, dtype=torch.float32).reshape(-1)
             if low.shape != high.shape:
-                raise ValueError(f"MinMaxNormalize: min and max of {key!r} have shapes {tuple(low.shape)} and {tuple(high.shape)}.")
+                raise ValueError(f"BoundsNormalize: min and max of {key!r} have shapes {tuple(low.shape)} and {tuple(high.shape)}.")
             if not (torch.isfinite(low).all() and torch.isfinite(high).all()):
-                raise ValueError(f"MinMaxNormalize: statistics of {key!r} contain NaN or inf.")
+                raise ValueError(f"BoundsNormalize: statistics of {key!r} contain NaN or inf.")
             if (high < low).any():
-                raise ValueError(f"MinMaxNormalize: max < min for {key!r} at dims {(high < low).nonzero().flatten().tolist()}.")
+                raise ValueError(f"BoundsNormalize: max < min for {key!r} at dims {(high < low).nonzero().flatten().tolist()}.")
             # non-persistent: the values travel through get/set_extra_state so a
             # fresh, empty normaliser can load them.
             self.register_buffer(f"low_{i}", low, persistent=False)
@@ -223,23 +245,84 @@ class MinMaxNormalize(Transform):
             "constant": self.constant,
         }
 
-    def set_extra_state(self, state: dict) -> None:
-        keys = [tuple(k) if isinstance(k, list) else k for k in state["keys"]]
-        self.clip = bool(state["clip"])
-        self.eps = float(state["eps"])
-        self.clamp = state.get("clamp")  # absent in checkpoints from before the option
-        self.constant = state.get("constant", "zero")
-        self._set_stats({k: (lo, hi) for k, lo, hi in zip(keys, state["low"], state["high"])})
+    def set_extra_state(self, state: Mapping[str, Any]) -> None:
+        """Restore :meth:`get_extra_state`'s dict, checked like fresh statistics (nothing truncated or coerced).
+
+        Raises:
+            ValueError: a missing or ill-typed field, keys and bounds of different
+                counts, bounds that are not 1-D, NaN / inf, ``max < min``.
+        """
+        if not isinstance(state, Mapping):
+            raise ValueError(f"BoundsNormalize: a stored state must be a dict, got {type(state).__name__}.")
+        for name in ("keys", "low", "high", "clip", "eps"):  # clamp / constant: absent before those options
+            if name not in state:
+                raise ValueError(f"BoundsNormalize: the stored state has no {name!r} (it has {sorted(state)}).")
+        raw_keys, low, high = state["keys"], state["low"], state["high"]
+        if not all(isinstance(v, (list, tuple)) for v in (raw_keys, low, high)) or not (
+                len(raw_keys) == len(low) == len(high)):
+            raise ValueError(f"BoundsNormalize: the stored state has {_count(raw_keys)} keys but {_count(low)} min "
+                             f"and {_count(high)} max; expected one (min, max) per key.")
+        keys = []
+        for k in raw_keys:
+            if isinstance(k, str) and k:
+                keys.append(k)
+            elif isinstance(k, (list, tuple)) and k and all(isinstance(p, str) and p for p in k):
+                keys.append(tuple(k))
+            else:
+                raise ValueError(f"BoundsNormalize: a stored key must be a name or a list of names, got {k!r}.")
+        for name, value in zip(("low", "high"), (low, high)):
+            for k, v in zip(keys, value):
+                if torch.as_tensor(v).ndim != 1:
+                    raise ValueError(f"BoundsNormalize: the stored {name} of {k!r} must be 1-D (one per dim), "
+                                     f"got shape {tuple(torch.as_tensor(v).shape)}.")
+        clip, eps = state["clip"], state["eps"]
+        clamp, constant = state.get("clamp"), state.get("constant", "zero")
+        if not isinstance(clip, bool):
+            raise ValueError(f"BoundsNormalize: the stored clip must be true or false, got {clip!r}.")
+        if isinstance(eps, bool) or not isinstance(eps, (int, float)) or not 0 <= eps < float("inf"):
+            raise ValueError(f"BoundsNormalize: the stored eps must be a finite number >= 0, got {eps!r}.")
+        if clamp is not None and (isinstance(clamp, bool) or not isinstance(clamp, (int, float)) or not clamp > 0):
+            raise ValueError(f"BoundsNormalize: the stored clamp must be a number > 0 or null, got {clamp!r}.")
+        if constant not in ("zero", "offset"):
+            raise ValueError(f"BoundsNormalize: the stored constant must be 'zero' or 'offset', got {constant!r}.")
+        self._set_stats({k: (lo, hi) for k, lo, hi in zip(keys, low, high)})  # shapes, NaN, max < min
+        self.clip, self.eps = clip, float(eps)
+        self.clamp = None if clamp is None else float(clamp)
+        self.constant = constant
+
+    def to_json(self) -> dict[str, Any]:
+        """The stored state with plain lists: what a policy folder's ``normalizer.json`` holds."""
+        st = self.get_extra_state()
+        return {**st, "low": [t.tolist() for t in st["low"]], "high": [t.tolist() for t in st["high"]]}
+
+    @classmethod
+    def from_json(cls, data: Mapping[str, Any], *, where: str = "normalizer.json") -> "BoundsNormalize":
+        """A normaliser from :meth:`to_json`'s dict, checked (:meth:`set_extra_state`); errors name ``where``.
+
+        Examples:
+            >>> norm = BoundsNormalize({"action": (torch.zeros(2), torch.tensor([2.0, 4.0]))})
+            >>> BoundsNormalize.from_json(norm.to_json()).unnormalize("action", torch.ones(2)).tolist()
+            [2.0, 4.0]
+        """
+        out = cls()
+        try:
+            if isinstance(data, Mapping):
+                data = {**data, **{k: [_numbers(v, k, where) for v in data[k]] for k in ("low", "high")
+                                   if isinstance(data.get(k), (list, tuple))}}
+            out.set_extra_state(data)
+        except ValueError as err:
+            raise ValueError(f"{where}: {err}") from None
+        return out
 
     # -- tensors ----------------------------------------------------------
     def _bounds(self, key: NestedKey, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         key = _as_key(key)
         if key not in self.keys:
-            raise KeyError(f"MinMaxNormalize: no statistics for {key!r}; known keys: {self.keys}.")
+            raise KeyError(f"BoundsNormalize: no statistics for {key!r}; known keys: {self.keys}.")
         i = self.keys.index(key)
         low, high = getattr(self, f"low_{i}"), getattr(self, f"high_{i}")
         if x.shape[-1] != low.shape[0]:
-            raise ValueError(f"MinMaxNormalize: {key!r} has last dim {x.shape[-1]}, statistics have {low.shape[0]}.")
+            raise ValueError(f"BoundsNormalize: {key!r} has last dim {x.shape[-1]}, statistics have {low.shape[0]}.")
         return low.to(x.device, x.dtype), high.to(x.device, x.dtype)
 
     def normalize(self, key: NestedKey, x: torch.Tensor) -> torch.Tensor:
@@ -271,10 +354,10 @@ class MinMaxNormalize(Transform):
             if key not in present:
                 if inverse:  # the policy side usually only carries the chunk
                     continue
-                raise KeyError(f"MinMaxNormalize: key {key!r} missing from the batch; available: {sorted(map(str, present))}.")
+                raise KeyError(f"BoundsNormalize: key {key!r} missing from the batch; available: {sorted(map(str, present))}.")
             x = tensordict.get(key)
             if not torch.is_floating_point(x):
-                raise TypeError(f"MinMaxNormalize: {key!r} must be floating point, got {x.dtype}.")
+                raise TypeError(f"BoundsNormalize: {key!r} must be floating point, got {x.dtype}.")
             tensordict.set(key, self.unnormalize(key, x) if inverse else self.normalize(key, x))
         return tensordict
 
@@ -289,3 +372,7 @@ class MinMaxNormalize(Transform):
 
     def __repr__(self) -> str:
         return f"{type(self).__name__}(keys={self.keys}, clip={self.clip}, clamp={self.clamp}, constant={self.constant!r})"
+
+
+#: the former name (the transform also does z-score): kept so existing code and checkpoints keep working
+MinMaxNormalize = BoundsNormalize

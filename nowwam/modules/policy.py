@@ -24,7 +24,7 @@ __all__ = ["NowWAMActor", "make_nowwam_policy"]
 
 
 class _Normalizer(Protocol):
-    """Keyed statistics, e.g. :class:`nowwam.data.MinMaxNormalize`."""
+    """Keyed statistics, e.g. :class:`nowwam.data.BoundsNormalize`."""
 
     def normalize(self, key: NestedKey, x: torch.Tensor) -> torch.Tensor: ...
 
@@ -43,7 +43,7 @@ class NowWAMActor(TensorDictModuleBase):
         model: a trained :class:`~nowwam.modules.NowWAM`.
         normalizer: optional keyed normaliser with the training statistics
             (``normalize(key, x)`` / ``unnormalize(key, x)``, e.g.
-            :class:`nowwam.data.MinMaxNormalize` restored from the checkpoint):
+            :class:`nowwam.data.BoundsNormalize` restored from the checkpoint):
             the state is normalised under ``state_key`` before the model and the
             chunk un-normalised under ``chunk_key`` after it.
         generator: optional ``torch.Generator`` for the head's noise.

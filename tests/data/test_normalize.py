@@ -76,3 +76,39 @@ def test_authors_rules_clamp_and_offset_constant_dims():
     fresh = MinMaxNormalize()
     fresh.load_state_dict(norm.state_dict())
     assert fresh.clamp == 5.0 and fresh.constant == "offset"
+
+
+def test_the_normaliser_is_named_for_what_it_does_and_the_old_name_still_works():
+    """Issue 22.6: the transform maps bounds (min/max or mean -+ std) to [-1, 1]; ``MinMaxNormalize`` stays an alias."""
+    from nowwam.data import BoundsNormalize, MinMaxNormalize as Old
+
+    assert Old is BoundsNormalize and BoundsNormalize.__name__ == "BoundsNormalize"
+
+
+def _state(**changes):
+    good = MinMaxNormalize({"action": (torch.zeros(2), torch.ones(2))}).get_extra_state()
+    return {**good, **changes}
+
+
+@pytest.mark.parametrize("changes, match", [
+    ({"keys": ["action", "observation.state"]}, "2 keys but 1 min and 1 max"),
+    ({"low": [torch.zeros(2, 1)]}, "1-D"),
+    ({"low": [torch.zeros(3)]}, "shapes"),
+    ({"high": [torch.tensor([float("nan"), 1.0])]}, "NaN or inf"),
+    ({"eps": "tiny"}, "eps"),
+    ({"constant": "mean"}, "constant"),
+    ({"clamp": -1.0}, "clamp"),
+    ({"clip": "yes"}, "clip"),
+    ({"keys": [3]}, "key"),
+])
+def test_a_stored_normaliser_state_goes_through_the_normalisers_checks(changes, match):
+    """Issue 21.5: ``normalizer.json`` / a checkpoint's normaliser is checked like a fresh one, no silent truncation."""
+    with pytest.raises(ValueError, match=match):
+        MinMaxNormalize().set_extra_state(_state(**changes))
+
+
+def test_a_stored_state_missing_a_field_names_it():
+    state = _state()
+    state.pop("eps")
+    with pytest.raises(ValueError, match="'eps'"):
+        MinMaxNormalize().set_extra_state(state)
