@@ -1,7 +1,9 @@
 """The NowWAM network: a generative backbone plus a depth-matched action expert."""
 from __future__ import annotations
 
+from collections.abc import Mapping
 from dataclasses import dataclass
+from typing import Any
 
 import torch
 from torch import nn
@@ -11,7 +13,17 @@ from nowwam.modules.action_expert_mirrored import EXPERT_STYLES, MirroredActionE
 from nowwam.modules.action_heads import ActionHead, make_action_head
 from nowwam.modules.backbones import BackboneOutput, GenerativeBackbone, make_backbone
 
-__all__ = ["NowWAM", "NowWAMOutput"]
+__all__ = ["NowWAM", "NowWAMOutput", "MODEL_BOUNDS", "ARCHITECTURE_BOUNDS", "check_model_sizes",
+           "backbone_architecture"]
+
+#: largest value a model config may ask for: a config read from a policy folder is checked against these
+#: before anything is built (the real FLUX.2-klein-4B and Z-Image sit far below every bound)
+MODEL_BOUNDS: dict[str, int] = {
+    "expert_width": 16384, "action_dim": 4096, "chunk_size": 4096, "state_dim": 65536, "flow_steps": 1000,
+    "keep_double": 1024, "keep_single": 1024, "keep_layers": 1024,
+}
+#: bounds of the backbone's architecture (a diffusers transformer config): layer counts, then any other int
+ARCHITECTURE_BOUNDS: dict[str, int] = {"layers": 1024, "int": 65536}
 
 
 @dataclass
@@ -91,6 +103,53 @@ class NowWAM(nn.Module):
         """A small random model for tests and CPU runs; ``backbone`` picks the family."""
         return cls(make_backbone(backbone, state_dim=state_dim), expert_width=expert_width, **kwargs)
 
+    @classmethod
+    def from_config(cls, cfg: Mapping[str, Any], *, text_dim: int | None = None,
+                    backbone_config: Mapping[str, Any] | None = None) -> "NowWAM":
+        """Build from a model config (``ModelConfig`` fields as a dict, see ``nowwam.training.build_model``).
+
+        ``pretrained=None`` builds the tiny random backbone of the family;
+        ``text_dim`` overrides its text width so a tiny text encoder fits.
+        ``backbone_config`` (:func:`backbone_architecture` of a trained model)
+        builds that exact transformer with random weights instead, without
+        reading ``pretrained``: a policy folder's weights then fill it.
+
+        Examples:
+            >>> NowWAM.from_config({"chunk_size": 4}).chunk_size
+            4
+        """
+        get = cfg.get
+        name = get("backbone", "flux2")
+        kwargs: dict = {"state_dim": get("state_dim", 8)}
+        pretrained = None if backbone_config is not None else get("pretrained")
+        if backbone_config is not None:
+            kwargs.update(backbone_config)
+        elif pretrained is None:
+            kwargs.update(get("tiny_kwargs") or {})
+            if text_dim is not None:
+                kwargs[{"flux2": "joint_attention_dim", "zimage": "cap_feat_dim"}.get(name, "text_dim")] = text_dim
+        elif name == "flux2":
+            kwargs.update(keep_double=get("keep_double"), keep_single=get("keep_single"))
+        elif get("keep_layers") is not None:
+            kwargs["keep_layers"] = get("keep_layers")
+        rope_slots = get("rope_slots", "sequence")
+        if rope_slots != "sequence":
+            if name != "flux2":
+                raise ValueError(f"model.rope_slots={rope_slots!r} is defined for FLUX.2 only; {name!r} uses 'sequence'.")
+            kwargs["rope_slots"] = rope_slots
+        backbone = make_backbone(name, pretrained, **kwargs)
+        if get("gradient_checkpointing", False):
+            inner = getattr(backbone, "transformer", None)
+            if inner is None or not hasattr(inner, "enable_gradient_checkpointing"):
+                raise ValueError(f"backbone {name!r} does not support gradient checkpointing")
+            inner.enable_gradient_checkpointing()
+        head = get("head", "regression")
+        head_kwargs = ({"num_steps": get("flow_steps", 4), "shift": get("flow_shift", 5.0),
+                        "loss_weighting": get("flow_loss_weighting", "none")} if head == "flow" else None)
+        return cls(backbone, head=head, expert_width=get("expert_width", 32), action_dim=get("action_dim", 7),
+                   chunk_size=get("chunk_size", 16), head_kwargs=head_kwargs,
+                   expert_style=get("expert_style", "generic"), expert_init=get("expert_init", "random"))
+
     @property
     def action_dim(self) -> int:
         return self.expert.cfg.action_dim
@@ -159,6 +218,65 @@ class NowWAM(nn.Module):
         ctx = self.backbone(latent, text_embeds, text_mask, sigma, state, compute_velocity=False)
         like = torch.empty(b, self.chunk_size, self.action_dim, device=latent.device, dtype=latent.dtype)
         return self.head.sample(self._predictor(ctx), like, generator)
+
+
+def backbone_architecture(model: NowWAM) -> dict[str, Any]:
+    """The backbone transformer's constructor config (JSON values, no ``_``-private entries such as a local path).
+
+    With it, :meth:`NowWAM.from_config` rebuilds the same (pruned) transformer without the pretrained files.
+
+    Examples:
+        >>> arch = backbone_architecture(NowWAM.tiny())
+        >>> arch["num_layers"], "_name_or_path" in arch
+        (2, False)
+    """
+    config = getattr(getattr(model.backbone, "transformer", None), "config", None)
+    if config is None:
+        raise TypeError(f"{type(model.backbone).__name__} has no diffusers transformer config to store")
+    return {k: list(v) if isinstance(v, tuple) else v for k, v in dict(config).items() if not k.startswith("_")}
+
+
+def check_model_sizes(cfg: Mapping[str, Any], backbone_config: Mapping[str, Any] | None = None,
+                      *, where: str = "model config") -> None:
+    """Refuse a config whose sizes exceed :data:`MODEL_BOUNDS` / :data:`ARCHITECTURE_BOUNDS`, before building it.
+
+    Args:
+        cfg: the model config (``ModelConfig`` fields as a dict); its
+            ``tiny_kwargs`` count as a backbone architecture.
+        backbone_config: a stored :func:`backbone_architecture`.
+        where: named in the error (e.g. the ``config.json`` path).
+
+    Examples:
+        >>> check_model_sizes({"chunk_size": 16, "tiny_kwargs": {"num_layers": 2}})
+        >>> check_model_sizes({"tiny_kwargs": {"num_layers": 100_000}})
+        Traceback (most recent call last):
+        ...
+        ValueError: model config: model.tiny_kwargs.num_layers=100000 is beyond the bound 1024 of a NowWAM model
+    """
+    def refuse(key: str, value: Any, bound: Any) -> None:
+        raise ValueError(f"{where}: {key}={value!r} is beyond the bound {bound} of a NowWAM model")
+
+    if not isinstance(cfg, Mapping):
+        raise ValueError(f"{where}: the model config must be a dict, got {type(cfg).__name__}")
+    for key, bound in MODEL_BOUNDS.items():
+        value = cfg.get(key)
+        if value is None:
+            continue
+        if isinstance(value, bool) or not isinstance(value, int) or not 0 <= value <= bound:
+            refuse(f"model.{key}", value, f"0..{bound}")
+    for prefix, arch in (("model.tiny_kwargs", cfg.get("tiny_kwargs")), ("backbone.config", backbone_config)):
+        if arch is None:
+            continue
+        if not isinstance(arch, Mapping):
+            raise ValueError(f"{where}: {prefix} must be a dict, got {type(arch).__name__}")
+        for key, value in arch.items():
+            values = value if isinstance(value, (list, tuple)) else [value]
+            for v in values:
+                if isinstance(v, bool) or not isinstance(v, int):
+                    continue
+                bound = ARCHITECTURE_BOUNDS["layers" if "layers" in key else "int"]
+                if not -1 <= v <= bound:
+                    refuse(f"{prefix}.{key}", value, bound)
 
 
 def _check_latent(latent: torch.Tensor, name: str) -> None:

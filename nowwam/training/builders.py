@@ -3,7 +3,7 @@ from __future__ import annotations
 
 import torch
 
-from nowwam.modules import NowWAM, make_backbone
+from nowwam.modules import NowWAM
 from nowwam.objectives import NowWAMLoss
 from nowwam.training.config import LossConfig, ModelConfig
 
@@ -20,39 +20,10 @@ def build_model(cfg: ModelConfig, *, text_dim: int | None = None) -> NowWAM:
         >>> build_model(ModelConfig(chunk_size=4)).chunk_size
         4
     """
-    kwargs: dict = {"state_dim": cfg.state_dim}
-    if cfg.pretrained is None:
-        kwargs.update(cfg.tiny_kwargs)
-        if text_dim is not None:
-            kwargs[{"flux2": "joint_attention_dim", "zimage": "cap_feat_dim"}.get(cfg.backbone, "text_dim")] = text_dim
-    else:
-        if cfg.backbone == "flux2":
-            kwargs.update(keep_double=cfg.keep_double, keep_single=cfg.keep_single)
-        elif cfg.keep_layers is not None:
-            kwargs["keep_layers"] = cfg.keep_layers
-    rope_slots = getattr(cfg, "rope_slots", "sequence")
-    if rope_slots != "sequence":
-        if cfg.backbone != "flux2":
-            raise ValueError(f"model.rope_slots={rope_slots!r} is defined for FLUX.2 only; {cfg.backbone!r} uses 'sequence'.")
-        kwargs["rope_slots"] = rope_slots
-    backbone = make_backbone(cfg.backbone, cfg.pretrained, **kwargs)
-    if cfg.gradient_checkpointing:
-        inner = getattr(backbone, "transformer", None)
-        if inner is None or not hasattr(inner, "enable_gradient_checkpointing"):
-            raise ValueError(f"backbone {cfg.backbone!r} does not support gradient checkpointing")
-        inner.enable_gradient_checkpointing()
-    head_kwargs = ({"num_steps": cfg.flow_steps, "shift": cfg.flow_shift,
-                    "loss_weighting": getattr(cfg, "flow_loss_weighting", "none")} if cfg.head == "flow" else None)
-    return NowWAM(
-        backbone,
-        head=cfg.head,
-        expert_width=cfg.expert_width,
-        action_dim=cfg.action_dim,
-        chunk_size=cfg.chunk_size,
-        head_kwargs=head_kwargs,
-        expert_style=getattr(cfg, "expert_style", "generic"),
-        expert_init=getattr(cfg, "expert_init", "random"),
-    )
+    from dataclasses import asdict, is_dataclass
+
+    # one construction rule, in the method layer, shared with the policy-folder loader (nowwam.policy_folder)
+    return NowWAM.from_config(asdict(cfg) if is_dataclass(cfg) else dict(vars(cfg)), text_dim=text_dim)
 
 
 def build_loss(model: NowWAM, cfg: LossConfig, *, apply_noiser: bool = True,

@@ -23,6 +23,8 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import Any
 
+# the policy fields and their check live with the policy format (loaders below training use them)
+from nowwam.policy_folder.recipe import POLICY_FIELDS, RecipeMismatchError, check_recipe
 from nowwam.training.config import PRESETS, ExperimentConfig
 
 __all__ = ["RecipeRow", "RECIPE", "POLICY_FIELDS", "resolve", "render_markdown", "check_recipe",
@@ -79,14 +81,6 @@ RECIPE: tuple[RecipeRow, ...] = (
     RecipeRow("5 evaluation", "Camera image size", "data.image_size", 224, "each camera; 224 x 448 side by side"),
 )
 
-#: fields that change what a trained policy expects (stored in the bundle, checked on load)
-POLICY_FIELDS: tuple[str, ...] = (
-    "model.backbone", "model.head", "model.expert_style", "model.rope_slots", "model.chunk_size",
-    "model.action_dim", "model.state_dim", "data.chat_template", "data.normalizer", "data.image_size",
-    "data.render_reflections",
-)
-
-
 #: free-text notes rendered under the table
 NOTES: tuple[str, ...] = (
     "- **Z-Image flavour.** FACTS.md documents only the Z-Image expert's width (1280, 30 x 128 heads): "
@@ -105,35 +99,10 @@ NOTES: tuple[str, ...] = (
 )
 
 
-class RecipeMismatchError(ValueError):
-    """A policy is used with a recipe field that differs from the one it was trained with."""
-
-
 def resolve(cfg: ExperimentConfig, field: str) -> Any:
     """The value of ``section.field`` in ``cfg``."""
     section, name = field.split(".")
     return getattr(getattr(cfg, section), name)
-
-
-def check_recipe(stored: dict[str, Any], requested: dict[str, Any], *, where: str = "policy bundle") -> None:
-    """Raise :class:`RecipeMismatchError` naming every requested field that differs from the stored one.
-
-    Examples:
-        >>> check_recipe({"data.image_size": 224}, {"data.image_size": 224})
-        >>> check_recipe({"data.image_size": 224}, {"data.image_size": 64})
-        Traceback (most recent call last):
-        ...
-        nowwam.training.recipe.RecipeMismatchError: the policy bundle was trained with data.image_size=224 but 64 was requested; drop the option to use the trained value
-    """
-    diffs = [f"{k}={stored[k]!r} but {v!r} was requested" for k, v in requested.items()
-             if v is not None and k in stored and _norm(stored[k]) != _norm(v)]
-    if diffs:
-        raise RecipeMismatchError(f"the {where} was trained with " + "; ".join(diffs)
-                                  + "; drop the option to use the trained value")
-
-
-def _norm(v: Any) -> Any:
-    return tuple(v) if isinstance(v, list) else v
 
 
 def _fmt(v: Any) -> str:

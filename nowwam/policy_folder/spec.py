@@ -1,0 +1,146 @@
+"""How to rebuild a policy's frozen image and text encoders, and where their files are looked for.
+
+A policy folder names each frozen part in one of three ways, never by a local
+absolute path (which does not exist on the next machine):
+
+* ``None``: the seeded tiny random encoder (tests, CPU tutorials);
+* ``"."`` (or ``"./sub"``): files stored *in the policy folder* (pipeline
+  layout: ``vae/``, ``text_encoder/``, ``tokenizer/``), resolved against that
+  folder (symlinks that leave it are refused), never the working directory;
+* a hub id (``"org/name"``) with an optional revision, for a part that is
+  unchanged from its hub release.
+
+Examples:
+    >>> resolve_part(None, "/policies/p", "vae") is None
+    True
+    >>> resolve_part("black-forest-labs/FLUX.2-klein-4B", "/policies/p", "vae")
+    'black-forest-labs/FLUX.2-klein-4B'
+    >>> resolve_part("/home/me/flux", "/policies/p", "vae")
+    Traceback (most recent call last):
+    ...
+    ValueError: /policies/p/config.json: encoders.vae='/home/me/flux' is a local absolute path; a policy folder names a frozen part by a hub id or a path inside the folder ('.')
+"""
+from __future__ import annotations
+
+import dataclasses
+import os
+import re
+from collections.abc import Mapping
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from nowwam.safe_write import resolve_inside
+
+__all__ = ["EncoderSpec", "resolve_part", "is_hub_id"]
+
+_HUB_ID = re.compile(r"^[A-Za-z0-9][\w.-]{0,95}(/[A-Za-z0-9][\w.-]{0,95})?$")
+
+
+def is_hub_id(value: str) -> bool:
+    """Whether ``value`` reads as a hub repository id (``name`` or ``org/name``), not a path.
+
+    Examples:
+        >>> is_hub_id("org/model"), is_hub_id("./vae"), is_hub_id("/abs/path"), is_hub_id("a/../b")
+        (True, False, False, False)
+    """
+    return bool(_HUB_ID.match(value)) and ".." not in value
+
+
+def resolve_part(value: str | None, folder: str | os.PathLike | None, what: str) -> str | None:
+    """Where to load a frozen part from: a path inside ``folder``, a hub id, or None (tiny).
+
+    ``folder=None`` (a training run folder on the machine that trained it)
+    takes ``value`` as given: a local path there, or a hub id.
+    """
+    if value is None or folder is None:
+        return value
+    where = f"{Path(folder) / 'config.json'}: encoders.{what}={value!r}"
+    if not isinstance(value, str) or not value:
+        raise ValueError(f"{where} must be a hub id, '.' or null")
+    if value == "." or value.startswith("./"):
+        return str(resolve_inside(Path(folder) / value, folder, f"encoders.{what}"))
+    if os.path.isabs(value) or value.startswith("~"):
+        raise ValueError(f"{where} is a local absolute path; a policy folder names a frozen part by a hub id or a "
+                         "path inside the folder ('.')")
+    if not is_hub_id(value):
+        raise ValueError(f"{where} is neither a hub id ('org/name') nor a path inside the folder ('./...')")
+    return value
+
+
+@dataclass
+class EncoderSpec:
+    """How to rebuild the image and text encoders a policy was trained with.
+
+    ``vae`` / ``text_encoder`` are diffusers / transformers folders or hub ids
+    (see :func:`resolve_part` for what a policy folder allows); None means the
+    seeded tiny random encoder with ``tiny_text`` options.
+
+    Examples:
+        >>> spec = EncoderSpec(image_size=32, tiny_text={"hidden_size": 16, "head_dim": 8})
+        >>> EncoderSpec.from_dict(dataclasses.asdict(spec)) == spec
+        True
+    """
+
+    backbone: str = "flux2"
+    image_size: int = 224
+    vae: str | None = None
+    text_encoder: str | None = None
+    text_hidden_layers: tuple[int, ...] = (9, 18, 27)
+    tiny_text: dict[str, Any] = field(default_factory=dict)
+    #: context length of a pretrained ``text_encoder`` (None: the encoder's default, 128)
+    text_max_length: int | None = None
+    use_chat_template: bool = False  #: Qwen chat template around the prompt (the authors': on)
+    vae_revision: str | None = None  #: hub revision of a hub-id ``vae`` (a commit, tag or branch)
+    text_encoder_revision: str | None = None  #: hub revision of a hub-id ``text_encoder``
+
+    @classmethod
+    def from_dict(cls, data: Mapping[str, Any], *, where: str = "encoders") -> "EncoderSpec":
+        """The spec a config stores, checked field by field (unknown fields and wrong types are named)."""
+        if not isinstance(data, Mapping):
+            raise ValueError(f"{where} must be a dict, got {type(data).__name__}")
+        names = {f.name for f in dataclasses.fields(cls)}
+        unknown = sorted(set(data) - names)
+        if unknown:
+            raise ValueError(f"{where}: unknown field(s) {unknown}; known: {sorted(names)}")
+        out = dict(data)
+        size = out.get("image_size", 224)
+        if isinstance(size, bool) or not isinstance(size, int) or not 8 <= size <= 4096:
+            raise ValueError(f"{where}.image_size must be an int in 8..4096, got {size!r}")
+        layers = out.get("text_hidden_layers", (9, 18, 27))
+        if not isinstance(layers, (list, tuple)) or not layers or not all(
+                isinstance(i, int) and not isinstance(i, bool) and -1024 <= i <= 1024 for i in layers):
+            raise ValueError(f"{where}.text_hidden_layers must be a non-empty list of layer indices, got {layers!r}")
+        out["text_hidden_layers"] = tuple(layers)
+        for name in ("backbone", "vae", "text_encoder", "vae_revision", "text_encoder_revision"):
+            if out.get(name) is not None and not isinstance(out[name], str):
+                raise ValueError(f"{where}.{name} must be a string or null, got {out[name]!r}")
+        tiny = out.get("tiny_text", {})
+        if not isinstance(tiny, Mapping) or not all(
+                isinstance(v, int) and not isinstance(v, bool) and 0 < v <= 65536 for v in tiny.values()):
+            raise ValueError(f"{where}.tiny_text must map options to ints in 1..65536, got {tiny!r}")
+        length = out.get("text_max_length")
+        if length is not None and (isinstance(length, bool) or not isinstance(length, int) or not 0 < length <= 65536):
+            raise ValueError(f"{where}.text_max_length must be an int in 1..65536 or null, got {length!r}")
+        if not isinstance(out.get("use_chat_template", False), bool):
+            raise ValueError(f"{where}.use_chat_template must be true or false, got {out['use_chat_template']!r}")
+        return cls(**out)
+
+    def build(self, folder: str | os.PathLike | None = None):
+        """The ``(image, text)`` encoders; paths are resolved against ``folder`` (see :func:`resolve_part`)."""
+        from nowwam.modules.encoders import Flux2LatentEncoder, Qwen3TextEncoder, ZImageLatentEncoder
+
+        image_cls = Flux2LatentEncoder if self.backbone == "flux2" else ZImageLatentEncoder
+        vae = resolve_part(self.vae, folder, "vae")
+        text_src = resolve_part(self.text_encoder, folder, "text_encoder")
+        rev = {"revision": self.vae_revision} if self.vae_revision else {}
+        image = image_cls.from_pretrained(vae, **rev) if vae else image_cls.tiny()
+        layers = tuple(self.text_hidden_layers)
+        chat = {"use_chat_template": bool(self.use_chat_template)}
+        if text_src:
+            length = {} if self.text_max_length is None else {"max_length": int(self.text_max_length)}
+            load = {"revision": self.text_encoder_revision} if self.text_encoder_revision else {}
+            text = Qwen3TextEncoder.from_pretrained(text_src, hidden_layers=layers, load_kwargs=load, **length, **chat)
+        else:
+            text = Qwen3TextEncoder.tiny(hidden_layers=layers, **self.tiny_text, **chat)
+        return image, text
