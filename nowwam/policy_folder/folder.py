@@ -215,7 +215,12 @@ def _resolve_folder(name: str | os.PathLike, **hub: Any) -> Path:
         raise FileNotFoundError(f"{name}: no such policy folder, and not a hub id ('org/name')")
     from huggingface_hub import snapshot_download
 
-    return Path(snapshot_download(repo_id=str(name), **hub))
+    try:
+        return Path(snapshot_download(repo_id=str(name), **hub))
+    except Exception as err:  # the hub's errors (offline, not found, gated) do not always say which repository
+        rev = f" at revision {hub.get('revision')!r}" if hub.get("revision") else ""
+        raise FileNotFoundError(f"policy {name!r}{rev}: not a local folder, and the hub could not provide it: "
+                                f"{type(err).__name__}: {err}") from err
 
 
 def _copy_tree(src: Path, dst: Path) -> None:
