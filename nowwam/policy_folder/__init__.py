@@ -12,10 +12,10 @@ training and evaluation, so both can write and load it: training saves it
 """
 from nowwam.policy_folder.assemble import WeightsMismatchError, assemble_policy, safetensors_shapes
 from nowwam.policy_folder.document import FORMAT_VERSION, POLICY_FORMAT, policy_document, read_document
-from nowwam.policy_folder.folder import FOLDER_FILES, NowWAMPolicy
+from nowwam.policy_folder.folder import FOLDER_FILES, NowWAMPolicy, update_model_card
 from nowwam.policy_folder.recipe import POLICY_FIELDS, RecipeMismatchError, check_recipe, derive_recipe
 from nowwam.policy_folder.spec import EncoderSpec, resolve_part
 
 __all__ = ["NowWAMPolicy", "EncoderSpec", "assemble_policy", "policy_document", "read_document", "POLICY_FORMAT",
            "FORMAT_VERSION", "FOLDER_FILES", "POLICY_FIELDS", "RecipeMismatchError", "check_recipe", "derive_recipe",
-           "resolve_part", "safetensors_shapes", "WeightsMismatchError"]
+           "resolve_part", "safetensors_shapes", "WeightsMismatchError", "update_model_card"]

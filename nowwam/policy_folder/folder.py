@@ -37,7 +37,7 @@ from nowwam.policy_folder.document import policy_document, read_document
 from nowwam.policy_folder.spec import EncoderSpec, is_hub_id
 from nowwam.safe_write import atomic_write
 
-__all__ = ["NowWAMPolicy", "FOLDER_FILES"]
+__all__ = ["NowWAMPolicy", "FOLDER_FILES", "model_card", "update_model_card"]
 
 logger = logging.getLogger(__name__)
 
@@ -205,6 +205,26 @@ class NowWAMPolicy(TensorDictSequential, ModelHubMixin, library_name="nowwam", t
         """ModelHubMixin's hook: the same as :meth:`from_pretrained`."""
         return cls.from_pretrained(model_id, revision=revision, cache_dir=cache_dir, force_download=force_download,
                                    local_files_only=local_files_only, token=token, **model_kwargs)
+
+
+def update_model_card(folder: str | os.PathLike, *, eval_table: str | None = None,
+                      trained_on: Mapping[str, Any] | str | None = None) -> Path:
+    """Add what became known after saving (the evaluation table, the data) to a policy folder's card.
+
+    Both ``config.json``'s ``card`` entry and ``README.md`` are rewritten
+    (atomically); the weights are not touched. Returns the ``README.md`` path.
+    """
+    folder = Path(folder)
+    path = folder / "config.json"
+    raw = json.loads(path.read_text(encoding="utf-8"))
+    read_document(path)  # refuse to rewrite anything but a valid policy document
+    card = dict(raw.get("card") or {})
+    card.update({k: v for k, v in {"eval_table": eval_table, "trained_on": trained_on}.items() if v is not None})
+    raw["card"] = card
+    base = raw.get("config", {}).get("model", {}).get("pretrained")
+    atomic_write(path, json.dumps(raw, indent=2))
+    atomic_write(folder / "README.md", model_card(raw, base if base and is_hub_id(str(base)) else None))
+    return folder / "README.md"
 
 
 def _resolve_folder(name: str | os.PathLike, **hub: Any) -> Path:

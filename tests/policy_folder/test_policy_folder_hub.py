@@ -165,3 +165,15 @@ def test_a_folder_of_the_first_format_version_still_loads(tmp_path, caplog):
     loaded = NowWAMPolicy.from_pretrained(tmp_path / "p")
     assert torch.equal(loaded(_obs())[ACTION_CHUNK_KEY], policy(_obs())[ACTION_CHUNK_KEY])
     assert "re-save it" in caplog.text
+
+
+def test_the_model_card_gains_the_evaluation_table_after_saving(tmp_path):
+    from nowwam.policy_folder import update_model_card
+
+    _policy().save_pretrained(tmp_path / "p")
+    weights = (tmp_path / "p" / "model.safetensors").read_bytes()
+    readme = update_model_card(tmp_path / "p", eval_table="libero_object  9/10")
+    assert "## Evaluation" in readme.read_text() and "libero_object  9/10" in readme.read_text()
+    assert "**dataset**: toy" in readme.read_text()  # what was there stays
+    assert NowWAMPolicy.from_pretrained(tmp_path / "p").card["eval_table"] == "libero_object  9/10"
+    assert (tmp_path / "p" / "model.safetensors").read_bytes() == weights
