@@ -5,7 +5,7 @@ and read back, checked, by :func:`read_document`::
 
     {"format": "nowwam-policy", "version": 2,
      "config":   {...},          # the experiment config (ExperimentConfig.to_dict())
-     "encoders": {...},          # EncoderSpec: frozen parts by hub id + revision, "." (in the folder) or null (tiny)
+     "encoders": {...},          # EncoderSpec: frozen parts by hub id ("org/name@rev"), "." (in the folder) or null
      "backbone": {"config": {...}} | null,   # the (pruned) transformer's architecture: built without its files
      "gripper":  {"convention": "unit", "index": 6} | null,
      "recipe":   {...},          # a copy of the derived recipe fields, for readers; loaders re-derive it

@@ -34,7 +34,7 @@ from nowwam.modules.model import backbone_architecture
 from nowwam.modules.policy import NowWAMActor
 from nowwam.policy_folder.assemble import assemble_policy
 from nowwam.policy_folder.document import policy_document, read_document
-from nowwam.policy_folder.spec import EncoderSpec, is_hub_id
+from nowwam.policy_folder.spec import EncoderSpec, is_hub_id, split_revision
 from nowwam.safe_write import atomic_write
 
 __all__ = ["NowWAMPolicy", "FOLDER_FILES", "model_card", "update_model_card"]
@@ -121,19 +121,19 @@ class NowWAMPolicy(TensorDictSequential, ModelHubMixin, library_name="nowwam", t
         actor = self.actor
         spec = self.encoders
         # a frozen part from a local folder is stored in the policy folder, a hub id is kept with its revision
-        if spec.vae is not None and not is_hub_id(spec.vae):
+        if spec.vae is not None and _is_local(spec.vae):
             with tempfile.TemporaryDirectory() as tmp:
                 self.module[0].encoder.save_pretrained(tmp, subfolder="vae")
                 _copy_tree(Path(tmp), out)
-            spec = replace(spec, vae=".", vae_revision=None)
-        if spec.text_encoder is not None and not is_hub_id(spec.text_encoder):
+            spec = replace(spec, vae=".")
+        if spec.text_encoder is not None and _is_local(spec.text_encoder):
             with tempfile.TemporaryDirectory() as tmp:
                 self.module[1].encoder.save_pretrained(tmp)
                 _copy_tree(Path(tmp), out)
-            spec = replace(spec, text_encoder=".", text_encoder_revision=None)
+            spec = replace(spec, text_encoder=".")
         config = json.loads(json.dumps(self.config))
         pretrained = config.get("model", {}).get("pretrained")
-        if pretrained is not None and not is_hub_id(str(pretrained)):
+        if pretrained is not None and _is_local(str(pretrained)):
             config["model"]["pretrained"] = None  # the architecture and weights are in the folder; no local path
         doc = policy_document(config, spec, self.gripper, backbone_config=backbone_architecture(actor.model),
                               card=self.card)
@@ -142,8 +142,9 @@ class NowWAMPolicy(TensorDictSequential, ModelHubMixin, library_name="nowwam", t
         atomic_write(out / "model.safetensors", save_bytes(weights, metadata={"format": "pt"}))
         atomic_write(out / "normalizer.json", json.dumps(None if norm is None else norm.to_json(), indent=2))
         atomic_write(out / "config.json", json.dumps(doc, indent=2))
-        atomic_write(out / "README.md", model_card(doc, pretrained if pretrained and is_hub_id(str(pretrained))
-                                                   else None, **dict(card_extra or {})))
+        base = config["model"].get("pretrained") if isinstance(config.get("model"), dict) else None
+        base = split_revision(base)[0] if base else None
+        atomic_write(out / "README.md", model_card(doc, base, **dict(card_extra or {})))
 
     # -- loading ---------------------------------------------------------------------
     @classmethod
@@ -221,9 +222,9 @@ def update_model_card(folder: str | os.PathLike, *, eval_table: str | None = Non
     card = dict(raw.get("card") or {})
     card.update({k: v for k, v in {"eval_table": eval_table, "trained_on": trained_on}.items() if v is not None})
     raw["card"] = card
-    base = raw.get("config", {}).get("model", {}).get("pretrained")
+    base = raw.get("config", {}).get("model", {}).get("pretrained")  # save_pretrained kept hub ids only
     atomic_write(path, json.dumps(raw, indent=2))
-    atomic_write(folder / "README.md", model_card(raw, base if base and is_hub_id(str(base)) else None))
+    atomic_write(folder / "README.md", model_card(raw, split_revision(base)[0] if base else None))
     return folder / "README.md"
 
 
@@ -241,6 +242,12 @@ def _resolve_folder(name: str | os.PathLike, **hub: Any) -> Path:
         rev = f" at revision {hub.get('revision')!r}" if hub.get("revision") else ""
         raise FileNotFoundError(f"policy {name!r}{rev}: not a local folder, and the hub could not provide it: "
                                 f"{type(err).__name__}: {err}") from err
+
+
+def _is_local(value: str) -> bool:
+    """Whether a part's name points at local files (on the saving machine) rather than a hub repository."""
+    return (value == "." or value.startswith(("./", "../", "/", "~")) or os.path.exists(value)
+            or not is_hub_id(value))
 
 
 def _copy_tree(src: Path, dst: Path) -> None:
@@ -268,8 +275,8 @@ def model_card(doc: Mapping[str, Any], base_model: str | None = None, **extra: A
     elif trained:
         lines.append(str(trained))
     else:
-        cfg = doc.get("config", {})
-        lines.append(f"- steps: {cfg.get('train', {}).get('steps', '?')}, batch {cfg.get('train', {}).get('batch_size', '?')}")
+        train = doc.get("config", {}).get("train", {})
+        lines.append(f"- steps: {train.get('steps', '?')}, batch {train.get('batch_size', '?')}")
     if doc.get("gripper"):
         lines.append(f"- gripper convention of the data: `{doc['gripper']['convention']}` "
                      f"(action dim {doc['gripper']['index']}); the policy sends the simulator -1 / +1")
@@ -277,16 +284,17 @@ def model_card(doc: Mapping[str, Any], base_model: str | None = None, **extra: A
     lines += [f"| `{k}` | `{v}` |" for k, v in doc.get("recipe", {}).items()]
     enc = doc.get("encoders", {})
     lines += ["", "## Frozen parts", "",
-              f"- VAE: {_part(enc.get('vae'), enc.get('vae_revision'))}",
-              f"- text encoder: {_part(enc.get('text_encoder'), enc.get('text_encoder_revision'))}"]
+              f"- VAE: {_part(enc.get('vae'))}",
+              f"- text encoder: {_part(enc.get('text_encoder'))}"]
     if card.get("eval_table"):
         lines += ["", "## Evaluation", "", "```", str(card["eval_table"]).rstrip(), "```"]
     return "\n".join(lines) + "\n"
 
 
-def _part(value: str | None, revision: str | None) -> str:
+def _part(value: str | None) -> str:
     if value is None:
         return "the seeded tiny random encoder"
     if value == "." or value.startswith("./"):
         return "stored in this folder"
-    return f"hub `{value}`" + (f" at revision `{revision}`" if revision else "")
+    repo, revision = split_revision(value)
+    return f"hub `{repo}`" + (f" at revision `{revision}`" if revision else " (default branch)")

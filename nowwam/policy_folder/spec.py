@@ -7,14 +7,15 @@ absolute path (which does not exist on the next machine):
 * ``"."`` (or ``"./sub"``): files stored *in the policy folder* (pipeline
   layout: ``vae/``, ``text_encoder/``, ``tokenizer/``), resolved against that
   folder (symlinks that leave it are refused), never the working directory;
-* a hub id (``"org/name"``) with an optional revision, for a part that is
-  unchanged from its hub release.
+* a hub id (``"org/name"``) with an optional revision after ``@``
+  (``"org/name@<commit>"``, the notation timm's ``hf-hub:`` names use), for a
+  part that is unchanged from its hub release.
 
 Examples:
     >>> resolve_part(None, "/policies/p", "vae") is None
     True
-    >>> resolve_part("black-forest-labs/FLUX.2-klein-4B", "/policies/p", "vae")
-    'black-forest-labs/FLUX.2-klein-4B'
+    >>> resolve_part("black-forest-labs/FLUX.2-klein-4B@0a1b2c", "/policies/p", "vae")
+    ('black-forest-labs/FLUX.2-klein-4B', '0a1b2c')
     >>> resolve_part("/home/me/flux", "/policies/p", "vae")
     Traceback (most recent call last):
     ...
@@ -32,26 +33,41 @@ from typing import Any
 
 from nowwam.safe_write import resolve_inside
 
-__all__ = ["EncoderSpec", "resolve_part", "is_hub_id"]
+__all__ = ["EncoderSpec", "resolve_part", "is_hub_id", "split_revision"]
 
-_HUB_ID = re.compile(r"^[A-Za-z0-9][\w.-]{0,95}(/[A-Za-z0-9][\w.-]{0,95})?$")
+_HUB_ID = re.compile(r"^[A-Za-z0-9][\w.-]{0,95}(/[A-Za-z0-9][\w.-]{0,95})?(@[\w./-]{1,128})?$")
+#: the folders a frozen part's files sit in (pipeline layout)
+_SUBFOLDERS = {"vae": ("vae",), "text_encoder": ("text_encoder", "tokenizer")}
 
 
 def is_hub_id(value: str) -> bool:
-    """Whether ``value`` reads as a hub repository id (``name`` or ``org/name``), not a path.
+    """Whether ``value`` reads as a hub repository id (``name``, ``org/name``, ``org/name@rev``), not a path.
 
     Examples:
-        >>> is_hub_id("org/model"), is_hub_id("./vae"), is_hub_id("/abs/path"), is_hub_id("a/../b")
-        (True, False, False, False)
+        >>> is_hub_id("org/model"), is_hub_id("org/model@v1"), is_hub_id("./vae"), is_hub_id("/abs"), is_hub_id("a/../b")
+        (True, True, False, False, False)
     """
     return bool(_HUB_ID.match(value)) and ".." not in value
 
 
-def resolve_part(value: str | None, folder: str | os.PathLike | None, what: str) -> str | None:
-    """Where to load a frozen part from: a path inside ``folder``, a hub id, or None (tiny).
+def split_revision(value: str) -> tuple[str, str | None]:
+    """``"org/name@rev"`` -> ``("org/name", "rev")``; no ``@``: revision None (the hub's default branch).
+
+    Examples:
+        >>> split_revision("org/name@0a1b2c"), split_revision("org/name")
+        (('org/name', '0a1b2c'), ('org/name', None))
+    """
+    repo, _, revision = value.partition("@")
+    return repo, revision or None
+
+
+def resolve_part(value: str | None, folder: str | os.PathLike | None, what: str) -> str | tuple[str, str | None] | None:
+    """Where to load a frozen part from: a path inside ``folder``, ``(hub id, revision)``, or None (tiny).
 
     ``folder=None`` (a training run folder on the machine that trained it)
-    takes ``value`` as given: a local path there, or a hub id.
+    takes ``value`` as given: a local path there, or a hub id. Inside a policy
+    folder, every file of the part must resolve inside the folder (a planted
+    symlink is refused by name).
     """
     if value is None or folder is None:
         return value
@@ -59,13 +75,17 @@ def resolve_part(value: str | None, folder: str | os.PathLike | None, what: str)
     if not isinstance(value, str) or not value:
         raise ValueError(f"{where} must be a hub id, '.' or null")
     if value == "." or value.startswith("./"):
-        return str(resolve_inside(Path(folder) / value, folder, f"encoders.{what}"))
+        root = resolve_inside(Path(folder) / value, folder, f"encoders.{what}")
+        for sub in _SUBFOLDERS.get(what, ()):
+            for path in [root / sub, *(root / sub).rglob("*")] if (root / sub).exists() else []:
+                resolve_inside(path, folder, f"encoders.{what} file")
+        return str(root)
     if os.path.isabs(value) or value.startswith("~"):
         raise ValueError(f"{where} is a local absolute path; a policy folder names a frozen part by a hub id or a "
                          "path inside the folder ('.')")
     if not is_hub_id(value):
-        raise ValueError(f"{where} is neither a hub id ('org/name') nor a path inside the folder ('./...')")
-    return value
+        raise ValueError(f"{where} is neither a hub id ('org/name[@revision]') nor a path inside the folder ('./...')")
+    return split_revision(value)
 
 
 @dataclass
@@ -91,8 +111,6 @@ class EncoderSpec:
     #: context length of a pretrained ``text_encoder`` (None: the encoder's default, 128)
     text_max_length: int | None = None
     use_chat_template: bool = False  #: Qwen chat template around the prompt (the authors': on)
-    vae_revision: str | None = None  #: hub revision of a hub-id ``vae`` (a commit, tag or branch)
-    text_encoder_revision: str | None = None  #: hub revision of a hub-id ``text_encoder``
 
     @classmethod
     def from_dict(cls, data: Mapping[str, Any], *, where: str = "encoders") -> "EncoderSpec":
@@ -112,7 +130,7 @@ class EncoderSpec:
                 isinstance(i, int) and not isinstance(i, bool) and -1024 <= i <= 1024 for i in layers):
             raise ValueError(f"{where}.text_hidden_layers must be a non-empty list of layer indices, got {layers!r}")
         out["text_hidden_layers"] = tuple(layers)
-        for name in ("backbone", "vae", "text_encoder", "vae_revision", "text_encoder_revision"):
+        for name in ("backbone", "vae", "text_encoder"):
             if out.get(name) is not None and not isinstance(out[name], str):
                 raise ValueError(f"{where}.{name} must be a string or null, got {out[name]!r}")
         tiny = out.get("tiny_text", {})
@@ -131,16 +149,25 @@ class EncoderSpec:
         from nowwam.modules.encoders import Flux2LatentEncoder, Qwen3TextEncoder, ZImageLatentEncoder
 
         image_cls = Flux2LatentEncoder if self.backbone == "flux2" else ZImageLatentEncoder
-        vae = resolve_part(self.vae, folder, "vae")
-        text_src = resolve_part(self.text_encoder, folder, "text_encoder")
-        rev = {"revision": self.vae_revision} if self.vae_revision else {}
-        image = image_cls.from_pretrained(vae, **rev) if vae else image_cls.tiny()
+        vae, vae_rev = _source(resolve_part(self.vae, folder, "vae"))
+        text_src, text_rev = _source(resolve_part(self.text_encoder, folder, "text_encoder"))
+        # weights from safetensors only: a folder someone sent may not carry a pickled .bin
+        image = (image_cls.from_pretrained(vae, use_safetensors=True, **({"revision": vae_rev} if vae_rev else {}))
+                 if vae else image_cls.tiny())
         layers = tuple(self.text_hidden_layers)
         chat = {"use_chat_template": bool(self.use_chat_template)}
         if text_src:
             length = {} if self.text_max_length is None else {"max_length": int(self.text_max_length)}
-            load = {"revision": self.text_encoder_revision} if self.text_encoder_revision else {}
+            load = {"revision": text_rev} if text_rev else {}
             text = Qwen3TextEncoder.from_pretrained(text_src, hidden_layers=layers, load_kwargs=load, **length, **chat)
         else:
             text = Qwen3TextEncoder.tiny(hidden_layers=layers, **self.tiny_text, **chat)
         return image, text
+
+
+def _source(part: str | tuple[str, str | None] | None) -> tuple[str | None, str | None]:
+    if isinstance(part, tuple):
+        return part
+    if part is not None and is_hub_id(part) and "@" in part:  # a run folder's spec may name a revision too
+        return split_revision(part)
+    return part, None

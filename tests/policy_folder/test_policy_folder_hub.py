@@ -90,12 +90,12 @@ def test_a_frozen_part_named_by_hub_id_and_revision_loads_from_the_hub_cache(tmp
     _fake_hub_cache(tmp_path / "hub", "nowwam-org/tiny-vae", src)
     monkeypatch.setattr(constants, "HF_HUB_CACHE", str(tmp_path / "hub"))
     monkeypatch.setenv("HF_HUB_CACHE", str(tmp_path / "hub"))
-    spec = EncoderSpec(**{**SPEC.__dict__, "vae": "nowwam-org/tiny-vae", "vae_revision": COMMIT})
+    spec = EncoderSpec(**{**SPEC.__dict__, "vae": f"nowwam-org/tiny-vae@{COMMIT}"})
     policy = _policy(spec)
     want = policy(_obs())[ACTION_CHUNK_KEY]
     policy.save_pretrained(tmp_path / "p")
     doc = json.loads((tmp_path / "p" / "config.json").read_text())
-    assert doc["encoders"]["vae"] == "nowwam-org/tiny-vae" and doc["encoders"]["vae_revision"] == COMMIT
+    assert doc["encoders"]["vae"] == f"nowwam-org/tiny-vae@{COMMIT}"
     assert not (tmp_path / "p" / "vae").exists()  # a hub part is not copied
     assert torch.equal(NowWAMPolicy.from_pretrained(tmp_path / "p")(_obs())[ACTION_CHUNK_KEY], want)
 
@@ -177,3 +177,29 @@ def test_the_model_card_gains_the_evaluation_table_after_saving(tmp_path):
     assert "**dataset**: toy" in readme.read_text()  # what was there stays
     assert NowWAMPolicy.from_pretrained(tmp_path / "p").card["eval_table"] == "libero_object  9/10"
     assert (tmp_path / "p" / "model.safetensors").read_bytes() == weights
+
+
+def test_a_planted_symlink_in_a_frozen_parts_folder_is_refused(tmp_path):
+    """A folder someone sent may not make the loader read files outside it through a link in ``vae/``."""
+    from nowwam.modules.encoders import Flux2LatentEncoder
+
+    src = tmp_path / "stack"
+    Flux2LatentEncoder.tiny(seed=5).save_pretrained(src)
+    policy = _policy(EncoderSpec(**{**SPEC.__dict__, "vae": str(src)}))
+    policy.save_pretrained(tmp_path / "p")
+    assert (tmp_path / "p" / "vae" / "config.json").is_file()
+    weights = next((tmp_path / "p" / "vae").glob("*.safetensors"))
+    weights.unlink()
+    weights.symlink_to(next((src / "vae").glob("*.safetensors")))
+    with pytest.raises(OSError, match="resolves outside"):
+        NowWAMPolicy.from_pretrained(tmp_path / "p")
+
+
+def test_a_relative_local_part_is_stored_in_the_folder_not_taken_for_a_hub_id(tmp_path, monkeypatch):
+    from nowwam.modules.encoders import Flux2LatentEncoder
+
+    monkeypatch.chdir(tmp_path)
+    Flux2LatentEncoder.tiny(seed=5).save_pretrained(tmp_path / "local" / "stack")
+    policy = _policy(EncoderSpec(**{**SPEC.__dict__, "vae": "local/stack"}))  # reads like "org/name"
+    policy.save_pretrained(tmp_path / "p")
+    assert json.loads((tmp_path / "p" / "config.json").read_text())["encoders"]["vae"] == "."
