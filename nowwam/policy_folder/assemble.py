@@ -26,7 +26,7 @@ from nowwam.keys import ACTION_CHUNK_KEY, ACTION_KEY, STATE_KEY
 from nowwam.modules.encoders import LatentEncoderModule, TextEncoderModule
 from nowwam.modules.model import NowWAM, check_model_sizes
 from nowwam.modules.policy import NowWAMActor
-from nowwam.policy_folder.recipe import derive_recipe
+from nowwam.policy_folder.recipe import check_recipe, derive_recipe
 
 __all__ = ["assemble_policy", "safetensors_shapes", "WeightsMismatchError"]
 
@@ -97,6 +97,8 @@ def assemble_policy(
     where: str,
     seed: int = 0,
     device: torch.device | str | None = None,
+    expect: Mapping[str, Any] | None = None,
+    expect_where: str | None = None,
 ):
     """``cls(image encoder, text encoder, NowWAMActor[, GripperToEnv])`` from a checked document.
 
@@ -110,6 +112,10 @@ def assemble_policy(
         where: the document's path, named in errors.
         seed: seed of the action head's noise generator.
         device: where to put the policy.
+        expect: recipe fields the caller will use, checked (before anything is
+            built) against the recipe derived from the parts
+            (:class:`~nowwam.policy_folder.RecipeMismatchError`).
+        expect_where: how that error names the policy (default: ``where``).
     """
     config = document["config"]
     model_cfg = dict(config.get("model", {}))
@@ -129,6 +135,7 @@ def assemble_policy(
         _check_normalizer(norm, model_cfg, norm_where)
     recipe = derive_recipe(config, spec, gripper and gripper["convention"])
     recipe["data.normalizer"] = _normalizer_rule(norm, recipe["data.normalizer"], norm_where)
+    check_recipe(recipe, expect, where=expect_where or f"policy in {where}")
 
     image = text = None
     text_dim = None

@@ -174,8 +174,6 @@ class NowWAMPolicy(TensorDictSequential, ModelHubMixin, library_name="nowwam", t
             seed: seed of the action head's noise generator.
             device: where to put the policy.
         """
-        from nowwam.policy_folder.recipe import check_recipe
-
         if kwargs:
             raise TypeError(f"NowWAMPolicy.from_pretrained: unexpected argument(s) {sorted(kwargs)}")
         folder = _resolve_folder(pretrained_model_name_or_path, revision=revision, cache_dir=cache_dir,
@@ -195,10 +193,9 @@ class NowWAMPolicy(TensorDictSequential, ModelHubMixin, library_name="nowwam", t
         if legacy:
             logger.warning("%s: format version %d names its frozen parts by local paths; re-save it "
                            "(NowWAMPolicy.save_pretrained) to make it portable", cfg_path, doc["version"])
-        policy = assemble_policy(doc, folder / "model.safetensors", stats, cls=cls, folder=None if legacy else folder,
-                                 where=str(cfg_path), seed=seed, device=device)
-        check_recipe(policy.recipe, expect, where=f"policy in {folder}")
-        return policy
+        return assemble_policy(doc, folder / "model.safetensors", stats, cls=cls, folder=None if legacy else folder,
+                               where=str(cfg_path), seed=seed, device=device, expect=expect,
+                               expect_where=f"policy in {folder}")
 
     @classmethod
     def _from_pretrained(cls, *, model_id: str, revision: str | None, cache_dir, force_download: bool,

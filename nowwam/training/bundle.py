@@ -17,7 +17,7 @@ import os
 from pathlib import Path
 from typing import Any
 
-from nowwam.policy_folder import EncoderSpec, NowWAMPolicy, assemble_policy, check_recipe, read_document
+from nowwam.policy_folder import EncoderSpec, NowWAMPolicy, assemble_policy, read_document
 from nowwam.policy_folder.document import normalize_gripper, policy_document
 from nowwam.policy_folder.recipe import derive_recipe
 from nowwam.safe_write import atomic_write
@@ -109,8 +109,8 @@ def load_policy_bundle(
         except (ValueError, KeyError, RuntimeError) as err:
             raise ValueError(f"{ckpt_path}: the stored normaliser is not valid: {err}") from None
     policy = assemble_policy(doc, weights, normalizer, cls=NowWAMPolicy, folder=None,
-                             where=f"{ckpt_path} (for {meta_path})", seed=seed)
-    check_recipe(policy.recipe, expect, where=f"policy in {run_dir}")
+                             where=f"{ckpt_path} (for {meta_path})", seed=seed, expect=expect,
+                             expect_where=f"policy in {run_dir}")
     return policy, {"config": cfg, "encoders": policy.encoders, "checkpoint": ckpt_path, "gripper": policy.gripper,
                     "recipe": policy.recipe}
 
