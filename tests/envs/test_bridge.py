@@ -3,6 +3,7 @@ from __future__ import annotations
 
 import gc
 import os
+import signal
 import subprocess
 import sys
 import textwrap
@@ -13,6 +14,7 @@ import numpy as np
 import pytest
 
 from nowwam.envs.bridge import (
+    BridgeError,
     BridgeProcess,
     InterpreterError,
     ProtocolError,
@@ -20,6 +22,7 @@ from nowwam.envs.bridge import (
     WorkerCrashed,
     WorkerTimeout,
 )
+from nowwam.envs.bridge import _wire
 from nowwam.envs.bridge._wire import encode_message, read_message
 
 TOY = f"{Path(__file__).parent / 'bridge_targets' / 'toy_server.py'}:Toy"
@@ -153,3 +156,57 @@ def test_wire_refuses_pickles_and_garbage():
         read_message(io.BytesIO(raw).read)
     with pytest.raises(ProtocolError, match="corrupted"):
         read_message(io.BytesIO(b"hello world, not a message" * 4).read)
+
+
+def test_timeout_covers_a_large_call_to_a_stopped_worker(toy):
+    # a call larger than the pipe buffer (64 KiB) blocks in write() while the worker does not read
+    pid = toy.call("pid")["value"]
+    os.kill(pid, signal.SIGSTOP)
+    start = time.monotonic()
+    try:
+        with pytest.raises(WorkerTimeout, match="within 1 s"):
+            toy.call("step", action=np.zeros(1_000_000), timeout=1.0)
+    finally:
+        try:  # never leave a stopped process behind, whatever the bridge did
+            os.kill(pid, signal.SIGCONT)
+        except ProcessLookupError:
+            pass
+    assert time.monotonic() - start < 10
+    assert _gone(pid) and not toy.alive
+
+
+def test_memory_error_mid_reply_does_not_desynchronise(toy, monkeypatch):
+    # an allocation that fails while a reply is read leaves the rest of that reply in the pipe:
+    # the bridge must not read it as the answer to the next call
+    real = _wire._read_exact
+
+    def failing(read, n):
+        if n > 100_000:
+            raise MemoryError(f"cannot allocate {n} bytes")
+        return real(read, n)
+
+    pid = toy.pid
+    monkeypatch.setattr(_wire, "_read_exact", failing)
+    with pytest.raises(MemoryError):
+        toy.call("big", n=200_000)
+    monkeypatch.setattr(_wire, "_read_exact", real)
+    assert not toy.alive and _gone(pid)
+    with pytest.raises(BridgeError, match="closed.*MemoryError"):
+        toy.call("step", action=np.zeros(1))
+
+
+def test_only_listed_methods_are_served(toy):
+    # public and callable, but not in BRIDGE_METHODS
+    with pytest.raises(WorkerCallError, match="does not serve 'helper'"):
+        toy.call("helper")
+    with pytest.raises(WorkerCallError, match="does not serve 'info'"):
+        toy.call("info")
+    # a private name is refused even when the server lists it
+    with pytest.raises(WorkerCallError, match="no public method '_private'"):
+        toy.call("_private")
+    assert "step" in toy.info["methods"] and "helper" not in toy.info["methods"]
+
+
+def test_server_without_a_method_list_is_refused():
+    with pytest.raises(InterpreterError, match="BRIDGE_METHODS"):
+        BridgeProcess(sys.executable, TOY.replace(":Toy", ":Bare"))

@@ -10,10 +10,16 @@ pickle). Failures are named:
   lacks what the target needs (its stderr is quoted);
 * :class:`WorkerCrashed`: the worker died; its exit code and the tail of its
   stderr are in the message;
-* :class:`WorkerTimeout`: no answer within ``timeout`` seconds; the worker is
-  killed;
+* :class:`WorkerTimeout`: no answer within ``timeout`` seconds (sending the
+  call counts: a worker that stopped reading cannot block a large call); the
+  worker is killed;
 * :class:`WorkerCallError`: the call raised inside the worker (the worker
   goes on); its remote traceback is in the message.
+
+Anything else that interrupts an exchange half-way (a ``MemoryError`` while a
+reply is read, a ``KeyboardInterrupt``) is re-raised after the worker is
+killed: half a message in a pipe cannot be resynchronised, and a later call
+must not read the rest of it as its answer.
 
 The worker is stopped by :meth:`BridgeProcess.close`, when the object is
 garbage-collected, and at interpreter exit (:func:`weakref.finalize`).
@@ -125,7 +131,8 @@ class BridgeProcess:
     Args:
         python: the worker's interpreter (path or command name on ``PATH``).
         target: ``"file.py:factory"`` or ``"module:factory"`` as the worker
-            imports it; ``factory(**init_kwargs)`` returns the server.
+            imports it; ``factory(**init_kwargs)`` returns the server, whose
+            ``BRIDGE_METHODS`` tuple names the only methods :meth:`call` reaches.
         init_kwargs: JSON-serialisable keyword arguments of the factory.
         timeout: seconds each call may take before :class:`WorkerTimeout`.
         start_timeout: seconds the start (imports + factory) may take.
@@ -138,6 +145,7 @@ class BridgeProcess:
         >>> path = tempfile.mkdtemp() + "/double.py"
         >>> _ = open(path, "w").write(textwrap.dedent('''
         ...     class Double:
+        ...         BRIDGE_METHODS = ("run",)
         ...         def run(self, x):
         ...             return {"y": x * 2, "n": int(x.size)}
         ... '''))
@@ -164,6 +172,7 @@ class BridgeProcess:
         self.python, self.target, self.timeout = str(python), str(target), float(timeout)
         self.info: dict[str, Any] = {}
         self._closed = False
+        self._broken = ""  # why the stream was abandoned, for the next call's error
         self._lock = threading.Lock()  # one message exchange at a time
         worker_env = {**os.environ, **(env or {}), "PYTHONUNBUFFERED": "1"}
         # the user's PYTHONPATH / PYTHONHOME belong to the user's interpreter, not the simulator's
@@ -180,6 +189,7 @@ class BridgeProcess:
             raise InterpreterError(f"cannot start the worker interpreter {self.python!r}: {err}. "
                                    "Point it at the python of the simulator's virtual environment.") from None
         self._stderr = _StderrTail(self._proc.stderr, echo=echo_stderr)
+        os.set_blocking(self._proc.stdin.fileno(), False)  # see _write
         self._finalizer = weakref.finalize(self, _shutdown, self._proc, self._proc.stdin, 5.0)
         try:
             reply, _ = self._exchange({"op": "init", "kwargs": dict(init_kwargs or {})}, {}, start_timeout, "start")
@@ -218,6 +228,20 @@ class BridgeProcess:
         return WorkerCrashed(f"the bridge worker ({self.target}, pid {self._proc.pid}) {what}; exit code {code}.\n"
                              f"--- worker stderr (tail) ---\n{self._stderr.text()}")
 
+    def _write(self, data: bytes, deadline: float) -> None:
+        # non-blocking writes under the call's deadline: a message larger than the pipe buffer
+        # (64 KiB) to a worker that does not read (stopped, stuck) would otherwise block forever
+        fd = self._proc.stdin.fileno()
+        view = memoryview(data)
+        while view:
+            _, ready, _ = select.select([], [fd], [], max(deadline - time.monotonic(), 0.0))
+            if not ready:
+                raise TimeoutError
+            try:
+                view = view[os.write(fd, view):]
+            except BlockingIOError:  # writable, yet less room than asked for: wait again
+                continue
+
     def _read(self, deadline: float, what: str):
         fd = self._proc.stdout.fileno()
 
@@ -230,31 +254,44 @@ class BridgeProcess:
 
         return read_message(read)
 
+    def _abandon(self, why: str) -> None:
+        # half a message may sit in either pipe: the stream cannot be trusted again, so the worker goes
+        self._broken = why
+        self._closed = True
+        if self._proc.poll() is None:
+            self._proc.kill()
+        try:
+            self._proc.wait(5)
+        except subprocess.TimeoutExpired:
+            pass
+
     def _exchange(self, header: dict, arrays: dict, timeout: float, what: str):
         with self._lock:
             if self._closed:
-                raise BridgeError(f"the bridge worker ({self.target}) is closed")
+                reason = f" ({self._broken})" if self._broken else ""
+                raise BridgeError(f"the bridge worker ({self.target}) is closed{reason}")
             if self._proc.poll() is not None:
                 raise self._crash(f"had exited before {what}")
+            deadline = time.monotonic() + timeout
+            message = encode_message(header, arrays)  # before anything is sent: its errors leave the stream whole
             try:
-                self._proc.stdin.write(encode_message(header, arrays))
-                self._proc.stdin.flush()
-            except (BrokenPipeError, OSError):
-                raise self._crash(f"died before {what}") from None
-            try:
-                return self._read(time.monotonic() + timeout, what)
+                self._write(message, deadline)
+                del message
+                return self._read(deadline, what)
             except TimeoutError:
-                self._proc.kill()
-                self._proc.wait(5)
-                self._closed = True
+                self._abandon(f"timed out during {what}")
                 raise WorkerTimeout(f"the bridge worker ({self.target}, pid {self._proc.pid}) gave no answer to "
                                     f"{what} within {timeout:g} s and was killed.\n"
                                     f"--- worker stderr (tail) ---\n{self._stderr.text()}") from None
-            except EOFError:
+            except (BrokenPipeError, EOFError):
                 raise self._crash(f"died during {what}") from None
             except ProtocolError as err:
                 self._proc.kill()
                 raise self._crash(f"sent a corrupted message during {what} ({err})") from None
+            except BaseException as err:
+                # MemoryError, KeyboardInterrupt...: part of a message may be unsent or unread
+                self._abandon(f"killed after {type(err).__name__} during {what}")
+                raise
 
     def call(self, method: str, *, timeout: float | None = None, **kwargs: Any) -> dict[str, Any]:
         """``server.method(**kwargs)`` in the worker; numpy arrays travel as arrays, the rest as JSON.

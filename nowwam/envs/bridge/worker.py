@@ -4,9 +4,13 @@
 
 ``<target>`` is ``path/to/file.py:factory`` or ``module:factory``: a callable
 that takes the JSON keyword arguments of the parent's ``init`` message and
-returns the *server*, any object whose public methods take and return
-JSON values and numpy arrays. The worker then answers ``call`` messages
-(``server.<method>(**kwargs)``) until ``close`` or the end of its input.
+returns the *server*, an object that names the methods it serves in a
+``BRIDGE_METHODS`` tuple of strings; they take and return JSON values and
+numpy arrays. The worker then answers ``call`` messages
+(``server.<method>(**kwargs)``, for a listed, public method only) until
+``close`` or the end of its input. A server without the list is refused at
+start: whatever else is reachable on it (helpers, attributes that happen to
+be callable) is not part of what it offers.
 
 Needs only the standard library, numpy and whatever the target imports: this
 file never imports torch or nowwam (the framing module ``_wire.py`` next to it
@@ -71,6 +75,17 @@ def _split(result):
     return values, arrays
 
 
+def _served_methods(server) -> tuple:
+    names = getattr(server, "BRIDGE_METHODS", None)
+    if not isinstance(names, (tuple, list)) or not all(isinstance(n, str) for n in names):
+        raise TypeError(f"{type(server).__name__} must list the methods it serves in BRIDGE_METHODS "
+                        f"(a tuple of method names), got {names!r}")
+    missing = [n for n in names if not n.startswith("_") and not callable(getattr(server, n, None))]
+    if missing:
+        raise AttributeError(f"{type(server).__name__}.BRIDGE_METHODS names {missing}, which it does not have")
+    return tuple(n for n in names if not n.startswith("_"))
+
+
 def _error(err: BaseException) -> dict:
     return {"ok": False, "error": type(err).__name__, "message": str(err),
             "traceback": "".join(traceback.format_exception(type(err), err, err.__traceback__))}
@@ -92,17 +107,23 @@ def main(argv=None) -> int:
         return 2
     try:
         server = _load_target(argv[0])(**header.get("kwargs", {}), **arrays)
+        served = _served_methods(server)
         info = getattr(server, "info", lambda: {})()
     except BaseException as err:  # noqa: BLE001 - reported to the parent with its traceback
         write_message(proto_out, _error(err))
         return 1
     write_message(proto_out, {"ok": True, "info": {"python": sys.version.split()[0], "executable": sys.executable,
-                                                  "numpy": np.__version__, "pid": os.getpid(), **dict(info or {})}})
+                                                  "numpy": np.__version__, "pid": os.getpid(), **dict(info or {}),
+                                                  "methods": list(served)}})
     while True:
         try:
             header, arrays = read_message(proto_in.read)
         except EOFError:  # the parent went away: nothing left to serve
             break
+        except BaseException as err:  # noqa: BLE001 - MemoryError, a corrupted stream...
+            # part of the message is still unread: nothing after it can be parsed, so say why and stop
+            print(f"bridge worker: cannot read a message ({type(err).__name__}: {err}); exiting", file=sys.stderr)
+            return 1
         op = header.get("op")
         if op == "close":
             try:
@@ -115,8 +136,11 @@ def main(argv=None) -> int:
             continue
         method = str(header.get("method", ""))
         try:
-            if method.startswith("_") or not callable(getattr(server, method, None)):
+            if method.startswith("_"):
                 raise AttributeError(f"{type(server).__name__} has no public method {method!r}")
+            if method not in served:
+                raise AttributeError(f"{type(server).__name__} does not serve {method!r} "
+                                     f"(its BRIDGE_METHODS: {', '.join(served)})")
             values, out = _split(getattr(server, method)(**header.get("kwargs", {}), **arrays))
             reply = {"ok": True, "values": values}
         except BaseException as err:  # noqa: BLE001 - one failed call does not end the worker
@@ -125,6 +149,9 @@ def main(argv=None) -> int:
             message = encode_message(reply, out)
         except (TypeError, ValueError) as err:  # a result that is neither JSON nor a plain array
             message = encode_message(_error(TypeError(f"{method} returned a value that cannot cross the bridge: {err}")))
+        except MemoryError as err:  # nothing was written yet: the stream is whole, the result is dropped
+            del out
+            message = encode_message(_error(MemoryError(f"{method}'s result could not be encoded: {err}")))
         proto_out.write(message)
         proto_out.flush()
     return 0

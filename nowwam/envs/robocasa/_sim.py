@@ -86,6 +86,9 @@ class RoboCasaSim:
         horizon: robosuite's horizon (steps before its own time-out).
     """
 
+    #: what the bridge serves (:mod:`nowwam.envs.bridge.worker` refuses any other name)
+    BRIDGE_METHODS = ("check_assets", "tasks", "build", "reset", "step", "asset_usage")
+
     def __init__(self, task: str, cameras=("ego",), render_size=(256, 256), crop_size=None, assets_root=None,
                  horizon: int = 1000):
         self.task = task.split("/")[-1].removesuffix(f"_{ROBOT}_Env")

@@ -7,6 +7,9 @@ import numpy as np
 
 
 class Toy:
+    #: what the bridge serves; ``helper`` below is public and callable but not served
+    BRIDGE_METHODS = ("step", "raise_error", "crash", "hang", "pid", "unpicklable", "big", "_private")
+
     def __init__(self, scale=1.0, fail_init=False):
         if fail_init:
             raise ImportError("toy server: a module the simulator needs is missing")
@@ -34,5 +37,22 @@ class Toy:
     def pid(self):
         return os.getpid()
 
+    def helper(self):
+        return {"reached": True}
+
+    def _private(self):
+        return {"reached": True}
+
     def unpicklable(self):
         return {"x": np.array([object()], dtype=object)}
+
+    def big(self, n):
+        # two arrays: a reader that fails on the first leaves the second in the pipe
+        return {"first": np.zeros(int(n), np.uint8), "second": np.ones(int(n), np.uint8)}
+
+
+class Bare:
+    """A server that does not list the methods it serves."""
+
+    def step(self):
+        return {}
