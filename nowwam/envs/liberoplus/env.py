@@ -1,0 +1,172 @@
+"""A LIBERO-Plus task as a TorchRL env: the perturbed robot pose kept, the sensor noise applied, init states loaded safely."""
+from __future__ import annotations
+
+import os
+from collections.abc import Sequence
+
+import numpy as np
+
+from nowwam.envs._mujoco_gl import ensure_headless_gl
+from nowwam.envs.liberoplus.assets import ASSETS_ENV_VAR, configure_liberoplus_assets, missing_assets
+from nowwam.envs.liberoplus.tasks import LiberoPlusTask, _package_root, _resolve
+from nowwam.envs.paths import MissingAssetsError
+from nowwam.envs.sim_hooks import HookedSimEnv, RenderOptions, SimHook
+from nowwam.safe_load import load_with_numpy_arrays
+
+__all__ = ["KeepRobotInitQpos", "load_init_states", "make_liberoplus_env"]
+
+
+class KeepRobotInitQpos(SimHook):
+    """Re-apply the robot's own ``init_qpos`` after the init state is loaded.
+
+    LIBERO-Plus robot-init tasks perturb the robot class's ``init_qpos``, but
+    the stored init state of the base task, set right after reset, overwrites
+    every joint with the unperturbed pose.
+    """
+
+    def apply_state(self, env) -> None:
+        robot = env.env.robots[0]
+        sim = env.sim
+        sim.data.qpos[robot._ref_joint_pos_indexes] = np.asarray(robot.init_qpos)
+        sim.data.qvel[robot._ref_joint_vel_indexes] = 0.0
+        sim.forward()
+        self.params = {"init_qpos": [float(x) for x in robot.init_qpos]}
+
+
+def _noise_postprocess(raw_env):
+    """Apply LIBERO-Plus's own sensor noise (agent view only) to an observation dict.
+
+    LIBERO-Plus applies it in ``reset``/``step`` but not in ``set_init_state``,
+    so the first frame after the init state would be clean without this.
+    """
+    from liberoplus.liberoplus.envs import env_wrapper as ew
+    from PIL import Image
+
+    functions = (ew.motion_blur, ew.gaussian_blur, ew.zoom_blur, ew.fog, ew.glass_blur)
+
+    def apply(obs):
+        noise = int(getattr(raw_env, "noise", 0))
+        if noise == 0 or "agentview_image" not in obs:
+            return obs
+        image = obs["agentview_image"]
+        if image.dtype != np.uint8:
+            image = (image * 255).astype(np.uint8)
+        out = functions[(noise - 1) // 10](Image.fromarray(image), severity=(noise - 1) % 10 + 1)
+        obs["agentview_image"] = np.asarray(out).astype(np.uint8)
+        return obs
+
+    return apply
+
+
+def load_init_states(path: str | os.PathLike) -> np.ndarray:
+    """A ``.pruned_init`` file (a pickled numpy array) without running arbitrary pickled code.
+
+    ``torch.load(weights_only=True)`` with exactly the numpy types such a file
+    holds allow-listed (:func:`nowwam.safe_load.load_with_numpy_arrays`);
+    anything else in the file is refused.
+    """
+    return np.asarray(load_with_numpy_arrays(path))
+
+
+def make_liberoplus_env(
+    suite: str,
+    task: str | int | LiberoPlusTask,
+    *,
+    image_size: int | None = 224,
+    render_size: int = 256,
+    wrist: bool = True,
+    side_by_side: bool = False,
+    settle_steps: int = 10,
+    max_steps: str | int = "standard",
+    init_state_id: int = 0,
+    seed: int | None = None,
+    render: RenderOptions | None = None,
+    sim_hooks: Sequence[SimHook] = (),
+    pixel_transforms: Sequence = (),
+    transforms: Sequence = (),
+    assets: str | os.PathLike | None = None,
+    check_assets: bool = True,
+    env_kwargs: dict | None = None,
+    device=None,
+    task_string: str = "stripped",
+):
+    """Build one LIBERO-Plus task with the same observation pipeline as :func:`~nowwam.envs.make_libero_env`.
+
+    Args:
+        suite: LIBERO suite of the task.
+        task: task name, index in the suite's list, or a :class:`LiberoPlusTask`.
+        init_state_id: which stored init state of the base task to use
+            (the protocol runs one trial per task; ignored for layout tasks,
+            which sample their own placement).
+        check_assets: check asset files first and raise
+            :class:`~nowwam.envs.paths.MissingAssetsError` naming them.
+        task_string: ``"stripped"`` (:func:`task_instruction`, file-name suffix
+            removed) or ``"verbatim"`` (:func:`verbatim_instruction`, as the
+            authors passed it).
+        Other args: as in :func:`~nowwam.envs.make_libero_env`.
+    """
+    from torchrl.envs.libs.libero import LiberoWrapper
+
+    from nowwam.envs.libero import step_limit, wrap_observation_pipeline
+    from nowwam.envs.paths import missing_file_from_error
+
+    if task_string not in ("stripped", "verbatim"):
+        raise ValueError(f"task_string must be 'stripped' or 'verbatim', got {task_string!r}")
+    ensure_headless_gl()
+    task = _resolve(suite, task)
+    if task.category == "noise" and task.params["noise_type"] in ("fog", "glass_blur") and render_size != 256:
+        raise ValueError(
+            f"{task.name}: LIBERO-Plus {task.params['noise_type']} is written for 256x256 frames; "
+            f"use render_size=256 (got {render_size}) and let image_size resize"
+        )
+    root = configure_liberoplus_assets(assets)
+    setting = f"make_liberoplus_env(assets=...) / ${ASSETS_ENV_VAR}"
+    if check_assets:
+        missing = missing_assets(task, root)
+        if missing:
+            raise MissingAssetsError(missing, str(root), setting)
+    from liberoplus.liberoplus.envs import OffScreenRenderEnv
+
+    env_kwargs = dict(env_kwargs or {})
+    limit = step_limit(suite, max_steps)
+    env_kwargs.setdefault("horizon", max(1000, limit + settle_steps + 1))
+    try:
+        raw = OffScreenRenderEnv(
+            bddl_file_name=str(task.bddl_file), camera_heights=render_size, camera_widths=render_size, **env_kwargs
+        )
+    except (FileNotFoundError, ValueError) as err:
+        missing = missing_file_from_error(err)
+        if missing is None:
+            raise
+        raise MissingAssetsError([missing], str(root), setting) from err
+    hooks = list(sim_hooks)
+    if render is not None and not render.is_default():
+        hooks.insert(0, render)
+    init_states = None
+    if task.category != "layout":
+        path = _package_root() / "init_files" / suite / f"{task.base}.pruned_init"
+        states = load_init_states(path)
+        if not 0 <= init_state_id < len(states):
+            raise ValueError(f"init_state_id {init_state_id} out of range ({len(states)} init states in {path})")
+        init_states = np.asarray(states)[init_state_id : init_state_id + 1]
+    if task.category == "robot":
+        hooks.append(KeepRobotInitQpos())
+    sim_env = HookedSimEnv(raw, hooks, seed=seed, obs_postprocess=_noise_postprocess(raw) if task.category == "noise" else None)
+    base = LiberoWrapper(
+        env=sim_env,
+        instruction=task_instruction(task) if task_string == "stripped" else verbatim_instruction(task),
+        init_states=init_states,
+        init_state_mode="fixed" if init_states is not None else "random",
+        camera="agentview",
+        wrist_camera="robot0_eye_in_hand" if wrist else None,
+        max_episode_steps=limit,
+        settle_steps=settle_steps,
+        flip_image=True,
+        device=device,
+    )
+    base.liberoplus_task = task
+    base.sim_env = sim_env
+    return wrap_observation_pipeline(
+        base, image_size=image_size, wrist=wrist, side_by_side=side_by_side,
+        pixel_transforms=pixel_transforms, transforms=transforms, seed=seed,
+    )
