@@ -25,12 +25,13 @@ import functools
 import json
 from pathlib import Path
 
-from nowwam.envs.liberoplus import CATEGORIES, LIBEROPLUS_SUITES
+from nowwam.envs.liberoplus import CATEGORIES, LIBEROPLUS_SUITES, TASK_STRINGS
 from nowwam.eval.cli import int_at_least, parse_max_steps, shard_arg
-from nowwam.eval.protocol import protocol_env_options
+from nowwam.eval.protocol import EVAL_PROTOCOLS, RENAMED_PROTOCOLS, protocol_env_options
 from nowwam.eval.runner import evaluate
 from nowwam.eval.table import save_report
 from nowwam.eval.tasks import liberoplus_eval_tasks
+from nowwam.renamed import renamed_value
 from nowwam.training.bundle import load_policy_bundle
 
 
@@ -42,11 +43,12 @@ def main() -> int:
     p.add_argument("--per-category", type=int_at_least(1), default=None, help="first N tasks of each category and suite")
     p.add_argument("--all-tasks", action="store_true", help="also try tasks whose assets are missing (recorded as errors)")
     p.add_argument("--workers", type=int_at_least(0), default=0, help="parallel simulator processes")
-    p.add_argument("--protocol", choices=["standard", "authors"], default=None,
+    p.add_argument("--protocol", choices=list(EVAL_PROTOCOLS), default=None,
+                   type=lambda v: renamed_value(v, RENAMED_PROTOCOLS, "--protocol"),
                    help="evaluation protocol (default: the run's eval.protocol)")
     p.add_argument("--max-steps", type=parse_max_steps, default=None,
-                   help="override the protocol's step limit: 'standard', 'authors' or an int")
-    p.add_argument("--task-string", choices=["stripped", "verbatim"], default=None,
+                   help="override the protocol's step limit: 'standard', 'long' or an int")
+    p.add_argument("--task-string", choices=TASK_STRINGS, default=None,
                    help="LIBERO-Plus instruction: file-name suffix stripped, or verbatim as the authors passed it "
                         "(default: the run's eval.liberoplus_task_string)")
     p.add_argument("--render-size", type=int_at_least(8), default=256, help="LIBERO-Plus noise (fog, glass blur) is defined at 256")

@@ -75,11 +75,15 @@ from nowwam.keys import (
     TEXT_MASK_KEY,
     WRIST_IMAGE_KEY,
 )
+from nowwam.eval.protocol import EVAL_PROTOCOLS, RENAMED_PROTOCOLS
+from nowwam.modules.backbones import BACKBONES
 from nowwam.modules.encoders import LatentEncoderModule, TextEncoderModule
 from nowwam.modules.policy import NowWAMActor, make_nowwam_policy
 from nowwam.pocket.build import TINY_TEXT, BUILD_COMMAND, default_stack_dir, find_pocket_stack, pocket_weights_tag
+from nowwam.renamed import renamed_value
 from nowwam.training import PRESETS, EpochShuffleSampler, Trainer, apply_overrides, build_loss, build_model
 from nowwam.training.bundle import EncoderSpec, write_policy_bundle
+from nowwam.training.config import field_options
 from nowwam.training.export import export_policy
 from nowwam.training.run_dir import prepare_run_dir
 
@@ -103,14 +107,14 @@ def parse_args() -> tuple[argparse.Namespace, list[str]]:
     src.add_argument("--full-render", action=argparse.BooleanOptionalAction, default=None,
                      help="render reflections (about 2x slower on CPU); default: the preset's data.render_reflections "
                           "(off for cpu_default, on for the authors'), identically for demos and eval")
-    src.add_argument("--augment", choices=["none", "online", "cached"], default=None,
+    src.add_argument("--augment", choices=field_options("data.augment"), default=None,
                      help="image augmentation (default: the preset's data.augment): online = augment + VAE-encode "
                           "every batch (the authors'), cached = data.augment_variants seeded variants per frame")
     src.add_argument("--chat-template", action=argparse.BooleanOptionalAction, default=None,
                      help="wrap prompts in the Qwen chat template (default: the preset's data.chat_template)")
     mdl = p.add_argument_group("model")
     mdl.add_argument("--preset", default="cpu_default", choices=sorted(PRESETS))
-    mdl.add_argument("--backbone", choices=["flux2", "zimage"], help="backbone family (overrides the preset)")
+    mdl.add_argument("--backbone", choices=sorted(BACKBONES), help="backbone family (overrides the preset)")
     mdl.add_argument("--pretrained", help="diffusers folder / hub id of the backbone (default: tiny random)")
     mdl.add_argument("--vae", help="diffusers folder / hub id holding the VAE (default: tiny random)")
     mdl.add_argument("--text-encoder", help="folder / hub id with text_encoder/ and tokenizer/ (default: tiny random)")
@@ -119,10 +123,11 @@ def parse_args() -> tuple[argparse.Namespace, list[str]]:
     ev = p.add_argument_group("evaluation")
     ev.add_argument("--eval-episodes", type=int, default=10, help="episodes per task (0 skips evaluation)")
     ev.add_argument("--eval-workers", type=int, default=0)
-    ev.add_argument("--protocol", choices=["standard", "authors"], default=None,
+    ev.add_argument("--protocol", choices=list(EVAL_PROTOCOLS), default=None,
+                    type=lambda v: renamed_value(v, RENAMED_PROTOCOLS, "--protocol"),
                     help="evaluation protocol (default: the preset's eval.protocol): standard = 10 settle steps, "
-                         "220/280/300/520 steps; authors = 30 settle, 400 (700 for libero_10)")
-    ev.add_argument("--max-steps", default=None, help="override the protocol's step limit: 'standard', 'authors' or an int")
+                         "220/280/300/520 steps; long = 30 settle, 400 (700 for libero_10)")
+    ev.add_argument("--max-steps", default=None, help="override the protocol's step limit: 'standard', 'long' or an int")
     p.add_argument("--out", default="outputs/train_libero")
     p.add_argument("--cache", default=str(DEFAULT_CACHE))
     return p.parse_known_args()

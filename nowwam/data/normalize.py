@@ -9,9 +9,9 @@ normaliser, without access to the dataset.
 
 A dimension with ``max == min`` (e.g. a gripper that never moves in a small
 dataset, or a padded action dim) maps to ``0`` and un-normalises back to
-``min``: no division by zero. The authors' rules are an option
-(:data:`NORMALIZER_RULES` ``"authors"``): normalised values clamped to
-``[-5, 5]`` and a dimension with range ``< 1e-4`` mapped to ``x - min``.
+``min``: no division by zero. NowWAM's rules are an option
+(:data:`NORMALIZER_RULES` ``"minmax_clamped"``, formerly ``"authors"``): normalised
+values clamped to ``[-5, 5]`` and a dimension with range ``< 1e-4`` mapped to ``x - min``.
 """
 from __future__ import annotations
 
@@ -25,17 +25,19 @@ from torchrl.envs.transforms import Transform
 
 from nowwam.keys import ACTION_CHUNK_KEY, ACTION_KEY, STATE_KEY
 
-__all__ = ["MinMaxNormalize", "compute_min_max", "NORMALIZER_RULES", "NORMALIZER_STATISTIC"]
+__all__ = ["MinMaxNormalize", "compute_min_max", "NORMALIZER_RULES", "NORMALIZER_STATISTIC", "RENAMED_NORMALIZERS"]
 
 #: ``data.normalizer`` values -> :class:`MinMaxNormalize` options
 NORMALIZER_RULES: dict[str, dict[str, Any]] = {
     "minmax": {"clamp": None, "constant": "zero", "eps": 1e-8},
-    "authors": {"clamp": 5.0, "constant": "offset", "eps": 1e-4},
+    "minmax_clamped": {"clamp": 5.0, "constant": "offset", "eps": 1e-4},
     # (x - mean) / std through the same transform (see from_dataset(statistic="zscore")); a std-0 dim -> 0
     "zscore": {"clamp": None, "constant": "zero", "eps": 1e-8},
 }
 #: ``data.normalizer`` values -> the statistic :meth:`MinMaxNormalize.from_dataset` reads
-NORMALIZER_STATISTIC: dict[str, str] = {"minmax": "minmax", "authors": "minmax", "zscore": "zscore"}
+NORMALIZER_STATISTIC: dict[str, str] = {"minmax": "minmax", "minmax_clamped": "minmax", "zscore": "zscore"}
+#: Old ``data.normalizer`` names, still accepted (with a warning) where a config is read
+RENAMED_NORMALIZERS: dict[str, str] = {"authors": "minmax_clamped"}
 
 
 def _key_str(key: NestedKey) -> str:
@@ -106,9 +108,9 @@ class MinMaxNormalize(Transform):
         >>> fresh.unnormalize("action", torch.tensor([-1.0, 1.0])).tolist()
         [0.0, 5.0]
 
-        The authors' rules: clamp to [-5, 5], a constant dim keeps ``x - min``:
+        NowWAM's rules: clamp to [-5, 5], a constant dim keeps ``x - min``:
 
-        >>> auth = MinMaxNormalize({"a": (torch.tensor([0.0, 5.0]), torch.tensor([2.0, 5.0]))}, **NORMALIZER_RULES["authors"])
+        >>> auth = MinMaxNormalize({"a": (torch.tensor([0.0, 5.0]), torch.tensor([2.0, 5.0]))}, **NORMALIZER_RULES["minmax_clamped"])
         >>> auth.normalize("a", torch.tensor([100.0, 5.5])).tolist()
         [5.0, 0.5]
         >>> auth.unnormalize("a", torch.tensor([0.0, 0.5])).tolist()

@@ -13,7 +13,7 @@ LeRobot LIBERO datasets the policy is trained on:
 
 After every reset the init state is set and ``settle_steps`` no-op actions
 (zero delta, gripper -1) let objects come to rest (10 in the common harnesses,
-30 in the authors').
+30 in NowWAM's).
 """
 from __future__ import annotations
 
@@ -30,11 +30,14 @@ from nowwam.envs.image import ResizeImages, SideBySideImages
 from nowwam.envs.paths import ASSETS_ENV_VAR, MissingAssetsError, configure_libero_paths, missing_file_from_error
 from nowwam.envs.sim_hooks import HookedSimEnv, RenderOptions, SimHook
 from nowwam.envs.state import EEFQuatToAxisAngle
+from nowwam.envs.step_limits import RENAMED_STEP_LIMITS, STEP_LIMIT_NAMES, STEP_LIMITS, step_limit
 from nowwam.keys import IMAGE_KEY, WRIST_IMAGE_KEY
 
 __all__ = [
     "LIBERO_SUITES",
+    "RENAMED_STEP_LIMITS",
     "STEP_LIMITS",
+    "STEP_LIMIT_NAMES",
     "HookedLiberoEnv",
     "make_libero_env",
     "libero_task_count",
@@ -42,35 +45,6 @@ __all__ = [
 ]
 
 LIBERO_SUITES = ("libero_spatial", "libero_object", "libero_goal", "libero_10", "libero_90")
-
-#: Per-suite episode step limits (policy steps, settle steps excluded).
-#: ``"standard"``: openpi / OpenVLA-OFT; ``"authors"``: NowWAM, Fast-WAM, ImageWAM.
-STEP_LIMITS: dict[str, dict[str, int]] = {
-    "standard": {"libero_spatial": 220, "libero_object": 280, "libero_goal": 300, "libero_10": 520, "libero_90": 400},
-    "authors": {"libero_spatial": 400, "libero_object": 400, "libero_goal": 400, "libero_10": 700, "libero_90": 400},
-}
-
-
-def step_limit(suite: str, protocol: str | int = "standard") -> int:
-    """Episode step limit of ``suite`` under ``protocol``.
-
-    Args:
-        suite: LIBERO suite name.
-        protocol: ``"standard"``, ``"authors"`` or an explicit int.
-
-    Examples:
-        >>> step_limit("libero_10"), step_limit("libero_10", "authors"), step_limit("libero_goal", 50)
-        (520, 700, 50)
-    """
-    if isinstance(protocol, int):
-        if protocol < 1:
-            raise ValueError(f"step limit must be >= 1, got {protocol}")
-        return protocol
-    if protocol not in STEP_LIMITS:
-        raise ValueError(f"unknown step-limit protocol {protocol!r}; use one of {sorted(STEP_LIMITS)} or an int")
-    if suite not in STEP_LIMITS[protocol]:
-        raise ValueError(f"unknown LIBERO suite {suite!r}; known: {sorted(STEP_LIMITS[protocol])}")
-    return STEP_LIMITS[protocol][suite]
 
 
 def _apply_asset_setting(assets: str | os.PathLike | None) -> None:
@@ -181,9 +155,9 @@ def make_libero_env(
         wrist: also render the wrist camera (``robot0_eye_in_hand``).
         side_by_side: also write ``("observation", "image_pair")`` =
             ``[image | wrist_image]`` along width.
-        settle_steps: no-op steps after the init state (10 standard, 30 authors).
-        max_steps: ``"standard"`` (220/280/300/520), ``"authors"`` (400, 700
-            for ``libero_10``) or an int.
+        settle_steps: no-op steps after the init state (10 standard, 30 in the long protocol).
+        max_steps: ``"standard"`` (220/280/300/520), ``"long"`` (400, 700
+            for ``libero_10``) or an int (:data:`STEP_LIMITS`).
         init_state_mode: ``"cycle"`` (init state ``k`` on the k-th reset),
             ``"fixed"`` (always ``init_state_id``) or ``"random"``.
         init_state_id: the init state used by ``"fixed"``; with ``"cycle"`` the

@@ -82,7 +82,7 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--workers", type=int_at_least(0), default=0)
     parser.add_argument("--chunk-size", type=int_at_least(1), default=16)
     parser.add_argument("--execute", type=int_at_least(1), default=12)
-    parser.add_argument("--max-steps", type=parse_max_steps, default="standard", help="standard | authors | an int")
+    parser.add_argument("--max-steps", type=parse_max_steps, default="standard", help="standard | long | an int")
     parser.add_argument("--settle-steps", type=int_at_least(0), default=None,
                         help="no-op steps after reset (default: 10 on LIBERO, 0 on RoboCasa)")
     parser.add_argument("--image-size", type=int_at_least(8), default=224)

@@ -4,6 +4,7 @@ from __future__ import annotations
 import argparse
 
 from nowwam.eval.shard import parse_shard
+from nowwam.renamed import renamed_value
 
 __all__ = ["int_at_least", "parse_max_steps", "positive_float", "shard_arg"]
 
@@ -44,18 +45,22 @@ def positive_float(text: str) -> float:
 
 
 def parse_max_steps(text: str) -> str | int:
-    """``standard`` | ``authors`` | a positive int.
+    """A name of :data:`~nowwam.envs.step_limits.STEP_LIMITS` (``standard`` | ``long``) or a positive int.
 
     Examples:
-        >>> parse_max_steps("authors"), parse_max_steps("50")
-        ('authors', 50)
+        >>> parse_max_steps("long"), parse_max_steps("50")
+        ('long', 50)
     """
-    if text in ("standard", "authors"):
+    from nowwam.envs.step_limits import RENAMED_STEP_LIMITS, STEP_LIMIT_NAMES
+
+    text = renamed_value(text, RENAMED_STEP_LIMITS, "--max-steps")
+    if text in STEP_LIMIT_NAMES:
         return text
     try:
         value = int(text)
     except ValueError:
-        raise argparse.ArgumentTypeError(f"expected 'standard', 'authors' or a positive integer, got {text!r}") from None
+        names = ", ".join(map(repr, STEP_LIMIT_NAMES))
+        raise argparse.ArgumentTypeError(f"expected {names} or a positive integer, got {text!r}") from None
     if value < 1:
         raise argparse.ArgumentTypeError(f"must be >= 1, got {value}")
     return value

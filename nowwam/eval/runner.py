@@ -370,7 +370,7 @@ def evaluate(
         policy_fn: a picklable zero-argument factory of the policy; required
             for ``num_workers > 0`` (each worker builds its own).
         env_fn: picklable ``env_fn(task, **env_options)``.
-        env_options: extra env kwargs (e.g. ``{"image_size": 224, "max_steps": "authors"}``).
+        env_options: extra env kwargs (e.g. ``{"image_size": 224, "max_steps": "long"}``).
         num_workers: worker processes (0: run here).
         chunk_size / execute: chunk execution (16 / 12 for NowWAM).
         video_dir: save one video per episode (a failed write is a warning on the record).

@@ -11,8 +11,13 @@ from __future__ import annotations
 import dataclasses
 import json
 from dataclasses import dataclass, field
-from typing import Any, Sequence
+from typing import Any, Sequence, get_args
 
+from nowwam.data.normalize import NORMALIZER_RULES, RENAMED_NORMALIZERS
+from nowwam.modules.action_expert_mirrored import EXPERT_STYLES
+from nowwam.modules.action_heads import FLOW_LOSS_WEIGHTINGS
+from nowwam.modules.backbones.flux2 import RENAMED_ROPE_SLOTS, ROPE_SLOTS
+from nowwam.objectives.nowwam_loss import SigmaSampling, VisualTarget
 from nowwam.training.config_rules import (
     FATAL,
     HARMLESS,
@@ -42,7 +47,9 @@ __all__ = [
     "EvalConfig",
     "ExperimentConfig",
     "apply_overrides",
+    "canonical_value",
     "config_diff",
+    "field_options",
     "resume_conflicts",
     "ConfigError",
     "FIELD_RULES",
@@ -81,7 +88,7 @@ class ModelConfig(_Checked):
     gradient_checkpointing: bool = False
     expert_style: str = "generic"  #: "generic" | "mirrored" (authors: FLUX.2 block types 1:1)
     expert_init: str = "random"  #: "random" | "backbone" (authors: resized from the backbone's weights)
-    rope_slots: str = "sequence"  #: "sequence" | "authors" (FLUX.2: image at T=10, action k at (2, k, 0, 0))
+    rope_slots: str = "sequence"  #: ROPE_SLOTS: "sequence" | "edit_reference" (FLUX.2: image at T=10, action k at (2, k, 0, 0))
 
 
 @dataclass
@@ -138,7 +145,7 @@ class DataConfig(_Checked):
     augment: str = "none"  #: "none" | "online" (augment + encode every batch) | "cached" (K variants per frame)
     augment_variants: int = 4  #: K of augment="cached"
     augment_p: float = 0.65  #: per-sample augmentation probability
-    normalizer: str = "minmax"  #: "minmax" (constant dim -> 0, no clamp) | "authors" (clamp [-5, 5], range < 1e-4 -> x - min) | "zscore"
+    normalizer: str = "minmax"  #: NORMALIZER_RULES: "minmax" (constant dim -> 0, no clamp) | "minmax_clamped" (clamp [-5, 5], range < 1e-4 -> x - min) | "zscore"
     state_norm_dims: list | None = None  #: state dims the normaliser touches (None: all; authors' RoboCasa: 0, 1, 2, 9, 10, 11)
     chat_template: bool = False  #: wrap prompts in the Qwen chat template (one user message, generation prompt, no thinking)
     render_reflections: bool = True  #: MuJoCo render flags the training frames were rendered with
@@ -148,7 +155,7 @@ class DataConfig(_Checked):
 class EvalConfig(_Checked):
     """How a policy is evaluated (recorded with the results)."""
 
-    protocol: str = "standard"  #: "standard" (10 settle; 220/280/300/520) | "authors" (30 settle; 400, 700 for libero_10)
+    protocol: str = "standard"  #: EVAL_PROTOCOLS: "standard" (10 settle; 220/280/300/520) | "long" (30 settle; 400, 700 for libero_10)
     liberoplus_task_string: str = "stripped"  #: "stripped" (file-name suffix removed) | "verbatim" (as the authors passed it)
     chunk_execute: int = 12  #: actions executed per 16-step chunk
 
@@ -231,19 +238,19 @@ FIELD_RULES: dict[type, dict[str, FieldRule]] = {
         "head": fatal(choice("regression", "flow")),
         "flow_steps": fatal(integer(lo=1)),
         "flow_shift": fatal(real(lo=0.0, lo_open=True)),
-        "flow_loss_weighting": fatal(choice("none", "bell")),
+        "flow_loss_weighting": fatal(choice(*FLOW_LOSS_WEIGHTINGS)),
         "action_dim": fatal(integer(lo=1)),
         "chunk_size": fatal(integer(lo=1)),
         "state_dim": fatal(optional(integer(lo=0))),
         "gradient_checkpointing": harmless(boolean()),
-        "expert_style": fatal(choice("generic", "mirrored")),
+        "expert_style": fatal(choice(*EXPERT_STYLES)),
         "expert_init": fatal(choice("random", "backbone")),
-        "rope_slots": fatal(choice("sequence", "authors")),
+        "rope_slots": fatal(choice(*ROPE_SLOTS, renamed=RENAMED_ROPE_SLOTS)),
     },
     LossConfig: {
-        "visual_target": fatal(choice("current", "future", "past", "separate_current")),
+        "visual_target": fatal(choice(*get_args(VisualTarget))),
         "target_offset": fatal(optional(integer(lo=1))),
-        "sigma_sampling": fatal(choice("shifted", "uniform", "clean")),
+        "sigma_sampling": fatal(choice(*get_args(SigmaSampling))),
         "shift": fatal(real(lo=0.0, lo_open=True)),
         "visual_loss": fatal(boolean()),
         "lambda_vis": fatal(real(lo=0.0)),
@@ -286,13 +293,15 @@ FIELD_RULES: dict[type, dict[str, FieldRule]] = {
         "augment": fatal(choice("none", "online", "cached")),
         "augment_variants": fatal(integer(lo=1)),
         "augment_p": fatal(real(lo=0.0, hi=1.0)),
-        "normalizer": fatal(choice("minmax", "authors", "zscore")),
+        "normalizer": fatal(choice(*NORMALIZER_RULES, renamed=RENAMED_NORMALIZERS)),
         "state_norm_dims": fatal(optional(index_list())),
         "chat_template": fatal(boolean()),
         "render_reflections": fatal(boolean()),
     },
     EvalConfig: {  # how the policy is evaluated, not what it is: a resumed run may change them
-        "protocol": harmless(choice("standard", "authors")),
+        # eval's option sets are defined in nowwam.eval.protocol / nowwam.envs, which training may not
+        # import (floors); tests/training/test_config.py checks these two copies against them
+        "protocol": harmless(choice("standard", "long", renamed={"authors": "long"})),
         "liberoplus_task_string": harmless(choice("stripped", "verbatim")),
         "chunk_execute": harmless(integer(lo=1)),
     },
@@ -342,16 +351,51 @@ def config_diff(old: dict[str, Any], new: dict[str, Any]) -> dict[str, tuple[Any
     out = {}
     for key in sorted(set(a) | set(b), key=lambda k: (list(defaults).index(k) if k in defaults else 10**6, k)):
         va, vb = a.get(key, defaults.get(key)), b.get(key, defaults.get(key))
-        if _normalise(va) != _normalise(vb):
+        # a value stored under an option's old name (a run folder of an older version) is the same value
+        if _normalise(canonical_value(key, va)) != _normalise(canonical_value(key, vb)):
             out[key] = (va, vb)
     return out
 
 
-def resume_class(key: str) -> str:
-    """``"fatal"`` or ``"harmless"`` for ``"section.field"`` (unknown fields count as fatal)."""
+def canonical_value(key: str, value: Any) -> Any:
+    """``value`` of ``"section.field"`` under its current name: a renamed option's old name maps to the new one.
+
+    For comparing a stored config (a run folder, a policy bundle) with a requested one; quiet (no warning).
+
+    Examples:
+        >>> canonical_value("data.normalizer", "authors"), canonical_value("data.normalizer", "zscore")
+        ('minmax_clamped', 'zscore')
+    """
+    rule = _field_rule(key)
+    return rule.canonical(value) if rule is not None else value
+
+
+def _field_rule(key: str) -> FieldRule | None:
     section, _, name = key.partition(".")
     kind = next((k for k, s in _SECTIONS.items() if s == section), None)
-    rule = _rule_of(kind, name) if kind is not None else None
+    return _rule_of(kind, name) if kind is not None else None
+
+
+def field_options(key: str) -> tuple[str, ...]:
+    """The allowed values of a fixed-choice field ``"section.field"``, e.g. for a CLI's ``choices``.
+
+    Examples:
+        >>> field_options("data.augment")
+        ('none', 'online', 'cached')
+        >>> field_options("train.steps")
+        Traceback (most recent call last):
+        ...
+        ValueError: train.steps is not a field with a fixed set of values
+    """
+    rule = _field_rule(key)
+    if rule is None or rule.check_value.options is None:
+        raise ValueError(f"{key} is not a field with a fixed set of values")
+    return rule.check_value.options
+
+
+def resume_class(key: str) -> str:
+    """``"fatal"`` or ``"harmless"`` for ``"section.field"`` (unknown fields count as fatal)."""
+    rule = _field_rule(key)
     return rule.on_resume if rule is not None else FATAL
 
 
@@ -441,14 +485,14 @@ def _libero_authors() -> ExperimentConfig:
     return ExperimentConfig(
         model=ModelConfig(backbone="flux2", pretrained="black-forest-labs/FLUX.2-klein-base-4B", keep_double=5,
                           keep_single=10, expert_width=1024, head="regression", expert_style="mirrored",
-                          expert_init="backbone", rope_slots="authors"),
+                          expert_init="backbone", rope_slots="edit_reference"),
         loss=LossConfig(),
         optim=OptimConfig(lr=1e-4, warmup_steps=2110, schedule="constant", grad_clip=1.0, ema_decay=0.9999,
                           betas=(0.9, 0.95), warmup_offset=0),
         train=TrainConfig(steps=42210, batch_size=64, ckpt_every=2000, out_dir="outputs/libero_authors"),
-        data=DataConfig(image_size=224, augment="online", normalizer="authors", chat_template=True,
+        data=DataConfig(image_size=224, augment="online", normalizer="minmax_clamped", chat_template=True,
                         render_reflections=True),
-        eval=EvalConfig(protocol="authors", liberoplus_task_string="verbatim"),
+        eval=EvalConfig(protocol="long", liberoplus_task_string="verbatim"),
     )
 
 
@@ -471,7 +515,7 @@ def _robocasa_authors() -> ExperimentConfig:
     cfg.data.normalizer, cfg.data.state_norm_dims = "zscore", list(ROBOCASA_AUTHORS_STATE_DIMS)
     cfg.data.image_size = 224
     cfg.eval.chunk_execute = cfg.model.chunk_size  # all 16 steps executed, no replanning mid-chunk
-    cfg.eval.protocol = "authors"
+    cfg.eval.protocol = "long"
     cfg.train.out_dir = "outputs/robocasa_authors"
     return cfg
 

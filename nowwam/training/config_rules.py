@@ -22,8 +22,11 @@ Examples:
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from collections.abc import Mapping
+from dataclasses import dataclass, field
 from typing import Any, Callable, Iterable
+
+from nowwam.renamed import renamed_value
 
 __all__ = [
     "index_list",
@@ -36,6 +39,7 @@ __all__ = [
     "integer",
     "real",
     "choice",
+    "choice_from",
     "boolean",
     "text",
     "optional",
@@ -54,10 +58,16 @@ class ConfigError(ValueError):
 
 @dataclass(frozen=True)
 class Check:
-    """``convert(value) -> (allowed, value to store)``; ``allowed`` describes the range in words."""
+    """``convert(value) -> (allowed, value to store)``; ``allowed`` describes the range in words.
+
+    ``options`` (a fixed choice only): the allowed values, for a CLI's ``choices``;
+    ``renamed``: ``{old name: current name}`` accepted with a warning and stored as the current name.
+    """
 
     allowed: str
     convert: Callable[[Any], tuple[bool, Any]]
+    options: tuple[str, ...] | None = None
+    renamed: Mapping[str, str] = field(default_factory=dict)
 
 
 @dataclass(frozen=True)
@@ -66,10 +76,16 @@ class FieldRule:
     on_resume: str
 
     def check(self, name: str, value: Any) -> Any:
+        value = renamed_value(value, self.check_value.renamed, name, stacklevel=4)
         ok, out = self.check_value.convert(value)
         if not ok:
             raise ConfigError(f"{name}={value!r}: expected {self.check_value.allowed}")
         return out
+
+    def canonical(self, value: Any) -> Any:
+        """``value`` under its current name (an old, renamed name mapped quietly): for comparing stored configs."""
+        renamed = self.check_value.renamed
+        return renamed.get(value, value) if isinstance(value, str) else value
 
 
 def fatal(check: Check) -> FieldRule:
@@ -125,9 +141,29 @@ def real(lo: float | None = None, hi: float | None = None, *, lo_open: bool = Fa
     return Check(f"{what} {rng}".strip(), convert)
 
 
-def choice(*options: str) -> Check:
-    """One of fixed strings."""
-    return Check(f"one of {', '.join(map(repr, options))}", lambda v: (isinstance(v, str) and v in options, v))
+def choice(*options: str, renamed: Mapping[str, str] | None = None) -> Check:
+    """One of fixed strings; ``renamed``: old names still accepted (with a warning) as the new ones.
+
+    Pass the option set of the module that interprets the value (``choice(*ROPE_SLOTS)``), so that
+    the set is written once.
+
+    Examples:
+        >>> import warnings
+        >>> rule = fatal(choice("sequence", "edit_reference", renamed={"authors": "edit_reference"}))
+        >>> with warnings.catch_warnings():
+        ...     warnings.simplefilter("ignore")
+        ...     rule.check("model.rope_slots", "authors")
+        'edit_reference'
+        >>> rule.check_value.options, rule.canonical("authors")
+        (('sequence', 'edit_reference'), 'edit_reference')
+    """
+    options = tuple(options)
+    renamed = dict(renamed or {})
+    unknown = sorted(set(renamed.values()) - set(options))
+    if unknown:
+        raise ValueError(f"renamed values must map to options {options}, got {unknown}")
+    return Check(f"one of {', '.join(map(repr, options))}", lambda v: (isinstance(v, str) and v in options, v),
+                 options=options, renamed=renamed)
 
 
 def choice_from(describe: str, options: Callable[[], Iterable[str]]) -> Check:
@@ -160,7 +196,8 @@ def text(nonempty: bool = True, pattern: str | None = None, describe: str | None
 
 def optional(check: Check) -> Check:
     """``None`` or what ``check`` allows."""
-    return Check(f"None or {check.allowed}", lambda v: (True, None) if v is None else check.convert(v))
+    return Check(f"None or {check.allowed}", lambda v: (True, None) if v is None else check.convert(v),
+                 renamed=check.renamed)
 
 
 def mapping() -> Check:

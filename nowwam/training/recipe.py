@@ -23,7 +23,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import Any
 
-from nowwam.training.config import PRESETS, ExperimentConfig
+from nowwam.training.config import PRESETS, ExperimentConfig, canonical_value
 
 __all__ = ["RecipeRow", "RECIPE", "POLICY_FIELDS", "resolve", "render_markdown", "check_recipe",
            "RecipeMismatchError"]
@@ -54,7 +54,7 @@ RECIPE: tuple[RecipeRow, ...] = (
     RecipeRow("2 expert", "Action-expert width", "model.expert_width", 1024, "Z-Image flavour: 1280"),
     RecipeRow("2 expert", "Backbone double blocks kept", "model.keep_double", 5, "klein-4B has 5"),
     RecipeRow("2 expert", "Backbone single blocks kept", "model.keep_single", 10, "klein-4B has 20"),
-    RecipeRow("3 positions & prompt", "RoPE slots (FLUX.2)", "model.rope_slots", "authors",
+    RecipeRow("3 positions & prompt", "RoPE slots (FLUX.2)", "model.rope_slots", "edit_reference",
               "current image at T=10; action token k at (T=2, H=k, W=0, L=0)"),
     RecipeRow("3 positions & prompt", "Qwen chat template", "data.chat_template", True,
               "one user message, generation prompt, thinking off; CLI --chat-template / --no-chat-template"),
@@ -65,12 +65,12 @@ RECIPE: tuple[RecipeRow, ...] = (
     RecipeRow("4 optimiser & normalisation", "Learning rate (constant after warm-up)", "optim.lr", 1e-4, ""),
     RecipeRow("4 optimiser & normalisation", "Weight decay", "optim.weight_decay", 0.0, ""),
     RecipeRow("4 optimiser & normalisation", "EMA decay (every step)", "optim.ema_decay", 0.9999, ""),
-    RecipeRow("4 optimiser & normalisation", "Normaliser rules", "data.normalizer", "authors",
+    RecipeRow("4 optimiser & normalisation", "Normaliser rules", "data.normalizer", "minmax_clamped",
               "min/max to [-1, 1], clamp [-5, 5], range < 1e-4 -> x - min"),
     RecipeRow("4 optimiser & normalisation", "Steps", "train.steps", 42210, ""),
     RecipeRow("4 optimiser & normalisation", "Global batch", "train.batch_size", 64, ""),
-    RecipeRow("5 evaluation", "Evaluation protocol", "eval.protocol", "authors",
-              "authors: 30 settle, 400 steps (700 libero_10); standard: 10 settle, 220/280/300/520"),
+    RecipeRow("5 evaluation", "Evaluation protocol", "eval.protocol", "long",
+              "long: 30 settle, 400 steps (700 libero_10); standard: 10 settle, 220/280/300/520"),
     RecipeRow("5 evaluation", "LIBERO-Plus task string", "eval.liberoplus_task_string", "verbatim",
               "verbatim = file-name suffix kept, as the authors passed it; recorded in the report"),
     RecipeRow("5 evaluation", "Actions executed per 16-step chunk", "eval.chunk_execute", 12, ""),
@@ -125,8 +125,9 @@ def check_recipe(stored: dict[str, Any], requested: dict[str, Any], *, where: st
         ...
         nowwam.training.recipe.RecipeMismatchError: the policy bundle was trained with data.image_size=224 but 64 was requested; drop the option to use the trained value
     """
+    # a value stored under an option's old name (a bundle of an older version) is the same value
     diffs = [f"{k}={stored[k]!r} but {v!r} was requested" for k, v in requested.items()
-             if v is not None and k in stored and _norm(stored[k]) != _norm(v)]
+             if v is not None and k in stored and _norm(canonical_value(k, stored[k])) != _norm(canonical_value(k, v))]
     if diffs:
         raise RecipeMismatchError(f"the {where} was trained with " + "; ".join(diffs)
                                   + "; drop the option to use the trained value")

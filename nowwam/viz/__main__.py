@@ -36,7 +36,7 @@ def main(argv: list[str] | None = None) -> int:
     att.add_argument("--suite", default="libero_object")
     att.add_argument("--tasks", type=int, nargs="+", default=[0])
     att.add_argument("--episodes", type=int, default=1, help="episodes per task")
-    att.add_argument("--max-steps", default="standard", help="'standard', 'authors' or an int")
+    att.add_argument("--max-steps", default="standard", help="'standard', 'long' or an int")
     att.add_argument("--layers", type=int, nargs="+", help="expert layers to average (default: all)")
     att.add_argument("--head", type=int, help="one attention head (default: mean of heads)")
     att.add_argument("--out", help="output folder (default: RUN_DIR/attention_maps)")

@@ -64,7 +64,7 @@ def test_authors_rules_clamp_and_offset_constant_dims():
     from nowwam.data.normalize import NORMALIZER_RULES
 
     lo, hi = torch.tensor([0.0, 1.0, 2.0]), torch.tensor([1.0, 1.00005, 2.0])  # dim 1: range 5e-5 < 1e-4
-    norm = MinMaxNormalize({"a": (lo, hi)}, **NORMALIZER_RULES["authors"])
+    norm = MinMaxNormalize({"a": (lo, hi)}, **NORMALIZER_RULES["minmax_clamped"])
     x = torch.tensor([[10.0, 1.00002, 2.5], [-10.0, 1.0, 2.0]])
     y = norm.normalize("a", x)
     assert y[:, 0].tolist() == [5.0, -5.0]  # clamped to [-5, 5]

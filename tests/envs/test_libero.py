@@ -70,9 +70,12 @@ def test_step_limit_truncates_and_settle_action(env):
 
 def test_step_limits_tables():
     assert [step_limit(s) for s in ("libero_spatial", "libero_object", "libero_goal", "libero_10")] == [220, 280, 300, 520]
-    assert step_limit("libero_10", "authors") == 700 and step_limit("libero_goal", "authors") == 400
+    assert step_limit("libero_10", "long") == 700 and step_limit("libero_goal", "long") == 400
     with pytest.raises(ValueError, match="protocol"):
         step_limit("libero_10", "nope")
+    # the old name still works, says so, and means "long"
+    with pytest.warns(FutureWarning, match="'authors' is a deprecated name; use 'long'"):
+        assert step_limit("libero_10", "authors") == 700
 
 
 def test_asset_setting_validates_and_redirects(tmp_path):

@@ -45,7 +45,7 @@ def test_bad_arguments_fail_before_a_worker_starts():
     with pytest.raises(ValueError, match="crop_size"):
         make_robocasa_env("PnPCupToDrawerClose", render_size=64, crop_size=128, python="/nonexistent")
     with pytest.raises(ValueError, match="max_steps"):
-        make_robocasa_env("PnPCupToDrawerClose", max_steps="long", python="/nonexistent")
+        make_robocasa_env("PnPCupToDrawerClose", max_steps="longest", python="/nonexistent")
 
 
 @pytest.mark.slow

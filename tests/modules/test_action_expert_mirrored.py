@@ -89,7 +89,7 @@ def test_mirrored_needs_flux2_and_backbone_init_needs_mirrored():
 
 
 def test_authors_rope_slots():
-    bb = make_backbone("flux2", rope_slots="authors")
+    bb = make_backbone("flux2", rope_slots="edit_reference")
     ids = bb.action_position_ids(4, 7)
     assert ids.tolist() == [[2, k, 0, 0] for k in range(4)]
     assert make_backbone("flux2").action_position_ids(2, 7).tolist() == [[0, 0, 0, 7], [0, 0, 0, 8]]
@@ -97,7 +97,7 @@ def test_authors_rope_slots():
     torch.manual_seed(0)
     lat, txt, mask = torch.randn(1, 128, 2, 4), torch.randn(1, 3, 48), torch.ones(1, 3, dtype=torch.bool)
     seq = make_backbone("flux2", state_dim=None)
-    auth = make_backbone("flux2", state_dim=None, rope_slots="authors")
+    auth = make_backbone("flux2", state_dim=None, rope_slots="edit_reference")
     auth.load_state_dict(seq.state_dict())
     v1 = seq(lat, txt, mask, torch.full((1,), 0.5)).velocity
     v2 = auth(lat, txt, mask, torch.full((1,), 0.5)).velocity

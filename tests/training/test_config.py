@@ -77,3 +77,101 @@ def test_resume_classes_split_model_changes_from_budgets():
     b["model"]["head"], b["train"]["log_every"] = "flow", 7
     fatal, harmless = resume_conflicts(a, b)
     assert fatal == ["model.head: 'regression' -> 'flow'"] and harmless == ["train.log_every: 10 -> 7"]
+
+
+# --- one source of truth per option set; "authors" renamed to what it selects (issue 22.3 / 22.6) --------------
+
+def _options(key):
+    from nowwam.training.config import field_options
+
+    return field_options(key)
+
+
+def test_option_sets_are_read_from_the_modules_that_interpret_them():
+    from typing import get_args
+
+    from nowwam.data.normalize import NORMALIZER_RULES, NORMALIZER_STATISTIC
+    from nowwam.envs.liberoplus import TASK_STRINGS
+    from nowwam.envs.step_limits import STEP_LIMIT_NAMES
+    from nowwam.eval.protocol import EVAL_PROTOCOLS
+    from nowwam.modules.action_expert_mirrored import EXPERT_STYLES
+    from nowwam.modules.action_heads import FLOW_LOSS_WEIGHTINGS
+    from nowwam.modules.backbones.flux2 import ROPE_SLOTS
+    from nowwam.objectives.nowwam_loss import SigmaSampling, VisualTarget
+
+    assert _options("model.rope_slots") == ROPE_SLOTS
+    assert _options("data.normalizer") == tuple(NORMALIZER_RULES) == tuple(NORMALIZER_STATISTIC)
+    assert _options("model.expert_style") == EXPERT_STYLES
+    assert _options("model.flow_loss_weighting") == FLOW_LOSS_WEIGHTINGS
+    assert _options("loss.visual_target") == get_args(VisualTarget)
+    assert _options("loss.sigma_sampling") == get_args(SigmaSampling)
+    # eval's sets live above training (which may not import eval or envs): the copies must agree
+    assert _options("eval.protocol") == tuple(EVAL_PROTOCOLS) == STEP_LIMIT_NAMES
+    assert _options("eval.liberoplus_task_string") == TASK_STRINGS
+    assert all(p["max_steps"] in STEP_LIMIT_NAMES for p in EVAL_PROTOCOLS.values())
+
+
+def test_no_option_value_is_named_after_who_used_it():
+    for rules in FIELD_RULES.values():
+        for name, rule in rules.items():
+            assert "authors" not in (rule.check_value.options or ()), name
+
+
+@pytest.mark.parametrize("key, old, new", [
+    ("model.rope_slots", "authors", "edit_reference"),
+    ("data.normalizer", "authors", "minmax_clamped"),
+    ("eval.protocol", "authors", "long"),
+])
+def test_old_names_load_with_a_warning_and_resume(key, old, new):
+    section, name = key.split(".")
+    # an override, a stored config.json, and a resume against a run folder written with the old name
+    with pytest.warns(FutureWarning, match=f"{key}='{old}' is a deprecated name; use '{new}'"):
+        cfg = apply_overrides(ExperimentConfig(), [f"{key}={old}"])
+    assert getattr(getattr(cfg, section), name) == new
+    stored = ExperimentConfig().to_dict()
+    stored[section][name] = old
+    with pytest.warns(FutureWarning):
+        assert getattr(getattr(ExperimentConfig.from_dict(stored), section), name) == new
+    requested = ExperimentConfig.from_dict({**stored, section: {**stored[section], name: new}}).to_dict()
+    assert resume_conflicts(stored, requested) == ([], [])
+    # a real change is still one
+    other = next(v for v in _options(key) if v != new)
+    requested[section][name] = other
+    assert resume_conflicts(stored, requested) != ([], [])
+
+
+def test_a_policy_recorded_with_an_old_name_matches_its_new_name():
+    from nowwam.training.recipe import RecipeMismatchError, check_recipe
+
+    check_recipe({"model.rope_slots": "authors", "data.normalizer": "authors"},
+                 {"model.rope_slots": "edit_reference", "data.normalizer": "minmax_clamped"})
+    with pytest.raises(RecipeMismatchError, match="data.normalizer='authors' but 'minmax'"):
+        check_recipe({"data.normalizer": "authors"}, {"data.normalizer": "minmax"})
+
+
+def test_renamed_values_accepted_where_they_are_interpreted():
+    from nowwam.data.normalize import RENAMED_NORMALIZERS
+    from nowwam.eval.cli import parse_max_steps
+    from nowwam.eval.protocol import protocol_env_options
+    from nowwam.modules.backbones import make_backbone
+
+    assert RENAMED_NORMALIZERS == {"authors": "minmax_clamped"}
+    with pytest.warns(FutureWarning):
+        assert protocol_env_options("authors")["max_steps"] == "long"
+    with pytest.warns(FutureWarning):
+        assert parse_max_steps("authors") == "long"
+    with pytest.warns(FutureWarning):
+        assert make_backbone("flux2", rope_slots="authors").rope_slots == "edit_reference"
+
+
+def test_docs_and_tutorials_use_the_current_names():
+    import re
+    from pathlib import Path
+
+    root = Path(__file__).resolve().parents[2]
+    # the renamed values as a user would write them: an option, a keyword, a config override
+    old = re.compile(r"""(?:max[-_]steps|protocol|normalizer|rope_slots)["']?\s*[=:]?\s*["']?authors\b""")
+    files = [*sorted((root / "docs").glob("*.md")), *sorted((root / "tutorials").glob("*.py"))]
+    hits = [f"{p.relative_to(root)}:{i}" for p in files for i, line in enumerate(p.read_text().splitlines(), 1)
+            if old.search(line)]
+    assert not hits, f"old option names in {hits}"

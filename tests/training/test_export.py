@@ -21,14 +21,14 @@ from nowwam.training.recipe import RecipeMismatchError
 
 
 def _setup(overrides=()):
-    cfg = apply_overrides(ExperimentConfig(), ["model.chunk_size=4", "data.normalizer=authors", *overrides])
+    cfg = apply_overrides(ExperimentConfig(), ["model.chunk_size=4", "data.normalizer=minmax_clamped", *overrides])
     spec = EncoderSpec(image_size=32, tiny_text={"hidden_size": 16, "head_dim": 8}, text_hidden_layers=(1, 2, 3),
                        use_chat_template=True)
     image, text = spec.build()
     torch.manual_seed(0)
     model = build_model(cfg.model, text_dim=text.embed_dim).eval()
     norm = MinMaxNormalize({ACTION_CHUNK_KEY: (-torch.ones(7), torch.ones(7) * 2), STATE_KEY: (torch.zeros(8), torch.ones(8))},
-                           **NORMALIZER_RULES["authors"])
+                           **NORMALIZER_RULES["minmax_clamped"])
     return cfg, spec, image, text, model, norm
 
 
@@ -42,12 +42,12 @@ def _obs():
 
 @pytest.mark.parametrize("style", ["generic", "mirrored"])
 def test_export_then_from_pretrained_gives_the_same_actions(tmp_path, style):
-    cfg, spec, image, text, model, norm = _setup([f"model.expert_style={style}", "model.rope_slots=authors"])
+    cfg, spec, image, text, model, norm = _setup([f"model.expert_style={style}", "model.rope_slots=edit_reference"])
     path = export_policy(tmp_path / "policy", model, cfg, spec, norm, gripper={"convention": "unit", "index": 6})
     assert sorted(p.name for p in path.iterdir()) == ["config.json", "model.safetensors", "normalizer.json"]
     meta = json.loads((path / "config.json").read_text())
     assert meta["recipe"]["model.expert_style"] == style and meta["recipe"]["data.chat_template"] is True
-    assert meta["recipe"]["data.normalizer"] == "authors" and meta["recipe"]["data.gripper"] == "unit"
+    assert meta["recipe"]["data.normalizer"] == "minmax_clamped" and meta["recipe"]["data.gripper"] == "unit"
     assert meta["gripper"] == {"convention": "unit", "index": 6}
     ref = make_nowwam_policy(NowWAMActor(model, normalizer=norm, generator=torch.Generator().manual_seed(0)),
                              LatentEncoderModule(image, size=32), TextEncoderModule(text))
@@ -77,12 +77,12 @@ def test_run_folder_bundle_stores_and_checks_the_recipe(tmp_path):
     from nowwam.training.bundle import load_policy_bundle, write_policy_bundle
     from nowwam.training.checkpoint import save_checkpoint
 
-    cfg, spec, _, _, model, norm = _setup(["model.rope_slots=authors"])
+    cfg, spec, _, _, model, norm = _setup(["model.rope_slots=edit_reference"])
     write_policy_bundle(tmp_path, cfg, spec, gripper="pm1")
     state = {"loss": {f"model.{k}": v for k, v in model.state_dict().items()}, "ema": None,
              "extra": {"normalizer": norm.state_dict()}}
     save_checkpoint(state, tmp_path / "checkpoints", 1, 2)
     policy, info = load_policy_bundle(tmp_path, expect={"data.image_size": None})
-    assert info["recipe"]["model.rope_slots"] == "authors" and info["recipe"]["data.gripper"] == "pm1"
+    assert info["recipe"]["model.rope_slots"] == "edit_reference" and info["recipe"]["data.gripper"] == "pm1"
     with pytest.raises(RecipeMismatchError, match="data.render_reflections=True but False was requested"):
         load_policy_bundle(tmp_path, expect={"data.render_reflections": False})

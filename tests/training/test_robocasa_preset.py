@@ -14,7 +14,7 @@ def test_robocasa_authors_preset():
     assert cfg.data.normalizer == "zscore" and cfg.data.state_norm_dims == [0, 1, 2, 9, 10, 11]
     assert cfg.data.image_size == 224 and cfg.eval.chunk_execute == 16
     libero = PRESETS["libero_authors"]()
-    assert (libero.model.keep_single, libero.eval.chunk_execute, libero.data.normalizer) == (10, 12, "authors")
+    assert (libero.model.keep_single, libero.eval.chunk_execute, libero.data.normalizer) == (10, 12, "minmax_clamped")
 
 
 def test_new_fields_are_checked():

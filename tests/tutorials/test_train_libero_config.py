@@ -18,7 +18,7 @@ def test_defaults_come_from_the_preset(tutorial, monkeypatch):
     args, cfg = _config(tutorial, monkeypatch)
     assert (args.image_size, args.full_render, cfg.data.augment, cfg.eval.protocol) == (64, False, "none", "standard")
     args, cfg = _config(tutorial, monkeypatch, "--preset", "libero_authors")
-    assert (args.image_size, args.full_render, cfg.data.augment, cfg.eval.protocol) == (224, True, "online", "authors")
+    assert (args.image_size, args.full_render, cfg.data.augment, cfg.eval.protocol) == (224, True, "online", "long")
     assert cfg.data.chat_template and cfg.model.expert_style == "mirrored" and cfg.optim.betas == (0.9, 0.95)
     spec = tutorial.encoder_spec(args, cfg.model.backbone, cfg.data.chat_template)
     assert spec.image_size == 224 and spec.use_chat_template

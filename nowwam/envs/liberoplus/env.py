@@ -8,7 +8,7 @@ import numpy as np
 
 from nowwam.envs._mujoco_gl import ensure_headless_gl
 from nowwam.envs.liberoplus.assets import ASSETS_ENV_VAR, configure_liberoplus_assets, missing_assets
-from nowwam.envs.liberoplus.tasks import LiberoPlusTask, _package_root, _resolve
+from nowwam.envs.liberoplus.tasks import TASK_STRINGS, LiberoPlusTask, _package_root, _resolve, task_instruction, verbatim_instruction
 from nowwam.envs.paths import MissingAssetsError
 from nowwam.envs.sim_hooks import HookedSimEnv, RenderOptions, SimHook
 from nowwam.safe_load import load_with_numpy_arrays
@@ -110,8 +110,8 @@ def make_liberoplus_env(
     from nowwam.envs.libero import step_limit, wrap_observation_pipeline
     from nowwam.envs.paths import missing_file_from_error
 
-    if task_string not in ("stripped", "verbatim"):
-        raise ValueError(f"task_string must be 'stripped' or 'verbatim', got {task_string!r}")
+    if task_string not in TASK_STRINGS:
+        raise ValueError(f"task_string must be {' or '.join(map(repr, TASK_STRINGS))}, got {task_string!r}")
     ensure_headless_gl()
     task = _resolve(suite, task)
     if task.category == "noise" and task.params["noise_type"] in ("fog", "glass_blur") and render_size != 256:

@@ -26,6 +26,7 @@ __all__ = [
     "LIBEROPLUS_SUITES",
     "LiberoPlusTask",
     "NOISE_TYPES",
+    "TASK_STRINGS",
     "classify_task_name",
     "count_tasks",
     "liberoplus_protocol",
@@ -41,6 +42,9 @@ EXPECTED_CATEGORY_COUNTS = {
     "background": 1076, "noise": 1601, "layout": 1525,
 }
 EXPECTED_SUITE_COUNTS = {"libero_spatial": 2402, "libero_object": 2518, "libero_goal": 2591, "libero_10": 2519}
+#: How a task's instruction is given to the policy (``task_string=`` of the env, ``eval.liberoplus_task_string``):
+#: ``"stripped"``: :func:`task_instruction` (file-name suffix removed); ``"verbatim"``: :func:`verbatim_instruction`.
+TASK_STRINGS = ("stripped", "verbatim")
 NOISE_TYPES = ("motion_blur", "gaussian_blur", "zoom_blur", "fog", "glass_blur")
 
 _VIEW = re.compile(r"^(?P<base>.+?)(?:_language_(?P<language>\d+))?_view_(?P<h>\d+)_(?P<v>\d+)_(?P<s>\d+)_(?P<r>\d+)_(?P<e>\d+)"

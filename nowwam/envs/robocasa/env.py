@@ -41,7 +41,9 @@ from nowwam.envs.image import ResizeImages
 from nowwam.envs.robocasa.assets import MissingRoboCasaAssetsError, missing_assets_message
 from nowwam.envs.robocasa.settings import robocasa_assets, robocasa_python
 from nowwam.envs.robocasa.tasks import MAX_STEPS, resolve_task
+from nowwam.envs.step_limits import RENAMED_STEP_LIMITS, STEP_LIMIT_NAMES
 from nowwam.keys import IMAGE_KEY, WRIST_IMAGE_KEY
+from nowwam.renamed import renamed_value
 
 __all__ = ["SIM_TARGET", "RoboCasaGR1Env", "make_robocasa_env"]
 
@@ -267,7 +269,8 @@ def make_robocasa_env(
         render_size / crop_size: rendered side and centre-crop side (the
             authors' policy reads one ego-view camera at 224 x 224).
         wrist: add the right-hand camera.
-        max_steps: ``"standard"`` / ``"authors"`` (both 720 on RoboCasa) or an int.
+        max_steps: a name of :data:`~nowwam.envs.step_limits.STEP_LIMITS` (``"standard"`` /
+            ``"long"``: both 720 on RoboCasa) or an int.
         settle_steps: hold-pose steps after each reset (0 in the protocol).
         seed: the first reset's seed (episode ``k`` of the protocol: seed ``k``).
         python / assets / allow_stand_in / timeout / build_timeout / echo_stderr:
@@ -281,8 +284,10 @@ def make_robocasa_env(
         torch.Size([29])
     """
     if isinstance(max_steps, str):
-        if max_steps not in ("standard", "authors"):
-            raise ValueError(f"max_steps must be 'standard', 'authors' or an int, got {max_steps!r}")
+        max_steps = renamed_value(max_steps, RENAMED_STEP_LIMITS, "max_steps")
+        if max_steps not in STEP_LIMIT_NAMES:
+            raise ValueError(f"max_steps must be one of {', '.join(map(repr, STEP_LIMIT_NAMES))} or an int, "
+                             f"got {max_steps!r}")
         max_steps = MAX_STEPS
     base = RoboCasaGR1Env(task, python=python, assets=assets, allow_stand_in=allow_stand_in, wrist=wrist,
                           render_size=render_size, crop_size=crop_size, max_steps=max_steps, settle_steps=settle_steps,

@@ -21,6 +21,7 @@ from nowwam.modules.backbones.recording import (
     RecordingFlux2AttnProcessor,
     RecordingFlux2ParallelSelfAttnProcessor,
 )
+from nowwam.renamed import renamed_value
 
 __all__ = ["Flux2Backbone", "prune_flux2", "TINY_FLUX2_CONFIG"]
 
@@ -48,9 +49,11 @@ _CONDITION_T = 10
 _ACTION_T = 2
 
 #: ``rope_slots`` values: "sequence" puts the current image at T = 0 and the
-#: actions after the text on the L axis; "authors" puts the current image at
+#: actions after the text on the L axis; "edit_reference" (NowWAM's) puts the current image at
 #: T = 10 (FLUX.2's edit-reference slot) and action k at (T=2, H=k, W=0, L=0).
-ROPE_SLOTS = ("sequence", "authors")
+ROPE_SLOTS = ("sequence", "edit_reference")
+#: Old ``rope_slots`` names, still accepted (with a warning).
+RENAMED_ROPE_SLOTS = {"authors": "edit_reference"}
 
 
 def prune_flux2(
@@ -83,7 +86,8 @@ class Flux2Backbone(GenerativeBackbone):
     Args:
         transformer: a :class:`~diffusers.Flux2Transformer2DModel`.
         state_dim: proprio size (8 on LIBERO); None disables the state token.
-        rope_slots: ``"sequence"`` or ``"authors"`` (see :data:`ROPE_SLOTS`).
+        rope_slots: ``"sequence"`` or ``"edit_reference"`` (see :data:`ROPE_SLOTS`;
+            the old name ``"authors"`` is accepted).
 
     Examples:
         >>> bb = Flux2Backbone.tiny(state_dim=8)
@@ -99,6 +103,7 @@ class Flux2Backbone(GenerativeBackbone):
     def __init__(self, transformer: Flux2Transformer2DModel, state_dim: int | None = 8,
                  rope_slots: str = "sequence") -> None:
         super().__init__()
+        rope_slots = renamed_value(rope_slots, RENAMED_ROPE_SLOTS, "rope_slots")
         if rope_slots not in ROPE_SLOTS:
             raise ValueError(f"Flux2Backbone: rope_slots must be one of {ROPE_SLOTS}, got {rope_slots!r}.")
         self.rope_slots = rope_slots
@@ -187,7 +192,7 @@ class Flux2Backbone(GenerativeBackbone):
         return ids
 
     def action_position_ids(self, chunk: int, offset: int, device=None) -> torch.Tensor:
-        if self.rope_slots == "authors":
+        if self.rope_slots == "edit_reference":
             ids = torch.zeros(chunk, 4, dtype=torch.long, device=device)
             ids[:, 0] = _ACTION_T
             ids[:, 1] = torch.arange(chunk, device=device)
@@ -209,7 +214,7 @@ class Flux2Backbone(GenerativeBackbone):
         n_img = tokens.shape[1]
         n_txt = text.shape[1]
         if target is None:
-            img_ids = self.image_ids(h, w, _CONDITION_T if self.rope_slots == "authors" else 0, device=device)
+            img_ids = self.image_ids(h, w, _CONDITION_T if self.rope_slots == "edit_reference" else 0, device=device)
             hidden = tokens
         else:
             img_ids = torch.cat([self.image_ids(h, w, _CONDITION_T, device), self.image_ids(h, w, 0, device)])
