@@ -41,6 +41,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import logging
 import os
 import sys
 import time
@@ -51,6 +52,7 @@ from pathlib import Path
 import numpy as np
 
 from nowwam.demos.scripted_expert import ExpertConfig, Phase, PickPlaceExpert
+from nowwam.progress import shown
 
 __all__ = [
     "TaskSpec",
@@ -63,6 +65,8 @@ __all__ = [
     "main",
     "tail_init_states",
 ]
+
+_log = logging.getLogger(__name__)
 
 #: Init states LIBERO stores per task.
 NUM_INIT_STATES = 50
@@ -347,7 +351,8 @@ def generate_demos(
         fast_render: reflections off (faster; different pixels from the eval env).
         noise: std of position-command noise (diverse demonstrations).
         seed: base seed of the expert noise.
-        verbose: print one line per attempt.
+        verbose: show the one line per attempt it logs (INFO), on stdout when the
+            program configured no logging (:func:`nowwam.progress.shown`).
 
     Returns:
         The per-task report (also written to ``out/generation_report.json``).
@@ -373,40 +378,40 @@ def generate_demos(
     writer = LeRobotWriter(out, fps=fps, camera_features=list(CAMERAS), video=video, robot_type="panda", mode=mode)
     settings = dict(image_size=image_size, frame_stride=frame_stride, max_steps=max_steps, settle_steps=settle_steps,
                     noise=noise, fast_render=fast_render, fps=fps)
-    for task_id in task_ids:
-        spec = task_spec(suite, task_id)
-        task = LiberoTask(spec, max_steps=max_steps, settle_steps=settle_steps, fast_render=fast_render)
-        entry = {"suite": suite, "task_id": int(task_id), "instruction": spec.instruction, "attempts": 0, "successes": 0,
-                 "episode_indices": [], "init_states": [], "steps_per_episode": [],
-                 "settings": settings}
-        t0 = time.time()
-        try:
-            for attempt in range(max_attempts):
-                if entry["successes"] >= episodes:
-                    break
-                init = init_states[attempt] if init_states is not None else init_offset + attempt
-                cfg = ExpertConfig(noise=noise, seed=seed + 1000 * int(task_id) + init)
-                entry["attempts"] += 1
-                res = run_episode(task, init, expert_config=cfg, record=True, image_size=image_size, frame_stride=frame_stride)
-                if verbose:
-                    print(f"[{suite} {task_id}] init {init}: {'ok' if res.success else 'FAIL'} in {res.steps} steps "
-                          f"({res.log[-1] if res.log else ''})", flush=True)
-                if res.success:
-                    ep = writer.add_episode(res.frames, task=spec.instruction)
-                    entry["successes"] += 1
-                    entry["episode_indices"].append(ep)
-                    entry["init_states"].append(init % len(spec.init_states))
-                    entry["steps_per_episode"].append(res.steps)
-        finally:
-            task.close()
-        entry["seconds"] = round(time.time() - t0, 1)
-        report.tasks = [t for t in report.tasks if not (t["suite"] == suite and t["task_id"] == int(task_id) and mode != "append")]
-        report.tasks.append(entry)
-        out.mkdir(parents=True, exist_ok=True)
-        report_path.write_text(json.dumps({"tasks": report.tasks}, indent=1))
-    writer.close()
-    if verbose:
-        print(report.summary(), flush=True)
+    # one line per attempt, logged; shown on stdout when verbose and the program configured no logging
+    with shown(_log, verbose):
+        for task_id in task_ids:
+            spec = task_spec(suite, task_id)
+            task = LiberoTask(spec, max_steps=max_steps, settle_steps=settle_steps, fast_render=fast_render)
+            entry = {"suite": suite, "task_id": int(task_id), "instruction": spec.instruction, "attempts": 0, "successes": 0,
+                     "episode_indices": [], "init_states": [], "steps_per_episode": [],
+                     "settings": settings}
+            t0 = time.time()
+            try:
+                for attempt in range(max_attempts):
+                    if entry["successes"] >= episodes:
+                        break
+                    init = init_states[attempt] if init_states is not None else init_offset + attempt
+                    cfg = ExpertConfig(noise=noise, seed=seed + 1000 * int(task_id) + init)
+                    entry["attempts"] += 1
+                    res = run_episode(task, init, expert_config=cfg, record=True, image_size=image_size, frame_stride=frame_stride)
+                    _log.info("[%s %s] init %s: %s in %s steps (%s)", suite, task_id, init, "ok" if res.success else "FAIL",
+                              res.steps, res.log[-1] if res.log else "")
+                    if res.success:
+                        ep = writer.add_episode(res.frames, task=spec.instruction)
+                        entry["successes"] += 1
+                        entry["episode_indices"].append(ep)
+                        entry["init_states"].append(init % len(spec.init_states))
+                        entry["steps_per_episode"].append(res.steps)
+            finally:
+                task.close()
+            entry["seconds"] = round(time.time() - t0, 1)
+            report.tasks = [t for t in report.tasks if not (t["suite"] == suite and t["task_id"] == int(task_id) and mode != "append")]
+            report.tasks.append(entry)
+            out.mkdir(parents=True, exist_ok=True)
+            report_path.write_text(json.dumps({"tasks": report.tasks}, indent=1))
+        writer.close()
+        _log.info("%s", report.summary())
     return report
 
 

@@ -19,6 +19,8 @@ __all__ = [
     "interpolate",
     "velocity_target",
     "euler_sigmas",
+    "euler_step",
+    "logit_normal_sigma",
     "broadcast_like",
 ]
 
@@ -61,6 +63,22 @@ def sample_sigma(
     return shift_sigma(u, shift).to(device) if device is not None else shift_sigma(u, shift)
 
 
+def logit_normal_sigma(
+    batch_shape: torch.Size | tuple[int, ...] | int,
+    *,
+    generator: torch.Generator | None = None,
+) -> torch.Tensor:
+    """Logit-normal noise levels ``sigmoid(n)``, ``n ~ N(0, 1)`` (SD3 / FLUX): most weight mid-path.
+
+    Examples:
+        >>> s = logit_normal_sigma(1000, generator=torch.Generator().manual_seed(0))
+        >>> bool((s > 0).all() and (s < 1).all()), round(float(s.mean()), 1)
+        (True, 0.5)
+    """
+    shape = (batch_shape,) if isinstance(batch_shape, int) else tuple(batch_shape)
+    return torch.sigmoid(torch.randn(shape, generator=generator))
+
+
 def broadcast_like(sigma: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
     """Append singleton dims to a per-sample ``sigma`` so it broadcasts over ``x``."""
     return sigma.reshape(*sigma.shape, *([1] * (x.ndim - sigma.ndim)))
@@ -97,3 +115,16 @@ def euler_sigmas(num_steps: int, shift: float = 1.0, device=None) -> torch.Tenso
         raise ValueError(f"num_steps must be >= 1, got {num_steps}")
     u = torch.linspace(1.0, 0.0, num_steps + 1, device=device)
     return shift_sigma(u, shift)
+
+
+def euler_step(x: torch.Tensor, velocity: torch.Tensor, sigma: torch.Tensor, sigma_next: torch.Tensor) -> torch.Tensor:
+    """One Euler step of ``dx / dsigma = velocity`` from ``sigma`` to ``sigma_next`` (scalars).
+
+    Examples:
+        >>> x = torch.ones(2)
+        >>> for s, s_next in zip(euler_sigmas(2)[:-1], euler_sigmas(2)[1:]):
+        ...     x = euler_step(x, torch.ones(2), s, s_next)  # constant velocity 1 from sigma 1 to 0
+        >>> x
+        tensor([0., 0.])
+    """
+    return x + (sigma_next - sigma) * velocity

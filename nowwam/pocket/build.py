@@ -21,21 +21,25 @@ from __future__ import annotations
 
 import hashlib
 import json
+import logging
 import os
 import shutil
 import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
+from typing import Callable
 
 import torch
 
 from nowwam.pocket.data import PocketFrames, RenderConfig, load_frames, render_frames
 from nowwam.pocket.t2i import T2IConfig
 from nowwam.pocket.vae import VAEConfig
+from nowwam.progress import shown
 
 __all__ = ["PocketConfig", "TINY_TEXT", "BUILD_COMMAND", "build_pocket", "default_stack_dir", "find_pocket_stack",
            "read_pocket_meta", "pocket_weights_tag"]
 
+_log = logging.getLogger(__name__)
 _FORMAT = 1
 _META = "pocket.json"
 #: The frozen tiny text encoder the pocket DiT is conditioned on (the tutorial's tiny one). A context of 48
@@ -130,7 +134,7 @@ def _warn_if_cut_short(stage: str, steps: int, budget: VAEConfig | T2IConfig, fl
     # the wall-clock cap only bounds a slow machine's wait; hitting it means a weaker stack than the step
     # budget was chosen for, so say so
     if budget.max_steps and steps < budget.max_steps:
-        log(f"[pocket] warning: the {stage} stopped at its {budget.minutes:g}-minute cap after {steps} of "
+        log(f"warning: the {stage} stopped at its {budget.minutes:g}-minute cap after {steps} of "
             f"{budget.max_steps} "
             f"steps (a slow or busy machine); the stack is weaker than the default one. Rerun with a larger "
             f"{flag} for the full budget (the stages before it are reused).")
@@ -146,12 +150,12 @@ def _vae_stage(cfg: PocketConfig, frames: PocketFrames, folder: Path, log, progr
     report_path = folder / "report.json"
     if report_path.exists():
         report = json.loads(report_path.read_text())
-        log(f"[pocket] reusing the VAE in {folder} (held-out PSNR {report['psnr_held_out']:.1f} dB)")
+        log(f"reusing the VAE in {folder} (held-out PSNR {report['psnr_held_out']:.1f} dB)")
         return AutoencoderKLFlux2.from_pretrained(folder / "vae").eval(), report
     folder.mkdir(parents=True, exist_ok=True)
     vae = make_vae(cfg.vae, sample_size=cfg.render.image_size)
     n_params = sum(p.numel() for p in vae.parameters())
-    log(f"[pocket] training the VAE ({n_params / 1e6:.2f} M parameters, {len(train_idx)} train / {len(held_idx)} "
+    log(f"training the VAE ({n_params / 1e6:.2f} M parameters, {len(train_idx)} train / {len(held_idx)} "
         f"held-out frames, budget {cfg.vae.minutes:g} min)")
     report = train_vae(vae, frames.images[train_idx], frames.images[held_idx], cfg.vae, progress=progress)
     mean, var = set_latent_stats(vae, frames.images[train_idx])  # from the data, never the random init
@@ -160,7 +164,7 @@ def _vae_stage(cfg: PocketConfig, frames: PocketFrames, folder: Path, log, progr
     save_reconstructions(vae, frames.images[held_idx[torch.randperm(len(held_idx), generator=torch.Generator()
                                                                     .manual_seed(0))]], folder / "reconstructions.png")
     _write_json(report_path, report)
-    log(f"[pocket] VAE: held-out PSNR {report['psnr_held_out']:.2f} dB after {report['steps']} steps "
+    log(f"VAE: held-out PSNR {report['psnr_held_out']:.2f} dB after {report['steps']} steps "
         f"({report['seconds']:.0f} s); random init {report['psnr_initial']:.2f} dB, mean image "
         f"{report['psnr_mean_image']:.2f} dB")
     _warn_if_cut_short("VAE", report["steps"], cfg.vae, "--vae-minutes", log)
@@ -210,7 +214,7 @@ def _dit_stage(cfg: PocketConfig, frames: PocketFrames, vae, text_enc, folder: P
     report_path = folder / "report.json"
     if report_path.exists():
         report = json.loads(report_path.read_text())
-        log(f"[pocket] reusing the DiT in {folder} (best held-out loss {report['held_out_loss_best']:.4f})")
+        log(f"reusing the DiT in {folder} (best held-out loss {report['held_out_loss_best']:.4f})")
         return Flux2Transformer2DModel.from_pretrained(folder / "transformer").eval(), report
     folder.mkdir(parents=True, exist_ok=True)
     with torch.no_grad():
@@ -220,7 +224,7 @@ def _dit_stage(cfg: PocketConfig, frames: PocketFrames, vae, text_enc, folder: P
     transformer = make_transformer(cfg.t2i, in_channels=image_enc.out_channels, text_dim=text_enc.embed_dim)
     backbone = Flux2Backbone(transformer, state_dim=None)
     n_params = sum(p.numel() for p in transformer.parameters())
-    log(f"[pocket] training the DiT ({n_params / 1e6:.2f} M parameters) on {len(latents)} latents "
+    log(f"training the DiT ({n_params / 1e6:.2f} M parameters) on {len(latents)} latents "
         f"{tuple(latents.shape[1:])}, {len(frames.instructions)} captions, budget {cfg.t2i.minutes:g} min")
     report = train_t2i(backbone, latents, frames.task_index, text, mask, held_idx, cfg.t2i, progress=progress)
     report["parameters"] = n_params
@@ -228,7 +232,7 @@ def _dit_stage(cfg: PocketConfig, frames: PocketFrames, vae, text_enc, folder: P
                                                   folder / "samples.png", cfg.t2i.sample_steps)
     backbone.transformer.save_pretrained(folder / "transformer")
     _write_json(report_path, report)
-    log(f"[pocket] DiT: held-out flow loss {report['held_out_loss_initial']:.4f} -> {report['held_out_loss_best']:.4f} "
+    log(f"DiT: held-out flow loss {report['held_out_loss_initial']:.4f} -> {report['held_out_loss_best']:.4f} "
         f"(best at step {report['best_step']} of {report['steps']}, {report['seconds']:.0f} s)")
     _warn_if_cut_short("DiT", report["steps"], cfg.t2i, "--dit-minutes", log)
     return transformer, report
@@ -264,8 +268,12 @@ def save_stack(folder: Path, vae, transformer, text_enc, meta: dict, pngs: dict[
         shutil.rmtree(old)
 
 
+def _log_line(line: str) -> None:
+    (_log.warning if line.startswith("warning: ") else _log.info)(line)
+
+
 def build_pocket(cfg: PocketConfig, cache: str | os.PathLike, *, out: str | os.PathLike | None = None,
-                 workers: int = 2, progress: bool = True, log=print) -> Path:
+                 workers: int = 2, progress: bool = True, log: Callable[[str], None] | None = None) -> Path:
     """Build (or reuse) the pocket stack of ``cfg``; returns the pipeline folder.
 
     Args:
@@ -274,8 +282,12 @@ def build_pocket(cfg: PocketConfig, cache: str | os.PathLike, *, out: str | os.P
         out: where to write the stack. Defaults to :func:`default_stack_dir`.
         workers: simulator processes for rendering.
         progress: tqdm bars.
-        log: where progress lines go.
+        log: where progress lines go (default: this module's logger, shown on stdout with a
+            ``[pocket]`` prefix when the program configured no logging: :func:`nowwam.progress.shown`).
     """
+    if log is None:
+        with shown(_log, fmt="[pocket] %(message)s"):
+            return build_pocket(cfg, cache, out=out, workers=workers, progress=progress, log=_log_line)
     t0 = time.perf_counter()
     root = Path(cache) / "pocket"
     out = Path(out) if out is not None else default_stack_dir(cache)
@@ -283,15 +295,15 @@ def build_pocket(cfg: PocketConfig, cache: str | os.PathLike, *, out: str | os.P
     fingerprint = _hash(ids)
     meta = read_pocket_meta(out)
     if meta is not None and meta.get("fingerprint") == fingerprint:
-        log(f"[pocket] stack in {out} is up to date (fingerprint {fingerprint})")
+        log(f"stack in {out} is up to date (fingerprint {fingerprint})")
         return out
-    log(f"[pocket] rendering pretraining frames ({len(cfg.render.suites)} suites, {cfg.render.episodes_per_task} "
+    log(f"rendering pretraining frames ({len(cfg.render.suites)} suites, {cfg.render.episodes_per_task} "
         f"init states x {cfg.render.frames_per_episode} frames per task, {workers} workers)")
     t = time.perf_counter()
     frames_dir = render_frames(cfg.render, root, workers=workers, progress=progress)
     frames = load_frames(frames_dir)
     render_s = time.perf_counter() - t
-    log(f"[pocket] {len(frames)} two-camera frames of {len(frames.instructions)} tasks in {frames_dir} "
+    log(f"{len(frames)} two-camera frames of {len(frames.instructions)} tasks in {frames_dir} "
         f"({render_s:.0f} s)")
     vae_dir, dit_dir = root / f"vae_{ids['vae']}", root / f"dit_{ids['dit']}"
     vae, vae_report = _vae_stage(cfg, frames, vae_dir, log, progress)
@@ -313,5 +325,5 @@ def build_pocket(cfg: PocketConfig, cache: str | os.PathLike, *, out: str | os.P
     }
     save_stack(out, vae, transformer, text_enc, meta,
                {"reconstructions.png": vae_dir / "reconstructions.png", "samples.png": dit_dir / "samples.png"})
-    log(f"[pocket] stack written to {out} ({time.perf_counter() - t0:.0f} s this run)")
+    log(f"stack written to {out} ({time.perf_counter() - t0:.0f} s this run)")
     return out

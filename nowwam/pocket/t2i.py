@@ -6,7 +6,9 @@ tutorial's size overrides), and is trained through
 :class:`~nowwam.modules.backbones.Flux2Backbone` -- the wrapper NowWAM fine-tunes
 it with, so text padding is masked the same way in pretraining and in
 fine-tuning. Targets follow the backbone's convention: ``x_s = (1 - s) z + s e``
-and the velocity ``e - z``.
+and the velocity ``e - z``; the flow maths is :mod:`nowwam.modules.flow`'s.
+
+Tutorial infrastructure, not part of the library API (see :mod:`nowwam.pocket`).
 """
 from __future__ import annotations
 
@@ -19,6 +21,7 @@ from diffusers import Flux2Transformer2DModel
 from torch import Tensor
 
 from nowwam.modules.backbones.flux2 import TINY_FLUX2_CONFIG, Flux2Backbone
+from nowwam.modules.flow import euler_sigmas, euler_step, interpolate, logit_normal_sigma, velocity_target
 from nowwam.pocket.budget import Budget, cosine_to_tenth
 
 __all__ = ["T2IConfig", "make_transformer", "flow_loss", "train_t2i", "sample_latents"]
@@ -87,15 +90,12 @@ def make_transformer(cfg: T2IConfig, *, in_channels: int, text_dim: int) -> Flux
 
 def flow_loss(backbone: Flux2Backbone, z: Tensor, text: Tensor, mask: Tensor, sigma: Tensor, noise: Tensor) -> Tensor:
     """Rectified-flow MSE between predicted and true velocity ``noise - z`` at noise level ``sigma``."""
-    s = sigma.view(-1, 1, 1, 1)
-    x = (1 - s) * z + s * noise
-    velocity = backbone(x, text, mask, sigma).velocity
-    return F.mse_loss(velocity, noise - z)
+    velocity = backbone(interpolate(z, noise, sigma), text, mask, sigma).velocity
+    return F.mse_loss(velocity, velocity_target(z, noise))
 
 
 def _sigmas(n: int, g: torch.Generator) -> Tensor:
-    # logit-normal noise levels (SD3 / FLUX): most weight on the middle of the path
-    return torch.sigmoid(torch.randn(n, generator=g))
+    return logit_normal_sigma(n, generator=g)
 
 
 @torch.no_grad()
@@ -200,8 +200,7 @@ def sample_latents(backbone: Flux2Backbone, text: Tensor, mask: Tensor, shape: t
         latents ``[B, C, h, w]`` (decode them with the pocket VAE).
     """
     x = torch.randn((text.shape[0], *shape), generator=generator)
-    levels = torch.linspace(1.0, 0.0, steps + 1)
+    levels = euler_sigmas(steps)
     for s, s_next in zip(levels[:-1], levels[1:]):
-        v = backbone(x, text, mask, s.expand(len(x))).velocity
-        x = x + (s_next - s) * v
+        x = euler_step(x, backbone(x, text, mask, s.expand(len(x))).velocity, s, s_next)
     return x

@@ -29,3 +29,25 @@ def test_bad_config_is_refused(bad):
     with pytest.raises(ValueError, match="T2IConfig"):
         T2IConfig(**bad)
 
+
+
+def test_the_pocket_trainer_uses_the_library_flow_maths():
+    # one flow-maths module: the pocket's loss and sampler are nowwam.modules.flow's trajectory and Euler steps
+    from types import SimpleNamespace
+
+    from nowwam.modules.flow import interpolate, velocity_target
+    from nowwam.pocket.t2i import flow_loss
+
+    class Constant:
+        def __call__(self, x, text, mask, sigma):
+            return SimpleNamespace(velocity=torch.full_like(x, 0.5))
+
+    g = torch.Generator().manual_seed(0)
+    z, noise, sigma = torch.randn(3, 2, 1, 1, generator=g), torch.randn(3, 2, 1, 1, generator=g), torch.rand(3, generator=g)
+    want = torch.nn.functional.mse_loss(torch.full_like(z, 0.5), velocity_target(z, noise))
+    assert torch.equal(flow_loss(Constant(), z, None, None, sigma, noise), want)
+    assert torch.equal(interpolate(z, noise, sigma), (1 - sigma.view(-1, 1, 1, 1)) * z + sigma.view(-1, 1, 1, 1) * noise)
+    # Euler from sigma 1 to 0 with a constant velocity v ends at x1 - v
+    x1 = torch.randn((2, 2, 1, 1), generator=torch.Generator().manual_seed(1))
+    out = sample_latents(Constant(), torch.zeros(2, 1, 1), None, (2, 1, 1), steps=3, generator=torch.Generator().manual_seed(1))
+    assert torch.allclose(out, x1 - 0.5)

@@ -28,6 +28,7 @@ from __future__ import annotations
 
 import collections
 import io
+import logging
 import os
 import select
 import subprocess
@@ -41,6 +42,7 @@ from typing import Any
 import numpy as np
 
 from nowwam.envs.bridge._wire import ProtocolError, encode_message, read_message
+from nowwam.progress import show_if_unhandled
 
 __all__ = [
     "WORKER_SCRIPT",
@@ -51,6 +53,9 @@ __all__ = [
     "WorkerCrashed",
     "WorkerTimeout",
 ]
+
+#: the worker's stderr lines, when echoed (``echo_stderr=True``)
+_worker_log = logging.getLogger("nowwam.envs.bridge.worker")
 
 #: The standalone worker script run by the other interpreter.
 WORKER_SCRIPT = Path(__file__).with_name("worker.py")
@@ -96,7 +101,7 @@ class _StderrTail:
             line = raw.decode("utf-8", "replace").rstrip("\n")
             self.lines.append(line)
             if self.echo:
-                print(f"[bridge worker] {line}", file=sys.stderr)
+                _worker_log.info(line)
         stream.close()
 
     def text(self, wait: float = 0.5) -> str:
@@ -138,7 +143,8 @@ class BridgeProcess:
         start_timeout: seconds the start (imports + factory) may take.
         env: extra environment variables of the worker.
         cwd: the worker's working directory.
-        echo_stderr: print the worker's stderr lines here as they come.
+        echo_stderr: log the worker's stderr lines as they come (logger
+            ``nowwam.envs.bridge.worker``, INFO; shown on stderr when the program configured no logging).
 
     Examples:
         >>> import sys, tempfile, textwrap
@@ -188,6 +194,8 @@ class BridgeProcess:
         except (FileNotFoundError, PermissionError, NotADirectoryError, OSError) as err:
             raise InterpreterError(f"cannot start the worker interpreter {self.python!r}: {err}. "
                                    "Point it at the python of the simulator's virtual environment.") from None
+        if echo_stderr:
+            show_if_unhandled(_worker_log, sys.stderr)
         self._stderr = _StderrTail(self._proc.stderr, echo=echo_stderr)
         os.set_blocking(self._proc.stdin.fileno(), False)  # see _write
         self._finalizer = weakref.finalize(self, _shutdown, self._proc, self._proc.stdin, 5.0)

@@ -17,6 +17,7 @@ from __future__ import annotations
 import argparse
 import fcntl
 import json
+import logging
 import os
 import shutil
 import subprocess
@@ -37,8 +38,12 @@ def _default_dir() -> Path:
     return Path(env).expanduser() if env else Path.home() / ".cache" / "nowwam" / "robocasa-venv"
 
 
+# a fixed name: this file also runs by path (scripts/build_robocasa_env.sh), where __name__ is "__main__"
+_log = logging.getLogger("nowwam.envs.robocasa.venv")
+
+
 def _say(text: str) -> None:
-    print(f"[robocasa venv] {text}", file=sys.stderr, flush=True)
+    _log.info(text)
 
 
 def _ready(folder: Path, stand_in: bool) -> bool:
@@ -111,6 +116,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--no-stand-in-assets", action="store_true", help="do not write stand-in assets")
     parser.add_argument("--force", action="store_true", help="delete and rebuild")
     args = parser.parse_args(argv)
+    logging.basicConfig(level=logging.INFO, format="[robocasa venv] %(message)s", stream=sys.stderr)
     try:
         python = build_robocasa_venv(args.dir, stand_in_assets=not args.no_stand_in_assets, force=args.force)
     except RuntimeError as err:
