@@ -1,5 +1,9 @@
 """Scripted LIBERO demonstrations written in the LeRobot v2.x layout.
 
+**Tutorial infrastructure, not part of the library API**: the tutorials' data
+source when no recorded demonstrations are at hand. The library (``modules``,
+``objectives``, ``data``, ``envs``, ``training``, ``eval``) never imports it.
+
 :class:`PickPlaceExpert` solves "pick up X and place it in / on Y" tasks from
 privileged simulator state; :func:`generate_demos` (CLI:
 ``python -m nowwam.demos.generate``) keeps the successful episodes and writes

@@ -7,6 +7,11 @@ whole path works end to end -- simulator in its own interpreter, TorchRL env,
 LeRobot dataset on disk, normalisation, a NowWAM flow-head model trained a few
 steps, and that policy driven through the bridge by the evaluation harness.
 
+**Tutorial infrastructure, not part of the library API.** Its few-step
+training loop (:func:`train_smoke_policy`) is a third, minimal loop kept for
+this smoke path only; real training goes through
+:class:`nowwam.training.Trainer`. The library never imports this module.
+
     record_smoke_dataset(env, root)       # episodes of hold-pose + jitter, LeRobot layout
     batch = smoke_training_batch(root)    # frames + 16-step action chunks
     policy, model, losses = train_smoke_policy(batch, steps=3)

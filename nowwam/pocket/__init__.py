@@ -1,1 +1,8 @@
-"""Pocket-sized pretrained FLUX.2-shaped generative stack (VAE + text-to-image DiT), trained offline."""
+"""Pocket-sized pretrained FLUX.2-shaped generative stack (VAE + text-to-image DiT), trained offline.
+
+**Tutorial infrastructure, not part of the library API.** This package builds
+the small stand-in for FLUX.2-klein that the CPU tutorial fine-tunes
+(``tutorials/pretrain_pocket.py``); it has its own training loops and may
+change or go without notice. The library (``nowwam.modules``, ``objectives``,
+``data``, ``envs``, ``training``, ``eval``) never imports it.
+"""
