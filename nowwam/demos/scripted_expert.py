@@ -24,7 +24,7 @@ from __future__ import annotations
 
 import enum
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import numpy as np
 
@@ -159,7 +159,6 @@ class ExpertConfig:
     pos_tol: float = 0.01
     noise: float = 0.0
     seed: int | None = None
-    extra: dict = field(default_factory=dict)
 
 
 class PickPlaceExpert:

@@ -477,11 +477,10 @@ def _cpu_default() -> ExperimentConfig:
 
 
 def _libero_authors() -> ExperimentConfig:
-    # FACTS.md: klein-4B pruned to 5+10 blocks, expert width 1024, regression head,
-    # AdamW 1e-4 constant after 2,110 warm-up steps, 42,210 steps, batch 64, wd 0,
-    # clip 1.0, bf16, EMA 0.9999 every step.
-    # FACTS.md "Authors' recipe, detail by detail": every value below is one row of docs/recipe.md
-    # (nowwam/training/recipe.py holds the table and checks this preset against it).
+    # The NowWAM paper and its authors' public LIBERO config (github.com/xmz111/NowWAM): klein-4B pruned
+    # to 5+10 blocks, expert width 1024, regression head, AdamW 1e-4 constant after 2,110 warm-up steps,
+    # 42,210 steps, batch 64, wd 0, clip 1.0, bf16, EMA 0.9999 every step. Every value below is one row
+    # of docs/recipe.md (nowwam/training/recipe.py holds the table and checks this preset against it).
     return ExperimentConfig(
         model=ModelConfig(backbone="flux2", pretrained="black-forest-labs/FLUX.2-klein-base-4B", keep_double=5,
                           keep_single=10, expert_width=1024, head="regression", expert_style="mirrored",
@@ -496,12 +495,12 @@ def _libero_authors() -> ExperimentConfig:
     )
 
 
-#: the authors' RoboCasa state dims that are z-scored (FACTS.md); the others pass unchanged
+#: the authors' RoboCasa state dims that are z-scored (their public RoboCasa config); the others pass unchanged
 ROBOCASA_AUTHORS_STATE_DIMS = [0, 1, 2, 9, 10, 11]
 
 
 def _robocasa_authors() -> ExperimentConfig:
-    # FACTS.md "Authors' recipe" (RoboCasa GR1 config): backbone NOT pruned (klein-4B: 5 double + 20 single);
+    # The authors' public RoboCasa GR1 config (github.com/xmz111/NowWAM): backbone NOT pruned (klein-4B: 5 double + 20 single);
     # flow head, 4 Euler steps, shift 5, flow loss weighted by a bell-shaped function of t; z-score
     # normalisation (state only on dims 0, 1, 2, 9, 10, 11); all 16 steps of a chunk executed; one ego-view
     # camera at 224 x 224. Action / state layout: the authors' 47-dim action (2 x 9 wrist pose + 29 joints)
@@ -523,7 +522,7 @@ def _robocasa_authors() -> ExperimentConfig:
 def _zimage_authors() -> ExperimentConfig:
     cfg = _libero_authors()
     # pretrained=None on purpose: point model.pretrained at your local Z-Image-6B diffusers folder
-    # FACTS.md documents only the Z-Image expert's width (1280, 30 x 128 heads): the generic style;
+    # the paper documents only the Z-Image expert's width (1280, 30 x 128 heads): the generic style;
     # RoPE slots and the mirrored style are FLUX.2-only
     cfg.model = ModelConfig(backbone="zimage", pretrained=None, expert_width=1280)
     cfg.train.out_dir = "outputs/libero_zimage"

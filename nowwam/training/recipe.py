@@ -1,7 +1,8 @@
 """The authors' recipe, detail by detail: one table, the single source of ``docs/recipe.md``.
 
 Every :class:`RecipeRow` names a config field (``section.field``), the value
-the authors ran (FACTS.md, "Authors' recipe, detail by detail") and a short
+the authors ran (the NowWAM paper and their public training / evaluation code,
+github.com/xmz111/NowWAM) and a short
 description. ``docs/recipe.md`` is rendered from :data:`RECIPE` by
 ``python scripts/render_recipe.py``; a test checks that the file is up to
 date, that the ``libero_authors`` preset resolves to every row's authors'
@@ -89,7 +90,7 @@ POLICY_FIELDS: tuple[str, ...] = (
 
 #: free-text notes rendered under the table
 NOTES: tuple[str, ...] = (
-    "- **Z-Image flavour.** FACTS.md documents only the Z-Image expert's width (1280, 30 x 128 heads): "
+    "- **Z-Image flavour.** The paper documents only the Z-Image expert's width (1280, 30 x 128 heads): "
     "`--preset libero_zimage_authors` uses the generic expert at that width. The mirrored style, its backbone "
     "initialisation and the authors' RoPE slots are FLUX.2-only (a Z-Image backbone with them is refused).",
     "- **Augmentation primitives.** Plain torch (`nowwam/data/augment_ops.py`), not `torchvision.transforms.v2`: "
@@ -152,7 +153,9 @@ def render_markdown() -> str:
         "`--preset libero_authors` (tutorials/train_libero.py) resolves to the authors' column; a test",
         "(tests/training/test_recipe.py) checks that, the library defaults, and that this file is up to date.",
         "Each option is a config field, set on the command line as `section.field=value`.",
-        "Sources: `../shared/reference/FACTS.md`, section \"Authors' recipe, detail by detail\".",
+        "Sources: the NowWAM paper (*Beyond Future Prediction: Denoising as Generative Adaptation for Robot "
+        "Control*, https://xmz111.github.io/NowWAM) and the authors' public training and evaluation code "
+        "(https://github.com/xmz111/NowWAM).",
         "",
         "| # | item | authors' value | library default | `cpu_default` | option | notes |",
         "|---|---|---|---|---|---|---|",

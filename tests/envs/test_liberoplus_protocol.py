@@ -26,7 +26,7 @@ def test_counts_match_published_protocol(protocol):
     assert len(protocol) == 10030
     assert dict(counts["category"]) == EXPECTED_CATEGORY_COUNTS
     assert dict(counts["suite"]) == EXPECTED_SUITE_COUNTS
-    # the published numbers (FACTS.md), spelled out
+    # the published numbers (LIBERO-Plus, github.com/sylvestf/LIBERO-plus), spelled out
     assert [counts["category"][c] for c in CATEGORIES] == [1599, 1550, 1537, 1142, 1076, 1601, 1525]
     assert [counts["suite"][s] for s in LIBEROPLUS_SUITES] == [2402, 2518, 2591, 2519]
 

@@ -5,7 +5,7 @@ from torchrl.envs.transforms import Compose
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 
 from nowwam.modules import NowWAM
-from nowwam.objectives import CoefficientScheduler, NowWAMLoss, linear_schedule, masked_action_mse
+from nowwam.objectives import NowWAMLoss, masked_action_mse
 from tests.conftest import make_batch
 
 VARIANTS = {
@@ -125,16 +125,13 @@ def test_output_keys_weights_and_diagnostics():
     assert "loss_denoise" not in no_vis.keys()
 
 
-def test_lambda_is_schedulable():
+def test_lambda_is_a_buffer_the_loss_reads():
+    # the coefficients are buffers: set in place, they are what the loss uses and what a checkpoint carries
     loss = NowWAMLoss(NowWAM.tiny(chunk_size=4))
-    sched = CoefficientScheduler(loss, "lambda_vis", linear_schedule(0.0, 0.5, 2))
-    sched.step()
-    assert abs(float(loss.lambda_vis) - 0.25) < 1e-6
+    loss.lambda_vis.fill_(0.25)
     assert float(loss.state_dict()["lambda_vis"]) == 0.25
     out = loss(make_batch(loss.model))
     torch.testing.assert_close(out["loss_denoise"], 0.25 * out["denoise_mse"])
-    with pytest.raises(AttributeError, match="lambda_foo"):
-        CoefficientScheduler(loss, "lambda_foo", linear_schedule(0, 1, 1))
 
 
 def test_sigma_is_sampled_under_deterministic_exploration():

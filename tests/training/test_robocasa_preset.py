@@ -1,4 +1,4 @@
-"""The authors' RoboCasa preset: what FACTS.md lists, not LIBERO's details."""
+"""The authors' RoboCasa preset: their public RoboCasa config (github.com/xmz111/NowWAM), not LIBERO's details."""
 import pytest
 
 from nowwam.training.config import PRESETS, ConfigError, ExperimentConfig, apply_overrides

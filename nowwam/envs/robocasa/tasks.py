@@ -1,7 +1,9 @@
 """The RoboCasa GR1 tabletop protocol: 24 tasks x 50 episodes (seeds 0-49), 720 steps.
 
-Task names and ids follow ``../shared/reference/FACTS.md``; the gym id of a
-task is ``gr1_unified/<Task>_GR1ArmsAndWaistFourierHands_Env``.
+Task names and ids are the 24 public ID tasks of RoboCasa GR1 Tabletop that the
+NowWAM paper evaluates (Sec. 4.1; the task list of the authors' public code,
+github.com/xmz111/NowWAM); the gym id of a task is
+``gr1_unified/<Task>_GR1ArmsAndWaistFourierHands_Env``.
 """
 from __future__ import annotations
 
@@ -23,7 +25,7 @@ _NOVEL = {
     "Plate": ("Bowl", "Cardboardbox", "Pan", "Plate"),
     "Tray": ("Cardboardbox", "Plate", "Pot", "Tieredbasket", "Tieredshelf"),
 }
-#: the 24 tasks of the published protocol, in FACTS.md's order
+#: the 24 tasks of the published protocol, in the authors' order
 ROBOCASA_TASKS: tuple[str, ...] = (
     "PnPCupToDrawerClose", "PnPCanToDrawerClose", "PnPPotatoToMicrowaveClose", "PnPMilkToMicrowaveClose",
     "PnPBottleToCabinetClose", "PnPWineToCabinetClose",
