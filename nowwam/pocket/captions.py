@@ -9,10 +9,12 @@ from __future__ import annotations
 import contextlib
 import io
 
+from nowwam.envs.libero import LIBERO_SUITES
+
 __all__ = ["PRETRAIN_SUITES", "libero_instructions", "liberoplus_instructions", "all_instructions"]
 
-#: Suites the pocket stack pretrains on: the four evaluation suites and libero_90.
-PRETRAIN_SUITES = ("libero_spatial", "libero_object", "libero_goal", "libero_10", "libero_90")
+#: Suites the pocket stack pretrains on: every LIBERO suite (the four evaluation suites and libero_90).
+PRETRAIN_SUITES = LIBERO_SUITES
 
 
 def _benchmarks():

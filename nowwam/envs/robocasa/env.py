@@ -77,7 +77,7 @@ class RoboCasaGR1Env(EnvBase):
         timeout: seconds one reset / step may take before the worker is killed.
         build_timeout: seconds the worker may take to import RoboCasa and build the task.
         device: output device.
-        echo_stderr: print the simulator's log lines here.
+        echo_stderr: log the simulator's stderr lines (see :class:`~nowwam.envs.bridge.BridgeProcess`).
 
     Attributes:
         stand_in_assets (bool): the task was built from stand-in assets.
