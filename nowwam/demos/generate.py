@@ -383,8 +383,8 @@ def generate_demos(
         for task_id in task_ids:
             spec = task_spec(suite, task_id)
             task = LiberoTask(spec, max_steps=max_steps, settle_steps=settle_steps, fast_render=fast_render)
-            entry = {"suite": suite, "task_id": int(task_id), "instruction": spec.instruction, "attempts": 0, "successes": 0,
-                     "episode_indices": [], "init_states": [], "steps_per_episode": [],
+            entry = {"suite": suite, "task_id": int(task_id), "instruction": spec.instruction, "attempts": 0,
+                     "successes": 0, "episode_indices": [], "init_states": [], "steps_per_episode": [],
                      "settings": settings}
             t0 = time.time()
             try:
@@ -394,9 +394,10 @@ def generate_demos(
                     init = init_states[attempt] if init_states is not None else init_offset + attempt
                     cfg = ExpertConfig(noise=noise, seed=seed + 1000 * int(task_id) + init)
                     entry["attempts"] += 1
-                    res = run_episode(task, init, expert_config=cfg, record=True, image_size=image_size, frame_stride=frame_stride)
-                    _log.info("[%s %s] init %s: %s in %s steps (%s)", suite, task_id, init, "ok" if res.success else "FAIL",
-                              res.steps, res.log[-1] if res.log else "")
+                    res = run_episode(task, init, expert_config=cfg, record=True, image_size=image_size,
+                                      frame_stride=frame_stride)
+                    _log.info("[%s %s] init %s: %s in %s steps (%s)", suite, task_id, init,
+                              "ok" if res.success else "FAIL", res.steps, res.log[-1] if res.log else "")
                     if res.success:
                         ep = writer.add_episode(res.frames, task=spec.instruction)
                         entry["successes"] += 1
@@ -406,7 +407,8 @@ def generate_demos(
             finally:
                 task.close()
             entry["seconds"] = round(time.time() - t0, 1)
-            report.tasks = [t for t in report.tasks if not (t["suite"] == suite and t["task_id"] == int(task_id) and mode != "append")]
+            report.tasks = [t for t in report.tasks
+                            if not (t["suite"] == suite and t["task_id"] == int(task_id) and mode != "append")]
             report.tasks.append(entry)
             out.mkdir(parents=True, exist_ok=True)
             report_path.write_text(json.dumps({"tasks": report.tasks}, indent=1))
