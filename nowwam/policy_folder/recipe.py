@@ -76,11 +76,21 @@ def check_recipe(stored: Mapping[str, Any], requested: Mapping[str, Any] | None,
         ...
         nowwam.policy_folder.recipe.RecipeMismatchError: the policy bundle was trained with data.image_size=224 but 64 was requested; drop the option to use the trained value
     """
+    # a value stored under an option's old name (a folder of an older version) is the same value
     diffs = [f"{k}={stored[k]!r} but {v!r} was requested" for k, v in (requested or {}).items()
-             if v is not None and k in stored and _norm(stored[k]) != _norm(v)]
+             if v is not None and k in stored and _norm(_current_name(k, stored[k])) != _norm(_current_name(k, v))]
     if diffs:
         raise RecipeMismatchError(f"the {where} was trained with " + "; ".join(diffs)
                                   + "; drop the option to use the trained value")
+
+
+def _current_name(field: str, value: Any) -> Any:
+    """``value`` under its current name when it is a renamed option's old name (quiet: no warning)."""
+    from nowwam.data.normalize import RENAMED_NORMALIZERS
+    from nowwam.modules.backbones.flux2 import RENAMED_ROPE_SLOTS
+
+    renamed = {"data.normalizer": RENAMED_NORMALIZERS, "model.rope_slots": RENAMED_ROPE_SLOTS}.get(field, {})
+    return renamed.get(value, value) if isinstance(value, str) else value
 
 
 def _norm(v: Any) -> Any:

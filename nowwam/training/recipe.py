@@ -1,7 +1,8 @@
 """The authors' recipe, detail by detail: one table, the single source of ``docs/recipe.md``.
 
 Every :class:`RecipeRow` names a config field (``section.field``), the value
-the authors ran (FACTS.md, "Authors' recipe, detail by detail") and a short
+the authors ran (the NowWAM paper and their public training / evaluation code,
+github.com/xmz111/NowWAM) and a short
 description. ``docs/recipe.md`` is rendered from :data:`RECIPE` by
 ``python scripts/render_recipe.py``; a test checks that the file is up to
 date, that the ``libero_authors`` preset resolves to every row's authors'
@@ -56,7 +57,7 @@ RECIPE: tuple[RecipeRow, ...] = (
     RecipeRow("2 expert", "Action-expert width", "model.expert_width", 1024, "Z-Image flavour: 1280"),
     RecipeRow("2 expert", "Backbone double blocks kept", "model.keep_double", 5, "klein-4B has 5"),
     RecipeRow("2 expert", "Backbone single blocks kept", "model.keep_single", 10, "klein-4B has 20"),
-    RecipeRow("3 positions & prompt", "RoPE slots (FLUX.2)", "model.rope_slots", "authors",
+    RecipeRow("3 positions & prompt", "RoPE slots (FLUX.2)", "model.rope_slots", "edit_reference",
               "current image at T=10; action token k at (T=2, H=k, W=0, L=0)"),
     RecipeRow("3 positions & prompt", "Qwen chat template", "data.chat_template", True,
               "one user message, generation prompt, thinking off; CLI --chat-template / --no-chat-template"),
@@ -67,12 +68,12 @@ RECIPE: tuple[RecipeRow, ...] = (
     RecipeRow("4 optimiser & normalisation", "Learning rate (constant after warm-up)", "optim.lr", 1e-4, ""),
     RecipeRow("4 optimiser & normalisation", "Weight decay", "optim.weight_decay", 0.0, ""),
     RecipeRow("4 optimiser & normalisation", "EMA decay (every step)", "optim.ema_decay", 0.9999, ""),
-    RecipeRow("4 optimiser & normalisation", "Normaliser rules", "data.normalizer", "authors",
+    RecipeRow("4 optimiser & normalisation", "Normaliser rules", "data.normalizer", "minmax_clamped",
               "min/max to [-1, 1], clamp [-5, 5], range < 1e-4 -> x - min"),
     RecipeRow("4 optimiser & normalisation", "Steps", "train.steps", 42210, ""),
     RecipeRow("4 optimiser & normalisation", "Global batch", "train.batch_size", 64, ""),
-    RecipeRow("5 evaluation", "Evaluation protocol", "eval.protocol", "authors",
-              "authors: 30 settle, 400 steps (700 libero_10); standard: 10 settle, 220/280/300/520"),
+    RecipeRow("5 evaluation", "Evaluation protocol", "eval.protocol", "long",
+              "long: 30 settle, 400 steps (700 libero_10); standard: 10 settle, 220/280/300/520"),
     RecipeRow("5 evaluation", "LIBERO-Plus task string", "eval.liberoplus_task_string", "verbatim",
               "verbatim = file-name suffix kept, as the authors passed it; recorded in the report"),
     RecipeRow("5 evaluation", "Actions executed per 16-step chunk", "eval.chunk_execute", 12, ""),
@@ -83,7 +84,7 @@ RECIPE: tuple[RecipeRow, ...] = (
 
 #: free-text notes rendered under the table
 NOTES: tuple[str, ...] = (
-    "- **Z-Image flavour.** FACTS.md documents only the Z-Image expert's width (1280, 30 x 128 heads): "
+    "- **Z-Image flavour.** The paper documents only the Z-Image expert's width (1280, 30 x 128 heads): "
     "`--preset libero_zimage_authors` uses the generic expert at that width. The mirrored style, its backbone "
     "initialisation and the authors' RoPE slots are FLUX.2-only (a Z-Image backbone with them is refused).",
     "- **Augmentation primitives.** Plain torch (`nowwam/data/augment_ops.py`), not `torchvision.transforms.v2`: "
@@ -120,7 +121,9 @@ def render_markdown() -> str:
         "`--preset libero_authors` (tutorials/train_libero.py) resolves to the authors' column; a test",
         "(tests/training/test_recipe.py) checks that, the library defaults, and that this file is up to date.",
         "Each option is a config field, set on the command line as `section.field=value`.",
-        "Sources: `../shared/reference/FACTS.md`, section \"Authors' recipe, detail by detail\".",
+        "Sources: the NowWAM paper (*Beyond Future Prediction: Denoising as Generative Adaptation for Robot "
+        "Control*, https://xmz111.github.io/NowWAM) and the authors' public training and evaluation code "
+        "(https://github.com/xmz111/NowWAM).",
         "",
         "| # | item | authors' value | library default | `cpu_default` | option | notes |",
         "|---|---|---|---|---|---|---|",
