@@ -31,6 +31,7 @@ from nowwam.eval.protocol import protocol_env_options
 from nowwam.eval.runner import evaluate
 from nowwam.eval.table import save_report
 from nowwam.eval.tasks import liberoplus_eval_tasks
+from nowwam.safe_write import atomic_write
 from nowwam.training.bundle import load_policy_bundle
 
 
@@ -80,7 +81,7 @@ def main() -> int:
     report = {"protocol": protocol, "settle_steps": options["settle_steps"], "max_steps": options["max_steps"],
               "task_string": task_string, "render_reflections": reflections, "image_size": image_size}
     out.mkdir(parents=True, exist_ok=True)
-    (out / "liberoplus_protocol.json").write_text(json.dumps(report, indent=2))
+    atomic_write(out / "liberoplus_protocol.json", json.dumps(report, indent=2))  # never through a planted link
     print(f"[eval] protocol {report}")
     policy_fn = functools.partial(_policy, str(args.run))  # picklable: each worker rebuilds the policy
     records = evaluate(

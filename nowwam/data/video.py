@@ -9,15 +9,24 @@ one spot:
 * ``"libx264rgb"`` with ``qp=0``: *lossless* RGB H.264 (decodes bit-exactly);
   larger files, used by the tests and for small scripted datasets.
 * ``"libx264"`` (yuv420p, CRF 18) and ``"libsvtav1"`` (yuv420p, CRF 30, LeRobot's
-  own default): lossy; need even width and height.
+  own default): lossy; need even width and height. ``libx264`` is what every
+  browser plays, so episode and attention videos use it
+  (:func:`nowwam.eval.video.save_video`).
+
+A file is encoded in memory (no larger than the frames it is given) and then
+written with :func:`nowwam.safe_write.atomic_write`: a crash never leaves half
+an MP4, and a symlink planted at the target's name is never written through.
 """
 from __future__ import annotations
 
+import io
 import os
 from fractions import Fraction
 from pathlib import Path
 
 import numpy as np
+
+from nowwam.safe_write import atomic_write
 
 __all__ = ["VIDEO_CODECS", "encode_video", "decode_video", "decode_video_at"]
 
@@ -58,8 +67,8 @@ def encode_video(frames: np.ndarray, path: str | os.PathLike, fps: float, codec:
     if pix_fmt == "yuv420p" and (h % 2 or w % 2):
         raise ValueError(f"encode_video: codec {codec!r} (yuv420p) needs even height and width, got {h}x{w} for {path}.")
     av = _av()
-    Path(path).parent.mkdir(parents=True, exist_ok=True)
-    with av.open(str(path), mode="w") as container:
+    buffer = io.BytesIO()
+    with av.open(buffer, mode="w", format="mp4") as container:
         stream = container.add_stream(codec, rate=Fraction(fps).limit_denominator(1000))
         stream.width, stream.height, stream.pix_fmt = w, h, pix_fmt
         stream.options = {**default_opts, **(options or {})}
@@ -69,6 +78,7 @@ def encode_video(frames: np.ndarray, path: str | os.PathLike, fps: float, codec:
                 container.mux(packet)
         for packet in stream.encode():
             container.mux(packet)
+    atomic_write(path, buffer.getvalue())
 
 
 def decode_video(path: str | os.PathLike) -> np.ndarray:

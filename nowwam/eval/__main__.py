@@ -34,6 +34,7 @@ from nowwam.eval.tasks import (
     make_task_env,
     robocasa_tasks,
 )
+from nowwam.safe_write import UnsafePathError
 
 __all__ = ["build_parser", "main", "merge_main"]
 
@@ -206,6 +207,9 @@ def main(argv: list[str] | None = None) -> int:
     except WorkerStartupError as err:
         print(f"error: {err}", file=sys.stderr)
         return 3
+    except UnsafePathError as err:
+        print(f"error: {err}", file=sys.stderr)
+        return 2
     table_dir = args.table_dir or Path(args.results).parent
     name = "success_table" if args.shard is None else f"success_table.shard-{args.shard[0]}-of-{args.shard[1]}"
     save_report(records, table_dir, name=name)

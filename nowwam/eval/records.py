@@ -17,6 +17,8 @@ from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
+from nowwam.safe_write import UnsafePathError, open_append
+
 __all__ = ["EpisodeLog", "latest_per_key", "read_records"]
 
 REQUIRED_FIELDS = ("key", "suite", "task", "category", "seed", "success", "steps", "time_s", "error")
@@ -88,13 +90,20 @@ class EpisodeLog:
 
     def __init__(self, path: str | os.PathLike):
         self.path = Path(path)
+        if self.path.is_symlink():
+            # a results folder someone sent you: appending (or truncating a partial tail) through a
+            # planted link would write a file of yours elsewhere
+            raise UnsafePathError(f"refusing the results file {self.path}: it is a symlink (to {self.path.resolve()}); "
+                                  "pass the real file, or another --results name")
         self.path.parent.mkdir(parents=True, exist_ok=True)
         self._drop_partial_tail()
 
     def _drop_partial_tail(self) -> None:
-        if not self.path.exists():
+        try:
+            fd = os.open(self.path, os.O_RDWR | getattr(os, "O_NOFOLLOW", 0))
+        except FileNotFoundError:
             return
-        with open(self.path, "rb+") as stream:
+        with os.fdopen(fd, "rb+") as stream:
             data = stream.read()
             if data and not data.endswith(b"\n"):
                 # a write interrupted by a kill: drop it so the next append starts a fresh line
@@ -118,11 +127,10 @@ class EpisodeLog:
         if missing:
             raise KeyError(f"episode record lacks fields {missing}: {record}")
         line = (json.dumps(record, sort_keys=True, default=str) + "\n").encode()
-        fd = os.open(self.path, os.O_WRONLY | os.O_APPEND | os.O_CREAT, 0o644)
-        try:
+        # O_APPEND | O_NOFOLLOW, and one os.write per line: a kill leaves at most a partial last line
+        with open_append(self.path) as stream:
+            fd = stream.fileno()
             written = os.write(fd, line)
             if written != len(line):
                 raise OSError(f"short write to {self.path} ({written}/{len(line)} bytes)")
             os.fsync(fd)
-        finally:
-            os.close(fd)

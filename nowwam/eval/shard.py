@@ -22,6 +22,7 @@ from typing import Any
 
 from nowwam.eval.records import read_records
 from nowwam.eval.setup import setup_changes
+from nowwam.safe_write import atomic_write
 
 __all__ = [
     "IncompleteEvaluationError",
@@ -87,15 +88,6 @@ def shard_manifest_path(results: str | os.PathLike, shard: int, num_shards: int)
     return shard_results_path(results, shard, num_shards).with_suffix(".manifest.json")
 
 
-def _atomic_write(path: Path, text: str) -> None:
-    tmp = path.with_name(path.name + ".tmp")
-    with open(tmp, "w", encoding="utf-8") as stream:
-        stream.write(text)
-        stream.flush()
-        os.fsync(stream.fileno())
-    os.replace(tmp, path)
-
-
 def write_shard_manifest(results: str | os.PathLike, protocol_keys: Sequence[str], shard: int, num_shards: int) -> Path:
     """Write (or check, when resuming) the manifest of one shard; returns its path.
 
@@ -117,7 +109,7 @@ def write_shard_manifest(results: str | os.PathLike, protocol_keys: Sequence[str
             )
         return path
     path.parent.mkdir(parents=True, exist_ok=True)
-    _atomic_write(path, json.dumps(manifest) + "\n")
+    atomic_write(path, json.dumps(manifest) + "\n")
     return path
 
 
@@ -188,5 +180,5 @@ def merge_shards(results: str | os.PathLike, *, overwrite: bool = False) -> list
     if results.exists() and not overwrite:
         raise IncompleteEvaluationError(f"{results} exists; pass overwrite=True (--overwrite) to replace it with the merge")
     merged = [by_key[key] for key in protocol]
-    _atomic_write(results, "".join(json.dumps(r, sort_keys=True, default=str) + "\n" for r in merged))
+    atomic_write(results, "".join(json.dumps(r, sort_keys=True, default=str) + "\n" for r in merged))
     return merged

@@ -8,6 +8,8 @@ from collections.abc import Iterable, Sequence
 from pathlib import Path
 from typing import Any
 
+from nowwam.safe_write import atomic_write
+
 __all__ = ["CATEGORY_COLUMNS", "SUITE_ROWS", "format_table", "save_report", "save_table", "success_table"]
 
 #: (category label in records, column header) in the paper's order.
@@ -135,9 +137,10 @@ def save_table(records: Iterable[dict[str, Any]], out_dir: str | os.PathLike, *,
     head = "" if note is None else note + "\n"
     text = format_table(table)
     paths = {"txt": out_dir / f"{name}.txt", "md": out_dir / f"{name}.md", "json": out_dir / f"{name}.json"}
-    paths["txt"].write_text(head + text + "\n")
-    paths["md"].write_text(head + ("\n" if head else "") + format_table(table, markdown=True) + "\n")
-    paths["json"].write_text(json.dumps(table, indent=2, sort_keys=True) + "\n")
+    # atomic, and never through a link planted in a results folder someone sent you
+    atomic_write(paths["txt"], head + text + "\n")
+    atomic_write(paths["md"], head + ("\n" if head else "") + format_table(table, markdown=True) + "\n")
+    atomic_write(paths["json"], json.dumps(table, indent=2, sort_keys=True) + "\n")
     print(head + text)
     robocasa = [r for r in records if r.get("benchmark") == "robocasa"]
     if robocasa:
@@ -145,10 +148,10 @@ def save_table(records: Iterable[dict[str, Any]], out_dir: str | os.PathLike, *,
         task_text = format_task_table(by_task)
         for kind, body in (("txt", task_text), ("md", format_task_table(by_task, markdown=True))):
             paths[f"by_task_{kind}"] = out_dir / f"{name}.by_task.{kind}"
-            paths[f"by_task_{kind}"].write_text(head + ("\n" if head and kind == "md" else "") + body + "\n")
+            atomic_write(paths[f"by_task_{kind}"], head + ("\n" if head and kind == "md" else "") + body + "\n")
         paths["by_task_json"] = out_dir / f"{name}.by_task.json"
-        paths["by_task_json"].write_text(json.dumps({"stand_in_assets": note is not None, "tasks": by_task},
-                                                    indent=2, sort_keys=True) + "\n")
+        atomic_write(paths["by_task_json"], json.dumps({"stand_in_assets": note is not None, "tasks": by_task},
+                                                       indent=2, sort_keys=True) + "\n")
         print(task_text)
     return paths
 

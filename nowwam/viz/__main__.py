@@ -12,6 +12,7 @@ import argparse
 import sys
 from pathlib import Path
 
+from nowwam.safe_write import UnsafePathError
 from nowwam.viz.eval_plots import save_eval_plots
 from nowwam.viz.report import write_report
 from nowwam.viz.train_plots import plot_training
@@ -59,7 +60,7 @@ def main(argv: list[str] | None = None) -> int:
                 print(f"[viz] attention: {entry['strip']} ({entry['calls']} replanning steps)")
         else:
             print(f"[viz] report: {write_report(args.run_dir, args.out, max_videos=args.max_videos, records=args.records)}")
-    except (FileNotFoundError, ValueError) as err:
+    except (FileNotFoundError, ValueError, UnsafePathError) as err:
         print(f"error: {err}", file=sys.stderr)
         return 2
     return 0

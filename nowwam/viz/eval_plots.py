@@ -10,6 +10,7 @@
 """
 from __future__ import annotations
 
+import io
 import json
 import os
 from collections import defaultdict
@@ -18,6 +19,7 @@ from typing import Any, Sequence
 
 from nowwam.eval.records import read_records
 from nowwam.eval.table import _columns, _row_order, success_table
+from nowwam.safe_write import atomic_write
 
 __all__ = ["load_records", "perturbation_level", "plot_episode_lengths", "plot_success_table",
            "plot_success_vs_level", "save_eval_plots"]
@@ -179,11 +181,13 @@ def plot_episode_lengths(records: Sequence[dict[str, Any]], path: str | os.PathL
 
 
 def _save(fig, path) -> Path:
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=120)
-    _plt().close(fig)
-    return path
+    # rendered in memory, then written atomically: never through a link planted in the folder
+    buffer = io.BytesIO()
+    try:
+        fig.savefig(buffer, format="png", dpi=120)
+    finally:
+        _plt().close(fig)
+    return atomic_write(path, buffer.getvalue())
 
 
 def save_eval_plots(records: str | os.PathLike | Sequence[dict[str, Any]], out_dir: str | os.PathLike,

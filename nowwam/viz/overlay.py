@@ -1,12 +1,15 @@
 """Token-grid maps onto camera pixels: upsampling, heat-map overlays, strips and videos."""
 from __future__ import annotations
 
+import io
 import os
 from pathlib import Path
 from typing import Sequence
 
 import torch
 import torch.nn.functional as F
+
+from nowwam.safe_write import atomic_write
 
 __all__ = ["attention_video_frames", "overlay_map", "save_attention_strip", "save_attention_video", "to_uint8_frame",
            "upsample_map"]
@@ -109,11 +112,12 @@ def save_attention_strip(
     if title:
         fig.suptitle(title, fontsize=9)
     fig.tight_layout()
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return path
+    buffer = io.BytesIO()  # rendered in memory, written atomically, never through a planted link
+    try:
+        fig.savefig(buffer, format="png", dpi=110)
+    finally:
+        plt.close(fig)
+    return atomic_write(path, buffer.getvalue())
 
 
 def attention_video_frames(frames: torch.Tensor, rows: dict[str, torch.Tensor]) -> torch.Tensor:
@@ -126,11 +130,8 @@ def attention_video_frames(frames: torch.Tensor, rows: dict[str, torch.Tensor]) 
 
 def save_attention_video(frames: torch.Tensor, rows: dict[str, torch.Tensor], path: str | os.PathLike,
                          fps: int = 2) -> Path:
-    """Write :func:`attention_video_frames` as an MP4 (with ``imageio-ffmpeg``) or an animated GIF."""
+    """Write :func:`attention_video_frames` as an H.264 MP4 with the one video writer (:func:`nowwam.eval.video.save_video`)."""
     from nowwam.eval.video import save_video
 
-    video = attention_video_frames(frames, rows)
-    if video.shape[-2] % 2 or video.shape[-1] % 2:  # H.264 wants even sides
-        video = F.pad(video, (0, video.shape[-1] % 2, 0, video.shape[-2] % 2))
-    return save_video(video, path, fps=fps)
+    return save_video(attention_video_frames(frames, rows), path, fps=fps)
 

@@ -6,20 +6,32 @@ folder is the one ``tutorials/train_libero.py --out RUN`` leaves:
 ``config.json``, ``policy.json``, ``run_info.json``, ``logs/``,
 ``checkpoints/``, ``eval_records.jsonl``, ``videos/`` and ``attention/``;
 whatever is missing is reported as missing on the page.
+
+A run folder may come from someone else: only files that resolve inside it
+are read or embedded (a ``../../`` entry of ``attention.json`` or a symlinked
+image is named on the page and left out), and the page and its plots are
+written with :func:`nowwam.safe_write.atomic_write`, never through a planted
+link.
 """
 from __future__ import annotations
 
 import base64
 import html
 import json
+import logging
 import os
+import tempfile
 import time
 from pathlib import Path
 from typing import Any
 
+from nowwam.safe_write import UnsafePathError, atomic_write, is_inside, resolve_inside
+
 from nowwam.eval.table import _columns, _row_order, success_table
 
 __all__ = ["count_checkpoint_parameters", "write_report"]
+
+log = logging.getLogger(__name__)
 
 _MIME = {".png": "image/png", ".gif": "image/gif", ".jpg": "image/jpeg", ".mp4": "video/mp4", ".webm": "video/webm"}
 _STYLE = """
@@ -34,10 +46,24 @@ figcaption{font-size:.85em;color:#555}.media{min-width:420px;image-rendering:pix
 """
 
 
-def _embed(path: Path, caption: str = "", media: bool = False) -> str:
+def _refused(run: Path, path: Path) -> str | None:
+    """Why ``path`` may not be read into the page of ``run`` (it resolves outside it), or None."""
+    if is_inside(path, run):
+        return None
+    why = f"{path.relative_to(run) if path.is_relative_to(run) else path} resolves outside the run folder; not embedded"
+    log.warning("report of %s: %s (to %s)", run, why, path.resolve())
+    return why
+
+
+def _embed(run: Path, path: Path, caption: str = "", media: bool = False) -> str:
+    refused = _refused(run, path)
+    if refused:
+        return _missing(refused)
     mime = _MIME.get(path.suffix.lower())
     if mime is None:
-        raise ValueError(f"cannot embed {path}: unknown media type {path.suffix!r}")
+        return _missing(f"cannot embed {path.name}: unknown media type {path.suffix!r}")
+    if not path.is_file():
+        return _missing(f"missing {path.name}")
     data = base64.b64encode(path.read_bytes()).decode()
     if mime.startswith("video"):
         tag = f'<video class="media" controls loop muted src="data:{mime};base64,{data}"></video>'
@@ -57,8 +83,8 @@ def _kv(rows: dict[str, Any]) -> str:
     return f'<table class="kv">{body}</table>'
 
 
-def _read_json(path: Path) -> dict | None:
-    if not path.is_file():
+def _read_json(run: Path, path: Path) -> Any:
+    if not path.is_file() or _refused(run, path):
         return None
     try:
         return json.loads(path.read_text())
@@ -124,10 +150,11 @@ def write_report(run_dir: str | os.PathLike, path: str | os.PathLike | None = No
     run = Path(run_dir)
     if not run.is_dir():
         raise FileNotFoundError(f"run folder {run} does not exist")
-    plots = run / "plots"
-    config = _read_json(run / "config.json")
-    bundle = _read_json(run / "policy.json")
-    info = _read_json(run / "run_info.json")
+    out = run / "report.html" if path is None else Path(path)
+    plots = resolve_inside(run / "plots", run, "plots folder")  # a plots/ linked elsewhere would be written there
+    config = _read_json(run, run / "config.json")
+    bundle = _read_json(run, run / "policy.json")
+    info = _read_json(run, run / "run_info.json")
     parts = [f"<h1>NowWAM run report: {html.escape(run.resolve().name)}</h1>",
              f"<p>{html.escape(str(run.resolve()))} &mdash; written {time.strftime('%Y-%m-%d %H:%M:%S')}</p>"]
 
@@ -155,17 +182,23 @@ def write_report(run_dir: str | os.PathLike, path: str | os.PathLike | None = No
 
     parts.append('<h2 id="curves">Training curves</h2>')
     try:
-        parts.append(_embed(plot_training(run, plots / "training_curves.png"), "losses (raw, smoothed), learning rate, eval"))
+        with tempfile.TemporaryDirectory() as scratch:  # drawn aside, then moved in without following a link
+            drawn = plot_training(run, Path(scratch) / "training_curves.png")
+            curves = atomic_write(plots / "training_curves.png", drawn.read_bytes(), root=run)
+        parts.append(_embed(run, curves, "losses (raw, smoothed), learning rate, eval"))
     except FileNotFoundError as err:
         parts.append(_missing(str(err)))
 
     parts.append('<h2 id="success">Evaluation</h2>')
     records_path = Path(records) if records is not None else run / "eval_records.jsonl"
-    if records_path.is_file() or records is not None:
+    refused = None if records is not None else _refused(run, records_path)  # --records is the caller's own choice
+    if refused:
+        parts.append(_missing(refused))
+    elif records_path.is_file() or records is not None:
         recs = load_records(records_path)
         parts.append(f"<p>{len(recs)} episodes from {html.escape(records_path.name)}</p>")
         parts.append(_success_html(recs))
-        figures = [_embed(plot, name.replace("_", " ")) for name, plot in save_eval_plots(recs, plots).items()]
+        figures = [_embed(run, plot, name.replace("_", " ")) for name, plot in save_eval_plots(recs, plots).items()]
         parts.append(f'<div class="plots">{"".join(figures)}</div>')
     else:
         parts.append(_missing(f"no evaluation records ({records_path.name}) in the run folder"))
@@ -173,26 +206,28 @@ def write_report(run_dir: str | os.PathLike, path: str | os.PathLike | None = No
     parts.append('<h2 id="rollouts">Rollouts</h2>')
     videos = sorted(p for p in (run / "videos").glob("*") if p.suffix.lower() in _MIME)[:max_videos] \
         if (run / "videos").is_dir() else []
-    parts.append('<div class="plots">' + "".join(_embed(v, f"rollout {v.stem}", media=True) for v in videos) + "</div>")
+    parts.append('<div class="plots">' + "".join(_embed(run, v, f"rollout {v.stem}", media=True) for v in videos) + "</div>")
     if not videos:
         parts.append(_missing("no rollout videos in the run folder"))
 
     parts.append('<h2 id="attention">Attention over rollouts</h2>')
-    index = _read_json(run / "attention" / "attention.json") or []
+    index = _read_json(run, run / "attention" / "attention.json") or []
+    if not isinstance(index, list):
+        raise ValueError(f"{run / 'attention' / 'attention.json'} is not a list of episode entries")
     for entry in index[:max_videos]:
-        caption = f"{entry.get('instruction') or entry['name']}: {entry['calls']} replanning steps, grid {entry['grid']}"
-        parts.append(f"<h3>{html.escape(entry['name'])}</h3>")
+        if not isinstance(entry, dict):
+            raise ValueError(f"{run / 'attention' / 'attention.json'}: entry {entry!r} is not an object")
+        name = str(entry.get("name", "?"))
+        caption = f"{entry.get('instruction') or name}: {entry.get('calls')} replanning steps, grid {entry.get('grid')}"
+        parts.append(f"<h3>{html.escape(name)}</h3>")
         for key in ("strip", "video"):
-            file = run / "attention" / entry[key]
-            parts.append(_embed(file, f"{key}: {caption}", media=key == "video") if file.is_file()
-                         else _missing(f"missing {file.name}"))
+            # names read from a file of the folder: a "../../" entry or a link out of it is refused
+            file = run / "attention" / str(entry.get(key, ""))
+            parts.append(_embed(run, file, f"{key}: {caption}", media=key == "video"))
     if not index:
         parts.append(_missing("no attention maps in the run folder (attention/attention.json)"))
 
     page = f"<!DOCTYPE html><html><head><meta charset='utf-8'><title>NowWAM report {html.escape(run.name)}</title>" \
            f"<style>{_STYLE}</style></head><body>{''.join(parts)}</body></html>"
-    out = run / "report.html" if path is None else Path(path)
-    tmp = out.with_name(f".{out.name}.tmp")
-    tmp.write_text(page)
-    os.replace(tmp, out)  # a crash never leaves half a report
-    return out
+    # a crash never leaves half a report; a report.html planted as a link out of the run is refused
+    return atomic_write(out, page, root=run if path is None else None)

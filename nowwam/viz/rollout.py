@@ -22,6 +22,7 @@ from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 
 from nowwam.keys import IMAGE_KEY, INSTRUCTION_KEY, WRIST_IMAGE_KEY
+from nowwam.safe_write import atomic_write
 from nowwam.viz.attention import AttentionMaps, AttentionRecorder
 from nowwam.viz.overlay import save_attention_strip, save_attention_video, to_uint8_frame
 
@@ -130,7 +131,7 @@ class AttentionRolloutRecorder(TensorDictModuleBase):
             index.append({"name": name, "instruction": episode.instruction, "strip": strip.name, "video": video.name,
                           "calls": len(episode.maps), "steps": episode.steps, "grid": list(episode.maps[0].grid),
                           "expert_image_mass": [round(float(x), 4) for x in mass], "left_half_share": share})
-        (out_dir / "attention.json").write_text(json.dumps(index, indent=2))
+        atomic_write(out_dir / "attention.json", json.dumps(index, indent=2))
         return index
 
 
