@@ -34,6 +34,7 @@ from nowwam.eval.tasks import (
     make_task_env,
     robocasa_tasks,
 )
+from nowwam.folder_lock import FolderBusyError
 from nowwam.safe_write import UnsafePathError
 
 __all__ = ["build_parser", "main", "merge_main"]
@@ -207,7 +208,7 @@ def main(argv: list[str] | None = None) -> int:
     except WorkerStartupError as err:
         print(f"error: {err}", file=sys.stderr)
         return 3
-    except UnsafePathError as err:
+    except (UnsafePathError, FolderBusyError) as err:
         print(f"error: {err}", file=sys.stderr)
         return 2
     table_dir = args.table_dir or Path(args.results).parent
@@ -234,7 +235,7 @@ def merge_main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     try:
         records = merge_shards(args.results, overwrite=args.overwrite)
-    except IncompleteEvaluationError as err:
+    except (IncompleteEvaluationError, UnsafePathError, FolderBusyError) as err:
         print(f"error: {err}", file=sys.stderr)
         return 2
     print(f"merged {len(records)} episodes into {args.results}")

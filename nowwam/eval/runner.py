@@ -19,6 +19,9 @@
   (:class:`~nowwam.eval.setup.SetupMismatchError`) unless asked to re-run;
 * a progress bar with the episode count, successes, errors and ETA;
 * ``shard=(K, N)`` runs the K-th block of the task list (:mod:`nowwam.eval.shard`).
+* one evaluation at a time per results file: the run holds an exclusive
+  :class:`~nowwam.folder_lock.FolderLock` beside it, so a second process is
+  refused by name instead of mixing its records in.
 * render only what is read: the LIBERO / LIBERO-Plus envs render their
   cameras only at the replanning steps (every ``execute`` steps), unless a
   video is recorded or ``render_every_step=True`` (see
@@ -41,6 +44,7 @@ from nowwam.eval.setup import SetupMismatchError, changed_episodes, run_setup
 from nowwam.eval.shard import parse_shard, shard_results_path, shard_tasks, write_shard_manifest
 from nowwam.eval.tasks import EvalTask, make_task_env, reused_training_states
 from nowwam.eval.workers import WorkerStartupError, run_parallel
+from nowwam.folder_lock import FolderLock, lock_path_beside
 
 __all__ = ["EpisodeRunner", "WorkerStartupError", "chunked", "evaluate", "video_keys"]
 
@@ -149,6 +153,9 @@ def evaluate(
     Raises:
         SetupMismatchError: see above.
         WorkerStartupError: a worker could not start (the cause is in the message).
+        FolderBusyError: another live process evaluates into ``results`` (its pid is in the message);
+            the run holds ``.<results name>.lock`` beside it until it returns.
+        UnsafePathError: ``results`` is a symlink (a folder someone sent you).
     """
     if (policy is None) == (policy_fn is None):
         raise ValueError("pass exactly one of policy= (in-process) or policy_fn= (picklable factory)")
@@ -159,54 +166,59 @@ def evaluate(
     for task in tasks:
         unique.setdefault(task.key, task)
     tasks = list(unique.values())
-    if shard is not None:
-        k, n = parse_shard(shard)
-        write_shard_manifest(results, [t.key for t in tasks], k, n)
-        tasks, results = shard_tasks(tasks, k, n), shard_results_path(results, k, n)
-    if train_init_states:
-        reused = reused_training_states(tasks, train_init_states)
-        if reused:
-            shown = ", ".join(f"{name}: {states}" for name, states in sorted(reused.items()))
-            warnings.warn(f"{sum(map(len, reused.values()))} evaluation episode(s) start from init states the policy "
-                          f"was trained on ({shown}); their success measures recall, not generalisation",
-                          UserWarning, stacklevel=2)
-    this_setup = run_setup(env_options, chunk_size=chunk_size, execute=execute, extra=setup)
-    log = EpisodeLog(results)
-    recorded = log.records()
-    changed = changed_episodes(recorded, [t.key for t in tasks], this_setup)
-    if changed and not rerun_changed:
-        example = next(iter(changed.values()))
-        raise SetupMismatchError(
-            f"{results} holds {len(changed)} of these episodes run with another setup ({'; '.join(example)}). "
-            "Use another results file, or re-run them with rerun_changed=True (CLI: --rerun-changed); "
-            "the new records then supersede the old ones in tables."
-        )
-    done = {r["key"] for r in recorded if (not retry_errors or r.get("error") is None) and r["key"] not in changed}
-    todo = [task for task in tasks if task.key not in done]
-    runner_kwargs = dict(env_fn=env_fn, env_options=env_options, chunk_size=chunk_size, execute=execute, video_dir=video_dir,
-                         video_keys=None if video_dir is None or videos_per_task is None else video_keys(tasks, videos_per_task))
-    runner_kwargs["render_every_step"] = render_every_step
-    bar = _Progress(len(todo), len(tasks) - len(todo), progress, verbose)
+    log_path = results if shard is None else shard_results_path(results, *parse_shard(shard))
+    # one evaluation at a time on a results file (a shard's own file, so shards may run side by side):
+    # a second process is refused naming the holder; the lock of a killed run is taken over. Workers are
+    # spawned (they inherit no descriptor) and write nothing, so they never need it.
+    with FolderLock(lock_path_beside(log_path), f"results file {log_path}").acquire(wait=False):
+        if shard is not None:
+            k, n = parse_shard(shard)
+            write_shard_manifest(results, [t.key for t in tasks], k, n)
+            tasks, results = shard_tasks(tasks, k, n), shard_results_path(results, k, n)
+        if train_init_states:
+            reused = reused_training_states(tasks, train_init_states)
+            if reused:
+                shown = ", ".join(f"{name}: {states}" for name, states in sorted(reused.items()))
+                warnings.warn(f"{sum(map(len, reused.values()))} evaluation episode(s) start from init states the policy "
+                              f"was trained on ({shown}); their success measures recall, not generalisation",
+                              UserWarning, stacklevel=2)
+        this_setup = run_setup(env_options, chunk_size=chunk_size, execute=execute, extra=setup)
+        log = EpisodeLog(results)
+        recorded = log.records()
+        changed = changed_episodes(recorded, [t.key for t in tasks], this_setup)
+        if changed and not rerun_changed:
+            example = next(iter(changed.values()))
+            raise SetupMismatchError(
+                f"{results} holds {len(changed)} of these episodes run with another setup ({'; '.join(example)}). "
+                "Use another results file, or re-run them with rerun_changed=True (CLI: --rerun-changed); "
+                "the new records then supersede the old ones in tables."
+            )
+        done = {r["key"] for r in recorded if (not retry_errors or r.get("error") is None) and r["key"] not in changed}
+        todo = [task for task in tasks if task.key not in done]
+        runner_kwargs = dict(env_fn=env_fn, env_options=env_options, chunk_size=chunk_size, execute=execute, video_dir=video_dir,
+                             video_keys=None if video_dir is None or videos_per_task is None else video_keys(tasks, videos_per_task))
+        runner_kwargs["render_every_step"] = render_every_step
+        bar = _Progress(len(todo), len(tasks) - len(todo), progress, verbose)
 
-    def report(record):
-        record["setup"] = this_setup
-        log.append(record)
-        bar.update(record)
+        def report(record):
+            record["setup"] = this_setup
+            log.append(record)
+            bar.update(record)
 
-    try:
-        if num_workers == 0:
-            runner = EpisodeRunner(policy if policy is not None else policy_fn(), **runner_kwargs)
-            try:
-                for task in todo:
-                    report(runner.run(task))
-            finally:
-                runner.close()
-        else:
-            run_parallel(todo, policy_fn, runner_kwargs, num_workers, episode_timeout, report)
-    finally:
-        bar.close()
-    by_key = {r["key"]: r for r in log.records()}
-    return [by_key[t.key] for t in tasks if t.key in by_key]
+        try:
+            if num_workers == 0:
+                runner = EpisodeRunner(policy if policy is not None else policy_fn(), **runner_kwargs)
+                try:
+                    for task in todo:
+                        report(runner.run(task))
+                finally:
+                    runner.close()
+            else:
+                run_parallel(todo, policy_fn, runner_kwargs, num_workers, episode_timeout, report)
+        finally:
+            bar.close()
+        by_key = {r["key"]: r for r in log.records()}
+        return [by_key[t.key] for t in tasks if t.key in by_key]
 
 
 def video_keys(tasks: Iterable[EvalTask], per_task: int) -> set[str]:

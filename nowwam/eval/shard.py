@@ -12,6 +12,7 @@ have written.
 """
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import json
 import os
@@ -22,6 +23,7 @@ from typing import Any
 
 from nowwam.eval.records import read_records
 from nowwam.eval.setup import setup_changes
+from nowwam.folder_lock import FolderLock, lock_path_beside
 from nowwam.safe_write import atomic_write
 
 __all__ = [
@@ -152,33 +154,37 @@ def merge_shards(results: str | os.PathLike, *, overwrite: bool = False) -> list
     protocol = [key for m in manifests for key in m["keys"]]
     if protocol_digest(protocol) != manifests[0]["protocol_digest"] or len(protocol) != manifests[0]["protocol_size"]:
         raise IncompleteEvaluationError("the shard manifests do not add up to their protocol (edited or mixed files)")
-    owner: dict[str, int] = {}
-    by_key: dict[str, dict[str, Any]] = {}
-    problems: list[str] = []
-    setups: dict[str, tuple[int, Any]] = {}
-    for shard, manifest in enumerate(manifests, 1):
-        expected = set(manifest["keys"])
-        for record in read_records(shard_results_path(results, shard, num)):
-            key = record["key"]
-            if key in owner and owner[key] != shard:
-                problems.append(f"{key}: recorded by shards {owner[key]} and {shard}")
-                continue
-            if key not in expected:
-                problems.append(f"{key}: recorded by shard {shard} but not part of it")
-                continue
-            owner[key], by_key[key] = shard, record
-            setups.setdefault(json.dumps(record.get("setup"), sort_keys=True), (shard, record.get("setup")))
-    missing = [key for key in protocol if key not in by_key]
-    if missing:
-        problems.append(f"{len(missing)} episode(s) not recorded, e.g. {missing[:3]}")
-    if len(setups) > 1:
-        (s1, a), (s2, b) = list(setups.values())[:2]
-        problems.append(f"shards ran with different setups (shard {s1} vs {s2}: {'; '.join(setup_changes(a, b))})")
-    if problems:
-        shown = "\n  ".join(problems[:20]) + ("\n  ..." if len(problems) > 20 else "")
-        raise IncompleteEvaluationError(f"cannot merge {num} shard(s) of {results}:\n  {shown}")
-    if results.exists() and not overwrite:
-        raise IncompleteEvaluationError(f"{results} exists; pass overwrite=True (--overwrite) to replace it with the merge")
-    merged = [by_key[key] for key in protocol]
-    atomic_write(results, "".join(json.dumps(r, sort_keys=True, default=str) + "\n" for r in merged))
-    return merged
+    # the merged file and every shard's file are locked: no shard may still be running, no second merge
+    with contextlib.ExitStack() as locks:
+        for path in [results] + [shard_results_path(results, k, num) for k in range(1, num + 1)]:
+            locks.enter_context(FolderLock(lock_path_beside(path), f"results file {path}").acquire(wait=False))
+        owner: dict[str, int] = {}
+        by_key: dict[str, dict[str, Any]] = {}
+        problems: list[str] = []
+        setups: dict[str, tuple[int, Any]] = {}
+        for shard, manifest in enumerate(manifests, 1):
+            expected = set(manifest["keys"])
+            for record in read_records(shard_results_path(results, shard, num)):
+                key = record["key"]
+                if key in owner and owner[key] != shard:
+                    problems.append(f"{key}: recorded by shards {owner[key]} and {shard}")
+                    continue
+                if key not in expected:
+                    problems.append(f"{key}: recorded by shard {shard} but not part of it")
+                    continue
+                owner[key], by_key[key] = shard, record
+                setups.setdefault(json.dumps(record.get("setup"), sort_keys=True), (shard, record.get("setup")))
+        missing = [key for key in protocol if key not in by_key]
+        if missing:
+            problems.append(f"{len(missing)} episode(s) not recorded, e.g. {missing[:3]}")
+        if len(setups) > 1:
+            (s1, a), (s2, b) = list(setups.values())[:2]
+            problems.append(f"shards ran with different setups (shard {s1} vs {s2}: {'; '.join(setup_changes(a, b))})")
+        if problems:
+            shown = "\n  ".join(problems[:20]) + ("\n  ..." if len(problems) > 20 else "")
+            raise IncompleteEvaluationError(f"cannot merge {num} shard(s) of {results}:\n  {shown}")
+        if results.exists() and not overwrite:
+            raise IncompleteEvaluationError(f"{results} exists; pass overwrite=True (--overwrite) to replace it with the merge")
+        merged = [by_key[key] for key in protocol]
+        atomic_write(results, "".join(json.dumps(r, sort_keys=True, default=str) + "\n" for r in merged))
+        return merged
