@@ -27,6 +27,7 @@ from pathlib import Path
 
 from nowwam.envs.liberoplus import CATEGORIES, LIBEROPLUS_SUITES
 from nowwam.eval.cli import int_at_least, parse_max_steps, shard_arg
+from nowwam.eval.identity import weights_digest
 from nowwam.eval.protocol import protocol_env_options
 from nowwam.eval.runner import evaluate
 from nowwam.eval.table import save_report
@@ -64,7 +65,7 @@ def main() -> int:
     out = Path(args.out or args.run)
     # fail early, with a clear message, on a bad run folder or render flags unlike the training frames'
     expect = None if args.allow_recipe_mismatch else {"data.render_reflections": args.full_render}
-    _, info = load_policy_bundle(args.run, expect=expect)
+    policy, info = load_policy_bundle(args.run, expect=expect)
     image_size = info["encoders"].image_size
     tasks = []
     for suite in args.suites:
@@ -84,10 +85,15 @@ def main() -> int:
     atomic_write(out / "liberoplus_protocol.json", json.dumps(report, indent=2))  # never through a planted link
     print(f"[eval] protocol {report}")
     policy_fn = functools.partial(_policy, str(args.run))  # picklable: each worker rebuilds the policy
+    # the digest of the weights goes into every record and shard manifest: shards of two trainings never merge
+    digest = weights_digest(policy)
+    if args.workers:
+        policy = None  # each worker builds its own (checked against the digest); free this copy
     records = evaluate(
         tasks,
         out / "liberoplus_records.jsonl",
-        **({"policy_fn": policy_fn} if args.workers else {"policy": policy_fn()}),
+        **({"policy_fn": policy_fn} if args.workers else {"policy": policy}),
+        policy_digest=digest,
         env_options={"image_size": image_size, "render_size": args.render_size, "task_string": task_string, **options},
         num_workers=args.workers,
         chunk_size=info["config"].model.chunk_size,

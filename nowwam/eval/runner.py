@@ -39,11 +39,12 @@ from typing import Any
 from tensordict.nn import TensorDictModuleBase
 
 from nowwam.eval.episode import EpisodeRunner, chunked
+from nowwam.eval.identity import run_id, weights_digest
 from nowwam.eval.records import EpisodeLog
 from nowwam.eval.setup import SetupMismatchError, changed_episodes, run_setup
-from nowwam.eval.shard import parse_shard, shard_results_path, shard_tasks, write_shard_manifest
+from nowwam.eval.shard import parse_shard, protocol_digest, shard_results_path, shard_tasks, write_shard_manifest
 from nowwam.eval.tasks import EvalTask, make_task_env, reused_training_states
-from nowwam.eval.workers import WorkerStartupError, run_parallel
+from nowwam.eval.workers import WorkerPool, WorkerStartupError
 from nowwam.folder_lock import FolderLock, lock_path_beside
 
 __all__ = ["EpisodeRunner", "WorkerStartupError", "chunked", "evaluate", "video_keys"]
@@ -107,6 +108,7 @@ def evaluate(
     rerun_changed: bool = False,
     shard: str | tuple[int, int] | None = None,
     train_init_states: Mapping[str, Iterable[int]] | None = None,
+    policy_digest: str | None = None,
 ) -> list[dict[str, Any]]:
     """Evaluate a policy on ``tasks``, appending one record per episode to ``results``.
 
@@ -146,6 +148,10 @@ def evaluate(
             :func:`~nowwam.eval.shard.merge_shards`).
         train_init_states: ``{"suite/task_id": init states used for training}``;
             a ``UserWarning`` lists evaluation episodes that reuse one.
+        policy_digest: :func:`~nowwam.eval.identity.weights_digest` of the policy, stored in
+            every record's setup and in shard manifests; each worker's own copy is checked
+            against it. Default: computed from ``policy``, or from one ``policy_fn()`` built
+            here when running workers (pass it to skip that build).
 
     Returns:
         The records of ``tasks`` (of this shard, with ``shard``), old and new, in task order.
@@ -171,54 +177,74 @@ def evaluate(
     # a second process is refused naming the holder; the lock of a killed run is taken over. Workers are
     # spawned (they inherit no descriptor) and write nothing, so they never need it.
     with FolderLock(lock_path_beside(log_path), f"results file {log_path}").acquire(wait=False):
+        protocol_keys = [t.key for t in tasks]
         if shard is not None:
-            k, n = parse_shard(shard)
-            write_shard_manifest(results, [t.key for t in tasks], k, n)
-            tasks, results = shard_tasks(tasks, k, n), shard_results_path(results, k, n)
+            tasks = shard_tasks(tasks, *parse_shard(shard))
         if train_init_states:
-            reused = reused_training_states(tasks, train_init_states)
-            if reused:
-                shown = ", ".join(f"{name}: {states}" for name, states in sorted(reused.items()))
-                warnings.warn(f"{sum(map(len, reused.values()))} evaluation episode(s) start from init states the policy "
-                              f"was trained on ({shown}); their success measures recall, not generalisation",
-                              UserWarning, stacklevel=2)
-        this_setup = run_setup(env_options, chunk_size=chunk_size, execute=execute, extra=setup)
-        log = EpisodeLog(results)
-        recorded = log.records()
-        changed = changed_episodes(recorded, [t.key for t in tasks], this_setup)
-        if changed and not rerun_changed:
-            example = next(iter(changed.values()))
-            raise SetupMismatchError(
-                f"{results} holds {len(changed)} of these episodes run with another setup ({'; '.join(example)}). "
-                "Use another results file, or re-run them with rerun_changed=True (CLI: --rerun-changed); "
-                "the new records then supersede the old ones in tables."
-            )
-        done = {r["key"] for r in recorded if (not retry_errors or r.get("error") is None) and r["key"] not in changed}
-        todo = [task for task in tasks if task.key not in done]
-        runner_kwargs = dict(env_fn=env_fn, env_options=env_options, chunk_size=chunk_size, execute=execute, video_dir=video_dir,
+            _warn_reused(tasks, train_init_states)
+        runner_kwargs = dict(env_fn=env_fn, env_options=env_options, chunk_size=chunk_size, execute=execute,
+                             video_dir=video_dir, render_every_step=render_every_step,
                              video_keys=None if video_dir is None or videos_per_task is None else video_keys(tasks, videos_per_task))
-        runner_kwargs["render_every_step"] = render_every_step
-        bar = _Progress(len(todo), len(tasks) - len(todo), progress, verbose)
-
-        def report(record):
-            record["setup"] = this_setup
-            log.append(record)
-            bar.update(record)
-
+        pool = None
         try:
+            # the weights that run are part of the run's identity: built once, here or in each worker
             if num_workers == 0:
-                runner = EpisodeRunner(policy if policy is not None else policy_fn(), **runner_kwargs)
-                try:
-                    for task in todo:
-                        report(runner.run(task))
-                finally:
-                    runner.close()
+                policy = policy if policy is not None else policy_fn()
+                policy_digest = weights_digest(policy) if policy_digest is None else policy_digest
             else:
-                run_parallel(todo, policy_fn, runner_kwargs, num_workers, episode_timeout, report)
+                pool = WorkerPool(policy_fn, runner_kwargs, min(num_workers, max(len(tasks), 1)))
+                policy_digest = pool.wait_ready() if policy_digest is None else policy_digest
+            this_setup = run_setup(env_options, chunk_size=chunk_size, execute=execute,
+                                   extra={**(setup or {}), "policy_digest": policy_digest})
+            this_run = run_id(protocol_digest(protocol_keys), this_setup)  # the whole list: every shard agrees
+            log = EpisodeLog(log_path)
+            recorded = log.records()
+            changed = changed_episodes(recorded, [t.key for t in tasks], this_setup)
+            if changed and not rerun_changed:
+                example = next(iter(changed.values()))
+                raise SetupMismatchError(
+                    f"{log_path} holds {len(changed)} of these episodes run with another setup ({'; '.join(example)}). "
+                    "Use another results file, or re-run them with rerun_changed=True (CLI: --rerun-changed); "
+                    "the new records then supersede the old ones in tables."
+                )
+            if shard is not None:  # after the setup check: a refused resume leaves the manifest as it was
+                write_shard_manifest(results, protocol_keys, *parse_shard(shard), policy_digest=policy_digest,
+                                     run_id=this_run)
+            done = {r["key"] for r in recorded if (not retry_errors or r.get("error") is None) and r["key"] not in changed}
+            todo = [task for task in tasks if task.key not in done]
+            bar = _Progress(len(todo), len(tasks) - len(todo), progress, verbose)
+
+            def report(record):
+                record["setup"], record["run_id"] = this_setup, this_run
+                log.append(record)
+                bar.update(record)
+
+            try:
+                if pool is None:
+                    runner = EpisodeRunner(policy, **runner_kwargs)
+                    try:
+                        for task in todo:
+                            report(runner.run(task))
+                    finally:
+                        runner.close()
+                else:
+                    pool.run(todo, episode_timeout, report, expected_digest=policy_digest)
+            finally:
+                bar.close()
         finally:
-            bar.close()
+            if pool is not None:
+                pool.close()
         by_key = {r["key"]: r for r in log.records()}
         return [by_key[t.key] for t in tasks if t.key in by_key]
+
+
+def _warn_reused(tasks: Sequence[EvalTask], train_init_states: Mapping[str, Iterable[int]]) -> None:
+    reused = reused_training_states(tasks, train_init_states)
+    if reused:
+        shown = ", ".join(f"{name}: {states}" for name, states in sorted(reused.items()))
+        warnings.warn(f"{sum(map(len, reused.values()))} evaluation episode(s) start from init states the policy "
+                      f"was trained on ({shown}); their success measures recall, not generalisation",
+                      UserWarning, stacklevel=3)
 
 
 def video_keys(tasks: Iterable[EvalTask], per_task: int) -> set[str]:

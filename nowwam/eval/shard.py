@@ -6,15 +6,17 @@ episodes of one task stay together and share an env), writes its records to
 ``<results stem>.shard-K-of-N.jsonl`` and a manifest listing its episode keys
 and a digest of the whole protocol. :func:`merge_shards` checks that all N
 shards are there, that they split the same protocol, that every episode of it
-was recorded exactly once (by exactly one shard), and with one setup, and then
-writes the merged records to ``results`` -- the file an unsharded run would
-have written.
+was recorded exactly once (by exactly one shard), with one setup, one policy
+(a digest of its weights, :mod:`nowwam.eval.identity`) and one run id, and
+then writes the merged records to ``results`` -- the file an unsharded run
+would have written.
 """
 from __future__ import annotations
 
 import contextlib
 import hashlib
 import json
+import logging
 import os
 import re
 from collections.abc import Sequence
@@ -36,6 +38,9 @@ __all__ = [
     "shard_tasks",
     "write_shard_manifest",
 ]
+
+
+log = logging.getLogger(__name__)
 
 
 class IncompleteEvaluationError(RuntimeError):
@@ -90,8 +95,18 @@ def shard_manifest_path(results: str | os.PathLike, shard: int, num_shards: int)
     return shard_results_path(results, shard, num_shards).with_suffix(".manifest.json")
 
 
-def write_shard_manifest(results: str | os.PathLike, protocol_keys: Sequence[str], shard: int, num_shards: int) -> Path:
+_PROTOCOL_FIELDS = ("shard", "num_shards", "protocol_size", "protocol_digest", "keys")
+
+
+def write_shard_manifest(results: str | os.PathLike, protocol_keys: Sequence[str], shard: int, num_shards: int, *,
+                         policy_digest: str | None = None, run_id: str | None = None) -> Path:
     """Write (or check, when resuming) the manifest of one shard; returns its path.
+
+    The manifest names the shard's episodes, the whole protocol (a digest of its
+    keys), the weights of the policy (``policy_digest``) and the evaluation's
+    ``run_id`` (:mod:`nowwam.eval.identity`). Resuming a shard with another
+    policy or setup updates the last two: the records' own setups decide
+    whether that is allowed (:class:`~nowwam.eval.setup.SetupMismatchError`).
 
     Raises:
         IncompleteEvaluationError: the shard's folder already holds a manifest
@@ -100,19 +115,70 @@ def write_shard_manifest(results: str | os.PathLike, protocol_keys: Sequence[str
     path = shard_manifest_path(results, shard, num_shards)
     keys = shard_tasks(list(protocol_keys), shard, num_shards)
     manifest = {"shard": shard, "num_shards": num_shards, "protocol_size": len(protocol_keys),
-                "protocol_digest": protocol_digest(list(protocol_keys)), "keys": keys}
+                "protocol_digest": protocol_digest(list(protocol_keys)), "keys": keys,
+                "policy_digest": policy_digest, "run_id": run_id}
     if path.exists():
-        old = json.loads(path.read_text())
-        if old != manifest:
+        old = _read_manifest(path)
+        if any(old.get(f) != manifest[f] for f in _PROTOCOL_FIELDS):
             raise IncompleteEvaluationError(
                 f"{path} was written for another task list ({old.get('protocol_size')} episodes, digest "
                 f"{str(old.get('protocol_digest'))[:12]}; now {len(protocol_keys)}, {manifest['protocol_digest'][:12]}); "
                 "run every shard with the same protocol arguments, or use another --results name"
             )
-        return path
-    path.parent.mkdir(parents=True, exist_ok=True)
+        if old == manifest:
+            return path
     atomic_write(path, json.dumps(manifest) + "\n")
     return path
+
+
+def _read_manifest(path: Path) -> dict[str, Any]:
+    try:
+        manifest = json.loads(path.read_text())
+    except (OSError, UnicodeDecodeError, ValueError) as err:
+        raise IncompleteEvaluationError(f"shard manifest {path} is not valid JSON ({err}); rerun that shard") from err
+    if not isinstance(manifest, dict):
+        raise IncompleteEvaluationError(f"shard manifest {path} is not a JSON object; rerun that shard")
+    missing = [f for f in _PROTOCOL_FIELDS if f not in manifest]
+    if missing:
+        raise IncompleteEvaluationError(f"shard manifest {path} lacks {', '.join(repr(f) for f in missing)}; rerun that shard")
+    if not isinstance(manifest["keys"], list) or not all(isinstance(k, str) for k in manifest["keys"]):
+        raise IncompleteEvaluationError(f"shard manifest {path}: 'keys' is not a list of episode keys; rerun that shard")
+    return manifest
+
+
+def _find_manifests(results: Path) -> dict[tuple[int, int], Path]:
+    # a listing and a regex, not a glob: a results name may hold glob characters ("r[1].jsonl")
+    pattern = re.compile(re.escape(results.stem) + r"\.shard-(\d+)-of-(\d+)\.manifest\.json")
+    try:
+        names = os.listdir(results.parent)
+    except FileNotFoundError:
+        names = []
+    found = {}
+    for name in sorted(names):
+        match = pattern.fullmatch(name)
+        if match:
+            found[(int(match.group(1)), int(match.group(2)))] = results.parent / name
+    return found
+
+
+def _check_identity(manifests: dict[int, dict[str, Any]], paths: dict[int, Path]) -> list[str]:
+    """Problems with the shards' policies and run ids (one policy, one run), as messages naming the manifests."""
+    old = [k for k, m in manifests.items() if "policy_digest" not in m]
+    if old and len(old) < len(manifests):
+        return [f"shard(s) {old} carry no policy digest (written by an older nowwam) while the others do, so they "
+                f"cannot be shown to have run the same weights; rerun them ({', '.join(str(paths[k]) for k in old)})"]
+    if old:
+        log.warning("the shards of %s carry no policy digest (written by an older nowwam): merged without checking "
+                    "that they ran one policy", paths[1].parent)
+        return []
+    problems = []
+    for field, what in (("policy_digest", "different policies (weights digests)"), ("run_id", "different runs (run ids)")):
+        values = {k: m.get(field) for k, m in manifests.items()}
+        if len(set(values.values())) > 1:
+            shown = ", ".join(f"{str(v)[:12]} in shard {k} ({paths[k]})" for k, v in values.items())
+            problems.append(f"the shards ran {what}: {shown}")
+            break  # other weights give other run ids: one message is enough
+    return problems
 
 
 def merge_shards(results: str | os.PathLike, *, overwrite: bool = False) -> list[dict[str, Any]]:
@@ -128,15 +194,12 @@ def merge_shards(results: str | os.PathLike, *, overwrite: bool = False) -> list
 
     Raises:
         IncompleteEvaluationError: no shard, a missing shard, shards of another
-            protocol or setup, an episode missing, recorded twice or foreign.
+            protocol, setup, policy or run, an episode missing, recorded twice
+            or foreign, an unreadable manifest or record (each names its file).
+        FolderBusyError: a shard is still running, or another merge is (the holder is named).
     """
     results = Path(results)
-    pattern = re.compile(re.escape(results.stem) + r"\.shard-(\d+)-of-(\d+)\.manifest\.json$")
-    found = {}
-    for path in sorted(results.parent.glob(f"{results.stem}.shard-*-of-*.manifest.json")):
-        match = pattern.match(path.name)
-        if match:
-            found[(int(match.group(1)), int(match.group(2)))] = path
+    found = _find_manifests(results)
     if not found:
         raise IncompleteEvaluationError(f"no shard manifests {results.stem}.shard-K-of-N.manifest.json in {results.parent}")
     counts = sorted({n for _, n in found})
@@ -146,40 +209,26 @@ def merge_shards(results: str | os.PathLike, *, overwrite: bool = False) -> list
     absent = [k for k in range(1, num + 1) if (k, num) not in found]
     if absent:
         raise IncompleteEvaluationError(f"shards {absent} of {num} have not started (no manifest); run them first")
-    manifests = [json.loads(found[(k, num)].read_text()) for k in range(1, num + 1)]
-    digests = {m["protocol_digest"] for m in manifests}
-    if len(digests) != 1:
-        raise IncompleteEvaluationError("the shards were run on different task lists (protocol digests differ); "
+    paths = {k: found[(k, num)] for k in range(1, num + 1)}
+    manifests = {k: _read_manifest(path) for k, path in paths.items()}
+    digests = {k: m["protocol_digest"] for k, m in manifests.items()}
+    if len(set(digests.values())) != 1:
+        shown = ", ".join(f"{str(d)[:12]} ({paths[k]})" for k, d in digests.items())
+        raise IncompleteEvaluationError(f"the shards were run on different task lists (protocol digests {shown}); "
                                         "rerun them with the same protocol arguments")
-    protocol = [key for m in manifests for key in m["keys"]]
-    if protocol_digest(protocol) != manifests[0]["protocol_digest"] or len(protocol) != manifests[0]["protocol_size"]:
-        raise IncompleteEvaluationError("the shard manifests do not add up to their protocol (edited or mixed files)")
+    protocol = [key for m in manifests.values() for key in m["keys"]]
+    if protocol_digest(protocol) != manifests[1]["protocol_digest"] or len(protocol) != manifests[1]["protocol_size"]:
+        raise IncompleteEvaluationError(f"the shard manifests {', '.join(map(str, paths.values()))} do not add up to "
+                                        "their protocol (edited or mixed files)")
     # the merged file and every shard's file are locked: no shard may still be running, no second merge
     with contextlib.ExitStack() as locks:
         for path in [results] + [shard_results_path(results, k, num) for k in range(1, num + 1)]:
             locks.enter_context(FolderLock(lock_path_beside(path), f"results file {path}").acquire(wait=False))
-        owner: dict[str, int] = {}
-        by_key: dict[str, dict[str, Any]] = {}
-        problems: list[str] = []
-        setups: dict[str, tuple[int, Any]] = {}
-        for shard, manifest in enumerate(manifests, 1):
-            expected = set(manifest["keys"])
-            for record in read_records(shard_results_path(results, shard, num)):
-                key = record["key"]
-                if key in owner and owner[key] != shard:
-                    problems.append(f"{key}: recorded by shards {owner[key]} and {shard}")
-                    continue
-                if key not in expected:
-                    problems.append(f"{key}: recorded by shard {shard} but not part of it")
-                    continue
-                owner[key], by_key[key] = shard, record
-                setups.setdefault(json.dumps(record.get("setup"), sort_keys=True), (shard, record.get("setup")))
+        by_key, problems = _collect(results, num, manifests)
+        problems += _check_identity(manifests, paths)
         missing = [key for key in protocol if key not in by_key]
         if missing:
-            problems.append(f"{len(missing)} episode(s) not recorded, e.g. {missing[:3]}")
-        if len(setups) > 1:
-            (s1, a), (s2, b) = list(setups.values())[:2]
-            problems.append(f"shards ran with different setups (shard {s1} vs {s2}: {'; '.join(setup_changes(a, b))})")
+            problems.insert(0, f"{len(missing)} episode(s) not recorded, e.g. {missing[:3]}")
         if problems:
             shown = "\n  ".join(problems[:20]) + ("\n  ..." if len(problems) > 20 else "")
             raise IncompleteEvaluationError(f"cannot merge {num} shard(s) of {results}:\n  {shown}")
@@ -188,3 +237,40 @@ def merge_shards(results: str | os.PathLike, *, overwrite: bool = False) -> list
         merged = [by_key[key] for key in protocol]
         atomic_write(results, "".join(json.dumps(r, sort_keys=True, default=str) + "\n" for r in merged))
         return merged
+
+
+def _collect(results: Path, num: int, manifests: dict[int, dict[str, Any]]) -> tuple[dict[str, dict], list[str]]:
+    """The shards' records by key, and what is wrong with them (twice, foreign, another setup or run)."""
+    owner: dict[str, int] = {}
+    by_key: dict[str, dict[str, Any]] = {}
+    problems: list[str] = []
+    setups: dict[str, tuple[int, Any]] = {}
+    for shard, manifest in manifests.items():
+        expected = set(manifest["keys"])
+        path = shard_results_path(results, shard, num)
+        try:
+            records = read_records(path)
+        except ValueError as err:  # names the file and the line
+            raise IncompleteEvaluationError(str(err)) from err
+        other_run = []
+        for record in records:
+            key = record.get("key") if isinstance(record, dict) else None
+            if not isinstance(key, str):
+                raise IncompleteEvaluationError(f"{path}: a record with no 'key' ({str(record)[:80]}); fix or rerun that shard")
+            if key in owner and owner[key] != shard:
+                problems.append(f"{key}: recorded by shards {owner[key]} and {shard}")
+                continue
+            if key not in expected:
+                problems.append(f"{key}: recorded by shard {shard} but not part of it")
+                continue
+            owner[key], by_key[key] = shard, record
+            setups.setdefault(json.dumps(record.get("setup"), sort_keys=True), (shard, record.get("setup")))
+            if record.get("run_id") != manifest.get("run_id"):
+                other_run.append(key)
+        if other_run:
+            problems.append(f"{len(other_run)} record(s) of {path} belong to another run than its manifest "
+                            f"(run id {manifest.get('run_id')}), e.g. {other_run[:2]}; rerun them with --rerun-changed")
+    if len(setups) > 1:
+        (s1, a), (s2, b) = list(setups.values())[:2]
+        problems.append(f"shards ran with different setups (shard {s1} vs {s2}: {'; '.join(setup_changes(a, b))})")
+    return by_key, problems

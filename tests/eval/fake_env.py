@@ -98,3 +98,10 @@ def crashing_env_fn(task, **env_options):
 def failing_policy_factory():
     """A policy factory that fails in the worker (a missing checkpoint, a bad config)."""
     raise FileNotFoundError("simulated missing checkpoint /nonexistent/ckpt.pt")
+
+
+def unseeded_policy_factory():
+    """A factory whose weights differ at every call (an untrained model initialised without a seed)."""
+    from nowwam.eval import ConstantChunkPolicy
+
+    return ConstantChunkPolicy(torch.rand(7) * 2 - 1)
