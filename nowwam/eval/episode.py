@@ -7,9 +7,7 @@ the other, reusing an env across the episodes of one task; the harness
 """
 from __future__ import annotations
 
-import hashlib
 import os
-import re
 import time
 import traceback
 import warnings
@@ -22,7 +20,7 @@ from tensordict.nn import TensorDictModuleBase
 from torchrl.envs import BatchSizeTransform, InitTracker, TransformedEnv
 from torchrl.modules import MultiStepActorWrapper
 
-from nowwam.eval.tasks import EvalTask, make_task_env
+from nowwam.eval.tasks import EvalTask, episode_file_name, make_task_env
 from nowwam.keys import IMAGE_KEY, INSTRUCTION_KEY, WRIST_IMAGE_KEY
 
 __all__ = ["EpisodeRunner", "chunked"]
@@ -241,5 +239,5 @@ class EpisodeRunner:
         if WRIST_IMAGE_KEY in keys:
             frames = torch.cat([frames, rollout["next", *WRIST_IMAGE_KEY]], -1)
         # readable and unique: long LIBERO-Plus keys are cut, the digest keeps them apart
-        name = re.sub(r"[^A-Za-z0-9_.-]+", "_", task.key)[:180] + "_" + hashlib.sha1(task.key.encode()).hexdigest()[:8]
+        name = episode_file_name(task.key)
         return save_video(frames.reshape(-1, *frames.shape[-3:]), self.video_dir / f"{name}.mp4")

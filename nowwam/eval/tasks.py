@@ -1,8 +1,10 @@
 """What one evaluation episode is, and how to build its environment."""
 from __future__ import annotations
 
+import hashlib
 import json
 import os
+import re
 import zlib
 from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import asdict, dataclass, field
@@ -13,6 +15,7 @@ from nowwam._hints import did_you_mean
 __all__ = [
     "LIBERO_SUITES",
     "EvalTask",
+    "episode_file_name",
     "episode_seed",
     "libero_tasks",
     "liberoplus_eval_tasks",
@@ -40,6 +43,27 @@ def episode_seed(base: int, suite: str, task: str | int, episode: int) -> int:
         True
     """
     return (int(base) + zlib.crc32(f"{suite}/{task}/{int(episode)}".encode())) % (2**31)
+
+
+def _field(text: str) -> str:
+    # "/" separates a key's fields: escaped inside one (and "%", the escape itself)
+    return str(text).replace("%", "%25").replace("/", "%2F")
+
+
+def episode_file_name(key: str, length: int = 180) -> str:
+    """A file name for an episode's video or maps: the key made safe, cut to ``length``, plus a digest of it.
+
+    Two keys never give one name (sanitising maps ``/`` and ``_`` alike, and long
+    LIBERO-Plus keys share their first characters), so no file overwrites another.
+
+    Examples:
+        >>> episode_file_name("libero/s/a/-/0/0") != episode_file_name("libero/s/a_-/0/0")
+        True
+        >>> episode_file_name("libero/libero_goal/3/-/7/0")
+        'libero_libero_goal_3_-_7_0_44269e34'
+    """
+    safe = re.sub(r"[^A-Za-z0-9_.-]+", "_", key)[:length]
+    return f"{safe}_{hashlib.sha1(key.encode()).hexdigest()[:8]}"
 
 
 @dataclass(frozen=True)
@@ -80,10 +104,21 @@ class EvalTask:
 
         The task is named by ``name`` when it has one (LIBERO-Plus), else by its
         index in the suite; perturbation specs and other options are part of it.
-        Never the episode's position in a task list.
+        Never the episode's position in a task list. A ``/`` or ``%`` inside a
+        field is percent-escaped and a category that is literally ``"-"`` (the
+        mark of "no category") becomes ``%2D``, so two different episodes never
+        share a key (and neither is dropped as a duplicate); ordinary names keep
+        the keys they always had.
+
+        Examples:
+            >>> EvalTask("s", 0, name="a/b").key, EvalTask("s/a", 0, name="b").key
+            ('libero/s/a%2Fb/-/0/0', 'libero/s%2Fa/b/-/0/0')
+            >>> EvalTask("s", 0, category="-").key
+            'libero/s/0/%2D/0/0'
         """
         task = self.name or str(self.task_id)
-        base = f"{self.benchmark}/{self.suite}/{task}/{self.category or '-'}/{self.episode}/{self.seed}"
+        category = "-" if not self.category else "%2D" if self.category == "-" else _field(self.category)
+        base = f"{_field(self.benchmark)}/{_field(self.suite)}/{_field(task)}/{category}/{self.episode}/{self.seed}"
         if self.options:
             base += "/" + json.dumps(self.options, sort_keys=True, separators=(",", ":"))
         return base

@@ -25,7 +25,7 @@ import time
 from pathlib import Path
 from typing import Any
 
-from nowwam.safe_write import UnsafePathError, atomic_write, is_inside, resolve_inside
+from nowwam.safe_write import atomic_write, is_inside, resolve_inside
 
 from nowwam.eval.table import _columns, _row_order, success_table
 

@@ -113,11 +113,15 @@ class AttentionRolloutRecorder(TensorDictModuleBase):
         out_dir = Path(out_dir)
         out_dir.mkdir(parents=True, exist_ok=True)
         index = []
+        used: set[str] = set()
         for i, episode in enumerate(self.episodes):
             if not episode.maps:
                 continue
             name = names[i] if names is not None and i < len(names) else f"episode_{i:03d}"
             name = re.sub(r"[^A-Za-z0-9_.-]+", "_", name)[:150]
+            if name in used:  # two names alike once made safe: keep both episodes' files
+                name = f"{name}_{i:03d}"
+            used.add(name)
             frames = torch.stack(episode.frames)
             rows = episode.rows(layers, head)
             which = "all layers" if layers is None else f"layers {list(layers)}"
@@ -161,7 +165,7 @@ def record_attention(
         The entries of ``attention.json`` (one per episode).
     """
     from nowwam.eval import evaluate
-    from nowwam.eval.tasks import make_task_env
+    from nowwam.eval.tasks import episode_file_name, make_task_env
     from nowwam.modules.policy import NowWAMActor
     from nowwam.training.bundle import load_policy_bundle
 
@@ -179,5 +183,5 @@ def record_attention(
     records = evaluate(list(tasks), records_path, policy=recorder, env_fn=env_fn or make_task_env,
                        env_options={**options, **(env_options or {})}, chunk_size=actor.model.chunk_size,
                        execute=execute)
-    names = [re.sub(r"[^A-Za-z0-9_.-]+", "_", r["key"]) for r in records]
+    names = [episode_file_name(r["key"]) for r in records]  # distinct keys, distinct files
     return recorder.save(out_dir, layers=layers, head=head, names=names)

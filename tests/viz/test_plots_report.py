@@ -42,6 +42,14 @@ def test_rollout_maps_one_per_replanning_step(run):
         assert (run_dir / "attention" / entry["video"]).stat().st_size > 0
 
 
+def test_names_alike_once_made_safe_keep_every_episode(run, tmp_path):
+    # issue 21 item 7: "a/b" and "a_b" were saved to one file, the second episode's maps replaced the first's
+    recorder = run[2]
+    index = recorder.save(tmp_path / "att", names=["a/b", "a_b", "x", "y"])
+    assert len({e["strip"] for e in index}) == len({e["video"] for e in index}) == 4
+    assert all((tmp_path / "att" / e["strip"]).is_file() for e in index)
+
+
 def test_record_attention_rebuilds_the_run_policy(run, tmp_path, capsys):
     from nowwam.viz.rollout import record_attention
 
