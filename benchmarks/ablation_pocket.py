@@ -111,7 +111,7 @@ def perturb_cell(run: Path, category: str, args) -> Path | None:
         return None
     from nowwam.eval.protocol import protocol_env_options
     from nowwam.eval.runner import evaluate
-    from nowwam.eval.table import save_report
+    from nowwam.viz import save_report
     from nowwam.eval.tasks import libero_tasks
     from nowwam.training.bundle import load_policy_bundle
 
@@ -125,7 +125,7 @@ def perturb_cell(run: Path, category: str, args) -> Path | None:
                        env_options={"image_size": size, "render_size": size, **options},
                        chunk_size=cfg.model.chunk_size, execute=cfg.eval.chunk_execute,
                        setup={"checkpoint": str(info["checkpoint"])}, verbose=True)
-    save_report(records, folder)
+    print(save_report(records, folder)["txt"].read_text(), end="")
     errors = [r for r in records if r.get("error")]
     if errors:  # no summary: the next call retries nothing silently, the table leaves the cell out
         print(f"[ablation] {run} {category}: {len(errors)} episode(s) errored, first: {errors[0]['error'][:300]}")

@@ -30,10 +30,10 @@ from nowwam.eval.cli import int_at_least, parse_max_steps, shard_arg
 from nowwam.eval.identity import weights_digest
 from nowwam.eval.protocol import protocol_env_options
 from nowwam.eval.runner import evaluate
-from nowwam.eval.table import save_report
 from nowwam.eval.tasks import liberoplus_eval_tasks
 from nowwam.safe_write import atomic_write
 from nowwam.training.bundle import load_policy_bundle
+from nowwam.viz import save_report
 
 
 def main() -> int:
@@ -105,7 +105,8 @@ def main() -> int:
         shard=args.shard,
     )
     name = "liberoplus_table" if args.shard is None else f"liberoplus_table.shard-{args.shard[0]}-of-{args.shard[1]}"
-    save_report(records, out, name=name)  # table + plots beside it
+    paths = save_report(records, out, name=name)  # table + plots beside it
+    print(paths["txt"].read_text(), end="")
     errors = sum(1 for r in records if r.get("error"))
     if errors:
         print(f"[eval] {errors} of {len(records)} episodes errored (see their 'error' field)")

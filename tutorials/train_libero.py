@@ -391,7 +391,7 @@ def evaluate_policy(args, model, image_enc, text_enc, normalizer, out: Path, epi
                     gripper: dict | None = None, attention: bool = False, cfg=None) -> list:
     from nowwam.eval.protocol import protocol_env_options
     from nowwam.eval.runner import evaluate
-    from nowwam.eval.table import save_report
+    from nowwam.viz import save_report
     from nowwam.eval.policies import with_gripper_convention
     from nowwam.eval.tasks import libero_tasks
 
@@ -433,7 +433,7 @@ def evaluate_policy(args, model, image_enc, text_enc, normalizer, out: Path, epi
         verbose=True,
         train_init_states=train_states,  # warns if an evaluation episode starts from a demonstration's state
     )
-    save_report(records, out)  # the success table and the evaluation plots beside it
+    print(save_report(records, out)["txt"].read_text(), end="")  # the success table, the plots beside it
     if recorder is not None:
         recorder.save(out / "attention")
     ok = sum(bool(r.get("success")) for r in records)

@@ -4,7 +4,7 @@ from nowwam.eval.records import EpisodeLog, latest_per_key, read_records
 from nowwam.eval.runner import EpisodeRunner, WorkerStartupError, chunked, evaluate
 from nowwam.eval.setup import SetupMismatchError, run_setup
 from nowwam.eval.shard import IncompleteEvaluationError, merge_shards, parse_shard, shard_tasks
-from nowwam.eval.table import CATEGORY_COLUMNS, format_table, save_report, save_table, success_table
+from nowwam.eval.table import CATEGORY_COLUMNS, format_table, save_table, success_table
 from nowwam.eval.tasks import EvalTask, episode_seed, libero_tasks, liberoplus_eval_tasks, make_task_env, robocasa_tasks
 
 __all__ = [
@@ -31,7 +31,6 @@ __all__ = [
     "read_records",
     "robocasa_tasks",
     "run_setup",
-    "save_report",
     "save_table",
     "shard_tasks",
     "success_table",

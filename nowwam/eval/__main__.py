@@ -1,6 +1,7 @@
 """Command line: ``python -m nowwam.eval --results out/r.jsonl --suites libero_goal ...``.
 
-Runs (or resumes) an evaluation and prints / saves the success table.
+Runs (or resumes) an evaluation and prints / saves the success table
+(``python -m nowwam.viz plots --records ...`` draws its plots).
 ``--benchmark robocasa [--tasks NAME ...]`` runs the RoboCasa GR1 tabletop
 protocol (24 tasks x 50 seeded episodes; needs the RoboCasa interpreter,
 ``$NOWWAM_ROBOCASA_PYTHON``). ``--policy`` takes ``zero``, ``random``, ``hold`` (repeat the state: RoboCasa's no-op) or ``module:factory`` (a zero-argument
@@ -24,8 +25,8 @@ from nowwam.eval.cli import int_at_least, parse_max_steps, positive_float, shard
 from nowwam.eval.policies import ConstantChunkPolicy, HoldStatePolicy, RandomChunkPolicy
 from nowwam.eval.runner import WorkerStartupError, evaluate
 from nowwam.eval.setup import SetupMismatchError
-from nowwam.eval.shard import IncompleteEvaluationError, merge_shards
-from nowwam.eval.table import save_report
+from nowwam.eval.shard import IncompleteEvaluationError, merge_shards, shard_results_path
+from nowwam.eval.table import save_table
 from nowwam.eval.tasks import (
     LIBERO_INIT_STATES,
     LIBERO_SUITES,
@@ -213,8 +214,18 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     table_dir = args.table_dir or Path(args.results).parent
     name = "success_table" if args.shard is None else f"success_table.shard-{args.shard[0]}-of-{args.shard[1]}"
-    save_report(records, table_dir, name=name)
+    log_path = args.results if args.shard is None else shard_results_path(args.results, *args.shard)
+    _write_table(records, table_dir, name, log_path)
     return _exit_status(records)
+
+
+def _write_table(records, table_dir, name: str, records_path) -> None:
+    # the table here; the plots are nowwam.viz's (the evaluation floor does not import it)
+    paths = save_table(records, table_dir, name=name)
+    for kind in ("txt", "by_task_txt"):
+        if kind in paths:
+            print(paths[kind].read_text(), end="")
+    print(f"table: {paths['txt']}; plots: python -m nowwam.viz plots --records {records_path} --out {table_dir}")
 
 
 def _exit_status(records) -> int:
@@ -239,7 +250,7 @@ def merge_main(argv: list[str] | None = None) -> int:
         print(f"error: {err}", file=sys.stderr)
         return 2
     print(f"merged {len(records)} episodes into {args.results}")
-    save_report(records, args.table_dir or Path(args.results).parent)
+    _write_table(records, args.table_dir or Path(args.results).parent, "success_table", args.results)
     return _exit_status(records)
 
 

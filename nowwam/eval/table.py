@@ -3,14 +3,14 @@ from __future__ import annotations
 
 import json
 import os
-import warnings
-from collections.abc import Iterable, Sequence
+from collections.abc import Iterable
 from pathlib import Path
 from typing import Any
 
 from nowwam.safe_write import atomic_write
 
-__all__ = ["CATEGORY_COLUMNS", "SUITE_ROWS", "format_table", "save_report", "save_table", "success_table"]
+__all__ = ["CATEGORY_COLUMNS", "SUITE_ROWS", "cell_text", "format_table", "row_order", "save_table", "success_table",
+           "table_columns", "table_rows"]
 
 #: (category label in records, column header) in the paper's order.
 CATEGORY_COLUMNS = (
@@ -72,23 +72,52 @@ def success_table(records: Iterable[dict[str, Any]]) -> dict[str, dict[str, Any]
     return table
 
 
-def _cell_text(cell: dict[str, Any] | None) -> str:
+def cell_text(cell: dict[str, Any] | None) -> str:
+    """One cell of the table as text: the rate over completed episodes, then ``(k err)``.
+
+    Examples:
+        >>> cell_text({"sr": 50.0, "errors": 0}), cell_text({"sr": None, "errors": 2}), cell_text(None)
+        ('50.0', '- (2 err)', '-')
+    """
     if cell is None:
         return "-"
     rate = "-" if cell["sr"] is None else f"{cell['sr']:.1f}"
     return f"{rate} ({cell['errors']} err)" if cell.get("errors") else rate
 
 
-def _columns(table) -> list[str]:
+def table_columns(table: dict[str, dict[str, Any]]) -> list[str]:
+    """The category columns of :func:`success_table` in the paper's order (``Clean`` when present), then ``Overall``."""
     columns = [header for _, header in CATEGORY_COLUMNS]
     if any("Clean" in cells for cells in table.values()):
         columns.append("Clean")
     return columns + ["Overall"]
 
 
-def _row_order(table) -> list[str]:
+def row_order(table: dict[str, dict[str, Any]]) -> list[str]:
+    """The rows of :func:`success_table`: the paper's suites, any other, then ``All``."""
     rows = [s for s in SUITE_ROWS if s in table] + sorted(r for r in table if r not in SUITE_ROWS and r != "All")
     return rows + (["All"] if "All" in table else [])
+
+
+def table_rows(table: dict[str, dict[str, Any]]) -> tuple[list[str], list[list[str]]]:
+    """``(header, rows)`` of :func:`success_table` as text cells: what every rendering of the table shows.
+
+    The text, markdown and HTML tables (:func:`format_table`, the run report) are all drawn from these.
+
+    Examples:
+        >>> recs = [{"suite": "libero_goal", "category": "camera", "success": False, "error": "boom"}]
+        >>> header, rows = table_rows(success_table(recs))
+        >>> dict(zip(header, rows[-1]))["Camera"], rows[-1][0]
+        ('- (1 err)', 'All')
+    """
+    columns = table_columns(table)
+    header = ["Suite", *columns, "n", "errors"]
+    rows = []
+    for row in row_order(table):
+        cells = table[row]
+        values = [cell_text(cells.get(c)) for c in columns]
+        rows.append([row, *values, str(cells.get("Overall", {}).get("n", 0)), str(cells.get("errors", 0))])
+    return header, rows
 
 
 def format_table(table: dict[str, dict[str, Any]], *, markdown: bool = False) -> str:
@@ -103,13 +132,7 @@ def format_table(table: dict[str, dict[str, Any]], *, markdown: bool = False) ->
         >>> print(format_table(success_table(recs)).splitlines()[0].split())
         ['Suite', 'Camera', 'Robot', 'Lang.', 'Light', 'Bkg.', 'Noise', 'Layout', 'Clean', 'Overall', 'n', 'errors']
     """
-    columns = _columns(table)
-    header = ["Suite", *columns, "n", "errors"]
-    lines = []
-    for row in _row_order(table):
-        cells = table[row]
-        values = [_cell_text(cells.get(c)) for c in columns]
-        lines.append([row, *values, str(cells.get("Overall", {}).get("n", 0)), str(cells.get("errors", 0))])
+    header, lines = table_rows(table)
     if markdown:
         out = ["| " + " | ".join(header) + " |", "|" + "|".join(["---"] * len(header)) + "|"]
         out += ["| " + " | ".join(line) + " |" for line in lines]
@@ -120,7 +143,7 @@ def format_table(table: dict[str, dict[str, Any]], *, markdown: bool = False) ->
 
 
 def save_table(records: Iterable[dict[str, Any]], out_dir: str | os.PathLike, *, name: str = "success_table") -> dict[str, Path]:
-    """Compute, print and save the table as ``.txt``, ``.md`` and ``.json``.
+    """Compute and save the table as ``.txt``, ``.md`` and ``.json``; returns the paths written.
 
     With RoboCasa records a per-task table is saved beside it
     (``<name>.by_task.{txt,md,json}``, the protocol's per-task rates); when any
@@ -141,7 +164,6 @@ def save_table(records: Iterable[dict[str, Any]], out_dir: str | os.PathLike, *,
     atomic_write(paths["txt"], head + text + "\n")
     atomic_write(paths["md"], head + ("\n" if head else "") + format_table(table, markdown=True) + "\n")
     atomic_write(paths["json"], json.dumps(table, indent=2, sort_keys=True) + "\n")
-    print(head + text)
     robocasa = [r for r in records if r.get("benchmark") == "robocasa"]
     if robocasa:
         by_task = task_success_table(robocasa)
@@ -152,23 +174,4 @@ def save_table(records: Iterable[dict[str, Any]], out_dir: str | os.PathLike, *,
         paths["by_task_json"] = out_dir / f"{name}.by_task.json"
         atomic_write(paths["by_task_json"], json.dumps({"stand_in_assets": note is not None, "tasks": by_task},
                                                        indent=2, sort_keys=True) + "\n")
-        print(task_text)
     return paths
-
-
-def save_report(records: Sequence[dict[str, Any]], out_dir: str | os.PathLike, *, name: str = "success_table") -> None:
-    """:func:`save_table`, then the evaluation plots beside it (:func:`nowwam.viz.save_eval_plots`).
-
-    What the harness's command lines write at the end of a run. Without
-    matplotlib (it comes with the ``libero`` extra) the table is still written
-    and a warning says why there are no plots.
-    """
-    records = list(records)
-    save_table(records, out_dir, name=name)
-    try:
-        from nowwam.viz import save_eval_plots
-    except ImportError as err:
-        warnings.warn(f"no evaluation plots ({err}); install matplotlib for them", RuntimeWarning, stacklevel=2)
-        return
-    prefix = "eval_" if name == "success_table" else f"eval_{name.removeprefix('success_table.')}_"
-    save_eval_plots(records, out_dir, prefix=prefix)

@@ -3,7 +3,7 @@
 ``python -m nowwam.viz {plots,training,report}`` draws them from existing run folders.
 """
 from nowwam.viz.attention import AttentionMaps, AttentionRecorder, attention_probabilities
-from nowwam.viz.eval_plots import load_records, save_eval_plots
+from nowwam.viz.eval_plots import load_records, save_eval_plots, save_report
 from nowwam.viz.overlay import overlay_map, save_attention_strip, save_attention_video, upsample_map
 from nowwam.viz.report import write_report
 from nowwam.viz.rollout import AttentionRolloutRecorder, EpisodeAttention
@@ -21,6 +21,7 @@ __all__ = [
     "save_attention_strip",
     "save_attention_video",
     "save_eval_plots",
+    "save_report",
     "upsample_map",
     "write_report",
 ]

@@ -6,23 +6,27 @@
   offline perturbations' ``level``),
 * episode-length histograms, successes against failures.
 
-:func:`save_eval_plots` writes them as PNGs beside the success table.
+:func:`save_eval_plots` writes them as PNGs beside the success table;
+:func:`save_report` writes the table (:func:`nowwam.eval.save_table`) and them.
 """
 from __future__ import annotations
 
 import io
 import json
+import logging
 import os
 from collections import defaultdict
 from pathlib import Path
 from typing import Any, Sequence
 
 from nowwam.eval.records import read_records
-from nowwam.eval.table import _columns, _row_order, success_table
+from nowwam.eval.table import row_order, save_table, success_table, table_columns
 from nowwam.safe_write import atomic_write
 
 __all__ = ["load_records", "perturbation_level", "plot_episode_lengths", "plot_success_table",
-           "plot_success_vs_level", "save_eval_plots"]
+           "plot_success_vs_level", "save_eval_plots", "save_report"]
+
+log = logging.getLogger(__name__)
 
 _NEEDED = ("suite", "success", "steps")
 
@@ -101,8 +105,8 @@ def plot_success_table(records: Sequence[dict[str, Any]], path: str | os.PathLik
     """Grouped bars: one group per Table-2 column (categories, Clean, Overall), one bar per suite."""
     plt = _plt()
     table = success_table(records)
-    columns = [c for c in _columns(table) if any(c in cells for cells in table.values())]
-    rows = _row_order(table)
+    columns = [c for c in table_columns(table) if any(c in cells for cells in table.values())]
+    rows = row_order(table)
     width = 0.8 / len(rows)
     fig, ax = plt.subplots(figsize=(max(5.0, 1.1 * len(columns) + 1.5), 3.6))
     for i, row in enumerate(rows):
@@ -203,4 +207,33 @@ def save_eval_plots(records: str | os.PathLike | Sequence[dict[str, Any]], out_d
     by_level = plot_success_vs_level(records, out_dir / f"{prefix}success_vs_level.png")
     if by_level is not None:
         paths["success_vs_level"] = by_level
+    return paths
+
+
+def save_report(records: Sequence[dict[str, Any]], out_dir: str | os.PathLike, *,
+                name: str = "success_table") -> dict[str, Path]:
+    """The harness's success table (:func:`nowwam.eval.save_table`) and the evaluation plots beside it.
+
+    What the tutorials write at the end of an evaluation (``python -m nowwam.eval``
+    writes the table; ``python -m nowwam.viz plots`` draws the plots). Without
+    matplotlib the table is still written and a warning says why there are no plots.
+
+    Returns:
+        Every file written, by kind (``txt``, ``md``, ``json``, ``success``, ...).
+
+    Examples:
+        >>> import tempfile
+        >>> recs = [{"suite": "libero_goal", "category": None, "success": True, "error": None, "steps": 3}]
+        >>> sorted(save_report(recs, tempfile.mkdtemp()))
+        ['episode_lengths', 'json', 'md', 'success', 'txt']
+    """
+    records = list(records)
+    paths = save_table(records, out_dir, name=name)
+    try:
+        import matplotlib  # noqa: F401
+    except ImportError as err:
+        log.warning("no evaluation plots beside %s (%s); install matplotlib for them", paths["txt"], err)
+        return paths
+    prefix = "eval_" if name == "success_table" else f"eval_{name.removeprefix('success_table.')}_"
+    paths.update(save_eval_plots(records, out_dir, prefix=prefix))
     return paths

@@ -27,7 +27,7 @@ from typing import Any
 
 from nowwam.safe_write import atomic_write, is_inside, resolve_inside
 
-from nowwam.eval.table import _columns, _row_order, success_table
+from nowwam.eval.table import success_table, table_rows
 
 __all__ = ["count_checkpoint_parameters", "write_report"]
 
@@ -109,15 +109,10 @@ def count_checkpoint_parameters(path: str | os.PathLike) -> int:
 
 
 def _success_html(records) -> str:
-    table = success_table(records)
-    columns = _columns(table)
-    head = "".join(f"<th>{html.escape(c)}</th>" for c in ["Suite", *columns, "n", "errors"])
-    body = ""
-    for row in _row_order(table):
-        cells = table[row]
-        values = [f"{cells[c]['sr']:.1f}" if c in cells else "-" for c in columns]
-        values += [str(cells.get("Overall", {}).get("n", 0)), str(cells.get("errors", 0))]
-        body += f"<tr><td>{html.escape(row)}</td>" + "".join(f"<td>{v}</td>" for v in values) + "</tr>"
+    # the harness's own cells (nowwam.eval.table_rows): the page never drifts from success_table.txt
+    header, rows = table_rows(success_table(records))
+    head = "".join(f"<th>{html.escape(c)}</th>" for c in header)
+    body = "".join("<tr>" + "".join(f"<td>{html.escape(v)}</td>" for v in row) + "</tr>" for row in rows)
     return f'<table class="success"><tr>{head}</tr>{body}</table>'
 
 

@@ -3,7 +3,7 @@ import json
 
 import pytest
 
-from nowwam.eval import EpisodeLog, format_table, read_records, save_report, save_table, success_table
+from nowwam.eval import EpisodeLog, format_table, read_records, save_table, success_table
 
 
 def _rec(key, suite="libero_goal", category=None, success=True, error=None):
@@ -80,14 +80,3 @@ def test_reading_keeps_the_last_record_per_key(tmp_path):
     assert len(read_records(path, latest=False)) == 3
     assert success_table(records)["All"]["Overall"] == {"n": 2, "success": 2, "errors": 0, "sr": 100.0}
     assert log.done_keys(include_errors=False) == {"a", "b"}
-
-
-def test_the_harness_report_puts_plots_beside_the_table(tmp_path):
-    records = [_rec("1", category="camera", success=True), _rec("2", category="noise", success=False),
-               _rec("3", suite="libero_10", category="robot", error="crash", success=False)]
-    save_report(records, tmp_path)
-    for name in ("success_table.md", "success_table.json", "eval_success.png", "eval_episode_lengths.png"):
-        assert (tmp_path / name).stat().st_size > 0, name
-    assert (tmp_path / "eval_success.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
-    save_report(records, tmp_path, name="success_table.shard-1-of-2")  # shards keep their plots apart
-    assert (tmp_path / "eval_shard-1-of-2_success.png").exists()
