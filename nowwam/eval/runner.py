@@ -30,6 +30,7 @@
 """
 
 import json
+import logging
 import os
 import sys
 import warnings
@@ -49,6 +50,8 @@ from nowwam.folder_lock import FolderLock, lock_path_beside
 
 __all__ = ["EpisodeRunner", "WorkerStartupError", "chunked", "evaluate", "video_keys"]
 
+log = logging.getLogger(__name__)
+
 
 def _check_run_args(num_workers, chunk_size, execute, episode_timeout) -> None:
     if not isinstance(num_workers, int) or num_workers < 0:
@@ -61,8 +64,21 @@ def _check_run_args(num_workers, chunk_size, execute, episode_timeout) -> None:
         raise ValueError(f"episode_timeout must be > 0 seconds, got {episode_timeout!r}")
 
 
+class _EpisodeLines(logging.Handler):
+    """``verbose=True`` for a caller that configured no logging: the episode lines above the bar (tqdm.write)."""
+
+    def emit(self, record: logging.LogRecord) -> None:
+        from tqdm.auto import tqdm
+
+        tqdm.write(self.format(record), file=sys.stdout)
+
+
 class _Progress:
-    """tqdm bar over the episodes to run: count, ETA, successes and errors so far."""
+    """tqdm bar over the episodes to run: count, ETA, successes and errors so far.
+
+    With ``verbose``, one INFO line per episode on this module's logger; when
+    nothing handles that logger, they are shown above the bar for the run.
+    """
 
     def __init__(self, total: int, done: int, enabled: bool, verbose: bool):
         from tqdm.auto import tqdm
@@ -71,19 +87,28 @@ class _Progress:
         self.bar = tqdm(total=total + done, initial=done, desc="eval", unit="episode", dynamic_ncols=True,
                         disable=not enabled, mininterval=0.1 if interactive else 30.0)
         self.verbose, self.counts = verbose, {"ok": 0, "fail": 0, "error": 0}
+        self._handler, self._level = None, log.level
+        if verbose and not log.hasHandlers():
+            self._handler = _EpisodeLines()
+            log.addHandler(self._handler)
+            log.setLevel(logging.INFO)
 
     def update(self, record: dict[str, Any]) -> None:
         status = "error" if record["error"] else ("ok" if record["success"] else "fail")
         self.counts[status] += 1
         if self.verbose:
             note = " (video not written)" if record.get("video_error") else ""
-            self.bar.write(f"[{status.upper() if status == 'error' else status}] {record['key']} steps={record['steps']} "
-                           f"t={record['time_s']}s{note}")
+            log.info("%s %s steps=%s t=%ss%s", status.upper() if status == "error" else status, record["key"],
+                     record["steps"], record["time_s"], note)
         self.bar.update(1)
         self.bar.set_postfix(self.counts, refresh=False)
 
     def close(self) -> None:
         self.bar.close()
+        if self._handler is not None:
+            log.removeHandler(self._handler)
+            log.setLevel(self._level)
+            self._handler = None
 
 
 def evaluate(
@@ -136,7 +161,8 @@ def evaluate(
         retry_errors: re-run episodes recorded with an error.
         episode_timeout: seconds after which a worker's episode is killed and
             recorded as an error (workers only).
-        verbose: print one line per episode.
+        verbose: log one INFO line per episode (shown above the progress bar when the
+            caller configured no logging).
         render_every_step: render the cameras at every step, not only at the
             replanning steps the policy reads (results are the same; slower).
         progress: show a progress bar (count, ETA, successes / failures / errors).
