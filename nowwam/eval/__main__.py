@@ -21,8 +21,9 @@ import importlib
 import sys
 from pathlib import Path
 
-from nowwam.eval.cli import int_at_least, parse_max_steps, positive_float, shard_arg
+from nowwam.eval.cli import int_at_least, parse_init_states, parse_max_steps, positive_float, shard_arg
 from nowwam.eval.policies import ConstantChunkPolicy, HoldStatePolicy, RandomChunkPolicy
+from nowwam.eval.protocol import EVAL_PROTOCOLS
 from nowwam.eval.runner import WorkerStartupError, evaluate
 from nowwam.eval.setup import SetupMismatchError
 from nowwam.eval.shard import IncompleteEvaluationError, merge_shards, shard_results_path
@@ -74,8 +75,11 @@ def build_parser() -> argparse.ArgumentParser:
                         help="RoboCasa: task names or gr1_unified/... ids (default: the 24 protocol tasks)")
     parser.add_argument("--suites", nargs="+", default=["libero_spatial", "libero_object", "libero_goal", "libero_10"])
     parser.add_argument("--task-ids", nargs="*", type=int_at_least(0), default=None, help="LIBERO task ids")
-    parser.add_argument("--episodes", type=int_at_least(1, LIBERO_INIT_STATES), default=50,
-                        help="LIBERO init states per task (the first N of 50)")
+    parser.add_argument("--episodes", type=int_at_least(1, LIBERO_INIT_STATES), default=None,
+                        help="LIBERO init states per task: the first N of 50 (default: 50); RoboCasa: episodes per task")
+    parser.add_argument("--init-states", nargs="+", type=parse_init_states, default=None, metavar="SPEC",
+                        help="the init states (RoboCasa: episode seeds) themselves instead of the first N, "
+                             "e.g. 10-29 or 0-4 40 45")
     parser.add_argument("--seed", type=int_at_least(0), default=0, help="base seed of the episodes")
     parser.add_argument("--categories", nargs="*", default=None, help="LIBERO-Plus categories to keep")
     parser.add_argument("--limit", type=int_at_least(1), default=None, help="LIBERO-Plus: first N tasks after filtering")
@@ -85,9 +89,13 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--workers", type=int_at_least(0), default=0)
     parser.add_argument("--chunk-size", type=int_at_least(1), default=16)
     parser.add_argument("--execute", type=int_at_least(1), default=12)
-    parser.add_argument("--max-steps", type=parse_max_steps, default="standard", help="standard | authors | an int")
+    parser.add_argument("--protocol", choices=sorted(EVAL_PROTOCOLS), default=None,
+                        help="LIBERO / LIBERO-Plus episode protocol: settle steps and step limits "
+                             "(see nowwam.eval.protocol; default: standard)")
+    parser.add_argument("--max-steps", type=parse_max_steps, default=None,
+                        help="standard | authors | an int (default: the protocol's)")
     parser.add_argument("--settle-steps", type=int_at_least(0), default=None,
-                        help="no-op steps after reset (default: 10 on LIBERO, 0 on RoboCasa)")
+                        help="no-op steps after reset (default: the protocol's on LIBERO, 0 on RoboCasa)")
     parser.add_argument("--image-size", type=int_at_least(8), default=224)
     parser.add_argument("--render-size", type=int_at_least(8), default=256)
     parser.add_argument("--crop-size", type=int_at_least(8), default=None,
@@ -111,7 +119,17 @@ def _check(parser: argparse.ArgumentParser, args: argparse.Namespace) -> None:
     # values argparse cannot check alone; everything is refused before any episode runs
     if args.execute > args.chunk_size:
         parser.error(f"--execute {args.execute} must be <= --chunk-size {args.chunk_size}")
+    if args.init_states is not None:
+        if args.episodes is not None:
+            parser.error("pass --episodes or --init-states, not both")
+        args.init_states = sorted({i for spec in args.init_states for i in spec})
+        if args.benchmark == "libero" and args.init_states[-1] >= LIBERO_INIT_STATES:
+            parser.error(f"--init-states: LIBERO stores init states 0..{LIBERO_INIT_STATES - 1}, got {args.init_states[-1]}")
+        if args.benchmark == "liberoplus":
+            parser.error("--init-states does not apply to --benchmark liberoplus (one trial per task)")
     if args.benchmark == "robocasa":
+        if args.protocol is not None:
+            parser.error("--protocol applies to LIBERO / LIBERO-Plus only")
         for flag in ("categories", "limit", "task_ids"):
             if getattr(args, flag) is not None:
                 parser.error(f"--{flag.replace('_', '-')} does not apply to --benchmark robocasa (use --tasks)")
@@ -153,9 +171,12 @@ def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
     _check(parser, args)
+    protocol = EVAL_PROTOCOLS[args.protocol or "standard"]
+    settle = 0 if args.benchmark == "robocasa" else protocol["settle_steps"]
+    episodes = args.init_states if args.init_states is not None else (args.episodes or 50)
     env_options = {
-        "max_steps": args.max_steps,
-        "settle_steps": (0 if args.benchmark == "robocasa" else 10) if args.settle_steps is None else args.settle_steps,
+        "max_steps": protocol["max_steps"] if args.max_steps is None else args.max_steps,
+        "settle_steps": settle if args.settle_steps is None else args.settle_steps,
         "image_size": args.image_size,
         "render_size": args.render_size,
     }
@@ -175,9 +196,9 @@ def main(argv: list[str] | None = None) -> int:
     policy_fn = _policy_fn(args.policy)
     env_fn = _load(args.env_fn, "--env-fn") if args.env_fn else make_task_env
     if args.benchmark == "libero":
-        tasks = libero_tasks(args.suites, task_ids=args.task_ids, episodes=args.episodes, seed=args.seed)
+        tasks = libero_tasks(args.suites, task_ids=args.task_ids, episodes=episodes, seed=args.seed)
     elif args.benchmark == "robocasa":
-        tasks = robocasa_tasks(args.tasks, episodes=args.episodes, seed=args.seed)
+        tasks = robocasa_tasks(args.tasks, episodes=episodes, seed=args.seed)
     else:
         tasks = liberoplus_eval_tasks(suites=args.suites, categories=args.categories, runnable_only=args.runnable_only,
                                       limit=args.limit, seed=args.seed)

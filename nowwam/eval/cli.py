@@ -5,7 +5,7 @@ import argparse
 
 from nowwam.eval.shard import parse_shard
 
-__all__ = ["int_at_least", "parse_max_steps", "positive_float", "shard_arg"]
+__all__ = ["int_at_least", "parse_init_states", "parse_max_steps", "positive_float", "shard_arg"]
 
 
 def int_at_least(minimum: int, maximum: int | None = None):
@@ -59,6 +59,30 @@ def parse_max_steps(text: str) -> str | int:
     if value < 1:
         raise argparse.ArgumentTypeError(f"must be >= 1, got {value}")
     return value
+
+
+def parse_init_states(text: str) -> list[int]:
+    """An argparse ``type=`` for ``--init-states``: ``"10-29"``, ``"3"`` or ``"1,4,7-9"`` -> the indices.
+
+    Examples:
+        >>> parse_init_states("10-12"), parse_init_states("1,4,7-8")
+        ([10, 11, 12], [1, 4, 7, 8])
+        >>> parse_init_states("12-10")
+        Traceback (most recent call last):
+        argparse.ArgumentTypeError: expected init states like 10-29, 3 or 1,4,7-9 (each range low-high with low <= high), got '12-10'
+    """
+    out: list[int] = []
+    for part in text.split(","):
+        low, dash, high = part.strip().partition("-")
+        try:
+            first, last = int(low), int(high if dash else low)
+        except ValueError:
+            first, last = 1, 0
+        if first < 0 or last < first:
+            raise argparse.ArgumentTypeError(f"expected init states like 10-29, 3 or 1,4,7-9 (each range low-high "
+                                             f"with low <= high), got {text!r}")
+        out.extend(range(first, last + 1))
+    return out
 
 
 def shard_arg(text: str) -> tuple[int, int]:
