@@ -76,7 +76,8 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--suites", nargs="+", default=["libero_spatial", "libero_object", "libero_goal", "libero_10"])
     parser.add_argument("--task-ids", nargs="*", type=int_at_least(0), default=None, help="LIBERO task ids")
     parser.add_argument("--episodes", type=int_at_least(1, LIBERO_INIT_STATES), default=None,
-                        help="LIBERO init states per task: the first N of 50 (default: 50); RoboCasa: episodes per task")
+                        help="LIBERO init states per task: the first N of 50 (default: 50); "
+                             "RoboCasa: episodes per task")
     parser.add_argument("--init-states", nargs="+", type=parse_init_states, default=None, metavar="SPEC",
                         help="the init states (RoboCasa: episode seeds) themselves instead of the first N, "
                              "e.g. 10-29 or 0-4 40 45")
@@ -124,7 +125,8 @@ def _check(parser: argparse.ArgumentParser, args: argparse.Namespace) -> None:
             parser.error("pass --episodes or --init-states, not both")
         args.init_states = sorted({i for spec in args.init_states for i in spec})
         if args.benchmark == "libero" and args.init_states[-1] >= LIBERO_INIT_STATES:
-            parser.error(f"--init-states: LIBERO stores init states 0..{LIBERO_INIT_STATES - 1}, got {args.init_states[-1]}")
+            parser.error(f"--init-states: LIBERO stores init states 0..{LIBERO_INIT_STATES - 1}, "
+                         f"got {args.init_states[-1]}")
         if args.benchmark == "liberoplus":
             parser.error("--init-states does not apply to --benchmark liberoplus (one trial per task)")
     if args.benchmark == "robocasa":

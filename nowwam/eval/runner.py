@@ -208,9 +208,9 @@ def evaluate(
             tasks = shard_tasks(tasks, *parse_shard(shard))
         if train_init_states:
             _warn_reused(tasks, train_init_states)
+        filmed = None if video_dir is None or videos_per_task is None else video_keys(tasks, videos_per_task)
         runner_kwargs = dict(env_fn=env_fn, env_options=env_options, chunk_size=chunk_size, execute=execute,
-                             video_dir=video_dir, render_every_step=render_every_step,
-                             video_keys=None if video_dir is None or videos_per_task is None else video_keys(tasks, videos_per_task))
+                             video_dir=video_dir, render_every_step=render_every_step, video_keys=filmed)
         pool = None
         try:
             # the weights that run are part of the run's identity: built once, here or in each worker
@@ -236,7 +236,8 @@ def evaluate(
             if shard is not None:  # after the setup check: a refused resume leaves the manifest as it was
                 write_shard_manifest(results, protocol_keys, *parse_shard(shard), policy_digest=policy_digest,
                                      run_id=this_run)
-            done = {r["key"] for r in recorded if (not retry_errors or r.get("error") is None) and r["key"] not in changed}
+            done = {r["key"] for r in recorded
+                    if (not retry_errors or r.get("error") is None) and r["key"] not in changed}
             todo = [task for task in tasks if task.key not in done]
             bar = _Progress(len(todo), len(tasks) - len(todo), progress, verbose)
 

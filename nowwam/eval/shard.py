@@ -140,9 +140,11 @@ def _read_manifest(path: Path) -> dict[str, Any]:
         raise IncompleteEvaluationError(f"shard manifest {path} is not a JSON object; rerun that shard")
     missing = [f for f in _PROTOCOL_FIELDS if f not in manifest]
     if missing:
-        raise IncompleteEvaluationError(f"shard manifest {path} lacks {', '.join(repr(f) for f in missing)}; rerun that shard")
+        raise IncompleteEvaluationError(f"shard manifest {path} lacks {', '.join(repr(f) for f in missing)}; "
+                                        "rerun that shard")
     if not isinstance(manifest["keys"], list) or not all(isinstance(k, str) for k in manifest["keys"]):
-        raise IncompleteEvaluationError(f"shard manifest {path}: 'keys' is not a list of episode keys; rerun that shard")
+        raise IncompleteEvaluationError(f"shard manifest {path}: 'keys' is not a list of episode keys; "
+                                        "rerun that shard")
     return manifest
 
 
@@ -172,7 +174,8 @@ def _check_identity(manifests: dict[int, dict[str, Any]], paths: dict[int, Path]
                     "that they ran one policy", paths[1].parent)
         return []
     problems = []
-    for field, what in (("policy_digest", "different policies (weights digests)"), ("run_id", "different runs (run ids)")):
+    for field, what in (("policy_digest", "different policies (weights digests)"),
+                        ("run_id", "different runs (run ids)")):
         values = {k: m.get(field) for k, m in manifests.items()}
         if len(set(values.values())) > 1:
             shown = ", ".join(f"{str(v)[:12]} in shard {k} ({paths[k]})" for k, v in values.items())
@@ -233,7 +236,8 @@ def merge_shards(results: str | os.PathLike, *, overwrite: bool = False) -> list
             shown = "\n  ".join(problems[:20]) + ("\n  ..." if len(problems) > 20 else "")
             raise IncompleteEvaluationError(f"cannot merge {num} shard(s) of {results}:\n  {shown}")
         if results.exists() and not overwrite:
-            raise IncompleteEvaluationError(f"{results} exists; pass overwrite=True (--overwrite) to replace it with the merge")
+            raise IncompleteEvaluationError(f"{results} exists; pass overwrite=True (--overwrite) to replace it "
+                                            "with the merge")
         merged = [by_key[key] for key in protocol]
         atomic_write(results, "".join(json.dumps(r, sort_keys=True, default=str) + "\n" for r in merged))
         return merged
@@ -256,7 +260,8 @@ def _collect(results: Path, num: int, manifests: dict[int, dict[str, Any]]) -> t
         for record in records:
             key = record.get("key") if isinstance(record, dict) else None
             if not isinstance(key, str):
-                raise IncompleteEvaluationError(f"{path}: a record with no 'key' ({str(record)[:80]}); fix or rerun that shard")
+                raise IncompleteEvaluationError(f"{path}: a record with no 'key' ({str(record)[:80]}); "
+                                                "fix or rerun that shard")
             if key in owner and owner[key] != shard:
                 problems.append(f"{key}: recorded by shards {owner[key]} and {shard}")
                 continue

@@ -67,7 +67,7 @@ class _Worker:
         try:
             self.conn.send(task.to_dict())
         except (BrokenPipeError, ConnectionResetError, EOFError, OSError):
-            pass  # the worker is already dead: the main loop sees its exit and reports it (start-up failure or lost episode)
+            pass  # already dead: the main loop sees its exit and reports it (start-up failure or lost episode)
 
     def receive(self, expected_digest: str | None) -> dict[str, Any] | None:
         """Drain the worker's messages; its finished record, if one came.

@@ -83,13 +83,17 @@ def _kv(rows: dict[str, Any]) -> str:
     return f'<table class="kv">{body}</table>'
 
 
-def _read_json(run: Path, path: Path) -> Any:
+def _read_json(run: Path, path: Path, kind: type = dict) -> Any:
+    """The JSON ``kind`` at ``path``; None when it is missing or resolves outside ``run`` (never read then)."""
     if not path.is_file() or _refused(run, path):
         return None
     try:
-        return json.loads(path.read_text())
-    except json.JSONDecodeError as err:
+        value = json.loads(path.read_text())
+    except (UnicodeDecodeError, json.JSONDecodeError) as err:
         raise ValueError(f"{path} is not valid JSON ({err})") from err
+    if not isinstance(value, kind):
+        raise ValueError(f"{path} holds a JSON {type(value).__name__}, expected a {'list' if kind is list else 'object'}")
+    return value
 
 
 def count_checkpoint_parameters(path: str | os.PathLike) -> int:
@@ -124,7 +128,7 @@ def _model_section(run: Path, info: dict | None) -> str:
         rows["parameters"] = f"{info['parameters'] / 1e6:.3f} M"
     else:
         ckpt = latest_checkpoint(run / "checkpoints") if (run / "checkpoints").is_dir() else None
-        if ckpt is not None:
+        if ckpt is not None and not _refused(run, Path(ckpt)):  # a checkpoint linked from elsewhere is not read
             rows["parameters"] = f"{count_checkpoint_parameters(ckpt) / 1e6:.3f} M (from {ckpt.name})"
     if info:
         rows.update({k: v for k, v in info.get("model", {}).items()})
@@ -201,14 +205,13 @@ def write_report(run_dir: str | os.PathLike, path: str | os.PathLike | None = No
     parts.append('<h2 id="rollouts">Rollouts</h2>')
     videos = sorted(p for p in (run / "videos").glob("*") if p.suffix.lower() in _MIME)[:max_videos] \
         if (run / "videos").is_dir() else []
-    parts.append('<div class="plots">' + "".join(_embed(run, v, f"rollout {v.stem}", media=True) for v in videos) + "</div>")
+    rollouts = "".join(_embed(run, v, f"rollout {v.stem}", media=True) for v in videos)
+    parts.append(f'<div class="plots">{rollouts}</div>')
     if not videos:
         parts.append(_missing("no rollout videos in the run folder"))
 
     parts.append('<h2 id="attention">Attention over rollouts</h2>')
-    index = _read_json(run, run / "attention" / "attention.json") or []
-    if not isinstance(index, list):
-        raise ValueError(f"{run / 'attention' / 'attention.json'} is not a list of episode entries")
+    index = _read_json(run, run / "attention" / "attention.json", list) or []
     for entry in index[:max_videos]:
         if not isinstance(entry, dict):
             raise ValueError(f"{run / 'attention' / 'attention.json'}: entry {entry!r} is not an object")
