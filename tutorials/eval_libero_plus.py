@@ -27,12 +27,14 @@ from pathlib import Path
 
 from nowwam.envs.liberoplus import CATEGORIES, LIBEROPLUS_SUITES, TASK_STRINGS
 from nowwam.eval.cli import int_at_least, parse_max_steps, shard_arg
+from nowwam.eval.identity import weights_digest
 from nowwam.eval.protocol import EVAL_PROTOCOLS, RENAMED_PROTOCOLS, protocol_env_options
 from nowwam.eval.runner import evaluate
-from nowwam.eval.table import save_report
 from nowwam.eval.tasks import liberoplus_eval_tasks
 from nowwam.renamed import renamed_value
+from nowwam.safe_write import atomic_write
 from nowwam.training.bundle import load_policy_bundle
+from nowwam.viz import save_report
 
 
 def main() -> int:
@@ -65,7 +67,7 @@ def main() -> int:
     out = Path(args.out or args.run)
     # fail early, with a clear message, on a bad run folder or render flags unlike the training frames'
     expect = None if args.allow_recipe_mismatch else {"data.render_reflections": args.full_render}
-    _, info = load_policy_bundle(args.run, expect=expect)
+    policy, info = load_policy_bundle(args.run, expect=expect)
     image_size = info["encoders"].image_size
     tasks = []
     for suite in args.suites:
@@ -82,13 +84,18 @@ def main() -> int:
     report = {"protocol": protocol, "settle_steps": options["settle_steps"], "max_steps": options["max_steps"],
               "task_string": task_string, "render_reflections": reflections, "image_size": image_size}
     out.mkdir(parents=True, exist_ok=True)
-    (out / "liberoplus_protocol.json").write_text(json.dumps(report, indent=2))
+    atomic_write(out / "liberoplus_protocol.json", json.dumps(report, indent=2))  # never through a planted link
     print(f"[eval] protocol {report}")
     policy_fn = functools.partial(_policy, str(args.run))  # picklable: each worker rebuilds the policy
+    # the digest of the weights goes into every record and shard manifest: shards of two trainings never merge
+    digest = weights_digest(policy)
+    if args.workers:
+        policy = None  # each worker builds its own (checked against the digest); free this copy
     records = evaluate(
         tasks,
         out / "liberoplus_records.jsonl",
-        **({"policy_fn": policy_fn} if args.workers else {"policy": policy_fn()}),
+        **({"policy_fn": policy_fn} if args.workers else {"policy": policy}),
+        policy_digest=digest,
         env_options={"image_size": image_size, "render_size": args.render_size, "task_string": task_string, **options},
         num_workers=args.workers,
         chunk_size=info["config"].model.chunk_size,
@@ -100,7 +107,8 @@ def main() -> int:
         shard=args.shard,
     )
     name = "liberoplus_table" if args.shard is None else f"liberoplus_table.shard-{args.shard[0]}-of-{args.shard[1]}"
-    save_report(records, out, name=name)  # table + plots beside it
+    paths = save_report(records, out, name=name)  # table + plots beside it
+    print(paths["txt"].read_text(), end="")
     errors = sum(1 for r in records if r.get("error"))
     if errors:
         print(f"[eval] {errors} of {len(records)} episodes errored (see their 'error' field)")

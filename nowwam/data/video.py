@@ -9,7 +9,13 @@ one spot:
 * ``"libx264rgb"`` with ``qp=0``: *lossless* RGB H.264 (decodes bit-exactly);
   larger files, used by the tests and for small scripted datasets.
 * ``"libx264"`` (yuv420p, CRF 18) and ``"libsvtav1"`` (yuv420p, CRF 30, LeRobot's
-  own default): lossy; need even width and height.
+  own default): lossy; need even width and height. ``libx264`` is what every
+  browser plays, so episode and attention videos use it
+  (:func:`nowwam.eval.video.save_video`).
+
+A file is encoded in memory (no larger than the frames it is given) and then
+written with :func:`nowwam.safe_write.atomic_write`: a crash never leaves half
+an MP4, and a symlink planted at the target's name is never written through.
 """
 from __future__ import annotations
 
@@ -77,7 +83,7 @@ def encode_video(frames: np.ndarray, path: str | os.PathLike, fps: float, codec:
                 container.mux(packet)
         for packet in stream.encode():
             container.mux(packet)
-    atomic_write(path, buffer.getbuffer())
+    atomic_write(path, buffer.getvalue())
 
 
 def decode_video(path: str | os.PathLike) -> np.ndarray:

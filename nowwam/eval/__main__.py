@@ -1,6 +1,7 @@
 """Command line: ``python -m nowwam.eval --results out/r.jsonl --suites libero_goal ...``.
 
-Runs (or resumes) an evaluation and prints / saves the success table.
+Runs (or resumes) an evaluation and prints / saves the success table
+(``python -m nowwam.viz plots --records ...`` draws its plots).
 ``--benchmark robocasa [--tasks NAME ...]`` runs the RoboCasa GR1 tabletop
 protocol (24 tasks x 50 seeded episodes; needs the RoboCasa interpreter,
 ``$NOWWAM_ROBOCASA_PYTHON``). ``--policy`` takes ``zero``, ``random``, ``hold`` (repeat the state: RoboCasa's no-op) or ``module:factory`` (a zero-argument
@@ -20,12 +21,13 @@ import importlib
 import sys
 from pathlib import Path
 
-from nowwam.eval.cli import int_at_least, parse_max_steps, positive_float, shard_arg
+from nowwam.eval.cli import int_at_least, parse_init_states, parse_max_steps, positive_float, shard_arg
 from nowwam.eval.policies import ConstantChunkPolicy, HoldStatePolicy, RandomChunkPolicy
+from nowwam.eval.protocol import EVAL_PROTOCOLS, RENAMED_PROTOCOLS
 from nowwam.eval.runner import WorkerStartupError, evaluate
 from nowwam.eval.setup import SetupMismatchError
-from nowwam.eval.shard import IncompleteEvaluationError, merge_shards
-from nowwam.eval.table import save_report
+from nowwam.eval.shard import IncompleteEvaluationError, merge_shards, shard_results_path
+from nowwam.eval.table import save_table
 from nowwam.eval.tasks import (
     LIBERO_INIT_STATES,
     LIBERO_SUITES,
@@ -34,6 +36,9 @@ from nowwam.eval.tasks import (
     make_task_env,
     robocasa_tasks,
 )
+from nowwam.folder_lock import FolderBusyError
+from nowwam.renamed import renamed_value
+from nowwam.safe_write import UnsafePathError
 
 __all__ = ["build_parser", "main", "merge_main"]
 
@@ -61,6 +66,10 @@ def _policy_fn(spec: str):
     return _load(spec, "--policy")
 
 
+def _protocol(value: str) -> str:
+    return renamed_value(value, RENAMED_PROTOCOLS, "--protocol")
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="python -m nowwam.eval", description=__doc__,
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -71,8 +80,12 @@ def build_parser() -> argparse.ArgumentParser:
                         help="RoboCasa: task names or gr1_unified/... ids (default: the 24 protocol tasks)")
     parser.add_argument("--suites", nargs="+", default=["libero_spatial", "libero_object", "libero_goal", "libero_10"])
     parser.add_argument("--task-ids", nargs="*", type=int_at_least(0), default=None, help="LIBERO task ids")
-    parser.add_argument("--episodes", type=int_at_least(1, LIBERO_INIT_STATES), default=50,
-                        help="LIBERO init states per task (the first N of 50)")
+    parser.add_argument("--episodes", type=int_at_least(1, LIBERO_INIT_STATES), default=None,
+                        help="LIBERO init states per task: the first N of 50 (default: 50); "
+                             "RoboCasa: episodes per task")
+    parser.add_argument("--init-states", nargs="+", type=parse_init_states, default=None, metavar="SPEC",
+                        help="the init states (RoboCasa: episode seeds) themselves instead of the first N, "
+                             "e.g. 10-29 or 0-4 40 45")
     parser.add_argument("--seed", type=int_at_least(0), default=0, help="base seed of the episodes")
     parser.add_argument("--categories", nargs="*", default=None, help="LIBERO-Plus categories to keep")
     parser.add_argument("--limit", type=int_at_least(1), default=None, help="LIBERO-Plus: first N tasks after filtering")
@@ -82,9 +95,13 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--workers", type=int_at_least(0), default=0)
     parser.add_argument("--chunk-size", type=int_at_least(1), default=16)
     parser.add_argument("--execute", type=int_at_least(1), default=12)
-    parser.add_argument("--max-steps", type=parse_max_steps, default="standard", help="standard | long | an int")
+    parser.add_argument("--protocol", type=_protocol, choices=sorted(EVAL_PROTOCOLS), default=None,
+                        help="LIBERO / LIBERO-Plus episode protocol: settle steps and step limits "
+                             "(see nowwam.eval.protocol; default: standard)")
+    parser.add_argument("--max-steps", type=parse_max_steps, default=None,
+                        help="standard | long | an int (default: the protocol's)")
     parser.add_argument("--settle-steps", type=int_at_least(0), default=None,
-                        help="no-op steps after reset (default: 10 on LIBERO, 0 on RoboCasa)")
+                        help="no-op steps after reset (default: the protocol's on LIBERO, 0 on RoboCasa)")
     parser.add_argument("--image-size", type=int_at_least(8), default=224)
     parser.add_argument("--render-size", type=int_at_least(8), default=256)
     parser.add_argument("--crop-size", type=int_at_least(8), default=None,
@@ -108,7 +125,18 @@ def _check(parser: argparse.ArgumentParser, args: argparse.Namespace) -> None:
     # values argparse cannot check alone; everything is refused before any episode runs
     if args.execute > args.chunk_size:
         parser.error(f"--execute {args.execute} must be <= --chunk-size {args.chunk_size}")
+    if args.init_states is not None:
+        if args.episodes is not None:
+            parser.error("pass --episodes or --init-states, not both")
+        args.init_states = sorted({i for spec in args.init_states for i in spec})
+        if args.benchmark == "libero" and args.init_states[-1] >= LIBERO_INIT_STATES:
+            parser.error(f"--init-states: LIBERO stores init states 0..{LIBERO_INIT_STATES - 1}, "
+                         f"got {args.init_states[-1]}")
+        if args.benchmark == "liberoplus":
+            parser.error("--init-states does not apply to --benchmark liberoplus (one trial per task)")
     if args.benchmark == "robocasa":
+        if args.protocol is not None:
+            parser.error("--protocol applies to LIBERO / LIBERO-Plus only")
         for flag in ("categories", "limit", "task_ids"):
             if getattr(args, flag) is not None:
                 parser.error(f"--{flag.replace('_', '-')} does not apply to --benchmark robocasa (use --tasks)")
@@ -150,9 +178,12 @@ def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
     _check(parser, args)
+    protocol = EVAL_PROTOCOLS[args.protocol or "standard"]
+    settle = 0 if args.benchmark == "robocasa" else protocol["settle_steps"]
+    episodes = args.init_states if args.init_states is not None else (args.episodes or 50)
     env_options = {
-        "max_steps": args.max_steps,
-        "settle_steps": (0 if args.benchmark == "robocasa" else 10) if args.settle_steps is None else args.settle_steps,
+        "max_steps": protocol["max_steps"] if args.max_steps is None else args.max_steps,
+        "settle_steps": settle if args.settle_steps is None else args.settle_steps,
         "image_size": args.image_size,
         "render_size": args.render_size,
     }
@@ -172,9 +203,9 @@ def main(argv: list[str] | None = None) -> int:
     policy_fn = _policy_fn(args.policy)
     env_fn = _load(args.env_fn, "--env-fn") if args.env_fn else make_task_env
     if args.benchmark == "libero":
-        tasks = libero_tasks(args.suites, task_ids=args.task_ids, episodes=args.episodes, seed=args.seed)
+        tasks = libero_tasks(args.suites, task_ids=args.task_ids, episodes=episodes, seed=args.seed)
     elif args.benchmark == "robocasa":
-        tasks = robocasa_tasks(args.tasks, episodes=args.episodes, seed=args.seed)
+        tasks = robocasa_tasks(args.tasks, episodes=episodes, seed=args.seed)
     else:
         tasks = liberoplus_eval_tasks(suites=args.suites, categories=args.categories, runnable_only=args.runnable_only,
                                       limit=args.limit, seed=args.seed)
@@ -206,10 +237,23 @@ def main(argv: list[str] | None = None) -> int:
     except WorkerStartupError as err:
         print(f"error: {err}", file=sys.stderr)
         return 3
+    except (UnsafePathError, FolderBusyError) as err:
+        print(f"error: {err}", file=sys.stderr)
+        return 2
     table_dir = args.table_dir or Path(args.results).parent
     name = "success_table" if args.shard is None else f"success_table.shard-{args.shard[0]}-of-{args.shard[1]}"
-    save_report(records, table_dir, name=name)
+    log_path = args.results if args.shard is None else shard_results_path(args.results, *args.shard)
+    _write_table(records, table_dir, name, log_path)
     return _exit_status(records)
+
+
+def _write_table(records, table_dir, name: str, records_path) -> None:
+    # the table here; the plots are nowwam.viz's (the evaluation floor does not import it)
+    paths = save_table(records, table_dir, name=name)
+    for kind in ("txt", "by_task_txt"):
+        if kind in paths:
+            print(paths[kind].read_text(), end="")
+    print(f"table: {paths['txt']}; plots: python -m nowwam.viz plots --records {records_path} --out {table_dir}")
 
 
 def _exit_status(records) -> int:
@@ -230,11 +274,11 @@ def merge_main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     try:
         records = merge_shards(args.results, overwrite=args.overwrite)
-    except IncompleteEvaluationError as err:
+    except (IncompleteEvaluationError, UnsafePathError, FolderBusyError) as err:
         print(f"error: {err}", file=sys.stderr)
         return 2
     print(f"merged {len(records)} episodes into {args.results}")
-    save_report(records, args.table_dir or Path(args.results).parent)
+    _write_table(records, args.table_dir or Path(args.results).parent, "success_table", args.results)
     return _exit_status(records)
 
 

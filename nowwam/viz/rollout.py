@@ -22,6 +22,7 @@ from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 
 from nowwam.keys import IMAGE_KEY, INSTRUCTION_KEY, WRIST_IMAGE_KEY
+from nowwam.safe_write import atomic_write
 from nowwam.viz.attention import AttentionMaps, AttentionRecorder
 from nowwam.viz.overlay import save_attention_strip, save_attention_video, to_uint8_frame
 
@@ -112,11 +113,15 @@ class AttentionRolloutRecorder(TensorDictModuleBase):
         out_dir = Path(out_dir)
         out_dir.mkdir(parents=True, exist_ok=True)
         index = []
+        used: set[str] = set()
         for i, episode in enumerate(self.episodes):
             if not episode.maps:
                 continue
             name = names[i] if names is not None and i < len(names) else f"episode_{i:03d}"
             name = re.sub(r"[^A-Za-z0-9_.-]+", "_", name)[:150]
+            if name in used:  # two names alike once made safe: keep both episodes' files
+                name = f"{name}_{i:03d}"
+            used.add(name)
             frames = torch.stack(episode.frames)
             rows = episode.rows(layers, head)
             which = "all layers" if layers is None else f"layers {list(layers)}"
@@ -130,7 +135,7 @@ class AttentionRolloutRecorder(TensorDictModuleBase):
             index.append({"name": name, "instruction": episode.instruction, "strip": strip.name, "video": video.name,
                           "calls": len(episode.maps), "steps": episode.steps, "grid": list(episode.maps[0].grid),
                           "expert_image_mass": [round(float(x), 4) for x in mass], "left_half_share": share})
-        (out_dir / "attention.json").write_text(json.dumps(index, indent=2))
+        atomic_write(out_dir / "attention.json", json.dumps(index, indent=2))
         return index
 
 
@@ -160,7 +165,7 @@ def record_attention(
         The entries of ``attention.json`` (one per episode).
     """
     from nowwam.eval import evaluate
-    from nowwam.eval.tasks import make_task_env
+    from nowwam.eval.tasks import episode_file_name, make_task_env
     from nowwam.modules.policy import NowWAMActor
     from nowwam.training.bundle import load_policy_bundle
 
@@ -178,5 +183,5 @@ def record_attention(
     records = evaluate(list(tasks), records_path, policy=recorder, env_fn=env_fn or make_task_env,
                        env_options={**options, **(env_options or {})}, chunk_size=actor.model.chunk_size,
                        execute=execute)
-    names = [re.sub(r"[^A-Za-z0-9_.-]+", "_", r["key"]) for r in records]
+    names = [episode_file_name(r["key"]) for r in records]  # distinct keys, distinct files
     return recorder.save(out_dir, layers=layers, head=head, names=names)
