@@ -17,12 +17,13 @@ ALLOWED: dict[str, set[str]] = {
     "objectives": {"modules"},
     "data": set(),
     "envs": set(),
-    "training": {"modules", "objectives", "data"},
-    "eval": {"modules", "objectives", "data", "envs"},
-    "viz": {"modules", "objectives", "data", "envs", "eval", "training"},
+    "policy_folder": {"modules", "data"},
+    "training": {"modules", "objectives", "data", "policy_folder"},
+    "eval": {"modules", "objectives", "data", "envs", "policy_folder"},
+    "viz": {"modules", "objectives", "data", "envs", "policy_folder", "eval", "training"},
     # Tutorial infrastructure: may use the whole library; the library never imports it.
-    "pocket": {"modules", "objectives", "data", "envs", "training", "eval", "demos"},
-    "demos": {"modules", "objectives", "data", "envs", "training", "eval"},
+    "pocket": {"modules", "objectives", "data", "envs", "policy_folder", "training", "eval", "demos"},
+    "demos": {"modules", "objectives", "data", "envs", "policy_folder", "training", "eval"},
 }
 
 

@@ -73,9 +73,7 @@ __all__ = [
     "FrameDataset",
     "TaskToInstruction",
     "DatasetMismatchError",
-    "build_frame_dataset",
     "files_fingerprint",
-    "remove_conversion",
     "key_to_str",
     "verify_memmap",
     "memmap_file_sizes",
@@ -333,13 +331,3 @@ class FrameDataset:
             )
         return ds
 
-
-
-def __getattr__(name: str) -> Any:
-    # The writer builds on FrameDataset, so it cannot be imported here eagerly; these names
-    # stay importable from this module, where they lived before the split.
-    if name in ("build_frame_dataset", "remove_conversion"):
-        from nowwam.data import frame_writer
-
-        return getattr(frame_writer, name)
-    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")

@@ -6,6 +6,7 @@ in :mod:`nowwam.envs.robocasa` (simulated in another interpreter through
 :mod:`nowwam.envs.bridge`).
 """
 from nowwam.envs._mujoco_gl import ensure_headless_gl
+from nowwam.envs.chunked import for_chunked_policy, for_chunked_policy_of
 from nowwam.envs.image import ResizeImages, SideBySideImages, resize_uint8
 from nowwam.envs.libero import (
     LIBERO_SUITES,
@@ -78,4 +79,6 @@ __all__ = [
     "step_limit",
     "FrameGate",
     "schedule_frame_reads",
+    "for_chunked_policy",
+    "for_chunked_policy_of",
 ]

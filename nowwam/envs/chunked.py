@@ -19,9 +19,11 @@ for the ``InitTracker``.
 from __future__ import annotations
 
 import torch
+from collections.abc import Callable
+
 from torchrl.envs import BatchSizeTransform, EnvBase, InitTracker, TransformedEnv
 
-__all__ = ["for_chunked_policy"]
+__all__ = ["for_chunked_policy", "for_chunked_policy_of"]
 
 
 def _batch_of_one(data):
@@ -60,3 +62,19 @@ def for_chunked_policy(env: EnvBase) -> TransformedEnv:
     if not _has_transform(env, InitTracker):
         env.append_transform(InitTracker())
     return env
+
+
+def for_chunked_policy_of(make_env: Callable[[], EnvBase]) -> TransformedEnv:
+    """``for_chunked_policy(make_env())``: a picklable env factory for collectors' worker processes.
+
+    Pass ``functools.partial(for_chunked_policy_of, make_env)`` where a collector wants a
+    factory (``MultiSyncCollector``, ``ParallelEnv``); a lambda does not survive ``spawn``.
+
+    Examples:
+        >>> import functools
+        >>> from torchrl.envs.custom import ToyVLAEnv
+        >>> factory = functools.partial(for_chunked_policy_of, functools.partial(ToyVLAEnv, image_shape=(3, 8, 8)))
+        >>> factory().batch_size
+        torch.Size([1])
+    """
+    return for_chunked_policy(make_env())

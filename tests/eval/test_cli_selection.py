@@ -1,5 +1,5 @@
 """Issue 24 item 4 (second half) and issue 25 item 5: ``python -m nowwam.eval --init-states 10-12`` picks
-episodes by init state; ``--protocol authors`` selects the authors' settle steps and step limits."""
+episodes by init state; ``--protocol long`` selects NowWAM's settle steps and step limits (``authors``, its old name, still works)."""
 import sys
 from pathlib import Path
 
@@ -36,12 +36,16 @@ def test_bad_init_states_are_refused_by_name(tmp_path, capsys, flags, message):
     assert not (tmp_path / "r.jsonl").exists()
 
 
-def test_protocol_authors_sets_settle_steps_and_step_limits(tmp_path, capsys):
+def test_protocol_long_sets_settle_steps_and_step_limits(tmp_path, capsys):
     results = tmp_path / "r.jsonl"
-    assert main(["--results", str(results), *BASE, "--episodes", "1", "--protocol", "authors"]) == 0
+    assert main(["--results", str(results), *BASE, "--episodes", "1", "--protocol", "long"]) == 0
     options = read_records(results)[0]["setup"]["env_options"]
-    assert options["settle_steps"] == EVAL_PROTOCOLS["authors"]["settle_steps"] == 30
-    assert options["max_steps"] == "authors"
+    assert options["settle_steps"] == EVAL_PROTOCOLS["long"]["settle_steps"] == 30
+    assert options["max_steps"] == "long"
+    old = tmp_path / "old.jsonl"
+    with pytest.warns(FutureWarning, match="'authors' is a deprecated name; use 'long'"):
+        assert main(["--results", str(old), *BASE, "--episodes", "1", "--protocol", "authors"]) == 0
+    assert read_records(old)[0]["setup"]["env_options"] == options
     # explicit flags override the protocol's values; without --protocol the defaults are the standard ones
     other = tmp_path / "o.jsonl"
     assert main(["--results", str(other), *BASE, "--episodes", "1", "--protocol", "authors", "--settle-steps", "5"]) == 0
