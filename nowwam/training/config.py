@@ -37,6 +37,10 @@ from nowwam.training.config_rules import (
     real,
     text,
 )
+from nowwam.training.errors import NONFINITE_POLICIES
+from nowwam.training.lr_schedule import LR_SCHEDULES
+from nowwam.training.parallel import PARALLEL_MODES
+from nowwam.training.run_dir import USED_OUT_DIR_POLICIES
 
 __all__ = [
     "ModelConfig",
@@ -261,7 +265,7 @@ FIELD_RULES: dict[type, dict[str, FieldRule]] = {
         "weight_decay": fatal(real(lo=0.0)),
         "betas": fatal(pair(real(lo=0.0, hi=1.0, hi_open=True))),
         "warmup_steps": fatal(integer(lo=0)),
-        "schedule": fatal(choice("constant", "cosine")),
+        "schedule": fatal(choice(*LR_SCHEDULES)),
         "min_lr_ratio": fatal(real(lo=0.0, hi=1.0)),
         "grad_clip": fatal(real(lo=0.0, lo_open=True)),
         "ema_decay": fatal(optional(real(lo=0.0, hi=1.0, lo_open=True, hi_open=True))),
@@ -281,12 +285,12 @@ FIELD_RULES: dict[type, dict[str, FieldRule]] = {
         "out_dir": harmless(text()),
         "eval_every": harmless(_cadence),
         "resume": harmless(boolean()),
-        "used_out_dir": harmless(choice("refuse", "move_aside")),
-        "nonfinite": harmless(choice("stop", "skip")),
+        "used_out_dir": harmless(choice(*USED_OUT_DIR_POLICIES)),
+        "nonfinite": harmless(choice(*NONFINITE_POLICIES)),
         "max_nonfinite_skips": harmless(integer(lo=1)),
         # fatal although the maths is the same: the checkpoint layouts differ (one .pt file vs a sharded .dcp
         # folder) and a run is not converted from one to the other, so a change is refused instead of restarting
-        "parallel": fatal(choice("ddp", "fsdp")),
+        "parallel": fatal(choice(*PARALLEL_MODES)),
     },
     DataConfig: {
         "image_size": fatal(integer(lo=8)),

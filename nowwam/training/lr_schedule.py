@@ -4,7 +4,10 @@ from __future__ import annotations
 import math
 from typing import Callable
 
-__all__ = ["lr_lambda"]
+__all__ = ["LR_SCHEDULES", "lr_lambda"]
+
+#: ``optim.schedule`` values: after the warm-up, keep the rate or decay it along a half cosine
+LR_SCHEDULES = ("constant", "cosine")
 
 
 def lr_lambda(warmup_steps: int, total_steps: int, schedule: str, min_ratio: float = 0.0,
@@ -22,8 +25,8 @@ def lr_lambda(warmup_steps: int, total_steps: int, schedule: str, min_ratio: flo
         >>> [g(s) for s in (0, 1, 3, 4)]
         [0.0, 0.25, 0.75, 1.0]
     """
-    if schedule not in ("constant", "cosine"):
-        raise ValueError(f"unknown LR schedule {schedule!r}; expected 'constant' or 'cosine'")
+    if schedule not in LR_SCHEDULES:
+        raise ValueError(f"unknown LR schedule {schedule!r}; expected one of {LR_SCHEDULES}")
 
     def f(step: int) -> float:
         if step < warmup_steps:

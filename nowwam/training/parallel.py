@@ -41,7 +41,10 @@ from nowwam.training.checkpoint import (
 )
 from nowwam.training.errors import NonFiniteError
 
-__all__ = ["Replicated", "Sharded", "make_parallel", "dist_info"]
+__all__ = ["PARALLEL_MODES", "Replicated", "Sharded", "make_parallel", "dist_info"]
+
+#: ``train.parallel`` values: replicated weights with all-reduced gradients, or FSDP2-sharded state
+PARALLEL_MODES = ("ddp", "fsdp")
 
 EvalFn = Callable[[nn.Module, int], "dict[str, float] | None"]
 
@@ -67,6 +70,8 @@ def make_parallel(parallel: str, device: str = "auto") -> "Replicated":
         ('Replicated', 1, device(type='cpu'))
     """
     rank, world_size = dist_info()
+    if parallel not in PARALLEL_MODES:
+        raise ValueError(f"train.parallel must be one of {PARALLEL_MODES}, got {parallel!r}")
     if parallel == "fsdp" and not dist.is_initialized() and "MASTER_ADDR" not in os.environ:
         raise ValueError("train.parallel=fsdp needs a process group: launch with torchrun (e.g. "
                          "`torchrun --nproc_per_node=2 train.py ...`, also for one process) or call "

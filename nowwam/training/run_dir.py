@@ -27,7 +27,11 @@ import torch.distributed as dist
 from nowwam.folder_lock import FolderBusyError, FolderLock
 from nowwam.training.checkpoint import _checkpoints, clean_stale_temp_files
 
-__all__ = ["RunFolderInUseError", "LOCK_NAME", "check_writable", "lock_run_dir", "on_main_rank", "prepare_run_dir"]
+__all__ = ["RunFolderInUseError", "LOCK_NAME", "USED_OUT_DIR_POLICIES", "check_writable", "lock_run_dir", "on_main_rank",
+           "prepare_run_dir"]
+
+#: ``train.used_out_dir`` values: a fresh run in a folder with checkpoints is refused, or the old run moved aside
+USED_OUT_DIR_POLICIES = ("refuse", "move_aside")
 
 #: the run folder's lock file (see :func:`lock_run_dir`)
 LOCK_NAME = ".lock"
@@ -83,6 +87,8 @@ def prepare_run_dir(out_dir: str | os.PathLike, *, resume: bool, used_out_dir: s
         >>> (moved / "checkpoints" / "step_00000001.pt").exists(), list((out / "checkpoints").iterdir())
         (True, [])
     """
+    if used_out_dir not in USED_OUT_DIR_POLICIES:
+        raise ValueError(f"train.used_out_dir must be one of {USED_OUT_DIR_POLICIES}, got {used_out_dir!r}")
     if not locked:
         lock = lock_run_dir(out_dir)
         try:
