@@ -1,4 +1,4 @@
-"""Library code of envs/, demos/ and pocket/ logs (logging.getLogger); only command-line entry points print."""
+"""Library code logs (logging.getLogger); only command-line entry points (``main()``, ``__main__.py``) print."""
 import ast
 from pathlib import Path
 
@@ -25,11 +25,10 @@ def _prints_outside_main(path: Path) -> list[int]:
 
 def test_no_print_in_library_code():
     offenders = {}
-    for package in ("envs", "demos", "pocket"):
-        for path in sorted((ROOT / package).rglob("*.py")):
-            rel = str(path.relative_to(ROOT))
-            if rel not in BY_PATH and (lines := _prints_outside_main(path)):
-                offenders[rel] = lines
+    for path in sorted(ROOT.rglob("*.py")):
+        rel = str(path.relative_to(ROOT))
+        if path.name != "__main__.py" and rel not in BY_PATH and (lines := _prints_outside_main(path)):
+            offenders[rel] = lines
     assert not offenders, f"print() outside a main(): use logging.getLogger(__name__) ({offenders})"
 
 
