@@ -54,7 +54,7 @@ PERTURBATIONS = {
     "noise": {"type": "sensor_noise", "kind": "gaussian_blur", "severity": 3},
     "light": {"type": "light", "level": 3},
 }
-#: the paper's LIBERO-Plus success (%) for the matching ablation rows (FACTS.md). Its random-init rows
+#: the paper's LIBERO-Plus success (%) for the matching ablation rows (its Table "ablations"). Its random-init rows
 #: use the "Edit" objective (random 58.14 vs pretrained 83.05) or no visual loss (50.55 vs 75.81).
 PAPER = {"pocket-current": 84.97, "pocket-uniform": 83.46, "pocket-novisual": 78.73, "pocket-clean": 77.48,
          "pocket-future16": 82.89, "random-novisual": 50.55}

@@ -23,7 +23,7 @@ def test_parameter_count_at_the_authors_shape():
         expert = MirroredActionExpert(MirroredExpertConfig(num_double=5, num_single=10, num_heads=24, head_dim=128,
                                                            width=1024, mlp_hidden=4096, time_channels=256))
     n = sum(p.numel() for p in expert.parameters())
-    assert 385e6 < n < 395e6  # FACTS.md: about 390 M
+    assert 385e6 < n < 395e6  # about 390 M: the count of the authors' public model code at the LIBERO width
     assert all(b is None for m in expert.modules() if isinstance(m, torch.nn.Linear) and m not in
                (expert.action_in, expert.action_out) for b in [m.bias])
 
