@@ -10,7 +10,11 @@ weights, under bf16 autocast over fp32 weights (the authors' setting):
 2. the floor: FLOPs of one NowWAM training step (counted by
    :class:`torch.utils.flop_counter.FlopCounterMode`) over the device's
    measured matmul rate, against the measured step time;
-3. action-chunk latency at batch 1: eager and ``torch.compile`` (fp32 and bf16).
+3. action-chunk latency at batch 1: eager and ``torch.compile`` (fp32 and bf16);
+4. the actor's inference precisions (:data:`nowwam.modules.precision.PRECISIONS`:
+   fp32, bf16 weights and inputs, bf16 weights with an fp32 residual stream and
+   softmax -- the authors' scored path): latency, CUDA peak memory and the
+   chunk's largest deviation from the fp32 chunk (same weights, same noise).
 
 On a CPU it runs the same code at the tiny shape, so CI smoke-tests it
 (``--shape tiny``, the default without a GPU).
@@ -32,6 +36,8 @@ import inference  # noqa: E402
 import train_step  # noqa: E402
 from _common import SHAPES, build_model, format_table, machine, median_seconds  # noqa: E402
 
+from nowwam.modules.policy import NowWAMActor  # noqa: E402
+from nowwam.modules.precision import PRECISIONS  # noqa: E402
 from nowwam.objectives import NowWAMLoss  # noqa: E402
 
 
@@ -67,6 +73,40 @@ def floor_table(shape_name, batch, device, bf16, measured_step_s) -> str:
                         "floor: FLOPs of one NowWAM training step over the measured matmul rate (optimiser excluded)")
 
 
+def precision_table(shape_name: str, device: str, warmup: int = 1, repeats: int = 3) -> str:
+    """One row per inference precision of :class:`NowWAMActor` at batch 1 (weights rebuilt per row)."""
+    from tensordict import TensorDict
+
+    shape, cuda = SHAPES[shape_name], torch.device(device).type == "cuda"
+    rows, ref, base = [], None, None
+    for precision in PRECISIONS:
+        torch.manual_seed(0)  # the same random weights in every row
+        model = build_model(shape, device=device).eval()
+        latent, text, mask, state = inference._inputs(model, shape, 1, device)
+        td = TensorDict({"observation": {"latent": latent, "text_embeds": text, "text_mask": mask, "state": state}},
+                        [1], device=device)
+        actor = NowWAMActor(model, precision=precision)
+        generator = lambda: torch.Generator(device=device).manual_seed(0)  # noqa: E731
+
+        def call():
+            actor.generator = generator()  # the same noise in every call and row
+            return actor(td.clone(False))["vla_action", "chunk"]
+
+        if cuda:
+            torch.cuda.empty_cache()
+            torch.cuda.reset_peak_memory_stats()
+        seconds = median_seconds(call, warmup=warmup, repeats=repeats, device=device)
+        peak = f"{torch.cuda.max_memory_allocated() / 2**30:.2f}" if cuda else "n/a"
+        chunk = call().float()
+        ref = chunk if ref is None else ref
+        base = base or seconds
+        deviation = ((chunk - ref).abs().max() / ref.abs().max().clamp_min(1e-12)).item()
+        rows.append([precision, round(seconds * 1e3, 2), f"{base / seconds:.2f}x", peak, f"{deviation:.2e}"])
+        del model, actor
+    return format_table(["precision", "ms / chunk", "speed-up vs fp32", "CUDA peak GiB", "max |chunk - fp32| / max |fp32|"],
+                        rows, "NowWAMActor inference precision (batch 1, eager)")
+
+
 def run(shape_name: str, device: str, batches=(8, 16), repeats: int = 3, compile: bool = True) -> str:
     bf16 = torch.device(device).type == "cuda"
     start = time.perf_counter()
@@ -89,6 +129,8 @@ def run(shape_name: str, device: str, batches=(8, 16), repeats: int = 3, compile
     model = build_model(SHAPES[shape_name], device=device).eval()
     out.append(inference.eager_vs_compiled(model, SHAPES[shape_name], 1, device, warmup=2, repeats=repeats * 3,
                                            bf16=True, compile=compile))
+    del model
+    out.append(precision_table(shape_name, device, warmup=2, repeats=repeats * 3))
     out.append(f"total wall time of the suite: {time.perf_counter() - start:.0f} s")
     return "\n\n".join(out)
 

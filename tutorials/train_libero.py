@@ -42,7 +42,6 @@ import argparse
 import json
 import os
 import time
-from dataclasses import asdict
 from pathlib import Path
 
 import torch
@@ -282,7 +281,7 @@ def main() -> None:
             records = evaluate_policy(args, ema_model, image_enc, text_enc, normalizer, out / f"eval_step{step:08d}",
                                       episodes=2, gripper=ds.info.get("gripper"), cfg=cfg)
             return {"success_rate": sum(bool(r.get("success")) for r in records) / max(len(records), 1)}
-    data_identity = {"dataset": ds.fingerprint, "encoders": asdict(spec)}  # resume refuses other data or encoders
+    data_identity = {"dataset": ds.fingerprint, "encoders": spec.to_dict()}  # resume refuses other data or encoders
     trainer = Trainer(loss, rb, cfg, logger=logger, eval_fn=eval_fn, extra_state={"normalizer": normalizer, **rng_state},
                       batch_transform=batch_transform, data_identity=data_identity)
     trainer.start()  # resumes only if the folder's run has the same model, objective and data settings
@@ -335,6 +334,7 @@ def training_buffer(args, cfg, ds, image_enc, text_table, normalizer):
     keys = [STATE_KEY, ACTION_CHUNK_KEY, ACTION_IS_PAD_KEY, ACTION_DIM_MASK_KEY]
     rb_kw = dict(sampler=EpochShuffleSampler(seed=cfg.train.seed), attach_instruction=False)
     enc_id = f"{type(image_enc).__name__}:{args.vae or 'tiny-seed0'}{pocket_weights_tag(args.vae)}"
+    enc_id += "" if image_enc.dtype == torch.float32 else f":{image_enc.dtype}"  # bf16 latents: another cache
     augment = ImageAugment(p=cfg.data.augment_p, generator=torch.Generator().manual_seed(cfg.train.seed + 17))
     lat_root = Path(args.cache) / "latents"
     print(f"[data] image augmentation: {mode}")

@@ -16,6 +16,8 @@ import torch.nn.functional as F
 from diffusers.models.embeddings import TimestepEmbedding, Timesteps, apply_rotary_emb
 from torch import nn
 
+from nowwam.modules.precision import attention
+
 __all__ = ["ATTENTION_OBSERVERS", "ActionExpertConfig", "ActionExpert", "ActionExpertBlock", "mixed_attention"]
 
 #: Callables ``observe(query, key, mask)`` shown the inputs of every :func:`mixed_attention` call
@@ -48,7 +50,8 @@ def mixed_attention(
     mask = torch.cat([context_mask, own], dim=1)[:, None, None, :]
     for observe in ATTENTION_OBSERVERS:  # empty unless attention maps are being recorded
         observe(query, k, mask)
-    out = F.scaled_dot_product_attention(query.transpose(1, 2), k.transpose(1, 2), v.transpose(1, 2), attn_mask=mask)
+    # SDPA, or fp32 scores/softmax inside nowwam.modules.precision.fp32_softmax
+    out = attention(query.transpose(1, 2), k.transpose(1, 2), v.transpose(1, 2), mask)
     return out.transpose(1, 2)
 
 

@@ -19,6 +19,7 @@ from tensordict.utils import NestedKey
 from nowwam.keys import ACTION_CHUNK_KEY, ACTION_KEY, LATENT_KEY, STATE_KEY, TEXT_EMBEDS_KEY, TEXT_MASK_KEY
 from nowwam.modules.checks import value_checks_enabled
 from nowwam.modules.model import NowWAM
+from nowwam.modules.precision import cast_model, check_precision, run_precision
 
 __all__ = ["NowWAMActor", "make_nowwam_policy"]
 
@@ -48,6 +49,12 @@ class NowWAMActor(TensorDictModuleBase):
             chunk un-normalised under ``chunk_key`` after it.
         generator: optional ``torch.Generator`` for the head's noise.
         no_grad: run under ``torch.no_grad`` (default True).
+        precision: ``"fp32"`` (default), ``"bf16"`` (weights and inputs in
+            bf16) or ``"bf16_fp32_residual"`` (bf16 weights, fp32 residual
+            streams and softmax, bf16 matmuls under autocast: the authors'
+            scored inference path, see :mod:`nowwam.modules.precision`). The
+            bf16 modes cast ``model``'s weights in place; the chunk is returned
+            in fp32 either way.
 
     Examples:
         >>> import torch
@@ -73,9 +80,11 @@ class NowWAMActor(TensorDictModuleBase):
         normalizer: _Normalizer | None = None,
         generator: torch.Generator | None = None,
         no_grad: bool = True,
+        precision: str = "fp32",
     ) -> None:
         super().__init__()
-        self.model = model
+        self.precision = check_precision(precision, "NowWAMActor: precision")
+        self.model = cast_model(model, precision)
         self.latent_key, self.text_embeds_key, self.text_mask_key = latent_key, text_embeds_key, text_mask_key
         self.state_key, self.chunk_key, self.action_key = state_key, chunk_key, action_key
         self.in_keys = [latent_key, text_embeds_key, text_mask_key] + ([state_key] if state_key is not None else [])
@@ -141,12 +150,17 @@ class NowWAMActor(TensorDictModuleBase):
             state = self._read(td, self.state_key, batch, 1).float()
             if self.normalizer is not None:
                 state = self.normalizer.normalize(self.state_key, state)
-        if self._compiled:
-            if value_checks_enabled():  # once per call, outside the compiled graph
-                self.model.backbone.check_values(latent, text, mask, state=state)
-            chunk = self._act(latent, text, mask, state)
-        else:
-            chunk = self._act(latent, text, mask, state, generator=self.generator)
+        if self.precision == "bf16":  # the authors cast the MoT's and the proprio projection's inputs
+            latent, text = latent.bfloat16(), text.bfloat16()
+            state = None if state is None else state.bfloat16()
+        with run_precision(self.model, self.precision, latent.device.type):
+            if self._compiled:
+                if value_checks_enabled():  # once per call, outside the compiled graph
+                    self.model.backbone.check_values(latent, text, mask, state=state)
+                chunk = self._act(latent, text, mask, state)
+            else:
+                chunk = self._act(latent, text, mask, state, generator=self.generator)
+        chunk = chunk.float()
         if self.normalizer is not None:
             chunk = self.normalizer.unnormalize(self.chunk_key, chunk)
         chunk = chunk.reshape(*batch, *chunk.shape[1:])

@@ -21,7 +21,6 @@ from __future__ import annotations
 import json
 import os
 from collections.abc import Mapping
-from dataclasses import asdict
 from pathlib import Path
 from typing import Any
 
@@ -75,7 +74,7 @@ def policy_document(config: Mapping[str, Any], encoders: EncoderSpec, gripper: M
         ('nowwam-policy', 4, {'convention': 'pm1', 'index': -1})
     """
     grip = normalize_gripper(gripper)
-    return {"format": POLICY_FORMAT, "version": FORMAT_VERSION, "config": dict(config), "encoders": asdict(encoders),
+    return {"format": POLICY_FORMAT, "version": FORMAT_VERSION, "config": dict(config), "encoders": encoders.to_dict(),
             "backbone": None if backbone_config is None else {"config": dict(backbone_config)},
             "gripper": grip, "recipe": derive_recipe(config, encoders, grip and grip["convention"]),
             "card": dict(card or {})}

@@ -31,9 +31,19 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+import torch
+
 from nowwam.safe_write import resolve_inside
 
-__all__ = ["EncoderSpec", "resolve_part", "is_hub_id", "split_revision"]
+__all__ = ["EncoderSpec", "ENCODER_DTYPES", "resolve_part", "is_hub_id", "split_revision"]
+
+#: weight dtypes of the frozen encoders: fp32 (the default, and what every run stored before the
+#: field existed) or bf16 (the authors': their VAE and Qwen run in bf16, ``nowwam/policy.py`` of
+#: github.com/xmz111/NowWAM)
+ENCODER_DTYPES = {"fp32": "float32", "bf16": "bfloat16"}
+#: fields added after runs were stored: left out of :meth:`EncoderSpec.to_dict` at their default, so
+#: a stored identity or policy document written before them compares equal to the same spec today
+_LATER_FIELDS = {"dtype": "fp32"}
 
 _HUB_ID = re.compile(r"^[A-Za-z0-9][\w.-]{0,95}(/[A-Za-z0-9][\w.-]{0,95})?(@[\w./-]{1,128})?$")
 #: the folders a frozen part's files sit in (pipeline layout)
@@ -96,10 +106,18 @@ class EncoderSpec:
     (see :func:`resolve_part` for what a policy folder allows); None means the
     seeded tiny random encoder with ``tiny_text`` options.
 
+    ``dtype`` is the frozen encoders' weight dtype (:data:`ENCODER_DTYPES`):
+    ``"fp32"`` by default (CPU runs), ``"bf16"`` in the authors' presets.
+    Store a spec with :meth:`to_dict` (a run's data identity, a policy
+    document): a field added later is left out while at its default, so
+    identities stored before it still compare equal.
+
     Examples:
         >>> spec = EncoderSpec(image_size=32, tiny_text={"hidden_size": 16, "head_dim": 8})
-        >>> EncoderSpec.from_dict(dataclasses.asdict(spec)) == spec
-        True
+        >>> EncoderSpec.from_dict(spec.to_dict()) == spec, "dtype" in spec.to_dict()
+        (True, False)
+        >>> EncoderSpec(dtype="bf16").to_dict()["dtype"]
+        'bf16'
     """
 
     backbone: str = "flux2"
@@ -111,6 +129,20 @@ class EncoderSpec:
     #: context length of a pretrained ``text_encoder`` (None: the encoder's default, 128)
     text_max_length: int | None = None
     use_chat_template: bool = False  #: Qwen chat template around the prompt (the authors': on)
+    dtype: str = "fp32"  #: weight dtype of the VAE and the text encoder (ENCODER_DTYPES)
+
+    def to_dict(self) -> dict[str, Any]:
+        """The spec as stored: :func:`dataclasses.asdict` without the later fields left at their default."""
+        out = dataclasses.asdict(self)
+        for name, default in _LATER_FIELDS.items():
+            if out[name] == default:
+                del out[name]
+        return out
+
+    @property
+    def torch_dtype(self) -> torch.dtype:
+        """``dtype`` as a ``torch.dtype``."""
+        return getattr(torch, ENCODER_DTYPES[self.dtype])
 
     @classmethod
     def from_dict(cls, data: Mapping[str, Any], *, where: str = "encoders") -> "EncoderSpec":
@@ -142,6 +174,8 @@ class EncoderSpec:
             raise ValueError(f"{where}.text_max_length must be an int in 1..65536 or null, got {length!r}")
         if not isinstance(out.get("use_chat_template", False), bool):
             raise ValueError(f"{where}.use_chat_template must be true or false, got {out['use_chat_template']!r}")
+        if out.get("dtype", "fp32") not in ENCODER_DTYPES:
+            raise ValueError(f"{where}.dtype must be one of {sorted(ENCODER_DTYPES)}, got {out['dtype']!r}")
         return cls(**out)
 
     def build(self, folder: str | os.PathLike | None = None):
@@ -152,16 +186,21 @@ class EncoderSpec:
         vae, vae_rev = _source(resolve_part(self.vae, folder, "vae"))
         text_src, text_rev = _source(resolve_part(self.text_encoder, folder, "text_encoder"))
         # weights from safetensors only: a folder someone sent may not carry a pickled .bin
-        image = (image_cls.from_pretrained(vae, use_safetensors=True, **({"revision": vae_rev} if vae_rev else {}))
-                 if vae else image_cls.tiny())
+        if self.dtype not in ENCODER_DTYPES:
+            raise ValueError(f"EncoderSpec.dtype must be one of {sorted(ENCODER_DTYPES)}, got {self.dtype!r}")
+        dtype = self.torch_dtype
+        image = (image_cls.from_pretrained(vae, use_safetensors=True, torch_dtype=dtype,
+                                           **({"revision": vae_rev} if vae_rev else {}))
+                 if vae else image_cls.tiny().to(dtype))
         layers = tuple(self.text_hidden_layers)
         chat = {"use_chat_template": bool(self.use_chat_template)}
         if text_src:
             length = {} if self.text_max_length is None else {"max_length": int(self.text_max_length)}
             load = {"revision": text_rev} if text_rev else {}
-            text = Qwen3TextEncoder.from_pretrained(text_src, hidden_layers=layers, load_kwargs=load, **length, **chat)
+            text = Qwen3TextEncoder.from_pretrained(text_src, hidden_layers=layers, load_kwargs=load, dtype=dtype,
+                                                    **length, **chat)
         else:
-            text = Qwen3TextEncoder.tiny(hidden_layers=layers, **self.tiny_text, **chat)
+            text = Qwen3TextEncoder.tiny(hidden_layers=layers, **self.tiny_text, **chat).to(dtype)
         return image, text
 
 

@@ -23,6 +23,8 @@ from diffusers.models.transformers.transformer_flux2 import (
 )
 from diffusers.models.transformers.transformer_z_image import ZSingleStreamAttnProcessor
 
+from nowwam.modules.precision import attention, fp32_softmax_enabled
+
 __all__ = [
     "KVRecorder",
     "LayerRecord",
@@ -87,6 +89,19 @@ class KVRecorder:
         return [self.records[i] for i in range(n)]
 
 
+def _attend(processor, query, key, value, attention_mask, **kwargs) -> torch.Tensor:
+    """``dispatch_attention_fn`` on ``[B, S, H, D]``; inside :func:`~nowwam.modules.precision.fp32_softmax`
+    the scores and softmax run in fp32 instead (the authors' explicit attention)."""
+    if fp32_softmax_enabled():
+        mask = attention_mask
+        if mask is not None and mask.ndim == 2:
+            mask = mask[:, None, None, :]
+        out = attention(query.transpose(1, 2), key.transpose(1, 2), value.transpose(1, 2), mask)
+        return out.transpose(1, 2)
+    return dispatch_attention_fn(query, key, value, attn_mask=attention_mask, backend=processor._attention_backend,
+                                 parallel_config=processor._parallel_config, **kwargs)
+
+
 class RecordingFlux2AttnProcessor(Flux2AttnProcessor):
     """Double-stream FLUX.2 processor that records ``[text | image]`` keys/values.
 
@@ -125,14 +140,7 @@ class RecordingFlux2AttnProcessor(Flux2AttnProcessor):
         if image_rotary_emb is not None:
             query = apply_rotary_emb(query, image_rotary_emb, sequence_dim=1)
             key = apply_rotary_emb(key, image_rotary_emb, sequence_dim=1)
-        out = dispatch_attention_fn(
-            query,
-            key,
-            value,
-            attn_mask=attention_mask,
-            backend=self._attention_backend,
-            parallel_config=self._parallel_config,
-        )
+        out = _attend(self, query, key, value, attention_mask)
         if kv_recorder is not None:
             kv_recorder.record(self.layer_index, query, key, value, out)
         hidden_states = out.flatten(2, 3).to(query.dtype)
@@ -175,14 +183,7 @@ class RecordingFlux2ParallelSelfAttnProcessor(Flux2ParallelSelfAttnProcessor):
         if image_rotary_emb is not None:
             query = apply_rotary_emb(query, image_rotary_emb, sequence_dim=1)
             key = apply_rotary_emb(key, image_rotary_emb, sequence_dim=1)
-        out = dispatch_attention_fn(
-            query,
-            key,
-            value,
-            attn_mask=attention_mask,
-            backend=self._attention_backend,
-            parallel_config=self._parallel_config,
-        )
+        out = _attend(self, query, key, value, attention_mask)
         if kv_recorder is not None:
             kv_recorder.record(self.layer_index, query, key, value, out)
         hidden_states = out.flatten(2, 3).to(query.dtype)
@@ -258,16 +259,7 @@ class RecordingZImageAttnProcessor(ZSingleStreamAttnProcessor):
         if attention_mask is not None and attention_mask.ndim == 2:
             attention_mask = attention_mask[:, None, None, :]
 
-        out = dispatch_attention_fn(
-            query,
-            key,
-            value,
-            attn_mask=attention_mask,
-            dropout_p=0.0,
-            is_causal=False,
-            backend=self._attention_backend,
-            parallel_config=self._parallel_config,
-        )
+        out = _attend(self, query, key, value, attention_mask, dropout_p=0.0, is_causal=False)
         recorder = self.slot.recorder
         if recorder is not None:
             recorder.record(self.layer_index, query, key, value, out)

@@ -35,7 +35,6 @@ from typing import Sequence
 import torch
 from diffusers import ZImageTransformer2DModel
 from diffusers.models.attention_processor import Attention
-from diffusers.models.transformers.transformer_z_image import ZSingleStreamAttnProcessor
 from torch import nn
 
 from nowwam.modules.backbones.base import GenerativeBackbone, select_blocks
@@ -213,7 +212,9 @@ class ZImageBackbone(GenerativeBackbone):
             if group == "layers":
                 module.set_processor(RecordingZImageAttnProcessor(int(index), self._slot))
             elif group in ("noise_refiner", "context_refiner", "siglip_refiner"):
-                module.set_processor(ZSingleStreamAttnProcessor())
+                # the same computation as the stock processor; a slot that is never filled records
+                # nothing, and the fp32-softmax precision mode reaches the refiners too
+                module.set_processor(RecordingZImageAttnProcessor(-1, RecorderSlot()))
             else:
                 raise RuntimeError(f"unexpected attention module {name!r} in ZImageTransformer2DModel")
 

@@ -16,9 +16,11 @@ Instructions repeat across a dataset (a LIBERO suite has a few dozen), so
 from __future__ import annotations
 
 import os
+import re
 from typing import Any, Iterable, Mapping, Sequence
 
 import torch
+import transformers
 from tensordict import NonTensorData, NonTensorStack, TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 from tensordict.utils import NestedKey
@@ -28,6 +30,7 @@ from transformers import AutoTokenizer, PreTrainedTokenizerFast, Qwen3Config, Qw
 from nowwam.keys import INSTRUCTION_KEY, TEXT_EMBEDS_KEY, TEXT_MASK_KEY
 
 __all__ = [
+    "dtype_load_kwarg",
     "DEFAULT_PROMPT_TEMPLATE",
     "FLUX2_HIDDEN_LAYERS",
     "ZIMAGE_HIDDEN_LAYERS",
@@ -99,6 +102,21 @@ def build_tiny_tokenizer(corpus: Iterable[str] = _TINY_CORPUS) -> PreTrainedToke
     digest = hashlib.sha256("\n".join(vocab).encode()).hexdigest()[:12]
     fast.name_or_path = f"nowwam-tiny-wordlevel-{digest}"
     return fast
+
+
+def dtype_load_kwarg(dtype: torch.dtype, version: str | None = None) -> dict[str, torch.dtype]:
+    """The ``from_pretrained`` keyword that sets the weight dtype in this transformers version.
+
+    transformers renamed ``torch_dtype`` to ``dtype`` in 4.56; both load in
+    fp32 only when told (5.x otherwise keeps the checkpoint's dtype), so the
+    dtype is always passed.
+
+    Examples:
+        >>> dtype_load_kwarg(torch.float32, "4.46.0"), dtype_load_kwarg(torch.float32, "5.1.0")
+        ({'torch_dtype': torch.float32}, {'dtype': torch.float32})
+    """
+    major, minor = (int(part) for part in re.findall(r"\d+", transformers.__version__ if version is None else version)[:2])
+    return {("dtype" if (major, minor) >= (4, 56) else "torch_dtype"): dtype}
 
 
 def _subfolder_kw(subfolder: str | None) -> dict[str, str]:
@@ -372,7 +390,7 @@ class Qwen3TextEncoder(nn.Module):
         subfolder_text_encoder: str | None = "text_encoder",
         subfolder_tokenizer: str | None = "tokenizer",
         *,
-        dtype: torch.dtype | None = None,
+        dtype: torch.dtype = torch.float32,
         device: torch.device | str | None = None,
         load_kwargs: Mapping[str, Any] | None = None,
         **kwargs: Any,
@@ -386,7 +404,9 @@ class Qwen3TextEncoder(nn.Module):
             path_or_id: local pipeline folder or hub id (network needed).
             subfolder_text_encoder: model folder inside it (``None``: the root).
             subfolder_tokenizer: tokenizer folder inside it (``None``: the root).
-            dtype: weight dtype (e.g. ``torch.bfloat16``); the checkpoint's if None.
+            dtype: weight dtype, fp32 by default (``torch.bfloat16``: the
+                authors'); always passed to transformers, whose own default
+                differs between versions (4.x: fp32, 5.x: the checkpoint's).
             device: where to put the model.
             load_kwargs: extra ``from_pretrained`` arguments for both loads
                 (``revision``, ``local_files_only``, ...).
@@ -399,7 +419,9 @@ class Qwen3TextEncoder(nn.Module):
         _check_local(path, subfolder_text_encoder, "text encoder")
         _check_local(path, subfolder_tokenizer, "tokenizer")
         load = dict(load_kwargs or {})
-        model_kw = dict(load, **({"dtype": dtype} if dtype is not None else {}))
+        if not isinstance(dtype, torch.dtype) or not dtype.is_floating_point:
+            raise ValueError(f"Qwen3TextEncoder.from_pretrained: dtype must be a floating torch.dtype, got {dtype!r}.")
+        model_kw = dict(load, **dtype_load_kwarg(dtype))
         model = Qwen3Model.from_pretrained(path, **_subfolder_kw(subfolder_text_encoder), **model_kw)
         tokenizer = AutoTokenizer.from_pretrained(path, **_subfolder_kw(subfolder_tokenizer), **load)
         if device is not None:

@@ -48,7 +48,9 @@ def test_registered_and_processors_installed(backbone):
     main = [n for n in procs if n.startswith("layers.")]
     assert len(main) == backbone.num_layers == 3
     for name, proc in procs.items():
-        recording = isinstance(proc, RecordingZImageAttnProcessor)
+        assert isinstance(proc, RecordingZImageAttnProcessor), name
+        # only the main layers share the backbone's slot; the refiners' slot is never filled
+        recording = proc.slot is backbone._slot
         assert recording == name.startswith("layers."), name
         if recording:
             assert proc.layer_index == int(name.split(".")[1])
