@@ -39,8 +39,9 @@ from nowwam.modules.action_expert import mixed_attention
 
 __all__ = ["MirroredExpertConfig", "MirroredActionExpert", "resize_dim", "EXPERT_STYLES"]
 
-#: ``model.expert_style`` values
-EXPERT_STYLES = ("generic", "mirrored")
+#: ``model.expert_style`` values: "generic" (ActionExpert), "mirrored" (FLUX.2's block types, this module),
+#: "zimage" (Z-Image's block, :mod:`nowwam.modules.action_expert_zimage`)
+EXPERT_STYLES = ("generic", "mirrored", "zimage")
 
 
 def resize_dim(t: torch.Tensor, dim: int, size: int, chunks: int = 1, keep: int = 0) -> torch.Tensor:
@@ -96,7 +97,8 @@ class MirroredExpertConfig:
         if getattr(backbone, "family", None) != "flux2" or inner is None:
             raise ValueError(
                 f"expert_style='mirrored' mirrors FLUX.2's double/single blocks; got a {getattr(backbone, 'family', type(backbone).__name__)!r} "
-                "backbone. For Z-Image use the generic expert (expert_style='generic', expert_width=1280)."
+                "backbone. For Z-Image use the generic expert (expert_style='generic', expert_width=1280) or the "
+                "authors' Z-Image expert (expert_style='zimage')."
             )
         return cls(num_double=len(inner.transformer_blocks), num_single=len(inner.single_transformer_blocks),
                    num_heads=backbone.num_heads, head_dim=backbone.head_dim, width=width,

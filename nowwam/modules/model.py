@@ -10,6 +10,7 @@ from torch import nn
 
 from nowwam.modules.action_expert import ActionExpert, ActionExpertConfig
 from nowwam.modules.action_expert_mirrored import EXPERT_STYLES, MirroredActionExpert, MirroredExpertConfig
+from nowwam.modules.action_expert_zimage import ZImageActionExpert, ZImageExpertConfig
 from nowwam.modules.action_heads import ActionHead, make_action_head
 from nowwam.modules.backbones import BackboneOutput, GenerativeBackbone, make_backbone
 
@@ -45,9 +46,11 @@ class NowWAM(nn.Module):
             ``default_expert_width`` (the authors': 1024 for FLUX.2, 1280 for Z-Image).
         action_dim, chunk_size: the action chunk's shape (default 16 x 7).
         head_kwargs: options of the head (``num_steps``, ``shift`` for flow).
-        expert_style: ``"generic"`` (:class:`ActionExpert`, one block type) or
+        expert_style: ``"generic"`` (:class:`ActionExpert`, one block type),
             ``"mirrored"`` (the authors': FLUX.2's double/single block types
-            mirrored 1:1, :class:`~nowwam.modules.action_expert_mirrored.MirroredActionExpert`).
+            mirrored 1:1, :class:`~nowwam.modules.action_expert_mirrored.MirroredActionExpert`)
+            or ``"zimage"`` (the authors' Z-Image expert: Z-Image's block at
+            the expert's width, :class:`~nowwam.modules.action_expert_zimage.ZImageActionExpert`).
         expert_init: ``"random"`` or ``"backbone"`` (mirrored only: every
             expert tensor but the action input/head resized from the
             backbone's, the authors' rule).
@@ -84,7 +87,13 @@ class NowWAM(nn.Module):
             raise ValueError(f"NowWAM: expert_style must be one of {EXPERT_STYLES}, got {expert_style!r}.")
         if expert_init not in ("random", "backbone"):
             raise ValueError(f"NowWAM: expert_init must be 'random' or 'backbone', got {expert_init!r}.")
-        if expert_style == "generic":
+        if expert_style == "zimage":
+            if expert_init != "random":
+                raise ValueError("NowWAM: expert_init='backbone' is not defined for expert_style='zimage' (the "
+                                 "authors' public code initialises only the FLUX.2 expert from its backbone).")
+            self.expert = ZImageActionExpert(
+                ZImageExpertConfig.for_backbone(backbone, width=width, action_dim=action_dim, chunk_size=chunk_size))
+        elif expert_style == "generic":
             if expert_init != "random":
                 raise ValueError("NowWAM: expert_init='backbone' needs expert_style='mirrored' (the generic expert has no backbone counterpart).")
             self.expert = ActionExpert(
@@ -133,11 +142,16 @@ class NowWAM(nn.Module):
         elif get("keep_layers") is not None:
             kwargs["keep_layers"] = get("keep_layers")
         rope_slots = get("rope_slots", "sequence")
-        if rope_slots != "sequence":
-            if name != "flux2":
-                raise ValueError(f"model.rope_slots={rope_slots!r} is defined for FLUX.2 only; {name!r} uses 'sequence'.")
+        if rope_slots != "sequence" and name == "flux2":
             kwargs["rope_slots"] = rope_slots
+        elif rope_slots not in ("sequence", "table_end") and name == "zimage":
+            raise ValueError(f"model.rope_slots={rope_slots!r} is not a Z-Image layout; it takes 'sequence' or "
+                             "'table_end' (the authors').")
+        elif rope_slots != "sequence" and name != "zimage":
+            raise ValueError(f"model.rope_slots={rope_slots!r} is not defined for {name!r}; it uses 'sequence'.")
         backbone = make_backbone(name, pretrained, **kwargs)
+        if name == "zimage":  # set after loading: the loader's keywords belong to diffusers
+            backbone.set_rope_slots(rope_slots)
         if get("gradient_checkpointing", False):
             inner = getattr(backbone, "transformer", None)
             if inner is None or not hasattr(inner, "enable_gradient_checkpointing"):

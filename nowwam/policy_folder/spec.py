@@ -193,7 +193,10 @@ class EncoderSpec:
                                            **({"revision": vae_rev} if vae_rev else {}))
                  if vae else image_cls.tiny().to(dtype))
         layers = tuple(self.text_hidden_layers)
-        chat = {"use_chat_template": bool(self.use_chat_template)}
+        # the chat template renders as the backbone's own pipeline: FLUX.2-klein's with enable_thinking=False,
+        # diffusers' ZImagePipeline with enable_thinking=True (the authors' Z-Image code shows no other value)
+        chat = {"use_chat_template": bool(self.use_chat_template),
+                "chat_template_kwargs": {"enable_thinking": self.backbone == "zimage"}}
         if text_src:
             length = {} if self.text_max_length is None else {"max_length": int(self.text_max_length)}
             load = {"revision": text_rev} if text_rev else {}

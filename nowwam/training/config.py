@@ -522,9 +522,9 @@ def _robocasa_authors() -> ExperimentConfig:
 def _zimage_authors() -> ExperimentConfig:
     cfg = _libero_authors()
     # pretrained=None on purpose: point model.pretrained at your local Z-Image-6B diffusers folder
-    # the paper documents only the Z-Image expert's width (1280, 30 x 128 heads): the generic style;
-    # RoPE slots and the mirrored style are FLUX.2-only
-    cfg.model = ModelConfig(backbone="zimage", pretrained=None, expert_width=1280)
+    # the authors' public Z-Image inference code (nowwam/zimage.py): Z-Image-style expert blocks at width 1280
+    # (30 x 128 heads), image at raw_cap_len + 1, actions at the end of the RoPE table (rope_slots="table_end")
+    cfg.model = ModelConfig(backbone="zimage", pretrained=None, expert_width=1280, expert_style="zimage", rope_slots="table_end")
     cfg.train.out_dir = "outputs/libero_zimage"
     return cfg
 

@@ -49,9 +49,13 @@ _CONDITION_T = 10
 _ACTION_T = 2
 
 #: ``rope_slots`` values: "sequence" puts the current image at T = 0 and the
-#: actions after the text on the L axis; "edit_reference" (NowWAM's) puts the current image at
-#: T = 10 (FLUX.2's edit-reference slot) and action k at (T=2, H=k, W=0, L=0).
-ROPE_SLOTS = ("sequence", "edit_reference")
+#: actions after the text on the L axis; "edit_reference" (NowWAM's, FLUX.2 only) puts the current image at
+#: T = 10 (FLUX.2's edit-reference slot) and action k at (T=2, H=k, W=0, L=0); "table_end" (the
+#: authors' Z-Image layout, Z-Image only) puts the current image right after the raw caption and the
+#: actions at the end of the RoPE table's sequence axis (see ``ZImageBackbone``).
+ROPE_SLOTS = ("sequence", "edit_reference", "table_end")
+#: the values a FLUX.2 backbone takes
+FLUX2_ROPE_SLOTS = ("sequence", "edit_reference")
 #: Old ``rope_slots`` names, still accepted (with a warning).
 RENAMED_ROPE_SLOTS = {"authors": "edit_reference"}
 
@@ -104,8 +108,8 @@ class Flux2Backbone(GenerativeBackbone):
                  rope_slots: str = "sequence") -> None:
         super().__init__()
         rope_slots = renamed_value(rope_slots, RENAMED_ROPE_SLOTS, "rope_slots")
-        if rope_slots not in ROPE_SLOTS:
-            raise ValueError(f"Flux2Backbone: rope_slots must be one of {ROPE_SLOTS}, got {rope_slots!r}.")
+        if rope_slots not in FLUX2_ROPE_SLOTS:
+            raise ValueError(f"Flux2Backbone: rope_slots must be one of {FLUX2_ROPE_SLOTS}, got {rope_slots!r}.")
         self.rope_slots = rope_slots
         if not isinstance(transformer, Flux2Transformer2DModel):
             raise TypeError(f"Flux2Backbone wraps a diffusers Flux2Transformer2DModel, got {type(transformer).__name__}.")

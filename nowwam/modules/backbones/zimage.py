@@ -41,7 +41,11 @@ from nowwam.modules.backbones.base import GenerativeBackbone, select_blocks
 from nowwam.modules.backbones.recording import KVRecorder, RecorderSlot, RecordingZImageAttnProcessor
 from nowwam.modules.checks import value_checks_enabled
 
-__all__ = ["ZImageBackbone", "prune_zimage", "attention_modules", "TINY_ZIMAGE_CONFIG", "SEQ_MULTIPLE"]
+__all__ = ["ZImageBackbone", "prune_zimage", "attention_modules", "TINY_ZIMAGE_CONFIG", "SEQ_MULTIPLE",
+           "ZIMAGE_ROPE_SLOTS"]
+
+#: the ``rope_slots`` values a Z-Image backbone takes (a subset of ``ROPE_SLOTS``)
+ZIMAGE_ROPE_SLOTS = ("sequence", "table_end")
 
 #: A tiny Z-Image-shaped config for tests and CPU runs: same classes and code
 #: paths as Z-Image-6B (patch 2, 16 latent channels, 3-axis RoPE, refiners).
@@ -121,9 +125,18 @@ class ZImageBackbone(GenerativeBackbone):
     ``T = ceil32(text length) + 1`` as in the stock model; target image
     ``(T + 1, h, w)``; action tokens ``(T + 2 + k, 0, 0)``.
 
+    ``rope_slots="table_end"`` is the authors' layout (their public Z-Image
+    inference code, ``nowwam/zimage.py`` of github.com/xmz111/NowWAM): the
+    current image at ``T = L + 1`` for the ``L`` raw (unpadded-to-32) text
+    positions, action ``k`` of a chunk of ``n`` at ``(axes_lens[0] - n - 1 + k, 0, 0)``
+    (the end of the RoPE table's sequence axis), and the padded text *not*
+    masked inside the context refiner (their refiner sees every caption
+    position; the main layers still hide the padding).
+
     Args:
         transformer: a :class:`~diffusers.ZImageTransformer2DModel` with patch size 2.
         state_dim: proprio size (8 on LIBERO); None disables the state token.
+        rope_slots: ``"sequence"`` (default) or ``"table_end"`` (see above).
 
     Examples:
         >>> bb = ZImageBackbone.tiny(state_dim=8)
@@ -134,6 +147,9 @@ class ZImageBackbone(GenerativeBackbone):
         (torch.Size([2, 16, 4, 8]), 3, torch.Size([2, 14, 2, 32]), [12, 14])
         >>> bb.action_position_ids(3, out.text_length)[:, 0].tolist()  # T = ceil32(6) + 1 = 33
         [35, 36, 37]
+        >>> authors = ZImageBackbone.tiny(rope_slots="table_end")  # axes_lens[0] = 512
+        >>> authors.image_slot(6), authors.action_position_ids(3, 6)[:, 0].tolist()
+        (7, [508, 509, 510])
     """
 
     family = "zimage"
@@ -142,8 +158,10 @@ class ZImageBackbone(GenerativeBackbone):
     #: spatial patch size applied inside the wrapper: latents need even H and W
     patch_size = _PATCH
 
-    def __init__(self, transformer: ZImageTransformer2DModel, state_dim: int | None = 8) -> None:
+    def __init__(self, transformer: ZImageTransformer2DModel, state_dim: int | None = 8,
+                 rope_slots: str = "sequence") -> None:
         super().__init__()
+        self.set_rope_slots(rope_slots)
         if not isinstance(transformer, ZImageTransformer2DModel):
             raise TypeError(f"ZImageBackbone wraps a diffusers ZImageTransformer2DModel, got {type(transformer).__name__}.")
         if _EMBED_KEY not in transformer.all_x_embedder:
@@ -194,9 +212,17 @@ class ZImageBackbone(GenerativeBackbone):
         return cls(prune_zimage(model, keep_layers), state_dim=state_dim)
 
     @classmethod
-    def tiny(cls, state_dim: int | None = 8, **overrides) -> "ZImageBackbone":
+    def tiny(cls, state_dim: int | None = 8, rope_slots: str = "sequence", **overrides) -> "ZImageBackbone":
         """A randomly initialised tiny Z-Image (see :data:`TINY_ZIMAGE_CONFIG`)."""
-        return cls(ZImageTransformer2DModel(**{**TINY_ZIMAGE_CONFIG, **overrides}), state_dim=state_dim)
+        return cls(ZImageTransformer2DModel(**{**TINY_ZIMAGE_CONFIG, **overrides}), state_dim=state_dim,
+                   rope_slots=rope_slots)
+
+    def set_rope_slots(self, rope_slots: str) -> "ZImageBackbone":
+        """Choose the position layout: :data:`ZIMAGE_ROPE_SLOTS` (``"table_end"``: the authors')."""
+        if rope_slots not in ZIMAGE_ROPE_SLOTS:
+            raise ValueError(f"ZImageBackbone: rope_slots must be one of {ZIMAGE_ROPE_SLOTS}, got {rope_slots!r}.")
+        self.rope_slots = rope_slots
+        return self
 
     def install_recording_processors(self) -> None:
         """Recording processors on the main layers, stock ones on the refiners.
@@ -223,10 +249,10 @@ class ZImageBackbone(GenerativeBackbone):
         self.transformer.save_pretrained(path, **kwargs)
 
     # -- ids / rope -----------------------------------------------------------------
-    @staticmethod
-    def image_slot(text_length: int) -> int:
-        """Sequence-axis index of the current image: after the 32-padded caption, as the stock model places it."""
-        return _ceil(text_length) + 1
+    def image_slot(self, text_length: int) -> int:
+        """Sequence-axis index of the current image: after the 32-padded caption, as the stock model places it
+        (``"table_end"``: after the raw caption, ``raw_cap_len + 1`` as the authors)."""
+        return text_length + 1 if self.rope_slots == "table_end" else _ceil(text_length) + 1
 
     @staticmethod
     def text_ids(length: int, device=None) -> torch.Tensor:
@@ -248,7 +274,10 @@ class ZImageBackbone(GenerativeBackbone):
     def action_position_ids(self, chunk: int, offset: int, device=None) -> torch.Tensor:
         # sequence axis after the image slot T (T + 1 is the target stream's), like a caption
         # segment that follows an image in Z-Image's multi-image layout
-        start = self.image_slot(offset) + 2
+        if self.rope_slots == "table_end":  # the authors: the last chunk + 1 slots of the table, the very last unused
+            start = int(self.transformer.config.axes_lens[0]) - chunk - 1
+        else:
+            start = self.image_slot(offset) + 2
         ids = torch.zeros(chunk, 3, dtype=torch.long, device=device)
         ids[:, 0] = torch.arange(start, start + chunk, device=device)
         self._check_ids(ids)
@@ -352,8 +381,11 @@ class ZImageBackbone(GenerativeBackbone):
 
         cap = tr.cap_embedder(text.to(dtype))
         cap_freqs = self._freqs(self.text_ids(n_txt, device=device))[None].expand(b, -1, -1)
-        for layer in tr.context_refiner:  # text-only refinement; padded text keys are masked
-            cap = self._layer(layer, cap, text_mask, cap_freqs)
+        # text-only refinement; padded text keys are masked, except in the authors' layout (their refiner
+        # runs on the whole padded caption)
+        refiner_mask = None if self.rope_slots == "table_end" else text_mask
+        for layer in tr.context_refiner:
+            cap = self._layer(layer, cap, refiner_mask, cap_freqs)
 
         hidden = torch.cat([cap, *streams], dim=1)
         freqs_all = torch.cat([cap_freqs, *freqs], dim=1)

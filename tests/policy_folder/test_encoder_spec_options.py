@@ -1,4 +1,4 @@
-"""EncoderSpec.dtype: the frozen encoders' weight dtype, without making runs stored before it un-resumable."""
+"""EncoderSpec options: dtype (without making runs stored before it un-resumable) and the chat template."""
 from __future__ import annotations
 
 import dataclasses
@@ -60,3 +60,11 @@ def test_build_uses_the_dtype(name, dtype):
 def test_bad_dtype_named():
     with pytest.raises(ValueError, match=r"encoders.dtype must be one of \['bf16', 'fp32'\], got 'fp16'"):
         EncoderSpec.from_dict({**spec().to_dict(), "dtype": "fp16"})
+
+
+@pytest.mark.parametrize("backbone,thinking", [("flux2", False), ("zimage", True)])
+def test_chat_template_thinking_follows_the_backbones_pipeline(backbone, thinking):
+    # FLUX.2-klein's pipeline renders with enable_thinking=False, diffusers' ZImagePipeline with True
+    _, text = EncoderSpec(backbone=backbone, image_size=32, tiny_text=TINY, text_hidden_layers=(1, 2, 3),
+                          use_chat_template=True).build()
+    assert text.chat_template_kwargs == {"enable_thinking": thinking}
