@@ -214,19 +214,20 @@ def use_pocket_stack(args) -> dict | None:
     return meta
 
 
-def encoder_spec(args, backbone: str, chat_template: bool = False, pocket: dict | None = None) -> EncoderSpec:
+def encoder_spec(args, backbone: str, chat_template: bool = False, pocket: dict | None = None,
+                 dtype: str = "fp32") -> EncoderSpec:
     """FLUX.2: Qwen3 layers 9/18/27 (1/2/3 of the tiny one); Z-Image: the second-to-last layer."""
     if pocket is not None:  # its tiny text encoder: the layers and context it was pretrained with
         return EncoderSpec(backbone=backbone, image_size=args.image_size, vae=args.vae, text_encoder=args.text_encoder,
                            text_hidden_layers=tuple(pocket["text_hidden_layers"]),
-                           text_max_length=pocket["text_max_length"], use_chat_template=chat_template)
+                           text_max_length=pocket["text_max_length"], use_chat_template=chat_template, dtype=dtype)
     if backbone == "flux2":
         layers = (9, 18, 27) if args.text_encoder else (1, 2, 3)
     else:
         layers = (-2,)
     return EncoderSpec(backbone=backbone, image_size=args.image_size, vae=args.vae, text_encoder=args.text_encoder,
                        text_hidden_layers=layers, tiny_text={k: TINY_TEXT[k] for k in ("hidden_size", "head_dim", "max_length")},
-                       use_chat_template=chat_template)
+                       use_chat_template=chat_template, dtype=dtype)
 
 
 def main() -> None:
@@ -258,7 +259,7 @@ def main() -> None:
           f"gripper {(ds.info.get('gripper') or {}).get('convention')}")
 
     # 3. cached latents and text features (re-used on the next run, rebuilt if the encoder changes)
-    spec = encoder_spec(args, cfg.model.backbone, cfg.data.chat_template, pocket)
+    spec = encoder_spec(args, cfg.model.backbone, cfg.data.chat_template, pocket, cfg.data.encoder_dtype)
     image_enc, text_enc = spec.build()
     embeds, mask = text_enc.encode(list(ds.tasks))
     text_table = TensorDict({TEXT_EMBEDS_KEY: embeds, TEXT_MASK_KEY: mask}, [len(ds.tasks)])

@@ -18,6 +18,7 @@ from nowwam.modules.action_expert_mirrored import EXPERT_STYLES
 from nowwam.modules.action_heads import FLOW_LOSS_WEIGHTINGS
 from nowwam.modules.backbones.flux2 import RENAMED_ROPE_SLOTS, ROPE_SLOTS
 from nowwam.objectives.nowwam_loss import SigmaSampling, VisualTarget
+from nowwam.policy_folder.spec import ENCODER_DTYPES
 from nowwam.training.config_rules import (
     FATAL,
     HARMLESS,
@@ -149,6 +150,7 @@ class DataConfig(_Checked):
     state_norm_dims: list | None = None  #: state dims the normaliser touches (None: all; authors' RoboCasa: 0, 1, 2, 9, 10, 11)
     chat_template: bool = False  #: wrap prompts in the Qwen chat template (one user message, generation prompt, no thinking)
     render_reflections: bool = True  #: MuJoCo render flags the training frames were rendered with
+    encoder_dtype: str = "fp32"  #: ENCODER_DTYPES: weight dtype of the frozen VAE and text encoder ("bf16": the authors')
 
 
 @dataclass
@@ -297,6 +299,7 @@ FIELD_RULES: dict[type, dict[str, FieldRule]] = {
         "state_norm_dims": fatal(optional(index_list())),
         "chat_template": fatal(boolean()),
         "render_reflections": fatal(boolean()),
+        "encoder_dtype": fatal(choice(*ENCODER_DTYPES)),
     },
     EvalConfig: {  # how the policy is evaluated, not what it is: a resumed run may change them
         # eval's option sets are defined in nowwam.eval.protocol / nowwam.envs, which training may not
@@ -490,7 +493,7 @@ def _libero_authors() -> ExperimentConfig:
                           betas=(0.9, 0.95), warmup_offset=0),
         train=TrainConfig(steps=42210, batch_size=64, ckpt_every=2000, out_dir="outputs/libero_authors"),
         data=DataConfig(image_size=224, augment="online", normalizer="minmax_clamped", chat_template=True,
-                        render_reflections=True),
+                        render_reflections=True, encoder_dtype="bf16"),
         eval=EvalConfig(protocol="long", liberoplus_task_string="verbatim"),
     )
 
