@@ -27,7 +27,6 @@ from __future__ import annotations
 
 import contextlib
 from collections.abc import Iterator
-from contextvars import ContextVar
 
 import torch
 import torch.nn.functional as F
@@ -39,7 +38,9 @@ __all__ = ["PRECISIONS", "attention", "fp32_softmax", "fp32_softmax_enabled", "r
 #: the inference precisions a :class:`~nowwam.modules.policy.NowWAMActor` offers
 PRECISIONS = ("fp32", "bf16", "bf16_fp32_residual")
 
-_FP32_SOFTMAX: ContextVar[bool] = ContextVar("nowwam_fp32_softmax", default=False)
+# a plain module global, not a ContextVar: torch.compile (fullgraph) traces a global read and guards on it,
+# it cannot trace ContextVar.get; set only by the fp32_softmax context manager
+_FP32_SOFTMAX = False
 #: module names (last path component) whose output starts a residual stream: FLUX.2's image/text
 #: embedders, Z-Image's caption embedder and patch embedder (``all_x_embedder.<key>``), the experts' input
 _ENTRY_NAMES = ("x_embedder", "context_embedder", "cap_embedder", "action_in", "action_encoder")
@@ -59,17 +60,18 @@ def check_precision(precision: str, where: str = "precision") -> str:
 
 def fp32_softmax_enabled() -> bool:
     """Whether :func:`attention` computes scores and softmax in fp32 (inside :func:`fp32_softmax`)."""
-    return _FP32_SOFTMAX.get()
+    return _FP32_SOFTMAX
 
 
 @contextlib.contextmanager
 def fp32_softmax(enabled: bool = True) -> Iterator[None]:
     """Within the block, :func:`attention` (backbone and expert) runs its softmax in fp32."""
-    token = _FP32_SOFTMAX.set(bool(enabled))
+    global _FP32_SOFTMAX
+    previous, _FP32_SOFTMAX = _FP32_SOFTMAX, bool(enabled)
     try:
         yield
     finally:
-        _FP32_SOFTMAX.reset(token)
+        _FP32_SOFTMAX = previous
 
 
 def attention(query: torch.Tensor, key: torch.Tensor, value: torch.Tensor,
@@ -82,7 +84,7 @@ def attention(query: torch.Tensor, key: torch.Tensor, value: torch.Tensor,
     authors' explicit attention), and the probabilities are cast back to
     ``value``'s dtype for the product with ``value``.
     """
-    if not _FP32_SOFTMAX.get():
+    if not _FP32_SOFTMAX:
         return F.scaled_dot_product_attention(query, key, value, attn_mask=mask)
     with torch.autocast(device_type=query.device.type, enabled=False):
         scores = torch.matmul(query.float(), key.float().transpose(-2, -1)) * query.shape[-1] ** -0.5

@@ -138,3 +138,22 @@ def test_bad_precision_named():
     with pytest.raises(ValueError, match=r"precision must be one of .*'fp16'"):
         NowWAMActor(NowWAM.tiny(), precision="fp16")
     assert PRECISIONS == ("fp32", "bf16", "bf16_fp32_residual")
+
+
+@pytest.mark.parametrize("precision", PRECISIONS)
+def test_every_precision_compiles_to_one_graph(precision):
+    from torch._dynamo.utils import counters
+
+    torch._dynamo.reset()
+    counters.clear()
+    model = scrambled("flux2", "generic")
+    td = inputs(model, "flux2")
+    eager = NowWAMActor(copy.deepcopy(model), precision=precision)
+    compiled = NowWAMActor(model, precision=precision).compile(backend="eager")  # fullgraph: no break allowed
+    for _ in range(3):
+        torch.manual_seed(5)
+        got = compiled(td.clone())["vla_action", "chunk"]
+    torch.manual_seed(5)
+    want = eager(td.clone())["vla_action", "chunk"]
+    assert counters["stats"]["unique_graphs"] == 1  # the precision context causes no recompilation
+    assert torch.allclose(got, want, atol=1e-2 if precision != "fp32" else 1e-5)
