@@ -20,7 +20,7 @@ from nowwam.modules.policy import NowWAMActor
 from nowwam.modules.precision import PRECISIONS, attention, fp32_softmax, fp32_softmax_enabled
 
 TOLERANCE = 0.03
-CASES = [("flux2", "generic"), ("flux2", "mirrored"), ("zimage", "generic")]
+CASES = [("flux2", "generic"), ("flux2", "mirrored"), ("zimage", "generic"), ("zimage", "zimage")]
 
 
 def scrambled(backbone: str, style: str) -> NowWAM:
@@ -79,14 +79,16 @@ def test_fp32_mode_unchanged():
     assert all(p.dtype == torch.float32 for p in model.parameters())
 
 
+@pytest.mark.parametrize("backbone,style", [("flux2", "mirrored"), ("zimage", "zimage")])
 @pytest.mark.parametrize("precision,stream", [("bf16", torch.bfloat16), ("bf16_fp32_residual", torch.float32)])
-def test_residual_stream_dtype(precision, stream):
-    model = scrambled("flux2", "mirrored")
-    td = inputs(model, "flux2")
+def test_residual_stream_dtype(backbone, style, precision, stream):
+    model = scrambled(backbone, style)
+    td = inputs(model, backbone)
     seen = []
     actor = NowWAMActor(model, precision=precision)
-    blocks = [*model.backbone.transformer.transformer_blocks, *model.backbone.transformer.single_transformer_blocks,
-              *model.expert.blocks]
+    tr = model.backbone.transformer
+    blocks = ([*tr.transformer_blocks, *tr.single_transformer_blocks] if backbone == "flux2"
+              else [*tr.noise_refiner, *tr.context_refiner, *tr.layers]) + [*model.expert.blocks]
     for block in blocks:
         block.register_forward_pre_hook(lambda mod, args, kwargs: seen.append(
             (kwargs.get("hidden_states", args[0] if args else None)).dtype), with_kwargs=True)
