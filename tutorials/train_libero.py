@@ -42,7 +42,6 @@ import argparse
 import json
 import os
 import time
-from dataclasses import asdict
 from pathlib import Path
 
 import torch
@@ -215,19 +214,20 @@ def use_pocket_stack(args) -> dict | None:
     return meta
 
 
-def encoder_spec(args, backbone: str, chat_template: bool = False, pocket: dict | None = None) -> EncoderSpec:
+def encoder_spec(args, backbone: str, chat_template: bool = False, pocket: dict | None = None,
+                 dtype: str = "fp32") -> EncoderSpec:
     """FLUX.2: Qwen3 layers 9/18/27 (1/2/3 of the tiny one); Z-Image: the second-to-last layer."""
     if pocket is not None:  # its tiny text encoder: the layers and context it was pretrained with
         return EncoderSpec(backbone=backbone, image_size=args.image_size, vae=args.vae, text_encoder=args.text_encoder,
                            text_hidden_layers=tuple(pocket["text_hidden_layers"]),
-                           text_max_length=pocket["text_max_length"], use_chat_template=chat_template)
+                           text_max_length=pocket["text_max_length"], use_chat_template=chat_template, dtype=dtype)
     if backbone == "flux2":
         layers = (9, 18, 27) if args.text_encoder else (1, 2, 3)
     else:
         layers = (-2,)
     return EncoderSpec(backbone=backbone, image_size=args.image_size, vae=args.vae, text_encoder=args.text_encoder,
                        text_hidden_layers=layers, tiny_text={k: TINY_TEXT[k] for k in ("hidden_size", "head_dim", "max_length")},
-                       use_chat_template=chat_template)
+                       use_chat_template=chat_template, dtype=dtype)
 
 
 def main() -> None:
@@ -259,7 +259,7 @@ def main() -> None:
           f"gripper {(ds.info.get('gripper') or {}).get('convention')}")
 
     # 3. cached latents and text features (re-used on the next run, rebuilt if the encoder changes)
-    spec = encoder_spec(args, cfg.model.backbone, cfg.data.chat_template, pocket)
+    spec = encoder_spec(args, cfg.model.backbone, cfg.data.chat_template, pocket, cfg.data.encoder_dtype)
     image_enc, text_enc = spec.build()
     embeds, mask = text_enc.encode(list(ds.tasks))
     text_table = TensorDict({TEXT_EMBEDS_KEY: embeds, TEXT_MASK_KEY: mask}, [len(ds.tasks)])
@@ -282,7 +282,7 @@ def main() -> None:
             records = evaluate_policy(args, ema_model, image_enc, text_enc, normalizer, out / f"eval_step{step:08d}",
                                       episodes=2, gripper=ds.info.get("gripper"), cfg=cfg)
             return {"success_rate": sum(bool(r.get("success")) for r in records) / max(len(records), 1)}
-    data_identity = {"dataset": ds.fingerprint, "encoders": asdict(spec)}  # resume refuses other data or encoders
+    data_identity = {"dataset": ds.fingerprint, "encoders": spec.to_dict()}  # resume refuses other data or encoders
     trainer = Trainer(loss, rb, cfg, logger=logger, eval_fn=eval_fn, extra_state={"normalizer": normalizer, **rng_state},
                       batch_transform=batch_transform, data_identity=data_identity)
     trainer.start()  # resumes only if the folder's run has the same model, objective and data settings
@@ -335,6 +335,7 @@ def training_buffer(args, cfg, ds, image_enc, text_table, normalizer):
     keys = [STATE_KEY, ACTION_CHUNK_KEY, ACTION_IS_PAD_KEY, ACTION_DIM_MASK_KEY]
     rb_kw = dict(sampler=EpochShuffleSampler(seed=cfg.train.seed), attach_instruction=False)
     enc_id = f"{type(image_enc).__name__}:{args.vae or 'tiny-seed0'}{pocket_weights_tag(args.vae)}"
+    enc_id += "" if image_enc.dtype == torch.float32 else f":{image_enc.dtype}"  # bf16 latents: another cache
     augment = ImageAugment(p=cfg.data.augment_p, generator=torch.Generator().manual_seed(cfg.train.seed + 17))
     lat_root = Path(args.cache) / "latents"
     print(f"[data] image augmentation: {mode}")
