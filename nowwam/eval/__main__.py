@@ -4,8 +4,14 @@ Runs (or resumes) an evaluation and prints / saves the success table
 (``python -m nowwam.viz plots --records ...`` draws its plots).
 ``--benchmark robocasa [--tasks NAME ...]`` runs the RoboCasa GR1 tabletop
 protocol (24 tasks x 50 seeded episodes; needs the RoboCasa interpreter,
-``$NOWWAM_ROBOCASA_PYTHON``). ``--policy`` takes ``zero``, ``random``, ``hold`` (repeat the state: RoboCasa's no-op) or ``module:factory`` (a zero-argument
-callable returning a TensorDict policy); ``--env-fn`` takes ``module:function``.
+``$NOWWAM_ROBOCASA_PYTHON``). ``--policy`` takes ``zero``, ``random``, ``hold`` (repeat the state: RoboCasa's no-op),
+``module:factory`` (a zero-argument callable returning a TensorDict policy), a policy folder
+(an existing directory written by ``NowWAMPolicy.save_pretrained`` / ``export_policy``) or a hub id
+holding one (``org/name`` or ``org/name@revision``, downloaded once, then loaded by every worker from
+the local snapshot). A folder's recipe applies: ``--image-size``, ``--chunk-size``, ``--execute`` and
+the reflections default to what it was trained with (``eval.chunk_execute`` for ``--execute``), a
+different explicit value is refused, and its gripper convention maps the actions to the simulator's
+-1 / +1. ``--env-fn`` takes ``module:function``.
 Every argument is checked before anything runs. ``--shard K/N`` runs one block
 of the task list; ``python -m nowwam.eval merge --results out/r.jsonl`` then
 checks that the shards cover every episode exactly once and writes the table.
@@ -18,11 +24,12 @@ from __future__ import annotations
 
 import argparse
 import importlib
+import os
 import sys
 from pathlib import Path
 
 from nowwam.eval.cli import int_at_least, parse_init_states, parse_max_steps, positive_float, shard_arg
-from nowwam.eval.policies import ConstantChunkPolicy, HoldStatePolicy, RandomChunkPolicy
+from nowwam.eval.policies import ConstantChunkPolicy, HoldStatePolicy, RandomChunkPolicy, policy_folder_factory
 from nowwam.eval.protocol import EVAL_PROTOCOLS, RENAMED_PROTOCOLS
 from nowwam.eval.runner import WorkerStartupError, evaluate
 from nowwam.eval.setup import SetupMismatchError
@@ -56,14 +63,57 @@ def _load(spec: str, flag: str):
         raise SystemExit(f"{flag} {spec!r}: {type(err).__name__}: {err}") from None
 
 
+_BUILTIN_POLICIES = {"zero": ConstantChunkPolicy, "random": RandomChunkPolicy, "hold": HoldStatePolicy}
+#: the chunking and image size of a policy that states none (the NowWAM paper's 16 / 12, 224 px)
+_DEFAULTS = {"chunk_size": 16, "execute": 12, "image_size": 224}
+
+
+def _is_policy_folder(spec: str) -> bool:
+    """A directory, or a hub id (``org/name[@rev]``: a slash and no colon, so never ``module:factory``)."""
+    from nowwam.policy_folder.spec import is_hub_id
+
+    return spec not in _BUILTIN_POLICIES and (os.path.isdir(spec) or (":" not in spec and "/" in spec
+                                                                       and is_hub_id(spec)))
+
+
 def _policy_fn(spec: str):
-    if spec == "zero":
-        return ConstantChunkPolicy
-    if spec == "random":
-        return RandomChunkPolicy
-    if spec == "hold":
-        return HoldStatePolicy
+    if spec in _BUILTIN_POLICIES:
+        return _BUILTIN_POLICIES[spec]
     return _load(spec, "--policy")
+
+
+def _folder_policy(parser: argparse.ArgumentParser, args: argparse.Namespace):
+    """The folder's picklable factory; fills the CLI's unset recipe values from it, refuses differing ones."""
+    from nowwam.policy_folder import RecipeMismatchError, check_recipe, derive_recipe
+
+    try:
+        _, folder, doc = policy_folder_factory(args.policy)
+    except (FileNotFoundError, ValueError) as err:
+        parser.error(f"--policy {args.policy!r}: {err}")
+    grip = doc["gripper"]
+    recipe = derive_recipe(doc["config"], doc["encoders"], grip and grip["convention"])
+    requested = {"data.image_size": args.image_size, "model.chunk_size": args.chunk_size,
+                 "data.render_reflections": False if args.no_reflections else None}
+    try:
+        check_recipe(recipe, requested, where=f"policy in {folder}")
+    except RecipeMismatchError as err:
+        parser.error(f"--policy: {err}")
+    args.image_size = recipe["data.image_size"]
+    args.chunk_size = recipe["model.chunk_size"]
+    if args.execute is None:
+        stated = doc["config"].get("eval", {}).get("chunk_execute", _DEFAULTS["execute"])
+        args.execute = min(int(stated), args.chunk_size)
+    reflections = None
+    if args.benchmark != "robocasa":  # RoboCasa renders its own way (--no-reflections is LIBERO's)
+        args.no_reflections = not recipe["data.render_reflections"]
+        reflections = recipe["data.render_reflections"]
+    # the loader re-derives the recipe from the parts it builds and checks it again, in every worker
+    expect = {"data.image_size": args.image_size, "model.chunk_size": args.chunk_size,
+              "data.render_reflections": reflections}
+    factory, _, _ = policy_folder_factory(folder, expect=expect)
+    # the weights digest names the weights; the recipe (gripper convention included) completes the identity,
+    # and neither depends on where the folder sits, so a moved folder resumes its run
+    return factory, {"policy": "policy-folder", "policy_recipe": recipe}
 
 
 def _protocol(value: str) -> str:
@@ -90,11 +140,15 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--categories", nargs="*", default=None, help="LIBERO-Plus categories to keep")
     parser.add_argument("--limit", type=int_at_least(1), default=None, help="LIBERO-Plus: first N tasks after filtering")
     parser.add_argument("--runnable-only", action="store_true", help="LIBERO-Plus: skip tasks whose assets are missing")
-    parser.add_argument("--policy", default="zero")
+    parser.add_argument("--policy", default="zero",
+                        help="zero | random | hold | module:factory | a policy folder (an existing directory) | "
+                             "a hub id org/name[@revision] holding one (default: zero)")
     parser.add_argument("--env-fn", default=None)
     parser.add_argument("--workers", type=int_at_least(0), default=0)
-    parser.add_argument("--chunk-size", type=int_at_least(1), default=16)
-    parser.add_argument("--execute", type=int_at_least(1), default=12)
+    parser.add_argument("--chunk-size", type=int_at_least(1), default=None,
+                        help="actions per policy call (default: a policy folder's, else 16)")
+    parser.add_argument("--execute", type=int_at_least(1), default=None,
+                        help="actions executed before replanning (default: a policy folder's, else 12)")
     parser.add_argument("--protocol", type=_protocol, choices=sorted(EVAL_PROTOCOLS), default=None,
                         help="LIBERO / LIBERO-Plus episode protocol: settle steps and step limits "
                              "(see nowwam.eval.protocol; default: standard)")
@@ -102,7 +156,8 @@ def build_parser() -> argparse.ArgumentParser:
                         help="standard | long | an int (default: the protocol's)")
     parser.add_argument("--settle-steps", type=int_at_least(0), default=None,
                         help="no-op steps after reset (default: the protocol's on LIBERO, 0 on RoboCasa)")
-    parser.add_argument("--image-size", type=int_at_least(8), default=224)
+    parser.add_argument("--image-size", type=int_at_least(8), default=None,
+                        help="side of the images the policy reads (default: a policy folder's, else 224)")
     parser.add_argument("--render-size", type=int_at_least(8), default=256)
     parser.add_argument("--crop-size", type=int_at_least(8), default=None,
                         help="RoboCasa: centre crop of the render (default: 224, or none when --render-size < 224)")
@@ -123,7 +178,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 def _check(parser: argparse.ArgumentParser, args: argparse.Namespace) -> None:
     # values argparse cannot check alone; everything is refused before any episode runs
-    if args.execute > args.chunk_size:
+    if args.execute is not None and args.chunk_size is not None and args.execute > args.chunk_size:
         parser.error(f"--execute {args.execute} must be <= --chunk-size {args.chunk_size}")
     if args.init_states is not None:
         if args.episodes is not None:
@@ -178,6 +233,14 @@ def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
     _check(parser, args)
+    folder_policy = None
+    if _is_policy_folder(args.policy):
+        folder_policy = _folder_policy(parser, args)  # before the env options: the folder's recipe fills them
+    for name, value in _DEFAULTS.items():
+        if getattr(args, name) is None:
+            setattr(args, name, value)
+    if args.execute > args.chunk_size:
+        parser.error(f"--execute {args.execute} must be <= --chunk-size {args.chunk_size}")
     protocol = EVAL_PROTOCOLS[args.protocol or "standard"]
     settle = 0 if args.benchmark == "robocasa" else protocol["settle_steps"]
     episodes = args.init_states if args.init_states is not None else (args.episodes or 50)
@@ -200,7 +263,10 @@ def main(argv: list[str] | None = None) -> int:
         from nowwam.envs.sim_hooks import RenderOptions
 
         env_options["render"] = RenderOptions(reflections=False)
-    policy_fn = _policy_fn(args.policy)
+    if folder_policy is not None:
+        policy_fn, policy_setup = folder_policy
+    else:
+        policy_fn, policy_setup = _policy_fn(args.policy), {"policy": args.policy}
     env_fn = _load(args.env_fn, "--env-fn") if args.env_fn else make_task_env
     if args.benchmark == "libero":
         tasks = libero_tasks(args.suites, task_ids=args.task_ids, episodes=episodes, seed=args.seed)
@@ -227,7 +293,7 @@ def main(argv: list[str] | None = None) -> int:
             episode_timeout=args.episode_timeout,
             verbose=True,
             progress=not args.no_progress,
-            setup={"policy": args.policy, "env_fn": args.env_fn or "default"},
+            setup={**policy_setup, "env_fn": args.env_fn or "default"},
             rerun_changed=args.rerun_changed,
             shard=args.shard,
         )

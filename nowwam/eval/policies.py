@@ -1,5 +1,12 @@
-"""Trivial chunk policies for smoke tests and harness checks, and the gripper post-processing of any policy."""
+"""Trivial chunk policies for smoke tests and harness checks, the gripper post-processing of any policy, and the
+picklable loader of a policy folder (``python -m nowwam.eval --policy <folder>``)."""
 from __future__ import annotations
+
+import functools
+import os
+from collections.abc import Mapping
+from pathlib import Path
+from typing import Any
 
 import torch
 from tensordict import TensorDictBase
@@ -9,7 +16,8 @@ from tensordict.nn import TensorDictModuleBase
 from nowwam.data.gripper import with_gripper_convention
 from nowwam.keys import ACTION_CHUNK_KEY, STATE_KEY
 
-__all__ = ["ConstantChunkPolicy", "HoldStatePolicy", "RandomChunkPolicy", "with_gripper_convention"]
+__all__ = ["ConstantChunkPolicy", "HoldStatePolicy", "RandomChunkPolicy", "with_gripper_convention",
+           "load_policy_folder", "policy_folder_factory"]
 
 
 class ConstantChunkPolicy(TensorDictModuleBase):
@@ -85,3 +93,60 @@ class HoldStatePolicy(TensorDictModuleBase):
         state = tensordict.get(STATE_KEY)
         tensordict.set(ACTION_CHUNK_KEY, state.unsqueeze(-2).expand(*state.shape[:-1], self.chunk_size, state.shape[-1]).clone())
         return tensordict
+
+
+def load_policy_folder(folder: str | os.PathLike, *, expect: Mapping[str, Any] | None = None, seed: int = 0):
+    """:meth:`NowWAMPolicy.from_pretrained <nowwam.policy_folder.NowWAMPolicy.from_pretrained>` of a local folder.
+
+    Module-level so that ``functools.partial(load_policy_folder, folder, ...)``
+    pickles to spawned evaluation workers, each of which loads its own copy.
+    """
+    from nowwam.policy_folder import NowWAMPolicy
+
+    return NowWAMPolicy.from_pretrained(Path(folder), expect=expect, seed=seed)
+
+
+def policy_folder_factory(source: str | os.PathLike, *, revision: str | None = None,
+                          expect: Mapping[str, Any] | None = None, seed: int = 0):
+    """``(factory, folder, document)`` for a policy folder or a hub id holding one, before any weight is read.
+
+    A hub id (``org/name``, ``org/name@rev``) is downloaded here, once
+    (``snapshot_download``), so every worker loads the same snapshot from
+    local disk; ``factory`` is a picklable zero-argument callable building the
+    :class:`~nowwam.policy_folder.NowWAMPolicy` (the folder's recipe checked
+    against ``expect``, its gripper convention applied). ``document`` is the
+    folder's checked ``config.json`` (:func:`~nowwam.policy_folder.read_document`).
+
+    Examples:
+        >>> import tempfile
+        >>> from nowwam.modules import NowWAM
+        >>> from nowwam.policy_folder import EncoderSpec, NowWAMPolicy
+        >>> spec = EncoderSpec(image_size=32, tiny_text={"hidden_size": 16, "head_dim": 8}, text_hidden_layers=(1, 2, 3))
+        >>> model = NowWAM.from_config({"chunk_size": 4}, text_dim=48)
+        >>> folder = Path(tempfile.mkdtemp()) / "policy"
+        >>> NowWAMPolicy.from_parts(model, {"model": {"chunk_size": 4}}, spec).save_pretrained(folder)
+        >>> factory, where, doc = policy_folder_factory(folder)
+        >>> type(factory()).__name__, doc["recipe"]["model.chunk_size"]
+        ('NowWAMPolicy', 4)
+    """
+    from nowwam.policy_folder import read_document
+    from nowwam.policy_folder.spec import is_hub_id, split_revision
+
+    folder = Path(source)
+    if not folder.is_dir():
+        name = str(source)
+        if not is_hub_id(name) or "/" not in name:
+            raise FileNotFoundError(f"{name}: no such policy folder, and not a hub id ('org/name[@revision]')")
+        repo, rev = split_revision(name)
+        from huggingface_hub import snapshot_download
+
+        try:
+            folder = Path(snapshot_download(repo_id=repo, revision=revision or rev))
+        except Exception as err:  # the hub's errors (offline, not found, gated) do not always name the repository
+            raise FileNotFoundError(f"policy {name!r}: not a local folder, and the hub could not provide it: "
+                                    f"{type(err).__name__}: {err}") from err
+    path = folder / "config.json"
+    if not path.is_file():
+        raise FileNotFoundError(f"{path} not found: is {folder} a policy folder (NowWAMPolicy.save_pretrained)?")
+    document = read_document(path)
+    return functools.partial(load_policy_folder, folder.resolve(), expect=dict(expect or {}), seed=seed), folder, document

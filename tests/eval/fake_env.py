@@ -15,19 +15,23 @@ from torchrl.data import Bounded, Categorical, Composite, NonTensor, Unbounded
 from torchrl.envs import EnvBase
 
 POLICY_CALLS = []
+#: (env options, actions sent to env.step) of the envs built by policy_env_fn in this process
+POLICY_ENV_LOG = []
 
 
 class FakeLiberoEnv(EnvBase):
     def __init__(self, succeed_at=None, raise_at=None, die_at=None, sleep=0.0, max_episode_steps=30, instruction="do it",
-                 image_size=None):
+                 image_size=None, wrist=False, actions=None):
         super().__init__()
-        self.image_size = image_size
+        self.image_size, self.wrist, self.actions = image_size, wrist, actions
         self.succeed_at, self.raise_at, self.die_at, self.sleep = succeed_at, raise_at, die_at, sleep
         self.max_episode_steps = max_episode_steps
         self.instruction = instruction
         observation = {"state": Unbounded(shape=(8,))}
         if image_size:
             observation["image"] = Bounded(0, 255, shape=(3, image_size, image_size), dtype=torch.uint8)
+            if wrist:
+                observation["wrist_image"] = Bounded(0, 255, shape=(3, image_size, image_size), dtype=torch.uint8)
         self.observation_spec = Composite(
             observation=Composite(**observation),
             language_instruction=NonTensor(shape=(), example_data=instruction),
@@ -41,6 +45,8 @@ class FakeLiberoEnv(EnvBase):
         observation = {"state": torch.full((8,), float(self._t))}
         if self.image_size:
             observation["image"] = torch.full((3, self.image_size, self.image_size), self._t % 256, dtype=torch.uint8)
+            if self.wrist:
+                observation["wrist_image"] = torch.full_like(observation["image"], (7 * self._t) % 256)
         return TensorDict({
             "observation": observation,
             "language_instruction": self.instruction,
@@ -56,6 +62,8 @@ class FakeLiberoEnv(EnvBase):
     def _step(self, td):
         if td["action"].shape != (7,):
             raise RuntimeError(f"bad action shape {tuple(td['action'].shape)}")
+        if self.actions is not None:
+            self.actions.append(td["action"].clone())
         self._t += 1
         time.sleep(self.sleep)
         if self.raise_at is not None and self._t >= self.raise_at:
@@ -105,3 +113,13 @@ def unseeded_policy_factory():
     from nowwam.eval import ConstantChunkPolicy
 
     return ConstantChunkPolicy(torch.rand(7) * 2 - 1)
+
+
+def policy_env_fn(task, **env_options):
+    """For policy-folder CLI tests: both cameras at the ``image_size`` the harness asks for, 6-step episodes.
+
+    Logs the options and every action it receives in :data:`POLICY_ENV_LOG` (this process only).
+    """
+    actions = []
+    POLICY_ENV_LOG.append((dict(env_options), actions))
+    return FakeLiberoEnv(max_episode_steps=6, image_size=env_options["image_size"], wrist=True, actions=actions)
