@@ -25,6 +25,7 @@ from nowwam.modules.model import NowWAM
 from nowwam.modules.checks import check_finite
 from nowwam.modules.noiser import FlowNoiser
 from nowwam.objectives.functional import masked_action_mse, per_sample_mse
+from nowwam.value_checks import value_checks, value_checks_enabled
 
 __all__ = ["NowWAMLoss", "VisualTarget", "SigmaSampling"]
 
@@ -75,9 +76,19 @@ class NowWAMLoss(LossModule):
         generator: optional ``torch.Generator`` for the noise and action heads
             (the loss owns its randomness; see :meth:`set_generator`).
 
-    Returns (forward): a TensorDict with ``loss_action``, ``loss_denoise`` (when
-    ``visual_loss``), and diagnostics ``sigma_mean``, ``denoise_mse``,
-    ``action_mse``.
+    Returns (forward): a TensorDict with exactly :attr:`out_keys`:
+    ``loss_action``, ``loss_denoise`` (when ``visual_loss``), and diagnostics
+    ``sigma_mean``, ``denoise_mse`` (when ``visual_loss``), ``action_mse``.
+    As for TorchRL's losses, :meth:`select_out_keys` keeps only some of them
+    and :meth:`reset_out_keys` undoes it.
+
+    ``torch.vmap`` over the loss (a stack of batches, e.g. one per ensemble
+    member) works: pass ``randomness=loss.vmap_randomness`` (``"different"``:
+    the loss draws noise, which vmap's default ``"error"`` mode refuses; with
+    ``apply_noiser=False`` it draws nothing). The data-dependent value checks
+    (NaN / inf inputs, :mod:`nowwam.value_checks`) cannot run under a
+    ``torch.func`` transform and are skipped there; check the batch before,
+    or run a slice eagerly once.
 
     Examples:
         >>> import torch
@@ -95,6 +106,11 @@ class NowWAMLoss(LossModule):
         ['loss_action', 'loss_denoise']
         >>> total = sum(v for k, v in out.items() if k.startswith("loss_"))
         >>> total.backward()
+        >>> NowWAMLoss(NowWAM.tiny(chunk_size=4), visual_loss=False).out_keys
+        ['loss_action', 'sigma_mean', 'action_mse']
+        >>> out = torch.vmap(loss, randomness=loss.vmap_randomness)(torch.stack([td, td]))
+        >>> out["loss_action"].shape
+        torch.Size([2])
     """
 
     @dataclass
@@ -128,7 +144,8 @@ class NowWAMLoss(LossModule):
 
     default_keys = _AcceptedKeys
     tensor_keys: _AcceptedKeys
-    out_keys = ["loss_action", "loss_denoise", "sigma_mean", "denoise_mse", "action_mse"]
+    #: vmap draws the noise of each slice independently (the loss is random; see the class docstring)
+    _vmap_randomness = "different"
 
     def __init__(
         self,
@@ -154,6 +171,7 @@ class NowWAMLoss(LossModule):
         self.visual_loss = bool(visual_loss)
         self.apply_noiser = bool(apply_noiser)
         self.generator = generator
+        self._out_keys = None  # derived from visual_loss on first read (TorchRL's LossModule pattern)
         self.register_buffer("lambda_vis", torch.tensor(float(lambda_vis)))
         self.register_buffer("lambda_act", torch.tensor(float(lambda_act)))
         self._noise_level = (
@@ -229,6 +247,21 @@ class NowWAMLoss(LossModule):
         pass
 
     @property
+    def out_keys(self) -> list[NestedKey]:
+        """The entries :meth:`forward` returns (no ``loss_denoise`` / ``denoise_mse`` without the visual loss)."""
+        if self._out_keys is None:
+            keys = ["loss_action", "loss_denoise", "sigma_mean", "denoise_mse", "action_mse"]
+            self._out_keys = [k for k in keys if self.visual_loss or k not in ("loss_denoise", "denoise_mse")]
+        return self._out_keys
+
+    @out_keys.setter
+    def out_keys(self, values: list[NestedKey]) -> None:
+        self._out_keys = list(values)  # select_out_keys / reset_out_keys set it
+
+    def _make_vmap(self) -> None:
+        pass  # no vmapped callers are cached: set_vmap_randomness only changes what vmap_randomness reports
+
+    @property
     def in_keys(self) -> list[NestedKey]:
         k = self.tensor_keys
         keys = [k.latent, k.text_embeds, k.text_mask, k.action]
@@ -263,6 +296,13 @@ class NowWAMLoss(LossModule):
 
     # -- forward ----------------------------------------------------------------------
     def forward(self, tensordict: TensorDictBase) -> TensorDict:
+        # under torch.vmap / torch.func a value check would read a batched tensor back to Python (an error)
+        if not value_checks_enabled():  # off, or Dynamo tracing (no functorch query in the graph)
+            return self._loss(tensordict)
+        with value_checks(torch._C._functorch.maybe_current_level() is None):
+            return self._loss(tensordict)
+
+    def _loss(self, tensordict: TensorDictBase) -> TensorDict:
         td = tensordict.reshape(-1) if tensordict.batch_dims > 1 else tensordict
         if td.batch_dims != 1:
             raise ValueError(f"NowWAMLoss: expected a batched tensordict, got batch_size={tuple(tensordict.batch_size)}.")
