@@ -105,7 +105,8 @@ class NowWAM(nn.Module):
 
     @classmethod
     def from_config(cls, cfg: Mapping[str, Any], *, text_dim: int | None = None,
-                    backbone_config: Mapping[str, Any] | None = None) -> "NowWAM":
+                    backbone_config: Mapping[str, Any] | None = None,
+                    torch_dtype: torch.dtype | None = None) -> "NowWAM":
         """Build from a model config (``ModelConfig`` fields as a dict, see ``nowwam.training.build_model``).
 
         ``pretrained=None`` builds the tiny random backbone of the family;
@@ -113,6 +114,10 @@ class NowWAM(nn.Module):
         ``backbone_config`` (:func:`backbone_architecture` of a trained model)
         builds that exact transformer with random weights instead, without
         reading ``pretrained``: a policy folder's weights then fill it.
+        A ``pretrained`` backbone is read block by block, only the kept blocks,
+        straight into ``torch_dtype`` (None: float32; see
+        :mod:`nowwam.modules.backbones.pruned_load`); the whole model is then
+        in ``torch_dtype``.
 
         Examples:
             >>> NowWAM.from_config({"chunk_size": 4}).chunk_size
@@ -137,6 +142,8 @@ class NowWAM(nn.Module):
             if name != "flux2":
                 raise ValueError(f"model.rope_slots={rope_slots!r} is defined for FLUX.2 only; {name!r} uses 'sequence'.")
             kwargs["rope_slots"] = rope_slots
+        if pretrained is not None and torch_dtype is not None:
+            kwargs["torch_dtype"] = torch_dtype  # loaded in it, never as a full float32 copy first
         backbone = make_backbone(name, pretrained, **kwargs)
         if get("gradient_checkpointing", False):
             inner = getattr(backbone, "transformer", None)
@@ -146,9 +153,10 @@ class NowWAM(nn.Module):
         head = get("head", "regression")
         head_kwargs = ({"num_steps": get("flow_steps", 4), "shift": get("flow_shift", 5.0),
                         "loss_weighting": get("flow_loss_weighting", "none")} if head == "flow" else None)
-        return cls(backbone, head=head, expert_width=get("expert_width", 32), action_dim=get("action_dim", 7),
-                   chunk_size=get("chunk_size", 16), head_kwargs=head_kwargs,
-                   expert_style=get("expert_style", "generic"), expert_init=get("expert_init", "random"))
+        model = cls(backbone, head=head, expert_width=get("expert_width", 32), action_dim=get("action_dim", 7),
+                    chunk_size=get("chunk_size", 16), head_kwargs=head_kwargs,
+                    expert_style=get("expert_style", "generic"), expert_init=get("expert_init", "random"))
+        return model if torch_dtype is None else model.to(torch_dtype)
 
     @property
     def action_dim(self) -> int:

@@ -8,6 +8,7 @@ and the model's token sequence.
 """
 from __future__ import annotations
 
+import logging
 import os
 from typing import Sequence
 
@@ -16,6 +17,7 @@ from diffusers import Flux2Transformer2DModel
 from torch import nn
 
 from nowwam.modules.backbones.base import GenerativeBackbone, select_blocks
+from nowwam.modules.backbones.pruned_load import HUB_KWARGS, load_pruned_transformer, resolve_model_folder, weight_files
 from nowwam.modules.backbones.recording import (
     KVRecorder,
     RecordingFlux2AttnProcessor,
@@ -24,6 +26,8 @@ from nowwam.modules.backbones.recording import (
 from nowwam.renamed import renamed_value
 
 __all__ = ["Flux2Backbone", "prune_flux2", "TINY_FLUX2_CONFIG"]
+
+logger = logging.getLogger(__name__)
 
 #: A few-kilobyte FLUX.2-shaped config for tests and CPU runs (same classes and
 #: code paths as klein-4B: double + single blocks, 4-axis RoPE, 128 latent channels).
@@ -136,16 +140,38 @@ class Flux2Backbone(GenerativeBackbone):
         state_dim: int | None = 8,
         torch_dtype: torch.dtype | None = None,
         rope_slots: str = "sequence",
+        low_memory: bool = True,
         **kwargs,
     ) -> "Flux2Backbone":
-        """Load a diffusers FLUX.2 transformer (local folder or hub id), then prune.
+        """Load a diffusers FLUX.2 transformer (local folder or hub id), pruned, in ``torch_dtype`` (None: fp32).
 
         ``subfolder`` defaults to the pipeline layout (``<repo>/transformer``);
         pass ``None`` for a folder written by ``Flux2Transformer2DModel.save_pretrained``.
         The authors keep ``keep_double=5, keep_single=10`` of klein-4B.
+
+        ``low_memory=True`` (default) builds the pruned model on the meta device
+        and streams only the kept blocks' tensors from the safetensors files,
+        cast to ``torch_dtype`` one at a time
+        (:func:`~nowwam.modules.backbones.pruned_load.load_pruned_transformer`):
+        the peak is the kept model, not the full fp32 one. ``False`` (or a
+        checkpoint without safetensors, or diffusers-only ``kwargs`` such as
+        ``variant``) loads the full model with diffusers, then prunes; both give
+        the same tensors.
         """
         if subfolder is not None and os.path.isdir(path_or_id) and not os.path.isdir(os.path.join(path_or_id, subfolder)):
             subfolder = None  # a bare model folder
+        if low_memory and set(kwargs) <= HUB_KWARGS:
+            folder = resolve_model_folder(path_or_id, subfolder, hub_kwargs=kwargs)
+            if weight_files(folder) is not None:
+                cfg = Flux2Transformer2DModel.load_config(str(folder))
+                d = select_blocks(cfg["num_layers"], keep_double, "double")
+                s = select_blocks(cfg["num_single_layers"], keep_single, "single")
+                model = load_pruned_transformer(
+                    Flux2Transformer2DModel, folder, torch_dtype=torch_dtype,
+                    config_overrides={"num_layers": len(d), "num_single_layers": len(s)},
+                    keep={"transformer_blocks": d, "single_transformer_blocks": s}, name_or_path=path_or_id)
+                return cls(model, state_dim=state_dim, rope_slots=rope_slots)
+            logger.info("%s has no safetensors weights: loading the full model, then pruning", folder)
         model = Flux2Transformer2DModel.from_pretrained(path_or_id, subfolder=subfolder, torch_dtype=torch_dtype, **kwargs)
         return cls(prune_flux2(model, keep_double, keep_single), state_dim=state_dim, rope_slots=rope_slots)
 

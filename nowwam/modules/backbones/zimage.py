@@ -39,6 +39,7 @@ from diffusers.models.transformers.transformer_z_image import ZSingleStreamAttnP
 from torch import nn
 
 from nowwam.modules.backbones.base import GenerativeBackbone, select_blocks
+from nowwam.modules.backbones.pruned_load import HUB_KWARGS, load_pruned_transformer, resolve_model_folder, weight_files
 from nowwam.modules.backbones.recording import KVRecorder, RecorderSlot, RecordingZImageAttnProcessor
 from nowwam.modules.checks import value_checks_enabled
 
@@ -181,16 +182,27 @@ class ZImageBackbone(GenerativeBackbone):
         keep_layers: int | Sequence[int] | None = None,
         state_dim: int | None = 8,
         torch_dtype: torch.dtype | None = None,
+        low_memory: bool = True,
         **kwargs,
     ) -> "ZImageBackbone":
-        """Load a diffusers Z-Image transformer (local folder or hub id), then prune.
+        """Load a diffusers Z-Image transformer (local folder or hub id), pruned, in ``torch_dtype`` (None: fp32).
 
         ``subfolder`` defaults to the pipeline layout (``<repo>/transformer``);
         a local folder without it is read as a bare model folder (as written by
         ``ZImageTransformer2DModel.save_pretrained`` or :meth:`save_pretrained`).
+        ``low_memory`` as in :meth:`Flux2Backbone.from_pretrained
+        <nowwam.modules.backbones.flux2.Flux2Backbone.from_pretrained>`: only
+        the kept ``layers`` are read (the refiners are always kept).
         """
         if subfolder is not None and os.path.isdir(path_or_id) and not os.path.isdir(os.path.join(path_or_id, subfolder)):
             subfolder = None  # a bare model folder
+        if low_memory and set(kwargs) <= HUB_KWARGS:
+            folder = resolve_model_folder(path_or_id, subfolder, hub_kwargs=kwargs)
+            if weight_files(folder) is not None:
+                idx = select_blocks(ZImageTransformer2DModel.load_config(str(folder))["n_layers"], keep_layers, "layers")
+                model = load_pruned_transformer(ZImageTransformer2DModel, folder, torch_dtype=torch_dtype,
+                                                config_overrides={"n_layers": len(idx)}, keep={"layers": idx}, name_or_path=path_or_id)
+                return cls(model, state_dim=state_dim)
         model = ZImageTransformer2DModel.from_pretrained(path_or_id, subfolder=subfolder, torch_dtype=torch_dtype, **kwargs)
         return cls(prune_zimage(model, keep_layers), state_dim=state_dim)
 
