@@ -9,13 +9,18 @@ FLUX.2, one adaLN modulation is shared by all double blocks (``6 x width``)
 and one by all single blocks (``3 x width``), the time MLP has no biases and
 the output is a LayerNorm with adaLN scale/shift and a linear head.
 
-:meth:`MirroredActionExpert.init_from_backbone` initialises every tensor but
-the action input and head from the backbone's corresponding tensor, linearly
-interpolated from the backbone's width to the expert's (and the MLP's hidden
-size likewise), multiplied by ``sqrt(backbone width / expert width)`` when an
-input dimension was resized (the authors' rule, applied with that one factor
-to every resized input dimension); the action input and head get a
-fixed-seed uniform init.
+:meth:`MirroredActionExpert.init_from_backbone` follows the authors' rule
+(github xmz111/NowWAM, ``training/prepare.py``): every expert tensor but the
+action encoder and the head is the backbone's tensor of the same role with
+each differing dimension linearly resized *as a whole* (``align_corners=True``;
+a fused projection such as a single block's ``[qkv ; MLP in]`` is one
+dimension, so expert q/k/v rows read a blend of the backbone's q/k/v and MLP
+rows), then a matrix whose last (input) dimension changed is multiplied by
+``sqrt(orig_last / new_last)``: sqrt(3) for most tensors at the real shape,
+1.5 for the double blocks' MLP output (9216 -> 4096), about 1.309 for the
+single blocks' output projection (12288 -> 7168). The action encoder and the
+whole head (adaLN included) take the authors' seeded uniform draw
+(``training/initialization.py``, :meth:`MirroredActionExpert.init_action_io`).
 
 At the authors' shape (klein-4B pruned to 5 + 10 blocks, width 1024, MLP
 4096) this is about 390 M parameters. The attention width (heads x head dim)
@@ -30,6 +35,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
+import numpy as np
 import torch
 import torch.nn.functional as F
 from diffusers.models.embeddings import TimestepEmbedding, Timesteps, apply_rotary_emb
@@ -37,37 +43,50 @@ from torch import nn
 
 from nowwam.modules.action_expert import mixed_attention
 
-__all__ = ["MirroredExpertConfig", "MirroredActionExpert", "resize_dim", "EXPERT_STYLES"]
+__all__ = ["MirroredExpertConfig", "MirroredActionExpert", "resize_dim", "resize_like", "EXPERT_STYLES"]
 
 #: ``model.expert_style`` values
 EXPERT_STYLES = ("generic", "mirrored")
 
 
-def resize_dim(t: torch.Tensor, dim: int, size: int, chunks: int = 1, keep: int = 0) -> torch.Tensor:
-    """Linearly interpolate ``t`` along ``dim`` to ``size`` (endpoints kept, ``align_corners=True``).
-
-    ``keep`` leading entries are copied unchanged; the rest is split into
-    ``chunks`` equal parts, each resized to ``size`` (e.g. the 6 parts of a
-    modulation, or the gate/up halves of a SwiGLU projection).
+def resize_dim(t: torch.Tensor, dim: int, size: int) -> torch.Tensor:
+    """Linearly interpolate ``t`` along the whole of ``dim`` to ``size`` (end points kept, ``align_corners=True``).
 
     Examples:
         >>> resize_dim(torch.tensor([[0.0, 3.0, 6.0, 9.0]]), 1, 3).tolist()
         [[0.0, 4.5, 9.0]]
-        >>> resize_dim(torch.arange(6.0), 0, 2, chunks=2, keep=2).tolist()
-        [0.0, 1.0, 2.0, 3.0, 4.0, 5.0]
     """
-    head, rest = t.narrow(dim, 0, keep), t.narrow(dim, keep, t.shape[dim] - keep)
-    parts = []
-    for part in rest.chunk(chunks, dim=dim):
-        x = part.movedim(dim, -1)
-        shape = x.shape
-        if shape[-1] == size:
-            y = x
-        else:
-            y = F.interpolate(x.reshape(1, -1, shape[-1]).float(), size=size, mode="linear", align_corners=True)
-            y = y.reshape(*shape[:-1], size).to(t.dtype)
-        parts.append(y.movedim(-1, dim))
-    return torch.cat([head, *parts], dim=dim)
+    if t.shape[dim] == size:
+        return t
+    x = t.movedim(dim, -1)
+    shape = x.shape
+    y = F.interpolate(x.reshape(-1, 1, shape[-1]).float(), size=size, mode="linear", align_corners=True)
+    return y.reshape(*shape[:-1], size).to(t.dtype).movedim(-1, dim)
+
+
+def resize_like(src: torch.Tensor, shape: tuple[int, ...]) -> torch.Tensor:
+    """The authors' backbone-to-expert resize of one tensor (github xmz111/NowWAM, ``training/prepare.py``).
+
+    Each dimension that differs is resized as a whole (:func:`resize_dim`);
+    a matrix whose last (input) dimension changed is then scaled by
+    ``sqrt(src.shape[-1] / shape[-1])`` so its output keeps the variance of
+    the backbone's over a narrower input.
+
+    Examples:
+        >>> resize_like(torch.ones(2, 12), (3, 3)).tolist()  # sqrt(12 / 3) = 2
+        [[2.0, 2.0, 2.0], [2.0, 2.0, 2.0], [2.0, 2.0, 2.0]]
+        >>> resize_like(torch.ones(4), (2,)).tolist()  # a vector: resized, not scaled
+        [1.0, 1.0]
+    """
+    shape = tuple(shape)
+    if src.ndim != len(shape):
+        raise ValueError(f"resize_like: cannot resize a {src.ndim}-d tensor {tuple(src.shape)} to {shape}")
+    t = src.detach().float()
+    for dim, size in enumerate(shape):
+        t = resize_dim(t, dim, size)
+    if t.ndim >= 2 and src.shape[-1] != shape[-1]:
+        t = t * math.sqrt(src.shape[-1] / shape[-1])
+    return t
 
 
 @dataclass
@@ -185,10 +204,10 @@ class MirroredActionExpert(nn.Module):
         self.out_modulation = nn.Linear(cfg.width, 2 * cfg.width, bias=False)  #: (scale, shift), as FLUX.2's norm_out
         self.action_out = nn.Linear(cfg.width, cfg.action_dim)
         if not self.action_in.weight.is_meta:
-            # from scratch: adaLN-zero, every block starts as the identity
+            # from scratch: the seeded action encoder / head, then adaLN-zero (every block starts as the identity)
+            self.init_action_io(seed)
             for lin in (self.double_modulation, self.single_modulation, self.out_modulation):
                 nn.init.zeros_(lin.weight)
-            self.init_action_io(seed)
 
     @property
     def blocks(self) -> list[nn.Module]:
@@ -196,20 +215,62 @@ class MirroredActionExpert(nn.Module):
         return [*self.double_blocks, *self.single_blocks]
 
     def init_action_io(self, seed: int = 0) -> None:
-        """Fixed-seed uniform ``U(-1/sqrt(fan_in), 1/sqrt(fan_in))`` init of the action input and head."""
-        gen = torch.Generator().manual_seed(seed)
+        """The authors' seeded init of the action encoder and the whole head (``training/initialization.py``).
+
+        ``numpy.random.default_rng(seed)`` draws ``U(-1/sqrt(fan_in), 1/sqrt(fan_in))``
+        in their order: encoder weight (drawn ``[A, W]``, transposed), encoder
+        bias, head linear (drawn ``[W, A]``, transposed), head adaLN (drawn
+        ``[W, 2W]``, transposed, rows in their (shift, scale) order, stored
+        here as (scale, shift)). Their head linear has no bias: ours is zero.
+        """
+        a, w = self.cfg.action_dim, self.cfg.width
+        rng = np.random.default_rng(seed)
+
+        def uniform(shape, fan_in):
+            bound = 1.0 / math.sqrt(fan_in)
+            return torch.from_numpy(np.ascontiguousarray(rng.uniform(-bound, bound, size=shape).astype(np.float32)))
+
+        enc_w, enc_b = uniform((a, w), a).T, uniform((w,), a)
+        head_w, ada = uniform((w, a), w).T, uniform((w, 2 * w), w).T
+        shift, scale = ada.chunk(2)
         with torch.no_grad():
-            for lin in (self.action_in, self.action_out):
-                bound = 1.0 / math.sqrt(lin.in_features)
-                for p in (lin.weight, lin.bias):
-                    p.copy_((torch.rand(p.shape, generator=gen) * 2 - 1) * bound)
+            for p, v in ((self.action_in.weight, enc_w), (self.action_in.bias, enc_b), (self.action_out.weight, head_w),
+                         (self.out_modulation.weight, torch.cat([scale, shift]))):
+                p.copy_(v)
+            self.action_out.bias.zero_()
+
+    def backbone_sources(self, transformer) -> dict[str, torch.Tensor]:
+        """Our parameter name -> the :class:`~diffusers.Flux2Transformer2DModel` tensor it starts from.
+
+        The diffusers names map 1:1 onto the FLUX.2 reference names the
+        authors copy from (``double_blocks.i.img_attn.qkv`` = ``to_q|to_k|to_v``,
+        ``img_mlp.0`` = ``ff.linear_in``, ``single_blocks.i.linear1`` =
+        ``to_qkv_mlp_proj``, ``linear2`` = ``to_out``, ``time_in`` = the timestep
+        embedder, the two shared modulations).
+        """
+        te = transformer.time_guidance_embed.timestep_embedder
+        src = {"time_embed.linear_1.weight": te.linear_1.weight, "time_embed.linear_2.weight": te.linear_2.weight,
+               "double_modulation.weight": transformer.double_stream_modulation_img.linear.weight,
+               "single_modulation.weight": transformer.single_stream_modulation.linear.weight}
+        for i, block in enumerate(transformer.transformer_blocks):
+            a = block.attn
+            src.update({f"double_blocks.{i}.to_qkv.weight": torch.cat([a.to_q.weight, a.to_k.weight, a.to_v.weight]),
+                        f"double_blocks.{i}.norm_q.weight": a.norm_q.weight, f"double_blocks.{i}.norm_k.weight": a.norm_k.weight,
+                        f"double_blocks.{i}.to_out.weight": a.to_out[0].weight,
+                        f"double_blocks.{i}.ff_in.weight": block.ff.linear_in.weight,
+                        f"double_blocks.{i}.ff_out.weight": block.ff.linear_out.weight})
+        for i, block in enumerate(transformer.single_transformer_blocks):
+            a = block.attn
+            src.update({f"single_blocks.{i}.to_qkv_mlp.weight": a.to_qkv_mlp_proj.weight,
+                        f"single_blocks.{i}.norm_q.weight": a.norm_q.weight, f"single_blocks.{i}.norm_k.weight": a.norm_k.weight,
+                        f"single_blocks.{i}.to_out.weight": a.to_out.weight})
+        return src
 
     @torch.no_grad()
     def init_from_backbone(self, transformer, *, seed: int = 0) -> None:
         """Initialise from a :class:`~diffusers.Flux2Transformer2DModel` (the authors' rule, module docstring)."""
         cfg = self.cfg
         tc = transformer.config
-        d_model = tc.num_attention_heads * tc.attention_head_dim
         if (len(transformer.transformer_blocks), len(transformer.single_transformer_blocks)) != (cfg.num_double, cfg.num_single):
             raise ValueError(
                 f"init_from_backbone: the backbone has {len(transformer.transformer_blocks)} double + "
@@ -217,44 +278,10 @@ class MirroredActionExpert(nn.Module):
             )
         if (tc.num_attention_heads, tc.attention_head_dim, tc.timestep_guidance_channels) != (cfg.num_heads, cfg.head_dim, cfg.time_channels):
             raise ValueError("init_from_backbone: heads, head dim and time channels must match the backbone.")
-        w, m = cfg.width, cfg.mlp_hidden
-        m_bb = int(d_model * tc.mlp_ratio)
-        gain = math.sqrt(d_model / w)
-
-        def put(dst: nn.Linear | nn.RMSNorm, src: torch.Tensor, *, out=None, inp=None) -> None:
-            # out / inp: (size, chunks, keep) of the resized output / input dim, None = unchanged
-            t = src.detach().float()
-            if out is not None:
-                t = resize_dim(t, 0, *out)
-            if inp is not None:
-                t = resize_dim(t, 1, *inp) * gain
-            if t.shape != dst.weight.shape:
-                raise RuntimeError(f"init_from_backbone: resized {tuple(src.shape)} -> {tuple(t.shape)}, expected {tuple(dst.weight.shape)}")
-            dst.weight.copy_(t.to(dst.weight.dtype))
-
-        te = transformer.time_guidance_embed.timestep_embedder
-        put(self.time_embed.linear_1, te.linear_1.weight, out=(w, 1, 0))
-        put(self.time_embed.linear_2, te.linear_2.weight, out=(w, 1, 0), inp=(w, 1, 0))
-        put(self.double_modulation, transformer.double_stream_modulation_img.linear.weight, out=(w, 6, 0), inp=(w, 1, 0))
-        put(self.single_modulation, transformer.single_stream_modulation.linear.weight, out=(w, 3, 0), inp=(w, 1, 0))
-        for mine, theirs in zip(self.double_blocks, transformer.transformer_blocks):
-            a = theirs.attn
-            put(mine.to_qkv, torch.cat([a.to_q.weight, a.to_k.weight, a.to_v.weight]), inp=(w, 1, 0))
-            put(mine.norm_q, a.norm_q.weight)
-            put(mine.norm_k, a.norm_k.weight)
-            put(mine.to_out, a.to_out[0].weight, out=(w, 1, 0))
-            put(mine.ff_in, theirs.ff.linear_in.weight, out=(m, 2, 0), inp=(w, 1, 0))
-            put(mine.ff_out, theirs.ff.linear_out.weight, out=(w, 1, 0), inp=(m, 1, 0))
-        inner = cfg.num_heads * cfg.head_dim
-        for mine, theirs in zip(self.single_blocks, transformer.single_transformer_blocks):
-            a = theirs.attn
-            if a.to_qkv_mlp_proj.weight.shape[0] != 3 * inner + 2 * m_bb:
-                raise RuntimeError("init_from_backbone: unexpected single-block projection size")
-            put(mine.to_qkv_mlp, a.to_qkv_mlp_proj.weight, out=(m, 2, 3 * inner), inp=(w, 1, 0))
-            put(mine.norm_q, a.norm_q.weight)
-            put(mine.norm_k, a.norm_k.weight)
-            put(mine.to_out, a.to_out.weight, out=(w, 1, 0), inp=(m, 1, inner))
-        put(self.out_modulation, transformer.norm_out.linear.weight, out=(w, 2, 0), inp=(w, 1, 0))
+        params = dict(self.named_parameters())
+        for name, src in self.backbone_sources(transformer).items():
+            dst = params[name]
+            dst.copy_(resize_like(src, tuple(dst.shape)).to(dst.dtype))
         self.init_action_io(seed)
 
     def embed_time(self, t: torch.Tensor) -> torch.Tensor:

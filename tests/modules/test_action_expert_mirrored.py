@@ -5,17 +5,9 @@ import math
 
 import pytest
 import torch
-import torch.nn.functional as F
 
 from nowwam.modules import NowWAM, make_backbone
 from nowwam.modules.action_expert_mirrored import MirroredActionExpert, MirroredExpertConfig, resize_dim
-
-
-def _interp(t, dim, size):
-    # independent of resize_dim: torch's linear interpolation with the endpoints kept
-    x = t.movedim(dim, -1)
-    y = F.interpolate(x.reshape(1, -1, x.shape[-1]), size=size, mode="linear", align_corners=True)
-    return y.reshape(*x.shape[:-1], size).movedim(-1, dim)
 
 
 def test_parameter_count_at_the_authors_shape():
@@ -23,39 +15,23 @@ def test_parameter_count_at_the_authors_shape():
         expert = MirroredActionExpert(MirroredExpertConfig(num_double=5, num_single=10, num_heads=24, head_dim=128,
                                                            width=1024, mlp_hidden=4096, time_channels=256))
     n = sum(p.numel() for p in expert.parameters())
-    assert 385e6 < n < 395e6  # FACTS.md: about 390 M
+    assert 385e6 < n < 395e6  # the real config (klein-4B pruned to 5 + 10 blocks): about 390 M
     assert all(b is None for m in expert.modules() if isinstance(m, torch.nn.Linear) and m not in
                (expert.action_in, expert.action_out) for b in [m.bias])
 
 
-def test_init_from_a_tiny_backbone_gives_exactly_the_resized_tensors():
+def test_init_from_a_tiny_backbone_is_deterministic_per_seed():
+    # every tensor against the authors' rule: tests/modules/test_expert_init_authors.py
     bb = make_backbone("flux2", mlp_ratio=3.0)  # width 32 (2 x 16), MLP 96
-    tr = bb.transformer
-    model = NowWAM(bb, expert_style="mirrored", expert_init="backbone", expert_width=16, expert_seed=3)
-    e = model.expert
-    gain = math.sqrt(32 / 16)
-    a = tr.transformer_blocks[0].attn
-    qkv = torch.cat([a.to_q.weight, a.to_k.weight, a.to_v.weight])
-    assert torch.equal(e.double_blocks[0].to_qkv.weight, _interp(qkv, 1, 16) * gain)
-    assert torch.equal(e.double_blocks[0].norm_q.weight, a.norm_q.weight)
-    assert torch.equal(e.double_blocks[0].to_out.weight, _interp(a.to_out[0].weight, 0, 16))
-    g, u = tr.transformer_blocks[0].ff.linear_in.weight.chunk(2)
-    assert torch.equal(e.double_blocks[0].ff_in.weight,
-                       torch.cat([_interp(_interp(g, 0, 64), 1, 16), _interp(_interp(u, 0, 64), 1, 16)]) * gain)
-    mod = tr.double_stream_modulation_img.linear.weight
-    want = torch.cat([_interp(_interp(c, 0, 16), 1, 16) for c in mod.chunk(6)]) * gain
-    assert torch.allclose(e.double_modulation.weight, want, atol=1e-6)
-    s = tr.single_transformer_blocks[1].attn
-    qkv_part, mlp_part = s.to_qkv_mlp_proj.weight.split([96, 192])
-    want = torch.cat([_interp(qkv_part, 1, 16)] + [_interp(_interp(c, 0, 64), 1, 16) for c in mlp_part.chunk(2)]) * gain
-    assert torch.allclose(e.single_blocks[1].to_qkv_mlp.weight, want, atol=1e-6)
-    te = tr.time_guidance_embed.timestep_embedder
-    assert torch.equal(e.time_embed.linear_1.weight, _interp(te.linear_1.weight, 0, 16))
-    # the head's adaLN comes from the backbone's norm_out (not zero); action in/out: seeded uniform
-    assert e.out_modulation.weight.abs().sum() > 0
+    e = NowWAM(bb, expert_style="mirrored", expert_init="backbone", expert_width=16, expert_seed=3).expert
+    assert torch.equal(e.double_blocks[0].norm_q.weight, bb.transformer.transformer_blocks[0].attn.norm_q.weight)
+    assert e.out_modulation.weight.abs().sum() > 0  # the head's adaLN: seeded uniform, not zero
     again = NowWAM(make_backbone("flux2", mlp_ratio=3.0), expert_style="mirrored", expert_init="backbone",
                    expert_width=16, expert_seed=3).expert
-    assert torch.equal(again.action_in.weight, e.action_in.weight) and torch.equal(again.action_out.bias, e.action_out.bias)
+    assert torch.equal(again.action_in.weight, e.action_in.weight) and torch.equal(again.out_modulation.weight, e.out_modulation.weight)
+    other = NowWAM(make_backbone("flux2", mlp_ratio=3.0), expert_style="mirrored", expert_init="backbone",
+                   expert_width=16, expert_seed=4).expert
+    assert not torch.equal(other.action_in.weight, e.action_in.weight)
     assert e.action_in.weight.abs().max() <= 1 / math.sqrt(7)
 
 
