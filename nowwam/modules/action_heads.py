@@ -67,37 +67,32 @@ class ActionHead:
 
 
 def bell_weight(sigma: torch.Tensor, shift: float = 1.0, *, grid: int = 1000) -> torch.Tensor:
-    """Bell-shaped, mean-one loss weight of a (shifted) flow time ``sigma``.
+    """The authors' bell-shaped, mean-one flow-loss weight of the (shifted) flow time ``sigma``.
 
-    The weight is a Gaussian bump over the *unshifted* uniform draw
-    ``u`` (``sigma = s u / (1 + (s - 1) u)``, inverted here):
-    ``exp(-2 (u - 1/2)^2)`` minus its value at the ends, normalised to mean 1
-    over a ``grid``-point table of ``u``. It is the bell-shaped, mean-normalised
-    weighting of the Wan / DiffSynth flow-matching training code that
-    Fast-WAM builds on; FACTS.md says the authors' RoboCasa flow loss is
-    "weighted by a bell-shaped function of t" without the formula, so this
-    exact curve is an assumption.
+    As their RoboCasa scheduler (github xmz111/NowWAM,
+    ``training/_core/models/backbones/schedulers/scheduler_continuous.py``,
+    ``training_weight``): a bump over the timestep ``t = grid * sigma`` itself,
+    ``y = exp(-2 ((t - grid/2) / grid)^2)``, minus its minimum and divided by
+    its mean, both over their table of the training draw
+    (``u = 1, 1 - 1/grid, ..., 1/grid`` through the time shift). It peaks at
+    ``sigma = 0.5`` whatever the shift; ``shift`` only sets the table.
 
     Examples:
-        >>> w = bell_weight(torch.tensor([0.0, 0.5, 1.0]))
+        >>> w = bell_weight(torch.tensor([0.0, 0.5, 1.0]), 5.0)
         >>> [round(x, 3) for x in w.tolist()]
-        [0.0, 1.581, 0.0]
-        >>> u = torch.linspace(0, 1, 1001)
-        >>> round(bell_weight(u).mean().item(), 2)  # mean one under uniform u
+        [0.0, 2.076, 0.0]
+        >>> u = torch.linspace(0, 1, 100001)
+        >>> round(bell_weight(5 * u / (1 + 4 * u), 5.0).mean().item(), 2)  # mean one over the shifted draw
         1.0
-        >>> s = torch.tensor([5.0 * 0.5 / (1 + 4.0 * 0.5)])  # u = 0.5 after shift 5
-        >>> round(bell_weight(s, 5.0).item(), 3)
-        1.581
     """
     if shift <= 0:
         raise ValueError(f"bell_weight: shift must be > 0, got {shift}")
-    sigma = sigma.clamp(0.0, 1.0)
-    u = sigma / (shift - (shift - 1.0) * sigma)  # inverse of the time shift
-    table = torch.linspace(0.0, 1.0, grid, dtype=torch.float64)
-    bump = lambda x: torch.exp(-2.0 * (x - 0.5) ** 2)  # noqa: E731
-    floor = bump(torch.tensor(0.0, dtype=torch.float64))
+    table_u = torch.arange(grid, 0, -1, dtype=torch.float64) / grid
+    table = shift * table_u / (1.0 + (shift - 1.0) * table_u)  # the shifted sigmas of their table
+    bump = lambda s: torch.exp(-2.0 * (s - 0.5) ** 2)  # noqa: E731  ((t - grid/2) / grid = sigma - 1/2)
+    floor = bump(table).min()
     mean = (bump(table) - floor).mean()
-    return ((bump(u.double()) - floor) / mean).to(sigma.dtype)
+    return ((bump(sigma.clamp(0.0, 1.0).double()) - floor) / (mean + 1e-10)).to(sigma.dtype)
 
 
 class RegressionHead(ActionHead):
@@ -126,8 +121,9 @@ class RegressionHead(ActionHead):
 class FlowMatchingHead(ActionHead):
     """Rectified flow on the chunk: shifted action-time, ``K`` Euler steps at inference.
 
-    The authors' RoboCasa setting is ``num_steps=4, shift=5`` with the action
-    loss weighted by a bell-shaped function of t (``loss_weighting="bell"``,
+    The authors' RoboCasa setting (github xmz111/NowWAM, ``training/robocasa.py``)
+    is ``num_steps=4, shift=5`` with the per-sample action loss multiplied by
+    their bell-shaped weight of the shifted time (``loss_weighting="bell"``,
     :func:`bell_weight`).
 
     Examples:

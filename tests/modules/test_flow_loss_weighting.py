@@ -6,15 +6,28 @@ from nowwam.modules.action_heads import FlowMatchingHead, bell_weight, make_acti
 from nowwam.objectives import NowWAMLoss
 
 
-def test_bell_is_peaked_mean_one_and_follows_the_shift():
-    u = torch.linspace(0, 1, 2001)
-    w = bell_weight(u)
-    assert abs(w.mean().item() - 1.0) < 1e-2 and w.argmax().item() == 1000 and w[0] == 0 and w[-1] == 0
-    assert torch.all(w[:1000].diff() >= 0) and torch.all(w[1000:].diff() <= 0)  # one bump
-    # with shift 5 the bump sits at the sigma that u = 1/2 maps to (5/6), not at sigma = 1/2
-    sigma = 5 * u / (1 + 4 * u)
-    assert torch.allclose(bell_weight(sigma, 5.0), w, atol=1e-5)
-    assert bell_weight(torch.tensor([5 / 6]), 5.0) > bell_weight(torch.tensor([0.5]), 5.0)
+def _authors_weight(sigma: torch.Tensor, shift: float) -> torch.Tensor:
+    # github xmz111/NowWAM, WanContinuousFlowMatchScheduler.training_weight, from its description: a bell over
+    # the shifted timestep t = 1000 sigma, y = exp(-2 ((t - 500) / 1000)^2), minus its minimum and divided by
+    # its mean over their grid (u = 1, 0.999, ..., 0.001, shifted)
+    grid = torch.arange(1000, 0, -1, dtype=torch.float64) / 1000
+    t_grid = 1000 * shift * grid / (1 + (shift - 1) * grid)
+    y = lambda t: torch.exp(-2 * ((t - 500) / 1000) ** 2)  # noqa: E731
+    y_min = y(t_grid).min()
+    norm = (y(t_grid) - y_min).mean()
+    return ((y(1000 * sigma.double()) - y_min) / (norm + 1e-10)).float()
+
+
+def test_bell_is_the_authors_weight_over_the_shifted_sigma():
+    sigma = torch.linspace(0, 1, 2001)
+    for shift in (5.0, 1.0, 3.0):
+        assert torch.allclose(bell_weight(sigma, shift), _authors_weight(sigma, shift), atol=1e-5), shift
+    w = bell_weight(sigma, 5.0)
+    assert w.argmax().item() == 1000  # peaks at sigma = 0.5 (not at 5/6, where u = 1/2 lands)
+    assert bell_weight(torch.tensor([0.5]), 5.0) > bell_weight(torch.tensor([5 / 6]), 5.0)
+    # mean one over the training draw sigma = shift(u) with u uniform
+    u = torch.rand(200_000, generator=torch.Generator().manual_seed(0))
+    assert abs(bell_weight(5 * u / (1 + 4 * u), 5.0).mean().item() - 1.0) < 0.01
 
 
 def test_head_weights_the_action_loss():
