@@ -38,9 +38,12 @@ NORMALIZER_RULES: dict[str, dict[str, Any]] = {
     "minmax_clamped": {"clamp": 5.0, "constant": "offset", "eps": 1e-4},
     # (x - mean) / std through the same transform (see from_dataset(statistic="zscore")); a std-0 dim -> 0
     "zscore": {"clamp": None, "constant": "zero", "eps": 1e-8},
+    # the authors' RoboCasa rule (github xmz111/NowWAM, training/robocasa_data.py): z-score, then clip to [-5, 5]
+    "zscore_clamped": {"clamp": 5.0, "constant": "zero", "eps": 1e-8},
 }
 #: ``data.normalizer`` values -> the statistic :meth:`BoundsNormalize.from_dataset` reads
-NORMALIZER_STATISTIC: dict[str, str] = {"minmax": "minmax", "minmax_clamped": "minmax", "zscore": "zscore"}
+NORMALIZER_STATISTIC: dict[str, str] = {"minmax": "minmax", "minmax_clamped": "minmax", "zscore": "zscore",
+                                          "zscore_clamped": "zscore"}
 #: Old ``data.normalizer`` names, still accepted (with a warning) where a config is read
 RENAMED_NORMALIZERS: dict[str, str] = {"authors": "minmax_clamped"}
 

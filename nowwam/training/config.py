@@ -81,7 +81,7 @@ class ModelConfig(_Checked):
     head: str = "regression"  #: "regression" | "flow"
     flow_steps: int = 4
     flow_shift: float = 5.0
-    flow_loss_weighting: str = "none"  #: flow head: "none" | "bell" (authors' RoboCasa: bell-shaped in t)
+    flow_loss_weighting: str = "none"  #: flow head: "none" | "bell" (authors' RoboCasa: a bell over the shifted sigma)
     action_dim: int = 7
     chunk_size: int = 16
     state_dim: int = 8
@@ -145,7 +145,7 @@ class DataConfig(_Checked):
     augment: str = "none"  #: "none" | "online" (augment + encode every batch) | "cached" (K variants per frame)
     augment_variants: int = 4  #: K of augment="cached"
     augment_p: float = 0.65  #: per-sample augmentation probability
-    normalizer: str = "minmax"  #: NORMALIZER_RULES: "minmax" (constant dim -> 0, no clamp) | "minmax_clamped" (clamp [-5, 5], range < 1e-4 -> x - min) | "zscore"
+    normalizer: str = "minmax"  #: NORMALIZER_RULES: "minmax" (constant dim -> 0, no clamp) | "minmax_clamped" (clamp [-5, 5], range < 1e-4 -> x - min) | "zscore" | "zscore_clamped" (clip [-5, 5])
     state_norm_dims: list | None = None  #: state dims the normaliser touches (None: all; authors' RoboCasa: 0, 1, 2, 9, 10, 11)
     chat_template: bool = False  #: wrap prompts in the Qwen chat template (one user message, generation prompt, no thinking)
     render_reflections: bool = True  #: MuJoCo render flags the training frames were rendered with
@@ -501,8 +501,9 @@ ROBOCASA_AUTHORS_STATE_DIMS = [0, 1, 2, 9, 10, 11]
 
 def _robocasa_authors() -> ExperimentConfig:
     # The authors' public RoboCasa GR1 config (github.com/xmz111/NowWAM): backbone NOT pruned (klein-4B: 5 double + 20 single);
-    # flow head, 4 Euler steps, shift 5, flow loss weighted by a bell-shaped function of t; z-score
-    # normalisation (state only on dims 0, 1, 2, 9, 10, 11); all 16 steps of a chunk executed; one ego-view
+    # flow head, 4 Euler steps, shift 5, flow loss weighted by their bell over the shifted sigma
+    # (training/_core/models/backbones/schedulers/scheduler_continuous.py); z-score clipped to [-5, 5]
+    # (training/robocasa_data.py) normalisation (state only on dims 0, 1, 2, 9, 10, 11); all 16 steps of a chunk executed; one ego-view
     # camera at 224 x 224. Action / state layout: the authors' 47-dim action (2 x 9 wrist pose + 29 joints)
     # and 76-dim state -- what their data holds; a run on this env's 29-dim joint data sets
     # model.action_dim=29 model.state_dim=29 (docs/envs.md, RoboCasa).
@@ -511,7 +512,7 @@ def _robocasa_authors() -> ExperimentConfig:
     cfg.model.head, cfg.model.flow_steps, cfg.model.flow_shift = "flow", 4, 5.0
     cfg.model.flow_loss_weighting = "bell"
     cfg.model.action_dim, cfg.model.state_dim = 47, 76
-    cfg.data.normalizer, cfg.data.state_norm_dims = "zscore", list(ROBOCASA_AUTHORS_STATE_DIMS)
+    cfg.data.normalizer, cfg.data.state_norm_dims = "zscore_clamped", list(ROBOCASA_AUTHORS_STATE_DIMS)
     cfg.data.image_size = 224
     cfg.eval.chunk_execute = cfg.model.chunk_size  # all 16 steps executed, no replanning mid-chunk
     cfg.eval.protocol = "long"
