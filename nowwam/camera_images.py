@@ -19,7 +19,7 @@ from torch import Tensor
 
 from nowwam.value_checks import check_finite, value_checks_enabled
 
-__all__ = ["concat_cameras", "to_signed_pixels"]
+__all__ = ["concat_cameras", "to_signed_pixels", "resize_camera"]
 
 def _check_image(name: str, image: Tensor) -> None:
     if not isinstance(image, Tensor):
@@ -78,6 +78,22 @@ def _resize(image: Tensor, size: int) -> Tensor:
     # Antialiasing matters: LIBERO frames are 256 (or 512) and go down to 224.
     out = F.interpolate(flat, size=(size, size), mode="bilinear", align_corners=False, antialias=True)
     return out.reshape(*batch, *out.shape[-3:])
+
+
+def resize_camera(image: Tensor, size: int, name: str = "image") -> Tensor:
+    """One camera ``[*B, 3, H, W]`` (``uint8`` or float ``[0, 1]``) as float ``[0, 1]`` at ``size x size``.
+
+    The same antialiased bilinear resize as :func:`concat_cameras`, so
+    augmenting after this resize and then concatenating resizes only once.
+
+    Examples:
+        >>> import torch
+        >>> resize_camera(torch.full((2, 3, 64, 64), 255, dtype=torch.uint8), 16).unique().tolist()
+        [1.0]
+    """
+    if not isinstance(size, int) or size < 1:
+        raise ValueError(f"resize_camera: size must be a positive int, got {size!r}.")
+    return _resize(_to_unit_float(name, image), size).clamp_(0.0, 1.0)
 
 
 def concat_cameras(agent: Tensor, wrist: Tensor, size: int = 224) -> Tensor:

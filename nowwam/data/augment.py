@@ -14,7 +14,16 @@ Per training sample (the gating of the authors' LIBERO recipe):
    (corruption: Gaussian, std 0.015 in ``[0, 1]`` units), **crop** (always
    when augmenting: a window of side fraction ``U(0.92, 1)``, aspect kept,
    resized back) and **rotate** (always when augmenting: ``U(-8, 8)`` degrees,
-   uncovered pixels filled with the image mean).
+   uncovered pixels filled with one scalar: the mean over all channels of the
+   cropped image).
+
+Values are clamped to ``[0, 1]`` inside each colour-jitter op and before the
+gamma, as torchvision's ops that the authors call do, but not after exposure
+or noise: once, at the end. As the authors' ``VideoAugmentation``
+(github xmz111/NowWAM, ``training/_core/datasets/lerobot/transforms/image.py``),
+it is meant to run on each camera *after* the resize to the model's input size
+(:class:`~nowwam.data.online_augment.AugmentAndEncode` does so), so the noise
+std and the crop/rotation act at 224 x 224 whatever the stored resolution.
 
 All random draws come from one CPU ``torch.Generator`` (reproducible on any
 device); the image arithmetic runs on the images' device. The primitive
@@ -218,8 +227,9 @@ class ImageAugment(Transform):
                 rows = (d.order[:, k] == j).nonzero().flatten()
                 if rows.numel():
                     x[rows.to(x.device)] = fns[name](x[rows.to(x.device)], getattr(d, name)[rows])
-        x = x.clamp_min(0) ** d.gamma.to(x.device, x.dtype).view(-1, 1, 1, 1)
-        return (x * d.exposure.to(x.device, x.dtype).view(-1, 1, 1, 1)).clamp(0, 1)
+        x = x.clamp(0, 1) ** d.gamma.to(x.device, x.dtype).view(-1, 1, 1, 1)
+        # exposure is not clamped: as the authors', values are clamped once, after the rotation
+        return x * d.exposure.to(x.device, x.dtype).view(-1, 1, 1, 1)
 
     def _apply(self, x: torch.Tensor, d: AugmentDraws) -> torch.Tensor:
         sel = d.augment.nonzero().flatten()
@@ -242,9 +252,9 @@ class ImageAugment(Transform):
             else:  # the global batch's noise, this slice's augmented rows
                 noise = torch.randn((rows[1], *y.shape[1:]), generator=self.generator)[rows[0] : rows[0] + len(sel)]
             noise = noise.to(dev, y.dtype)
-            y = (y + noisy * self.noise_std * noise).clamp(0, 1)
+            y = y + noisy * self.noise_std * noise
         y = ops.crop_resize(y, sub.side, sub.cx, sub.cy)
-        y = ops.rotate_mean_fill(y, sub.angle).clamp(0, 1)
+        y = ops.rotate_mean_fill(y, sub.angle).clamp(0, 1)  # the one clamp, at the end (as the authors')
         out = x.clone()
         out[sel.to(dev)] = y
         return out

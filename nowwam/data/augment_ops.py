@@ -128,12 +128,15 @@ def crop_resize(x: torch.Tensor, side: torch.Tensor, cx: torch.Tensor, cy: torch
 
 
 def rotate_mean_fill(x: torch.Tensor, degrees: torch.Tensor) -> torch.Tensor:
-    """Rotate each image about its centre; uncovered pixels take the image's (per-channel) mean.
+    """Rotate each image about its centre; uncovered pixels take one scalar, the image's mean over all channels.
+
+    The authors' rotation (github xmz111/NowWAM, ``VideoAugmentation._apply_rotate``)
+    fills with ``float(frames.mean())``: one value for every channel.
 
     Examples:
         >>> x = torch.rand(1, 3, 9, 9)
         >>> out = rotate_mean_fill(x, torch.tensor([45.0]))
-        >>> torch.allclose(out[0, :, 0, 0], x[0].mean((-2, -1)), atol=1e-6)   # a corner is uncovered
+        >>> torch.allclose(out[0, :, 0, 0], x[0].mean().expand(3), atol=1e-6)   # a corner is uncovered
         True
     """
     n, _, h, w = x.shape
@@ -146,7 +149,7 @@ def rotate_mean_fill(x: torch.Tensor, degrees: torch.Tensor) -> torch.Tensor:
     theta[:, 1, 0] = sin * w / h
     theta[:, 1, 1] = cos
     grid = F.affine_grid(theta.to(x.device, x.dtype), [n, 3, h, w], align_corners=False)
-    mean = x.mean(dim=(-2, -1), keepdim=True)
+    mean = x.mean(dim=(-3, -2, -1), keepdim=True)
     # bilinear sampling is linear, so sampling (x - mean) with zero padding and adding
     # the mean back fills exactly the uncovered area with the mean
     return F.grid_sample(x - mean, grid, mode="bilinear", padding_mode="zeros", align_corners=False) + mean

@@ -23,7 +23,7 @@ from torchrl.envs.transforms import Transform
 
 from nowwam.batch_slice import draw_global
 from nowwam.data.augment import ImageAugment
-from nowwam.camera_images import concat_cameras
+from nowwam.camera_images import concat_cameras, resize_camera
 from nowwam.keys import IMAGE_KEY, LATENT_KEY, WRIST_IMAGE_KEY
 
 __all__ = ["AugmentAndEncode", "augmented_frame_pixels", "PickAugmentedVariant", "LATENT_VARIANTS_KEY"]
@@ -37,7 +37,11 @@ class AugmentAndEncode(Transform):
 
     Args:
         encoder: the image encoder (``encode([N, 3, H, 2W] in [-1, 1]) -> latents``).
-        augment: an :class:`ImageAugment` (None: encode un-augmented frames).
+        augment: an :class:`ImageAugment` (None: encode un-augmented frames). It
+            runs on each camera after the resize to ``size`` (as the authors'
+            ``VideoAugmentation`` runs on the 224 x 224 frames, github
+            xmz111/NowWAM), so its noise std and warps do not depend on the
+            stored resolution.
         size: side of each camera fed to the VAE.
         device: where augmentation and encoding run (the training device);
             the latent is written back on the batch's device.
@@ -91,6 +95,7 @@ class AugmentAndEncode(Transform):
         home = cams[0].device
         cams = [c.to(device) for c in cams]
         if self.augment is not None:
+            cams = [resize_camera(c, self.size, str(k)) for c, k in zip(cams, self.in_keys)]
             coin = self.augment.draw_coin(cams[0].shape[:-3].numel())
             cams = [self.augment.augment(c, coin) for c in cams]
         with torch.no_grad():
@@ -119,6 +124,7 @@ def augmented_frame_pixels(
 
     The draws of items ``i:j`` come from a generator seeded with ``(seed, i)``,
     so a cache rebuilt or resumed with the same ``batch_size`` is identical.
+    Each camera is resized to ``size`` before it is augmented (as online).
     Use ``num_items=len(dataset) * variants`` and put
     :meth:`ImageAugment.fingerprint` and ``K`` in the cache id.
     """
@@ -134,7 +140,7 @@ def augmented_frame_pixels(
         frames = torch.arange(i, j) // variants
         aug = ImageAugment(**params, generator=torch.Generator().manual_seed(seed * 1_000_003 + i))
         coin = aug.draw_coin(j - i)
-        a, w = (aug.augment(c[frames], coin) for c in (agent, wrist))
+        a, w = (aug.augment(resize_camera(c[frames], size), coin) for c in (agent, wrist))
         return concat_cameras(a, w, size=size)
 
     return _get

@@ -87,9 +87,9 @@ def test_crop_side_fraction():
 def test_rotation_fill_is_the_image_mean_and_angle_is_right():
     x = torch.rand(2, 3, 33, 33)
     out = ops.rotate_mean_fill(x, torch.tensor([8.0, -8.0]))
-    mean = x.mean((-2, -1))
+    mean = x.mean((-3, -2, -1))  # one scalar over all channels, as the authors' fill
     for i in range(2):
-        assert torch.allclose(out[i, :, 0, 0], mean[i], atol=1e-6)  # corners are uncovered by an 8 degree turn
+        assert torch.allclose(out[i, :, 0, 0], mean[i].expand(3), atol=1e-6)  # corners are uncovered by an 8 degree turn
     dot = torch.zeros(1, 3, 33, 33)
     dot[..., 16, 28] = 1.0
     rot = ops.rotate_mean_fill(dot, torch.tensor([90.0]))[0, 0] - dot.mean()
