@@ -13,6 +13,7 @@ import json
 from dataclasses import dataclass, field
 from typing import Any, Sequence, get_args
 
+from nowwam.data.augment_robocasa import AUGMENT_RECIPES
 from nowwam.data.normalize import NORMALIZER_RULES, RENAMED_NORMALIZERS
 from nowwam.modules.action_expert_mirrored import EXPERT_STYLES
 from nowwam.modules.action_heads import FLOW_LOSS_WEIGHTINGS
@@ -145,6 +146,7 @@ class DataConfig(_Checked):
     augment: str = "none"  #: "none" | "online" (augment + encode every batch) | "cached" (K variants per frame)
     augment_variants: int = 4  #: K of augment="cached"
     augment_p: float = 0.65  #: per-sample augmentation probability
+    augment_recipe: str = "libero"  #: AUGMENT_RECIPES: "libero" (ImageAugment at 224) | "robocasa" (RoboCasaAugment)
     normalizer: str = "minmax"  #: NORMALIZER_RULES: "minmax" (constant dim -> 0, no clamp) | "minmax_clamped" (clamp [-5, 5], range < 1e-4 -> x - min) | "zscore" | "zscore_clamped" (clip [-5, 5])
     state_norm_dims: list | None = None  #: state dims the normaliser touches (None: all; authors' RoboCasa: 0, 1, 2, 9, 10, 11)
     chat_template: bool = False  #: wrap prompts in the Qwen chat template (one user message, generation prompt, no thinking)
@@ -293,6 +295,7 @@ FIELD_RULES: dict[type, dict[str, FieldRule]] = {
         "augment": fatal(choice("none", "online", "cached")),
         "augment_variants": fatal(integer(lo=1)),
         "augment_p": fatal(real(lo=0.0, hi=1.0)),
+        "augment_recipe": fatal(choice(*AUGMENT_RECIPES)),
         "normalizer": fatal(choice(*NORMALIZER_RULES, renamed=RENAMED_NORMALIZERS)),
         "state_norm_dims": fatal(optional(index_list())),
         "chat_template": fatal(boolean()),
@@ -514,6 +517,8 @@ def _robocasa_authors() -> ExperimentConfig:
     cfg.model.action_dim, cfg.model.state_dim = 47, 76
     cfg.data.normalizer, cfg.data.state_norm_dims = "zscore_clamped", list(ROBOCASA_AUTHORS_STATE_DIMS)
     cfg.data.image_size = 224
+    # training/robocasa_data.py augment_image: always a 95 % crop squashed to 224, stronger jitter, no noise / rotation
+    cfg.data.augment_recipe = "robocasa"
     cfg.eval.chunk_execute = cfg.model.chunk_size  # all 16 steps executed, no replanning mid-chunk
     cfg.eval.protocol = "long"
     cfg.train.out_dir = "outputs/robocasa_authors"
