@@ -47,3 +47,17 @@ def test_policy_fields_exist_and_mismatch_is_named():
     with pytest.raises(RecipeMismatchError, match=r"model.rope_slots='authors' but 'sequence'"):
         check_recipe({"model.rope_slots": "authors", "data.image_size": 224},
                      {"model.rope_slots": "sequence", "data.image_size": 224})
+
+
+def test_robocasa_rows_resolve_and_no_row_is_an_assumption():
+    from nowwam.training.recipe import ISSUE_ITEMS, ROBOCASA_RECIPE
+
+    for row in ROBOCASA_RECIPE:
+        assert resolve(PRESETS["robocasa_authors"](), row.field) == row.authors, row.field
+    doc = render_markdown()
+    assert "assumption" not in doc.lower()
+    for item in ("25.2", "25.3", "25.6", "25.7"):
+        assert any(i[0].startswith(item) and i[3] != "-" for i in ISSUE_ITEMS), item
+    for row in (*RECIPE, *ROBOCASA_RECIPE):  # every named test file exists
+        for path in row.test.split(", "):
+            assert (ROOT / path.split("::")[0]).is_file(), path
