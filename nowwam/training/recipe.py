@@ -128,7 +128,7 @@ ISSUE_ITEMS: tuple[tuple[str, str, str, str], ...] = (
      "tests/data/test_augment_at_224.py"),
     ("25.4 precision", "bf16 VAE / Qwen / MoT, fp32 residual and softmax at inference",
      "open on this branch (another helper's item)", "-"),
-    ("25.5 tutorial LIBERO evaluation", "render 256, downsample to 224; --protocol authors",
+    ("25.5 tutorial LIBERO evaluation", "render 256, downsample to 224; their rollout protocol on the command line",
      "open on this branch (another helper's item)", "-"),
     ("25.6 RoboCasa preset", "bell over the shifted sigma; z-score clipped to [-5, 5]; augment_image; padded steps "
      "zeroed in the first 6 dims", "bell, clipped z-score and augmentation as theirs (table above); padded chunk "
