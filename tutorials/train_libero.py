@@ -335,6 +335,9 @@ def training_buffer(args, cfg, ds, image_enc, text_table, normalizer):
     keys = [STATE_KEY, ACTION_CHUNK_KEY, ACTION_IS_PAD_KEY, ACTION_DIM_MASK_KEY]
     rb_kw = dict(sampler=EpochShuffleSampler(seed=cfg.train.seed), attach_instruction=False)
     enc_id = f"{type(image_enc).__name__}:{args.vae or 'tiny-seed0'}{pocket_weights_tag(args.vae)}"
+    if mode != "none" and cfg.data.augment_recipe != "libero":  # no silent swap of the authors' RoboCasa recipe
+        raise SystemExit(f"data.augment_recipe={cfg.data.augment_recipe!r}: this LIBERO tutorial builds the LIBERO "
+                         "augmentation (ImageAugment); the RoboCasa one is nowwam.data.augment_robocasa.RoboCasaAugment")
     augment = ImageAugment(p=cfg.data.augment_p, generator=torch.Generator().manual_seed(cfg.train.seed + 17))
     lat_root = Path(args.cache) / "latents"
     print(f"[data] image augmentation: {mode}")
