@@ -316,6 +316,13 @@ def main() -> None:
     print(f"[done] total {time.perf_counter() - t_start:.0f} s; outputs in {out}")
 
 
+def _pad_zero(cfg):
+    """After the normaliser: the authors' RoboCasa zeroing of padded chunk steps (data.pad_zero_dims), if set."""
+    from nowwam.data.pad_zero import ZeroPaddedSteps
+
+    return [ZeroPaddedSteps(cfg.data.pad_zero_dims)] if cfg.data.pad_zero_dims else []
+
+
 def training_buffer(args, cfg, ds, image_enc, text_table, normalizer):
     """The replay buffer, the trainer's batch transform and the random state to checkpoint, for ``cfg.data.augment``."""
     from nowwam.data import ImageAugment
@@ -343,7 +350,7 @@ def training_buffer(args, cfg, ds, image_enc, text_table, normalizer):
     print(f"[data] image augmentation: {mode}")
     if mode == "online":  # raw frames in the buffer; augment + encode each batch in the trainer
         rb = ds.replay_buffer(cfg.train.batch_size, keys=keys + [IMAGE_KEY, WRIST_IMAGE_KEY],
-                              transform=Compose(GatherFromTable(text_table), normalizer), **rb_kw)
+                              transform=Compose(GatherFromTable(text_table), normalizer, *_pad_zero(cfg)), **rb_kw)
         return rb, AugmentAndEncode(image_enc, augment, size=size), {"augment": augment}
     if mode == "cached":
         k = cfg.data.augment_variants
@@ -354,7 +361,7 @@ def training_buffer(args, cfg, ds, image_enc, text_table, normalizer):
         extra = TensorDict({LATENT_VARIANTS_KEY: lat.reshape(len(ds), k, *lat.shape[1:])}, [len(ds)])
         pick = PickAugmentedVariant(generator=torch.Generator().manual_seed(cfg.train.seed + 29))
         rb = ds.replay_buffer(cfg.train.batch_size, keys=keys, extra=extra,
-                              transform=Compose(pick, GatherFromTable(text_table), normalizer), **rb_kw)
+                              transform=Compose(pick, GatherFromTable(text_table), normalizer, *_pad_zero(cfg)), **rb_kw)
         return rb, None, {"augment_variant": pick}
     if mode != "none":
         raise ValueError(f"data.augment must be 'none', 'online' or 'cached', got {mode!r}")
@@ -368,7 +375,7 @@ def training_buffer(args, cfg, ds, image_enc, text_table, normalizer):
         print(f"[data] visual target: the latent {abs(offset)} frames {'ahead' if offset > 0 else 'behind'} "
               "(clamped to the episode)")
     rb = ds.replay_buffer(cfg.train.batch_size, keys=keys, extra=extra,
-                          transform=Compose(GatherFromTable(text_table), normalizer), **rb_kw)
+                          transform=Compose(GatherFromTable(text_table), normalizer, *_pad_zero(cfg)), **rb_kw)
     return rb, None, {}
 
 

@@ -146,6 +146,7 @@ class DataConfig(_Checked):
     augment: str = "none"  #: "none" | "online" (augment + encode every batch) | "cached" (K variants per frame)
     augment_variants: int = 4  #: K of augment="cached"
     augment_p: float = 0.65  #: per-sample augmentation probability
+    pad_zero_dims: int = 0  #: leading action dims zeroed on padded chunk steps after normalising (authors' RoboCasa: 6)
     augment_recipe: str = "libero"  #: AUGMENT_RECIPES: "libero" (ImageAugment at 224) | "robocasa" (RoboCasaAugment)
     normalizer: str = "minmax"  #: NORMALIZER_RULES: "minmax" (constant dim -> 0, no clamp) | "minmax_clamped" (clamp [-5, 5], range < 1e-4 -> x - min) | "zscore" | "zscore_clamped" (clip [-5, 5])
     state_norm_dims: list | None = None  #: state dims the normaliser touches (None: all; authors' RoboCasa: 0, 1, 2, 9, 10, 11)
@@ -296,6 +297,7 @@ FIELD_RULES: dict[type, dict[str, FieldRule]] = {
         "augment_variants": fatal(integer(lo=1)),
         "augment_p": fatal(real(lo=0.0, hi=1.0)),
         "augment_recipe": fatal(choice(*AUGMENT_RECIPES)),
+        "pad_zero_dims": fatal(integer(lo=0)),
         "normalizer": fatal(choice(*NORMALIZER_RULES, renamed=RENAMED_NORMALIZERS)),
         "state_norm_dims": fatal(optional(index_list())),
         "chat_template": fatal(boolean()),
@@ -519,6 +521,7 @@ def _robocasa_authors() -> ExperimentConfig:
     cfg.data.image_size = 224
     # training/robocasa_data.py augment_image: always a 95 % crop squashed to 224, stronger jitter, no noise / rotation
     cfg.data.augment_recipe = "robocasa"
+    cfg.data.pad_zero_dims = 6  # robocasa_data.action_chunk: chunk[padding, :6] = 0 after normalising
     cfg.eval.chunk_execute = cfg.model.chunk_size  # all 16 steps executed, no replanning mid-chunk
     cfg.eval.protocol = "long"
     cfg.train.out_dir = "outputs/robocasa_authors"

@@ -112,6 +112,9 @@ ROBOCASA_RECIPE: tuple[RecipeRow, ...] = (
               "always: 95 % crop of the stored ego view squashed to 224; brightness 0.3, contrast 0.4, "
               "saturation 0.5, hue 0.08 in random order; no coin, noise or rotation",
               "tests/data/test_augment_robocasa.py"),
+    RecipeRow("6 robocasa", "Padded chunk steps: first dims zeroed", "data.pad_zero_dims", 6,
+              "their action_chunk: last action repeated, then chunk[padding, :6] = 0 after normalising",
+              "tests/data/test_pad_zero.py"),
     RecipeRow("6 robocasa", "Actions executed per chunk", "eval.chunk_execute", 16, "all 16 steps",
               "tests/training/test_robocasa_preset.py"),
 )
@@ -131,10 +134,9 @@ ISSUE_ITEMS: tuple[tuple[str, str, str, str], ...] = (
     ("25.5 tutorial LIBERO evaluation", "render 256, downsample to 224; their rollout protocol on the command line",
      "open on this branch (another helper's item)", "-"),
     ("25.6 RoboCasa preset", "bell over the shifted sigma; z-score clipped to [-5, 5]; augment_image; padded steps "
-     "zeroed in the first 6 dims", "bell, clipped z-score and augmentation as theirs (table above); padded chunk "
-     "steps: repeat-padded and masked out of the loss, the first-6-dim zeroing is not reproduced",
+     "zeroed in the first 6 dims", "bell, clipped z-score, augmentation and padded-step zeroing as theirs (table above)",
      "tests/modules/test_flow_loss_weighting.py, tests/training/test_robocasa_preset.py, "
-     "tests/data/test_augment_robocasa.py"),
+     "tests/data/test_augment_robocasa.py, tests/data/test_pad_zero.py"),
     ("25.7 importer", "model.pth {mot, proprio_encoder}, dataset_stats.json, config.json (their nowwam/policy.py)",
      "`python -m nowwam.policy_folder.import_authors SRC DST --transformer-config ...` writes a policy folder",
      "tests/policy_folder/test_import_authors.py"),
