@@ -13,6 +13,7 @@ import json
 from dataclasses import dataclass, field
 from typing import Any, Sequence, get_args
 
+from nowwam.data.augment_robocasa import AUGMENT_RECIPES
 from nowwam.data.normalize import NORMALIZER_RULES, RENAMED_NORMALIZERS
 from nowwam.modules.action_expert_mirrored import EXPERT_STYLES
 from nowwam.modules.action_heads import FLOW_LOSS_WEIGHTINGS
@@ -86,7 +87,7 @@ class ModelConfig(_Checked):
     head: str = "regression"  #: "regression" | "flow"
     flow_steps: int = 4
     flow_shift: float = 5.0
-    flow_loss_weighting: str = "none"  #: flow head: "none" | "bell" (authors' RoboCasa: bell-shaped in t)
+    flow_loss_weighting: str = "none"  #: flow head: "none" | "bell" (authors' RoboCasa: a bell over the shifted sigma)
     action_dim: int = 7
     chunk_size: int = 16
     state_dim: int = 8
@@ -150,7 +151,9 @@ class DataConfig(_Checked):
     augment: str = "none"  #: "none" | "online" (augment + encode every batch) | "cached" (K variants per frame)
     augment_variants: int = 4  #: K of augment="cached"
     augment_p: float = 0.65  #: per-sample augmentation probability
-    normalizer: str = "minmax"  #: NORMALIZER_RULES: "minmax" (constant dim -> 0, no clamp) | "minmax_clamped" (clamp [-5, 5], range < 1e-4 -> x - min) | "zscore"
+    pad_zero_dims: int = 0  #: leading action dims zeroed on padded chunk steps after normalising (authors' RoboCasa: 6)
+    augment_recipe: str = "libero"  #: AUGMENT_RECIPES: "libero" (ImageAugment at 224) | "robocasa" (RoboCasaAugment)
+    normalizer: str = "minmax"  #: NORMALIZER_RULES: "minmax" (constant dim -> 0, no clamp) | "minmax_clamped" (clamp [-5, 5], range < 1e-4 -> x - min) | "zscore" | "zscore_clamped" (clip [-5, 5])
     state_norm_dims: list | None = None  #: state dims the normaliser touches (None: all; authors' RoboCasa: 0, 1, 2, 9, 10, 11)
     chat_template: bool = False  #: wrap prompts in the Qwen chat template (one user message, generation prompt, no thinking)
     render_reflections: bool = True  #: MuJoCo render flags the training frames were rendered with
@@ -299,6 +302,8 @@ FIELD_RULES: dict[type, dict[str, FieldRule]] = {
         "augment": fatal(choice("none", "online", "cached")),
         "augment_variants": fatal(integer(lo=1)),
         "augment_p": fatal(real(lo=0.0, hi=1.0)),
+        "augment_recipe": fatal(choice(*AUGMENT_RECIPES)),
+        "pad_zero_dims": fatal(integer(lo=0)),
         "normalizer": fatal(choice(*NORMALIZER_RULES, renamed=RENAMED_NORMALIZERS)),
         "state_norm_dims": fatal(optional(index_list())),
         "chat_template": fatal(boolean()),
@@ -508,8 +513,9 @@ ROBOCASA_AUTHORS_STATE_DIMS = [0, 1, 2, 9, 10, 11]
 
 def _robocasa_authors() -> ExperimentConfig:
     # The authors' public RoboCasa GR1 config (github.com/xmz111/NowWAM): backbone NOT pruned (klein-4B: 5 double + 20 single);
-    # flow head, 4 Euler steps, shift 5, flow loss weighted by a bell-shaped function of t; z-score
-    # normalisation (state only on dims 0, 1, 2, 9, 10, 11); all 16 steps of a chunk executed; one ego-view
+    # flow head, 4 Euler steps, shift 5, flow loss weighted by their bell over the shifted sigma
+    # (training/_core/models/backbones/schedulers/scheduler_continuous.py); z-score clipped to [-5, 5]
+    # (training/robocasa_data.py) normalisation (state only on dims 0, 1, 2, 9, 10, 11); all 16 steps of a chunk executed; one ego-view
     # camera at 224 x 224. Action / state layout: the authors' 47-dim action (2 x 9 wrist pose + 29 joints)
     # and 76-dim state -- what their data holds; a run on this env's 29-dim joint data sets
     # model.action_dim=29 model.state_dim=29 (docs/envs.md, RoboCasa).
@@ -518,8 +524,11 @@ def _robocasa_authors() -> ExperimentConfig:
     cfg.model.head, cfg.model.flow_steps, cfg.model.flow_shift = "flow", 4, 5.0
     cfg.model.flow_loss_weighting = "bell"
     cfg.model.action_dim, cfg.model.state_dim = 47, 76
-    cfg.data.normalizer, cfg.data.state_norm_dims = "zscore", list(ROBOCASA_AUTHORS_STATE_DIMS)
+    cfg.data.normalizer, cfg.data.state_norm_dims = "zscore_clamped", list(ROBOCASA_AUTHORS_STATE_DIMS)
     cfg.data.image_size = 224
+    # training/robocasa_data.py augment_image: always a 95 % crop squashed to 224, stronger jitter, no noise / rotation
+    cfg.data.augment_recipe = "robocasa"
+    cfg.data.pad_zero_dims = 6  # robocasa_data.action_chunk: chunk[padding, :6] = 0 after normalising
     cfg.eval.chunk_execute = cfg.model.chunk_size  # all 16 steps executed, no replanning mid-chunk
     cfg.eval.protocol = "long"
     cfg.train.out_dir = "outputs/robocasa_authors"
