@@ -26,7 +26,10 @@ from nowwam.data.augment import ImageAugment
 from nowwam.camera_images import concat_cameras, resize_camera
 from nowwam.keys import IMAGE_KEY, LATENT_KEY, WRIST_IMAGE_KEY
 
-__all__ = ["AugmentAndEncode", "augmented_frame_pixels", "PickAugmentedVariant", "LATENT_VARIANTS_KEY"]
+__all__ = ["AUGMENT_MODES", "AugmentAndEncode", "augmented_frame_pixels", "PickAugmentedVariant", "LATENT_VARIANTS_KEY"]
+
+#: ``data.augment`` values: no augmentation, augment + encode every batch (online), or K cached variants per frame
+AUGMENT_MODES = ("none", "online", "cached")
 
 #: ``[N, K, C, h, w]`` cached latents of ``K`` augmented variants per frame
 LATENT_VARIANTS_KEY: NestedKey = ("observation", "latent_variants")

@@ -43,11 +43,13 @@ from torch import nn
 
 from nowwam.modules.action_expert import mixed_attention
 
-__all__ = ["MirroredExpertConfig", "MirroredActionExpert", "resize_dim", "resize_like", "EXPERT_STYLES"]
+__all__ = ["MirroredExpertConfig", "MirroredActionExpert", "resize_dim", "resize_like", "EXPERT_STYLES", "EXPERT_INITS"]
 
 #: ``model.expert_style`` values: "generic" (ActionExpert), "mirrored" (FLUX.2's block types, this module),
 #: "zimage" (Z-Image's block, :mod:`nowwam.modules.action_expert_zimage`)
 EXPERT_STYLES = ("generic", "mirrored", "zimage")
+#: ``model.expert_init`` values: seeded random weights, or resized from the backbone's (:meth:`MirroredActionExpert.init_from_backbone`)
+EXPERT_INITS = ("random", "backbone")
 
 
 def resize_dim(t: torch.Tensor, dim: int, size: int) -> torch.Tensor:

@@ -16,7 +16,7 @@ from nowwam.keys import ACTION_CHUNK_KEY
 from nowwam.modules.flow import euler_sigmas
 from nowwam.modules.noiser import FlowNoiser
 
-__all__ = ["ActionHead", "FLOW_LOSS_WEIGHTINGS", "RegressionHead", "FlowMatchingHead", "bell_weight", "make_action_head"]
+__all__ = ["ACTION_HEADS", "ActionHead", "FLOW_LOSS_WEIGHTINGS", "RegressionHead", "FlowMatchingHead", "bell_weight", "make_action_head"]
 
 #: ``FlowMatchingHead(loss_weighting=...)`` values
 FLOW_LOSS_WEIGHTINGS = ("none", "bell")
@@ -167,6 +167,10 @@ class FlowMatchingHead(ActionHead):
         return x
 
 
+#: ``model.head`` values: one regressed chunk (LIBERO) or a flow-matching sampler over chunks (RoboCasa)
+ACTION_HEADS = ("regression", "flow")
+
+
 def make_action_head(head: str | ActionHead, **kwargs) -> ActionHead:
     """``"regression"`` | ``"flow"`` | an :class:`ActionHead` instance."""
     if isinstance(head, ActionHead):
@@ -177,4 +181,4 @@ def make_action_head(head: str | ActionHead, **kwargs) -> ActionHead:
         return RegressionHead()
     if head == "flow":
         return FlowMatchingHead(**kwargs)
-    raise ValueError(f"unknown action head {head!r}; expected 'regression', 'flow' or an ActionHead.")
+    raise ValueError(f"unknown action head {head!r}; expected one of {ACTION_HEADS} or an ActionHead.")

@@ -9,7 +9,7 @@ import torch
 from torch import nn
 
 from nowwam.modules.action_expert import ActionExpert, ActionExpertConfig
-from nowwam.modules.action_expert_mirrored import EXPERT_STYLES, MirroredActionExpert, MirroredExpertConfig
+from nowwam.modules.action_expert_mirrored import EXPERT_INITS, EXPERT_STYLES, MirroredActionExpert, MirroredExpertConfig
 from nowwam.modules.action_expert_zimage import ZImageActionExpert, ZImageExpertConfig
 from nowwam.modules.action_heads import ActionHead, make_action_head
 from nowwam.modules.backbones import BackboneOutput, GenerativeBackbone, make_backbone
@@ -85,8 +85,8 @@ class NowWAM(nn.Module):
         width = backbone.default_expert_width if expert_width is None else expert_width
         if expert_style not in EXPERT_STYLES:
             raise ValueError(f"NowWAM: expert_style must be one of {EXPERT_STYLES}, got {expert_style!r}.")
-        if expert_init not in ("random", "backbone"):
-            raise ValueError(f"NowWAM: expert_init must be 'random' or 'backbone', got {expert_init!r}.")
+        if expert_init not in EXPERT_INITS:
+            raise ValueError(f"NowWAM: expert_init must be one of {EXPERT_INITS}, got {expert_init!r}.")
         if expert_style == "zimage":
             if expert_init != "random":
                 raise ValueError("NowWAM: expert_init='backbone' is not defined for expert_style='zimage' (the "

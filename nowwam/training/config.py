@@ -15,8 +15,9 @@ from typing import Any, Sequence, get_args
 
 from nowwam.data.augment_robocasa import AUGMENT_RECIPES
 from nowwam.data.normalize import NORMALIZER_RULES, RENAMED_NORMALIZERS
-from nowwam.modules.action_expert_mirrored import EXPERT_STYLES
-from nowwam.modules.action_heads import FLOW_LOSS_WEIGHTINGS
+from nowwam.data.online_augment import AUGMENT_MODES
+from nowwam.modules.action_expert_mirrored import EXPERT_INITS, EXPERT_STYLES
+from nowwam.modules.action_heads import ACTION_HEADS, FLOW_LOSS_WEIGHTINGS
 from nowwam.modules.backbones.flux2 import RENAMED_ROPE_SLOTS, ROPE_SLOTS
 from nowwam.objectives.nowwam_loss import SigmaSampling, VisualTarget
 from nowwam.policy_folder.spec import ENCODER_DTYPES
@@ -244,7 +245,7 @@ FIELD_RULES: dict[type, dict[str, FieldRule]] = {
         "keep_layers": fatal(optional(integer(lo=1))),
         "tiny_kwargs": fatal(mapping()),
         "expert_width": fatal(integer(lo=1)),
-        "head": fatal(choice("regression", "flow")),
+        "head": fatal(choice(*ACTION_HEADS)),
         "flow_steps": fatal(integer(lo=1)),
         "flow_shift": fatal(real(lo=0.0, lo_open=True)),
         "flow_loss_weighting": fatal(choice(*FLOW_LOSS_WEIGHTINGS)),
@@ -253,7 +254,7 @@ FIELD_RULES: dict[type, dict[str, FieldRule]] = {
         "state_dim": fatal(optional(integer(lo=0))),
         "gradient_checkpointing": harmless(boolean()),
         "expert_style": fatal(choice(*EXPERT_STYLES)),
-        "expert_init": fatal(choice("random", "backbone")),
+        "expert_init": fatal(choice(*EXPERT_INITS)),
         "rope_slots": fatal(choice(*ROPE_SLOTS, renamed=RENAMED_ROPE_SLOTS)),
     },
     LossConfig: {
@@ -299,7 +300,7 @@ FIELD_RULES: dict[type, dict[str, FieldRule]] = {
     },
     DataConfig: {
         "image_size": fatal(integer(lo=8)),
-        "augment": fatal(choice("none", "online", "cached")),
+        "augment": fatal(choice(*AUGMENT_MODES)),
         "augment_variants": fatal(integer(lo=1)),
         "augment_p": fatal(real(lo=0.0, hi=1.0)),
         "augment_recipe": fatal(choice(*AUGMENT_RECIPES)),
