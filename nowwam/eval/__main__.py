@@ -44,6 +44,7 @@ from nowwam.eval.tasks import (
     robocasa_tasks,
 )
 from nowwam.folder_lock import FolderBusyError
+from nowwam.modules.precision import PRECISIONS
 from nowwam.renamed import renamed_value
 from nowwam.safe_write import UnsafePathError
 
@@ -110,10 +111,10 @@ def _folder_policy(parser: argparse.ArgumentParser, args: argparse.Namespace):
     # the loader re-derives the recipe from the parts it builds and checks it again, in every worker
     expect = {"data.image_size": args.image_size, "model.chunk_size": args.chunk_size,
               "data.render_reflections": reflections}
-    factory, _, _ = policy_folder_factory(folder, expect=expect)
+    factory, _, _ = policy_folder_factory(folder, expect=expect, precision=args.precision)
     # the weights digest names the weights; the recipe (gripper convention included) completes the identity,
     # and neither depends on where the folder sits, so a moved folder resumes its run
-    return factory, {"policy": "policy-folder", "policy_recipe": recipe}
+    return factory, {"policy": "policy-folder", "policy_recipe": recipe, "precision": args.precision}
 
 
 def _protocol(value: str) -> str:
@@ -156,6 +157,8 @@ def build_parser() -> argparse.ArgumentParser:
                         help="standard | long | an int (default: the protocol's)")
     parser.add_argument("--settle-steps", type=int_at_least(0), default=None,
                         help="no-op steps after reset (default: the protocol's on LIBERO, 0 on RoboCasa)")
+    parser.add_argument("--precision", choices=PRECISIONS, default="fp32",
+                        help="inference precision of a policy folder's actor (bf16_fp32_residual: the authors')")
     parser.add_argument("--image-size", type=int_at_least(8), default=None,
                         help="side of the images the policy reads (default: a policy folder's, else 224)")
     parser.add_argument("--render-size", type=int_at_least(8), default=256)

@@ -95,7 +95,8 @@ class HoldStatePolicy(TensorDictModuleBase):
         return tensordict
 
 
-def load_policy_folder(folder: str | os.PathLike, *, expect: Mapping[str, Any] | None = None, seed: int = 0):
+def load_policy_folder(folder: str | os.PathLike, *, expect: Mapping[str, Any] | None = None, seed: int = 0,
+                       precision: str = "fp32"):
     """:meth:`NowWAMPolicy.from_pretrained <nowwam.policy_folder.NowWAMPolicy.from_pretrained>` of a local folder.
 
     Module-level so that ``functools.partial(load_policy_folder, folder, ...)``
@@ -103,11 +104,11 @@ def load_policy_folder(folder: str | os.PathLike, *, expect: Mapping[str, Any] |
     """
     from nowwam.policy_folder import NowWAMPolicy
 
-    return NowWAMPolicy.from_pretrained(Path(folder), expect=expect, seed=seed)
+    return NowWAMPolicy.from_pretrained(Path(folder), expect=expect, seed=seed, precision=precision)
 
 
 def policy_folder_factory(source: str | os.PathLike, *, revision: str | None = None,
-                          expect: Mapping[str, Any] | None = None, seed: int = 0):
+                          expect: Mapping[str, Any] | None = None, seed: int = 0, precision: str = "fp32"):
     """``(factory, folder, document)`` for a policy folder or a hub id holding one, before any weight is read.
 
     A hub id (``org/name``, ``org/name@rev``) is downloaded here, once
@@ -149,4 +150,6 @@ def policy_folder_factory(source: str | os.PathLike, *, revision: str | None = N
     if not path.is_file():
         raise FileNotFoundError(f"{path} not found: is {folder} a policy folder (NowWAMPolicy.save_pretrained)?")
     document = read_document(path)
-    return functools.partial(load_policy_folder, folder.resolve(), expect=dict(expect or {}), seed=seed), folder, document
+    factory = functools.partial(load_policy_folder, folder.resolve(), expect=dict(expect or {}), seed=seed,
+                                precision=precision)
+    return factory, folder, document

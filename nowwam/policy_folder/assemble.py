@@ -99,6 +99,7 @@ def assemble_policy(
     device: torch.device | str | None = None,
     expect: Mapping[str, Any] | None = None,
     expect_where: str | None = None,
+    precision: str = "fp32",
 ):
     """``cls(image encoder, text encoder, NowWAMActor[, GripperToEnv])`` from a checked document.
 
@@ -116,6 +117,7 @@ def assemble_policy(
             built) against the recipe derived from the parts
             (:class:`~nowwam.policy_folder.RecipeMismatchError`).
         expect_where: how that error names the policy (default: ``where``).
+        precision: the actor's inference precision (:data:`~nowwam.modules.precision.PRECISIONS`).
     """
     config = document["config"]
     model_cfg = dict(config.get("model", {}))
@@ -161,7 +163,7 @@ def assemble_policy(
              {k: tuple(v.shape) for k, v in weights.items()}, str(stored_path or where), where)
     model.load_state_dict(dict(weights))
     model.eval()
-    actor = NowWAMActor(model, normalizer=norm, generator=torch.Generator().manual_seed(seed))
+    actor = NowWAMActor(model, normalizer=norm, generator=torch.Generator().manual_seed(seed), precision=precision)
     modules = [LatentEncoderModule(image, size=spec.image_size), TextEncoderModule(text), actor]
     if gripper is not None:  # the simulator gets exactly -1 / +1 whatever the training data's convention
         modules.append(GripperToEnv(gripper["convention"], gripper_index=gripper["index"]))

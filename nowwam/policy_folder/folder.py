@@ -160,6 +160,7 @@ class NowWAMPolicy(TensorDictSequential, ModelHubMixin, library_name="nowwam", t
         expect: Mapping[str, Any] | None = None,
         seed: int = 0,
         device: torch.device | str | None = None,
+        precision: str = "fp32",
         **kwargs: Any,
     ) -> "NowWAMPolicy":
         """Load a policy folder, or a hub repository holding one.
@@ -173,6 +174,9 @@ class NowWAMPolicy(TensorDictSequential, ModelHubMixin, library_name="nowwam", t
                 with raises :class:`~nowwam.policy_folder.recipe.RecipeMismatchError`.
             seed: seed of the action head's noise generator.
             device: where to put the policy.
+            precision: the actor's inference precision: ``"fp32"``, ``"bf16"`` or
+                ``"bf16_fp32_residual"`` (the authors' inference: bf16 weights, fp32 residual stream
+                and softmax; see :mod:`nowwam.modules.precision`).
         """
         if kwargs:
             raise TypeError(f"NowWAMPolicy.from_pretrained: unexpected argument(s) {sorted(kwargs)}")
@@ -195,7 +199,7 @@ class NowWAMPolicy(TensorDictSequential, ModelHubMixin, library_name="nowwam", t
                            "(NowWAMPolicy.save_pretrained) to make it portable", cfg_path, doc["version"])
         return assemble_policy(doc, folder / "model.safetensors", stats, cls=cls, folder=None if legacy else folder,
                                where=str(cfg_path), seed=seed, device=device, expect=expect,
-                               expect_where=f"policy in {folder}")
+                               expect_where=f"policy in {folder}", precision=precision)
 
     @classmethod
     def _from_pretrained(cls, *, model_id: str, revision: str | None, cache_dir, force_download: bool,

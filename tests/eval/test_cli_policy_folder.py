@@ -109,3 +109,19 @@ def test_a_missing_folder_or_unknown_hub_id_is_a_clear_error(tmp_path, capsys, m
     with pytest.raises(SystemExit) as err:
         main(["--results", str(tmp_path / "r.jsonl"), "--policy", str(not_a_policy), *BASE])
     assert err.value.code == 2 and "config.json not found" in capsys.readouterr().err
+
+
+def test_precision_reaches_the_folders_actor_and_the_records(tmp_path, folder):
+    from nowwam.eval.policies import policy_folder_factory
+
+    factory, _, _ = policy_folder_factory(folder, precision="bf16_fp32_residual")
+    policy = factory()
+    actor = next(m for m in policy.modules() if type(m).__name__ == "NowWAMActor")
+    assert actor.precision == "bf16_fp32_residual"
+    results = tmp_path / "r.jsonl"
+    assert main(["--results", str(results), "--policy", str(folder), "--precision", "bf16", *BASE]) == 0
+    records = read_records(results)
+    _ok(records)
+    assert records[0]["setup"]["precision"] == "bf16"
+    with pytest.raises(SystemExit):
+        main(["--results", str(tmp_path / "x.jsonl"), "--policy", str(folder), "--precision", "fp16", *BASE])
