@@ -1,4 +1,4 @@
-"""Real LIBERO-Plus tasks (slow): robot-init pitfall, sensor noise, assets."""
+"""Real LIBERO-Plus tasks (slow): the rollouts (robot init, layout states), sensor noise, assets."""
 import numpy as np
 import pytest
 import torch
@@ -25,12 +25,14 @@ def _first(category, suite="libero_spatial", **params):
     raise LookupError(category)
 
 
-def test_robot_init_task_starts_perturbed():
+@pytest.mark.parametrize("rollout", ["authors", "perturbed_robot"])
+def test_robot_init_task_start_follows_the_rollout(rollout):
     task = _first("robot")
-    env = make_liberoplus_env(task.suite, task, **SMALL)
+    env = make_liberoplus_env(task.suite, task, rollout=rollout, **SMALL)
     try:
         td = env.reset()
         assert td["language_instruction"] == task_instruction(task) and "initstate" not in td["language_instruction"]
+        assert env.base_env.episode_record_fields()["liberoplus_rollout"] == rollout
         inner = env.base_env.sim_env.inner
         robot = inner.env.robots[0]
         joints = inner.sim.data.qpos[robot._ref_joint_pos_indexes].copy()
@@ -38,12 +40,32 @@ def test_robot_init_task_starts_perturbed():
         base_state = env.base_env.init_states[0]
         base_joints = base_state[1:][robot._ref_joint_pos_indexes]
         assert np.linalg.norm(perturbed - base_joints) > 0.09  # LIBERO-Plus perturbs by >= 0.1 rad
-        # the robot starts at the perturbed pose, not the base task's stored one
-        assert np.abs(joints - perturbed).max() < 0.02
-        assert np.linalg.norm(joints - base_joints) > 0.08
+        if rollout == "perturbed_robot":
+            # the robot starts at the perturbed pose, not the base task's stored one
+            assert np.abs(joints - perturbed).max() < 0.02
+            assert np.linalg.norm(joints - base_joints) > 0.08
+        else:
+            # the authors' reset() + set_init_state(base state): every joint rewritten, perturbation gone
+            assert np.abs(joints - base_joints).max() < 0.02
+            assert np.linalg.norm(joints - perturbed) > 0.08
         # the pitfall: the base init state alone puts the robot back to the unperturbed pose
         inner.set_init_state(base_state)
         np.testing.assert_allclose(inner.sim.data.qpos[robot._ref_joint_pos_indexes], base_joints)
+    finally:
+        env.close()
+
+
+def test_layout_task_starts_from_its_stored_state():
+    from nowwam.envs.liberoplus import task_init_state
+
+    tasks, _ = runnable_tasks([t for t in liberoplus_protocol(["libero_spatial"], ["layout"])][:40])
+    task = tasks[0]
+    env = make_liberoplus_env(task.suite, task, **{**SMALL, "settle_steps": 0})
+    try:
+        env.reset()
+        stored, _ = task_init_state(task)
+        state = env.base_env.sim_env.inner.sim.get_state().flatten()
+        np.testing.assert_allclose(state[1:], stored[0][1:])  # every qpos / qvel as stored (not a sampled placement)
     finally:
         env.close()
 

@@ -22,10 +22,13 @@ Pitfalls handled here (each has a test):
   underscores turned into spaces, suffix included ("... view 0 0 100 0 0
   initstate 0"): :func:`task_instruction` returns the clean base instruction.
 * Robot-init tasks load a robot class whose ``init_qpos`` is perturbed, but the
-  base task's stored init state then overwrites all joints; the env re-applies
-  the perturbed joints after the init state (:class:`KeepRobotInitQpos`).
-* Layout tasks move or add objects: the base task's init state would move them
-  back (or not even fit), so they start from LIBERO's own placement sampling.
+  base task's stored init state then overwrites all joints. The authors'
+  rollout does exactly that (``rollout="authors"``: the robot starts from the
+  base pose); ``rollout="perturbed_robot"`` re-applies the perturbed joints
+  after the init state (:class:`KeepRobotInitQpos`). See :data:`ROLLOUTS`.
+* Layout tasks move or add objects: each has its own stored init state
+  (``init_files/libero_newobj/<suite>/<task>.pruned_init``, one row), which
+  :func:`task_init_state` loads as the package's benchmark does.
 * Sensor noise is applied by LIBERO-Plus to the agent-view image only; fog and
   glass blur are written for 256 x 256 frames, so those tasks must render at
   256 (then resize).
@@ -42,7 +45,7 @@ from nowwam.envs.liberoplus.assets import (
     missing_assets,
     runnable_tasks,
 )
-from nowwam.envs.liberoplus.env import KeepRobotInitQpos, load_init_states, make_liberoplus_env
+from nowwam.envs.liberoplus.env import ROLLOUTS, KeepRobotInitQpos, load_init_states, make_liberoplus_env, task_init_state
 from nowwam.envs.liberoplus.tasks import (
     CATEGORIES,
     EXPECTED_CATEGORY_COUNTS,
@@ -71,6 +74,7 @@ __all__ = [
     "LIBEROPLUS_SUITES",
     "LiberoPlusTask",
     "NOISE_TYPES",
+    "ROLLOUTS",
     "TASK_STRINGS",
     "classify_task_name",
     "configure_liberoplus_assets",
@@ -81,6 +85,7 @@ __all__ = [
     "missing_assets",
     "runnable_tasks",
     "strip_instruction_suffix",
+    "task_init_state",
     "task_instruction",
     "verbatim_instruction",
 ]

@@ -3,6 +3,7 @@ from __future__ import annotations
 
 import os
 from collections.abc import Sequence
+from pathlib import Path
 
 import numpy as np
 
@@ -13,7 +14,19 @@ from nowwam.envs.paths import MissingAssetsError
 from nowwam.envs.sim_hooks import HookedSimEnv, RenderOptions, SimHook
 from nowwam.safe_load import load_with_numpy_arrays
 
-__all__ = ["KeepRobotInitQpos", "load_init_states", "make_liberoplus_env"]
+__all__ = ["ROLLOUTS", "KeepRobotInitQpos", "load_init_states", "make_liberoplus_env", "task_init_state"]
+
+#: How a LIBERO-Plus episode starts (``rollout=`` of :func:`make_liberoplus_env`, recorded as
+#: ``liberoplus_rollout`` in every episode record). Both load the stored init state the package's
+#: ``Benchmark.get_task_init_states`` reads (the base task's; a layout task's own, under
+#: ``init_files/libero_newobj``); they differ on robot-init tasks only.
+ROLLOUTS = {
+    # the authors' eval/libero.py: reset(), then set_init_state(stored state), which rewrites every
+    # qpos, the robot's included: a robot-init task then starts from the base task's robot pose
+    "authors": "reset, then the stored init state rewrites every joint (robot-init perturbation undone)",
+    # ours: the same, then the robot class's perturbed init_qpos put back (what the category is meant to test)
+    "perturbed_robot": "reset, the stored init state, then the robot-init task's perturbed init_qpos re-applied",
+}
 
 
 class KeepRobotInitQpos(SimHook):
@@ -68,6 +81,32 @@ def load_init_states(path: str | os.PathLike) -> np.ndarray:
     return np.asarray(load_with_numpy_arrays(path))
 
 
+def task_init_state(task: LiberoPlusTask, init_state_id: int = 0) -> tuple[np.ndarray, Path]:
+    """``(states [1, D], file)``: the stored init state a task starts from, as LIBERO-Plus's benchmark reads it.
+
+    Layout tasks (``*_add_*``, ``*_level*``) have one stored state each, with
+    their added or moved objects, under ``init_files/libero_newobj/<suite>/``
+    (``Benchmark.get_task_init_states`` reshapes it to one row); every other
+    category uses its base task's states under ``init_files/<suite>/``.
+
+    Examples:
+        >>> from nowwam.envs.liberoplus.tasks import _resolve
+        >>> states, path = task_init_state(_resolve("libero_goal", "open_the_middle_drawer_of_the_cabinet_add_1"))  # doctest: +SKIP
+        >>> states.shape[0], path.parent.parent.name  # doctest: +SKIP
+        (1, 'libero_newobj')
+    """
+    root = _package_root() / "init_files"
+    if task.category == "layout":
+        path = root / "libero_newobj" / task.suite / f"{task.name}.pruned_init"
+        states = load_init_states(path).reshape(1, -1)
+    else:
+        path = root / task.suite / f"{task.base}.pruned_init"
+        states = load_init_states(path)
+    if not 0 <= int(init_state_id) < len(states):
+        raise ValueError(f"{task.name}: init_state_id {init_state_id} out of range ({len(states)} init states in {path})")
+    return np.asarray(states)[int(init_state_id) : int(init_state_id) + 1], path
+
+
 def make_liberoplus_env(
     suite: str,
     task: str | int | LiberoPlusTask,
@@ -89,20 +128,25 @@ def make_liberoplus_env(
     env_kwargs: dict | None = None,
     device=None,
     task_string: str = "stripped",
+    rollout: str = "authors",
 ):
     """Build one LIBERO-Plus task with the same observation pipeline as :func:`~nowwam.envs.make_libero_env`.
 
     Args:
         suite: LIBERO suite of the task.
         task: task name, index in the suite's list, or a :class:`LiberoPlusTask`.
-        init_state_id: which stored init state of the base task to use
-            (the protocol runs one trial per task; ignored for layout tasks,
-            which sample their own placement).
+        init_state_id: which stored init state to use (the protocol runs one
+            trial per task, state 0; layout tasks store exactly one, see
+            :func:`task_init_state`).
         check_assets: check asset files first and raise
             :class:`~nowwam.envs.paths.MissingAssetsError` naming them.
         task_string: ``"stripped"`` (:func:`task_instruction`, file-name suffix
             removed) or ``"verbatim"`` (:func:`verbatim_instruction`, as the
             authors passed it).
+        rollout: how an episode starts, one of :data:`ROLLOUTS`: ``"authors"``
+            (the stored init state rewrites every joint, so robot-init tasks
+            start from the base robot pose, as in the authors' rollout) or
+            ``"perturbed_robot"`` (robot-init tasks keep their perturbed pose).
         Other args: as in :func:`~nowwam.envs.make_libero_env`.
     """
     from torchrl.envs.libs.libero import LiberoWrapper
@@ -110,6 +154,8 @@ def make_liberoplus_env(
     from nowwam.envs.libero import step_limit, wrap_observation_pipeline
     from nowwam.envs.paths import missing_file_from_error
 
+    if rollout not in ROLLOUTS:
+        raise ValueError(f"rollout must be one of {sorted(ROLLOUTS)}, got {rollout!r}")
     if task_string not in TASK_STRINGS:
         raise ValueError(f"task_string must be {' or '.join(map(repr, TASK_STRINGS))}, got {task_string!r}")
     ensure_headless_gl()
@@ -142,21 +188,15 @@ def make_liberoplus_env(
     hooks = list(sim_hooks)
     if render is not None and not render.is_default():
         hooks.insert(0, render)
-    init_states = None
-    if task.category != "layout":
-        path = _package_root() / "init_files" / suite / f"{task.base}.pruned_init"
-        states = load_init_states(path)
-        if not 0 <= init_state_id < len(states):
-            raise ValueError(f"init_state_id {init_state_id} out of range ({len(states)} init states in {path})")
-        init_states = np.asarray(states)[init_state_id : init_state_id + 1]
-    if task.category == "robot":
+    init_states, init_file = task_init_state(task, init_state_id)
+    if task.category == "robot" and rollout == "perturbed_robot":
         hooks.append(KeepRobotInitQpos())
     sim_env = HookedSimEnv(raw, hooks, seed=seed, obs_postprocess=_noise_postprocess(raw) if task.category == "noise" else None)
     base = LiberoWrapper(
         env=sim_env,
         instruction=task_instruction(task) if task_string == "stripped" else verbatim_instruction(task),
         init_states=init_states,
-        init_state_mode="fixed" if init_states is not None else "random",
+        init_state_mode="fixed",
         camera="agentview",
         wrist_camera="robot0_eye_in_hand" if wrist else None,
         max_episode_steps=limit,
@@ -166,6 +206,8 @@ def make_liberoplus_env(
     )
     base.liberoplus_task = task
     base.sim_env = sim_env
+    fields = {"liberoplus_rollout": rollout, "init_state_file": str(init_file.relative_to(_package_root()))}
+    base.episode_record_fields = lambda: dict(fields)  # copied into every episode record by the runner
     return wrap_observation_pipeline(
         base, image_size=image_size, wrist=wrist, side_by_side=side_by_side,
         pixel_transforms=pixel_transforms, transforms=transforms, seed=seed,
