@@ -10,8 +10,11 @@ The run folder is what ``tutorials/train_libero.py --out`` wrote (``policy.json`
 ``checkpoints/``); the EMA weights and the training normaliser are used. Records
 go to ``<out>/liberoplus_records.jsonl`` (rerunning resumes where it stopped) and
 the per-suite x per-category success table to ``<out>/liberoplus_table.{txt,md,json}``.
-Tasks whose assets are not installed (LIBERO-Plus's extra ``assets.zip``: most
-light and background tasks) are skipped unless ``--all-tasks`` and reported.
+Tasks whose assets are not installed (LIBERO-Plus's extra ``assets.zip``: every
+light task, some background and layout tasks) are skipped unless ``--all-tasks``;
+the table and ``liberoplus_protocol.json`` say per category how many and which
+files they lack. How an episode starts (``--rollout``, default: the protocol's,
+``long`` -> ``authors``) is recorded in every record and in ``liberoplus_protocol.json``.
 
 On a cluster, give every job the same arguments plus ``--shard K/N`` (records go
 to ``liberoplus_records.shard-K-of-N.jsonl``), then merge and check them with
@@ -25,12 +28,14 @@ import functools
 import json
 from pathlib import Path
 
-from nowwam.envs.liberoplus import CATEGORIES, LIBEROPLUS_SUITES, TASK_STRINGS
+from nowwam.envs.liberoplus import CATEGORIES, LIBEROPLUS_SUITES, ROLLOUTS, TASK_STRINGS
 from nowwam.eval.cli import int_at_least, parse_max_steps, shard_arg
 from nowwam.eval.identity import weights_digest
 from nowwam.eval.protocol import EVAL_PROTOCOLS, RENAMED_PROTOCOLS, protocol_env_options
 from nowwam.eval.runner import evaluate
-from nowwam.eval.tasks import liberoplus_eval_tasks
+from nowwam.eval.table import save_table
+from nowwam.eval.task_table import skipped_summary
+from nowwam.eval.tasks import liberoplus_eval_tasks, liberoplus_rollout
 from nowwam.renamed import renamed_value
 from nowwam.safe_write import atomic_write
 from nowwam.training.bundle import load_policy_bundle
@@ -48,6 +53,10 @@ def main() -> int:
     p.add_argument("--protocol", choices=list(EVAL_PROTOCOLS), default=None,
                    type=lambda v: renamed_value(v, RENAMED_PROTOCOLS, "--protocol"),
                    help="evaluation protocol (default: the run's eval.protocol)")
+    p.add_argument("--rollout", choices=sorted(ROLLOUTS), default=None,
+                   help="how an episode starts: 'authors' (the stored init state rewrites every joint, as the "
+                        "authors' rollout) or 'perturbed_robot' (robot-init tasks keep their perturbed pose); "
+                        "default: the protocol's (long -> authors, standard -> perturbed_robot)")
     p.add_argument("--max-steps", type=parse_max_steps, default=None,
                    help="override the protocol's step limit: 'standard', 'long' or an int")
     p.add_argument("--task-string", choices=TASK_STRINGS, default=None,
@@ -69,11 +78,11 @@ def main() -> int:
     expect = None if args.allow_recipe_mismatch else {"data.render_reflections": args.full_render}
     policy, info = load_policy_bundle(args.run, expect=expect)
     image_size = info["encoders"].image_size
-    tasks = []
+    tasks, skipped = [], []  # skipped: one record per task not run (missing files), for the table
     for suite in args.suites:
         for category in args.categories:
             tasks += liberoplus_eval_tasks([suite], [category], runnable_only=not args.all_tasks,
-                                           limit=args.per_category)
+                                           limit=args.per_category, skipped=skipped)
     print(f"[eval] {len(tasks)} LIBERO-Plus episodes; checkpoint {info['checkpoint']}")
     max_steps = args.max_steps
     cfg = info["config"]
@@ -81,8 +90,11 @@ def main() -> int:
     protocol = args.protocol or cfg.eval.protocol
     task_string = args.task_string or cfg.eval.liberoplus_task_string
     options = protocol_env_options(protocol, render_reflections=reflections, max_steps=max_steps)
-    report = {"protocol": protocol, "settle_steps": options["settle_steps"], "max_steps": options["max_steps"],
-              "task_string": task_string, "render_reflections": reflections, "image_size": image_size}
+    rollout = args.rollout or liberoplus_rollout(protocol)
+    report = {"protocol": protocol, "rollout": rollout, "rollout_means": ROLLOUTS[rollout],
+              "settle_steps": options["settle_steps"], "max_steps": options["max_steps"],
+              "task_string": task_string, "render_reflections": reflections, "image_size": image_size,
+              "render_size": args.render_size, "episodes": len(tasks), "skipped": skipped_summary(skipped)}
     out.mkdir(parents=True, exist_ok=True)
     atomic_write(out / "liberoplus_protocol.json", json.dumps(report, indent=2))  # never through a planted link
     print(f"[eval] protocol {report}")
@@ -96,7 +108,8 @@ def main() -> int:
         out / "liberoplus_records.jsonl",
         **({"policy_fn": policy_fn} if args.workers else {"policy": policy}),
         policy_digest=digest,
-        env_options={"image_size": image_size, "render_size": args.render_size, "task_string": task_string, **options},
+        env_options={"image_size": image_size, "render_size": args.render_size, "task_string": task_string,
+                     "rollout": rollout, **options},
         num_workers=args.workers,
         chunk_size=info["config"].model.chunk_size,
         execute=cfg.eval.chunk_execute,
@@ -107,7 +120,9 @@ def main() -> int:
         shard=args.shard,
     )
     name = "liberoplus_table" if args.shard is None else f"liberoplus_table.shard-{args.shard[0]}-of-{args.shard[1]}"
-    paths = save_report(records, out, name=name)  # table + plots beside it
+    paths = save_report(records, out, name=name)  # table + plots beside it (plots: the episodes that ran)
+    if skipped:  # the table again, with the tasks not run counted per category and their missing files named
+        paths.update(save_table([*records, *skipped], out, name=name))
     print(paths["txt"].read_text(), end="")
     errors = sum(1 for r in records if r.get("error"))
     if errors:

@@ -187,6 +187,10 @@ def main(argv: list[str] | None = None) -> int:
         "image_size": args.image_size,
         "render_size": args.render_size,
     }
+    if args.benchmark == "liberoplus":  # how an episode starts: the protocol's rollout (long: the authors')
+        from nowwam.eval.tasks import liberoplus_rollout
+
+        env_options["rollout"] = liberoplus_rollout(args.protocol or "standard")
     if args.benchmark == "robocasa":
         if args.no_reflections:
             parser.error("--no-reflections applies to LIBERO / LIBERO-Plus only")

@@ -19,9 +19,33 @@ from typing import Any
 
 from nowwam.safe_write import UnsafePathError, open_append
 
-__all__ = ["EpisodeLog", "latest_per_key", "read_records"]
+__all__ = ["EpisodeLog", "latest_per_key", "read_records", "skip_record"]
 
 REQUIRED_FIELDS = ("key", "suite", "task", "category", "seed", "success", "steps", "time_s", "error")
+
+
+def skip_record(task, reason: str, missing_files=()) -> dict[str, Any]:
+    """The record of a task that was *not run* (e.g. its asset files are missing).
+
+    Tables count it as skipped (never as a failure or an error) and name the
+    files it lacks (:func:`nowwam.eval.task_table.skipped_notes`).
+
+    Args:
+        task: the :class:`~nowwam.eval.tasks.EvalTask`.
+        reason: why it was not run.
+        missing_files: the files it lacks (paths relative to the asset root).
+
+    Examples:
+        >>> from nowwam.eval.tasks import EvalTask
+        >>> r = skip_record(EvalTask("libero_goal", 3, benchmark="liberoplus", name="t_light_2", category="light"),
+        ...                 "missing assets", ["scenes/lights/t_light_sync_modified_2.xml"])
+        >>> r["skipped"], r["error"], r["success"]
+        ('missing assets', None, False)
+    """
+    return {"key": task.key, "benchmark": task.benchmark, "suite": task.suite, "task": task.name or str(task.task_id),
+            "task_id": task.task_id, "category": task.category, "episode": task.episode, "seed": task.seed,
+            "success": False, "steps": 0, "time_s": 0.0, "error": None, "instruction": None,
+            "skipped": str(reason), "missing_files": [str(f) for f in missing_files]}
 
 
 def read_records(path: str | os.PathLike, *, latest: bool = True) -> list[dict[str, Any]]:

@@ -34,6 +34,11 @@ def success_table(records: Iterable[dict[str, Any]]) -> dict[str, dict[str, Any]
     the simulator failed, the outcome is unknown) is never folded into a rate:
     ``n`` counts completed episodes, ``sr`` is successes over them, and
     ``errors`` counts the errored ones beside them (per cell and per row).
+    A *skipped* task (a record with ``"skipped"``: not run, e.g. its asset
+    files are missing, see :func:`nowwam.eval.records.skip_record`) counts in
+    ``skipped`` only (the key is there when nonzero), and an episode run on
+    stand-in assets (``"stand_in_assets": true``) in ``stand_in`` as well as in
+    its rate.
 
     Examples:
         >>> recs = [{"suite": "libero_goal", "category": "camera", "success": True, "error": None},
@@ -46,8 +51,13 @@ def success_table(records: Iterable[dict[str, Any]]) -> dict[str, dict[str, Any]
     headers = dict(CATEGORY_COLUMNS)
     table: dict[str, dict[str, Any]] = {}
 
-    def add(row: str, column: str, success: bool, error: bool) -> None:
+    def add(row: str, column: str, success: bool, error: bool, skipped: bool = False, stand_in: bool = False) -> None:
         cell = table.setdefault(row, {}).setdefault(column, {"n": 0, "success": 0, "errors": 0})
+        if skipped:
+            cell["skipped"] = cell.get("skipped", 0) + 1
+            return
+        if stand_in:
+            cell["stand_in"] = cell.get("stand_in", 0) + 1
         if error:
             cell["errors"] += 1
         else:
@@ -62,27 +72,34 @@ def success_table(records: Iterable[dict[str, Any]]) -> dict[str, dict[str, Any]
         column = headers.get(category, "Clean")
         error = bool(record.get("error"))
         success = bool(record.get("success")) and not error
+        marks = {"skipped": bool(record.get("skipped")), "stand_in": bool(record.get("stand_in_assets"))}
         for row in (record["suite"], "All"):
-            add(row, column, success, error)
-            add(row, "Overall", success, error)
+            add(row, column, success, error, **marks)
+            add(row, "Overall", success, error, **marks)
     for cells in table.values():
         for cell in cells.values():
             cell["sr"] = round(100.0 * cell["success"] / cell["n"], 1) if cell["n"] else None
         cells["errors"] = cells["Overall"]["errors"]
+        if cells["Overall"].get("skipped"):
+            cells["skipped"] = cells["Overall"]["skipped"]
     return table
 
 
 def cell_text(cell: dict[str, Any] | None) -> str:
-    """One cell of the table as text: the rate over completed episodes, then ``(k err)``.
+    """One cell of the table as text: the rate over completed episodes, then ``(k err)``, ``(k skip)``, ``(k stand-in)``.
 
     Examples:
         >>> cell_text({"sr": 50.0, "errors": 0}), cell_text({"sr": None, "errors": 2}), cell_text(None)
         ('50.0', '- (2 err)', '-')
+        >>> cell_text({"sr": None, "errors": 0, "skipped": 1142}), cell_text({"sr": 40.0, "errors": 0, "stand_in": 5})
+        ('- (1142 skip)', '40.0 (5 stand-in)')
     """
     if cell is None:
         return "-"
     rate = "-" if cell["sr"] is None else f"{cell['sr']:.1f}"
-    return f"{rate} ({cell['errors']} err)" if cell.get("errors") else rate
+    marks = [f"{cell[key]} {label}" for key, label in (("errors", "err"), ("skipped", "skip"), ("stand_in", "stand-in"))
+             if cell.get(key)]
+    return f"{rate} ({', '.join(marks)})" if marks else rate
 
 
 def table_columns(table: dict[str, dict[str, Any]]) -> list[str]:
@@ -111,12 +128,14 @@ def table_rows(table: dict[str, dict[str, Any]]) -> tuple[list[str], list[list[s
         ('- (1 err)', 'All')
     """
     columns = table_columns(table)
-    header = ["Suite", *columns, "n", "errors"]
+    skips = any(cells.get("skipped") for cells in table.values())  # the column only when a task was skipped
+    header = ["Suite", *columns, "n", "errors", *(["skipped"] if skips else [])]
     rows = []
     for row in row_order(table):
         cells = table[row]
         values = [cell_text(cells.get(c)) for c in columns]
-        rows.append([row, *values, str(cells.get("Overall", {}).get("n", 0)), str(cells.get("errors", 0))])
+        rows.append([row, *values, str(cells.get("Overall", {}).get("n", 0)), str(cells.get("errors", 0)),
+                     *([str(cells.get("skipped", 0))] if skips else [])])
     return header, rows
 
 
@@ -148,22 +167,30 @@ def save_table(records: Iterable[dict[str, Any]], out_dir: str | os.PathLike, *,
     With RoboCasa records a per-task table is saved beside it
     (``<name>.by_task.{txt,md,json}``, the protocol's per-task rates); when any
     episode ran on stand-in assets, both tables say so in their first line and
-    the per-task JSON has ``"stand_in_assets": true``.
+    the per-task JSON has ``"stand_in_assets": true``. The text and markdown
+    tables start with every caveat of :func:`nowwam.eval.task_table.result_notes`
+    (stand-in episodes, a run that mixes LIBERO-Plus rollouts, per category the
+    tasks skipped and the files they lack); ``<name>.notes.json`` has them, with the
+    skipped files per category.
     """
-    from nowwam.eval.task_table import format_task_table, stand_in_note, task_success_table
+    from nowwam.eval.task_table import format_task_table, result_notes, skipped_summary, stand_in_note, task_success_table
 
     records = list(records)
     table = success_table(records)
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     note = stand_in_note(records)
-    head = "" if note is None else note + "\n"
+    notes = result_notes(records)  # stand-in assets, mixed LIBERO-Plus rollouts, skipped tasks and their files
+    head = "".join(line + "\n" for line in notes)
     text = format_table(table)
     paths = {"txt": out_dir / f"{name}.txt", "md": out_dir / f"{name}.md", "json": out_dir / f"{name}.json"}
     # atomic, and never through a link planted in a results folder someone sent you
     atomic_write(paths["txt"], head + text + "\n")
     atomic_write(paths["md"], head + ("\n" if head else "") + format_table(table, markdown=True) + "\n")
     atomic_write(paths["json"], json.dumps(table, indent=2, sort_keys=True) + "\n")
+    if notes:
+        paths["notes"] = out_dir / f"{name}.notes.json"
+        atomic_write(paths["notes"], json.dumps({"notes": notes, "skipped": skipped_summary(records)}, indent=2, sort_keys=True) + "\n")
     robocasa = [r for r in records if r.get("benchmark") == "robocasa"]
     if robocasa:
         by_task = task_success_table(robocasa)

@@ -1,13 +1,19 @@
 """Per-task success table (the RoboCasa protocol reports one rate per task) and result caveats."""
 from __future__ import annotations
 
+import re
+from collections import Counter
 from collections.abc import Iterable
 from typing import Any
 
-__all__ = ["STAND_IN_NOTE", "format_task_table", "stand_in_note", "task_success_table"]
+__all__ = ["STAND_IN_NOTE", "format_task_table", "result_notes", "rollout_note", "skipped_notes", "skipped_summary",
+           "stand_in_note", "task_success_table"]
 
 STAND_IN_NOTE = ("NOTE: {n} of {total} episodes ran on nowwam STAND-IN RoboCasa assets (primitive objects, flat "
                  "textures, box fixtures); these scores are NOT comparable with published RoboCasa results.")
+LIBEROPLUS_STAND_IN_NOTE = ("NOTE: {n} of {total} episodes ran on nowwam STAND-IN LIBERO-Plus assets (light scenes "
+                            "derived from the base scene, flat textures, primitive objects; per category: {cats}); "
+                            "these episodes are NOT comparable with published LIBERO-Plus results.")
 
 
 def task_success_table(records: Iterable[dict[str, Any]]) -> dict[str, dict[str, Any]]:
@@ -65,6 +71,91 @@ def stand_in_note(records: Iterable[dict[str, Any]]) -> str | None:
         >>> stand_in_note([{"success": True}]) is None
         True
     """
+    records = [r for r in records if not r.get("skipped")]
+    stand_in = [r for r in records if r.get("stand_in_assets")]
+    if not stand_in:
+        return None
+    if all(r.get("benchmark") == "liberoplus" for r in stand_in):
+        cats = ", ".join(f"{c} {k}" for c, k in sorted(Counter(str(r.get("category")) for r in stand_in).items()))
+        return LIBEROPLUS_STAND_IN_NOTE.format(n=len(stand_in), total=len(records), cats=cats)
+    return STAND_IN_NOTE.format(n=len(stand_in), total=len(records))
+
+
+def rollout_note(records: Iterable[dict[str, Any]]) -> str | None:
+    """The caveat line when LIBERO-Plus episodes of one table ran under more than one rollout, else ``None``.
+
+    Each LIBERO-Plus record says how its episode started (``liberoplus_rollout``,
+    see :data:`nowwam.envs.liberoplus.ROLLOUTS`); a record without it predates
+    the field and counts as ``"unrecorded"``.
+
+    Examples:
+        >>> rollout_note([{"benchmark": "liberoplus", "liberoplus_rollout": "authors"}]) is None
+        True
+        >>> rollout_note([{"benchmark": "liberoplus", "liberoplus_rollout": "authors"},
+        ...               {"benchmark": "liberoplus", "liberoplus_rollout": "perturbed_robot"}])[:60]
+        'NOTE: this run MIXES LIBERO-Plus rollouts (authors 1, pertur'
+    """
+    runs = Counter(str(r.get("liberoplus_rollout") or "unrecorded") for r in records
+                   if r.get("benchmark") == "liberoplus" and not r.get("skipped"))
+    if len(runs) < 2:
+        return None
+    shown = ", ".join(f"{name} {n}" for name, n in sorted(runs.items()))
+    return (f"NOTE: this run MIXES LIBERO-Plus rollouts ({shown}); robot-init episodes of different rollouts "
+            "start differently, so its Robot cells are not one protocol.")
+
+
+def _pattern(path: str) -> str:
+    # one entry per family of files: the numbered variants of a light scene, a texture, an object
+    return re.sub(r"\d+", "*", path)
+
+
+def skipped_summary(records: Iterable[dict[str, Any]]) -> dict[str, dict[str, Any]]:
+    """``{category: {"skipped", "total", "missing": {file pattern: tasks}}}`` of the skipped tasks.
+
+    ``total`` counts every record of the category (skipped or run); a missing
+    file's digits become ``*`` so that the ~1,000 numbered light scenes show
+    as one family.
+
+    Examples:
+        >>> recs = [{"category": "light", "skipped": "missing assets", "missing_files": ["scenes/lights/a_light_sync_modified_3.xml"]},
+        ...         {"category": "light", "skipped": "missing assets", "missing_files": ["scenes/lights/a_light_sync_modified_7.xml"]},
+        ...         {"category": "camera", "success": True}]
+        >>> skipped_summary(recs)["light"]
+        {'skipped': 2, 'total': 2, 'missing': {'scenes/lights/a_light_sync_modified_*.xml': 2}}
+    """
+    totals = Counter(str(r.get("category")) for r in records)
+    out: dict[str, dict[str, Any]] = {}
+    for record in records:
+        if not record.get("skipped"):
+            continue
+        category = str(record.get("category"))
+        entry = out.setdefault(category, {"skipped": 0, "total": totals[category], "missing": Counter()})
+        entry["skipped"] += 1
+        for pattern in sorted({_pattern(str(f)) for f in record.get("missing_files") or ()}):
+            entry["missing"][pattern] += 1
+    for entry in out.values():
+        entry["missing"] = dict(entry["missing"].most_common())
+    return out
+
+
+def skipped_notes(records: Iterable[dict[str, Any]], *, show: int = 3) -> list[str]:
+    """One line per category with skipped tasks: how many of how many, and the (most common) files they lack.
+
+    Examples:
+        >>> skipped_notes([{"category": "light", "skipped": "missing assets", "missing_files": ["x_1.xml"]}])
+        ['SKIPPED light: 1 of 1 tasks not run (missing files: x_*.xml [1 tasks])']
+    """
+    lines = []
+    for category, entry in skipped_summary(records).items():
+        files = list(entry["missing"].items())
+        shown = "; ".join(f"{pattern} [{n} tasks]" for pattern, n in files[:show])
+        more = f"; and {len(files) - show} more file families" if len(files) > show else ""
+        why = f"missing files: {shown}{more}" if files else "no file named"
+        lines.append(f"SKIPPED {category}: {entry['skipped']} of {entry['total']} tasks not run ({why})")
+    return lines
+
+
+def result_notes(records: Iterable[dict[str, Any]]) -> list[str]:
+    """Every caveat a table of ``records`` must carry: stand-in assets, mixed rollouts, skipped tasks."""
     records = list(records)
-    n = sum(1 for r in records if r.get("stand_in_assets"))
-    return STAND_IN_NOTE.format(n=n, total=len(records)) if n else None
+    return [n for n in (stand_in_note(records), rollout_note(records)) if n] + skipped_notes(records)

@@ -14,11 +14,13 @@ from nowwam._hints import did_you_mean
 
 __all__ = [
     "LIBERO_SUITES",
+    "LIBEROPLUS_ROLLOUT_OF_PROTOCOL",
     "EvalTask",
     "episode_file_name",
     "episode_seed",
     "libero_tasks",
     "liberoplus_eval_tasks",
+    "liberoplus_rollout",
     "make_task_env",
     "reused_training_states",
     "robocasa_tasks",
@@ -28,6 +30,26 @@ __all__ = [
 LIBERO_SUITES = {"libero_spatial": 10, "libero_object": 10, "libero_goal": 10, "libero_10": 10, "libero_90": 90}
 #: Init states LIBERO stores per task.
 LIBERO_INIT_STATES = 50
+#: How a LIBERO-Plus episode starts under each ``eval.protocol`` (:data:`nowwam.envs.liberoplus.ROLLOUTS`):
+#: the long protocol is the authors' rollout (a robot-init task's stored base state undoes its perturbed
+#: robot pose); the standard one keeps the perturbed pose, which is what the Robot category is meant to test.
+LIBEROPLUS_ROLLOUT_OF_PROTOCOL = {"long": "authors", "standard": "perturbed_robot"}
+
+
+def liberoplus_rollout(protocol: str) -> str:
+    """The LIBERO-Plus rollout of an evaluation protocol (old protocol names accepted).
+
+    Examples:
+        >>> liberoplus_rollout("long"), liberoplus_rollout("standard")
+        ('authors', 'perturbed_robot')
+    """
+    from nowwam.eval.protocol import RENAMED_PROTOCOLS
+    from nowwam.renamed import renamed_value
+
+    protocol = renamed_value(protocol, RENAMED_PROTOCOLS, "eval.protocol")
+    if protocol not in LIBEROPLUS_ROLLOUT_OF_PROTOCOL:
+        raise ValueError(f"unknown evaluation protocol {protocol!r}; expected one of {sorted(LIBEROPLUS_ROLLOUT_OF_PROTOCOL)}")
+    return LIBEROPLUS_ROLLOUT_OF_PROTOCOL[protocol]
 
 
 def episode_seed(base: int, suite: str, task: str | int, episode: int) -> int:
@@ -207,6 +229,7 @@ def liberoplus_eval_tasks(
     limit: int | None = None,
     seed: int = 0,
     assets: str | os.PathLike | None = None,
+    skipped: list | None = None,
 ) -> list[EvalTask]:
     """The LIBERO-Plus protocol as :class:`EvalTask` episodes (one trial per task).
 
@@ -217,21 +240,37 @@ def liberoplus_eval_tasks(
         limit: the first ``limit`` tasks after filtering.
         seed: base seed; each task's seed is :func:`episode_seed` of it and its name.
         assets: the LIBERO-Plus asset root to check against.
+        skipped: with ``runnable_only``, a list that receives a
+            :func:`~nowwam.eval.records.skip_record` for every task left out
+            (its missing files named relative to the asset root), so that the
+            tables can say per category what did not run and why.
     """
-    from nowwam.envs.liberoplus import liberoplus_protocol, runnable_tasks
+    from nowwam.envs.liberoplus import configure_liberoplus_assets, liberoplus_protocol, runnable_tasks
+    from nowwam.eval.records import skip_record
 
     if limit is not None and limit < 1:
         raise ValueError(f"limit must be >= 1, got {limit}")
     tasks = liberoplus_protocol(suites, categories)
+    as_eval = lambda t: EvalTask(t.suite, t.index, benchmark="liberoplus", name=t.name,  # noqa: E731
+                                 category=t.category, episode=0, seed=episode_seed(seed, t.suite, t.name, 0))
     if runnable_only:
-        tasks, _ = runnable_tasks(tasks, assets)
+        tasks, missing = runnable_tasks(tasks, assets)
+        if skipped is not None and missing:
+            root = configure_liberoplus_assets(assets)
+            for task in liberoplus_protocol(suites, categories):
+                if task.name in missing:
+                    files = [_relative(f, root) for f in missing[task.name]]
+                    skipped.append(skip_record(as_eval(task), "missing assets", files))
     if limit is not None:
         tasks = tasks[:limit]
-    return [
-        EvalTask(t.suite, t.index, benchmark="liberoplus", name=t.name, category=t.category, episode=0,
-                 seed=episode_seed(seed, t.suite, t.name, 0))
-        for t in tasks
-    ]
+    return [as_eval(t) for t in tasks]
+
+
+def _relative(path: str, root) -> str:
+    try:
+        return str(os.path.relpath(path, root)) if os.path.isabs(path) and str(path).startswith(str(root)) else str(path)
+    except ValueError:
+        return str(path)
 
 
 def robocasa_tasks(
@@ -310,6 +349,8 @@ def make_task_env(task: EvalTask, **env_options):
     may hold perturbation specs (see :func:`nowwam.envs.perturbations.build_perturbations`).
     """
     kwargs = {**env_options, **task.options}
+    if task.benchmark != "liberoplus":
+        kwargs.pop("rollout", None)  # how a LIBERO-Plus episode starts; set by the protocol for every benchmark
     if task.benchmark == "libero":
         from nowwam.envs.libero import make_libero_env
         from nowwam.envs.perturbations import build_perturbations
