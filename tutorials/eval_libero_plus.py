@@ -13,7 +13,9 @@ the per-suite x per-category success table to ``<out>/liberoplus_table.{txt,md,j
 Tasks whose assets are not installed (LIBERO-Plus's extra ``assets.zip``: every
 light task, some background and layout tasks) are skipped unless ``--all-tasks``;
 the table and ``liberoplus_protocol.json`` say per category how many and which
-files they lack. How an episode starts (``--rollout``, default: the protocol's,
+files they lack. ``--stand-in-assets`` runs them on flagged stand-ins instead
+(nowwam.envs.liberoplus.stand_ins: every category offline, those episodes marked
+NOT comparable). How an episode starts (``--rollout``, default: the protocol's,
 ``long`` -> ``authors``) is recorded in every record and in ``liberoplus_protocol.json``.
 
 On a cluster, give every job the same arguments plus ``--shard K/N`` (records go
@@ -49,6 +51,9 @@ def main() -> int:
     p.add_argument("--categories", nargs="+", default=list(CATEGORIES), choices=CATEGORIES)
     p.add_argument("--per-category", type=int_at_least(1), default=None, help="first N tasks of each category and suite")
     p.add_argument("--all-tasks", action="store_true", help="also try tasks whose assets are missing (recorded as errors)")
+    p.add_argument("--stand-in-assets", action="store_true",
+                   help="run the tasks whose files are missing on flagged stand-ins (generated in ~/.cache/nowwam; "
+                        "recorded and reported as NOT comparable) instead of skipping them")
     p.add_argument("--workers", type=int_at_least(0), default=0, help="parallel simulator processes")
     p.add_argument("--protocol", choices=list(EVAL_PROTOCOLS), default=None,
                    type=lambda v: renamed_value(v, RENAMED_PROTOCOLS, "--protocol"),
@@ -81,7 +86,7 @@ def main() -> int:
     tasks, skipped = [], []  # skipped: one record per task not run (missing files), for the table
     for suite in args.suites:
         for category in args.categories:
-            tasks += liberoplus_eval_tasks([suite], [category], runnable_only=not args.all_tasks,
+            tasks += liberoplus_eval_tasks([suite], [category], runnable_only=not (args.all_tasks or args.stand_in_assets),
                                            limit=args.per_category, skipped=skipped)
     print(f"[eval] {len(tasks)} LIBERO-Plus episodes; checkpoint {info['checkpoint']}")
     max_steps = args.max_steps
@@ -94,7 +99,8 @@ def main() -> int:
     report = {"protocol": protocol, "rollout": rollout, "rollout_means": ROLLOUTS[rollout],
               "settle_steps": options["settle_steps"], "max_steps": options["max_steps"],
               "task_string": task_string, "render_reflections": reflections, "image_size": image_size,
-              "render_size": args.render_size, "episodes": len(tasks), "skipped": skipped_summary(skipped)}
+              "render_size": args.render_size, "episodes": len(tasks), "skipped": skipped_summary(skipped),
+              "stand_in_assets": args.stand_in_assets}
     out.mkdir(parents=True, exist_ok=True)
     atomic_write(out / "liberoplus_protocol.json", json.dumps(report, indent=2))  # never through a planted link
     print(f"[eval] protocol {report}")
@@ -109,7 +115,7 @@ def main() -> int:
         **({"policy_fn": policy_fn} if args.workers else {"policy": policy}),
         policy_digest=digest,
         env_options={"image_size": image_size, "render_size": args.render_size, "task_string": task_string,
-                     "rollout": rollout, **options},
+                     "rollout": rollout, **({"stand_in_assets": True} if args.stand_in_assets else {}), **options},
         num_workers=args.workers,
         chunk_size=info["config"].model.chunk_size,
         execute=cfg.eval.chunk_execute,

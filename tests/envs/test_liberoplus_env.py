@@ -135,3 +135,23 @@ def test_docs_runnable_count_comes_from_the_check():
     stated = re.search(r"With the standard tree ([\d,]+) tasks are runnable", docs)
     assert stated and int(stated.group(1).replace(",", "")) == len(ok), (len(ok), dict(counts))
     assert f"{counts['background']} Background tasks" in docs, dict(counts)
+    totals = Counter(t.category for t in liberoplus_protocol())
+    for category, label in (("light", "Light"), ("background", "Background"), ("layout", "Layout")):
+        assert f"{label} {counts[category]:,} of {totals[category]:,}" in docs, dict(counts)  # the table section
+
+
+@pytest.mark.parametrize("category", ["light", "background", "layout"])
+def test_tasks_with_missing_files_run_on_flagged_stand_ins(category, tmp_path):
+    tasks = liberoplus_protocol(["libero_goal"], [category])[:60]
+    _, missing = runnable_tasks(tasks)
+    task = next(t for t in tasks if t.name in missing)
+    env = make_liberoplus_env(task.suite, task, stand_in_assets=True, stand_in_cache=tmp_path,
+                              **{**SMALL, "render_size": 32})
+    try:
+        td = env.reset()
+        assert td["observation", "image"].float().mean() > 5  # a rendered scene
+        fields = env.base_env.episode_record_fields()
+        assert fields["stand_in_assets"] is True and fields["stand_in_files"]
+        env.rand_step(td)
+    finally:
+        env.close()

@@ -244,10 +244,11 @@ def missing_assets(task: LiberoPlusTask, assets: str | os.PathLike | None = None
         if xml is not None and xml.startswith("<"):
             missing.append(xml)
         elif xml is not None:
-            # object paths point into the shim's assets link; report them under the real root
+            # object paths point into a shim's assets link (the shim of the root configured when the
+            # object was first looked up, cached); report them under this root
             path = Path(xml)
             try:
-                path = root / path.relative_to(shim / "assets")
+                path = root / Path(*path.relative_to(shim.parent).parts[2:])
             except ValueError:
                 pass
             missing += _xml_missing_files(path, seen)

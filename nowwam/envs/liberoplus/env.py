@@ -129,6 +129,8 @@ def make_liberoplus_env(
     device=None,
     task_string: str = "stripped",
     rollout: str = "authors",
+    stand_in_assets: bool = False,
+    stand_in_cache: str | os.PathLike | None = None,
 ):
     """Build one LIBERO-Plus task with the same observation pipeline as :func:`~nowwam.envs.make_libero_env`.
 
@@ -147,6 +149,11 @@ def make_liberoplus_env(
             (the stored init state rewrites every joint, so robot-init tasks
             start from the base robot pose, as in the authors' rollout) or
             ``"perturbed_robot"`` (robot-init tasks keep their perturbed pose).
+        stand_in_assets: when the asset tree lacks files of this task, build
+            it on flagged stand-ins instead of failing
+            (:func:`~nowwam.envs.liberoplus.stand_ins.stand_in_asset_root`, in
+            ``stand_in_cache``); the episode records ``stand_in_assets: true``
+            and the files, and reports mark it NOT comparable. Real files win.
         Other args: as in :func:`~nowwam.envs.make_libero_env`.
     """
     from torchrl.envs.libs.libero import LiberoWrapper
@@ -165,6 +172,13 @@ def make_liberoplus_env(
             f"{task.name}: LIBERO-Plus {task.params['noise_type']} is written for 256x256 frames; "
             f"use render_size=256 (got {render_size}) and let image_size resize"
         )
+    stand_ins: list[str] = []
+    if stand_in_assets:
+        from nowwam.envs.liberoplus.stand_ins import stand_in_asset_root, stand_in_files
+
+        stand_ins = stand_in_files(task, assets)  # what the real tree lacks
+        if stand_ins:
+            assets = stand_in_asset_root([task], assets, stand_in_cache)
     root = configure_liberoplus_assets(assets)
     setting = f"make_liberoplus_env(assets=...) / ${ASSETS_ENV_VAR}"
     if check_assets:
@@ -206,7 +220,8 @@ def make_liberoplus_env(
     )
     base.liberoplus_task = task
     base.sim_env = sim_env
-    fields = {"liberoplus_rollout": rollout, "init_state_file": str(init_file.relative_to(_package_root()))}
+    fields = {"liberoplus_rollout": rollout, "init_state_file": str(init_file.relative_to(_package_root())),
+              "stand_in_assets": bool(stand_ins), **({"stand_in_files": stand_ins} if stand_ins else {})}
     base.episode_record_fields = lambda: dict(fields)  # copied into every episode record by the runner
     return wrap_observation_pipeline(
         base, image_size=image_size, wrist=wrist, side_by_side=side_by_side,
