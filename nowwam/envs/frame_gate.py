@@ -3,13 +3,21 @@
 A chunked policy (NowWAM: chunk 16, execute 12) reads the observation once
 every ``execute`` steps, yet robosuite renders every camera at every control
 step, and at 64 px that rendering is most of an episode's wall time.
-:class:`FrameGate` sits between robosuite's camera observables and the
-renderer: on a step whose frame will not be read it hands the observable a
-black frame of the same shape and dtype instead of calling the renderer.
-Physics, controllers, the success check and robosuite's sampling clocks are
-untouched (the gate wraps the *sensor* function, not the observable), so the
-frames that are rendered are bit-identical to those of an always-rendering
-env.
+:class:`FrameGate` sits between robosuite's camera sensors and the renderer
+(it wraps the simulator's ``render``, re-installed on every new ``MjSim`` of a
+hard reset): on a step whose frame will not be read it hands the sensor a
+black frame of the same shape and dtype instead of rendering. Physics,
+controllers, the success check, robosuite's observables and their sampling
+clocks are untouched (every sensor still runs), so the frames that are
+rendered are bit-identical to those of an always-rendering env.
+
+A reset renders only what the policy reads as well: LIBERO's hard reset
+validates every camera sensor twice (a new observable, then
+``modify_observable``) and observes once, and setting the init state observes
+twice; none of those frames is read when settle steps or an init state follow,
+so :class:`~nowwam.envs.HookedSimEnv` runs them with the gate closed and opens
+it for the one observation that is read (2 renders per reset for two
+cameras; see docs/benchmarks.md).
 
 The schedule is counted in simulator steps since the last reset / init state:
 ``settle_steps`` no-op steps, then policy steps. Policy step ``k``'s
@@ -29,23 +37,19 @@ import numpy as np
 
 __all__ = ["FrameGate", "needs_frame_stream", "schedule_frame_reads"]
 
-#: robosuite observables whose sensor renders a camera (RGB frames)
-_FRAME_SUFFIX = "_image"
+class _GatedRender:
+    """``MjSim.render`` that renders only while its gate is open (a black frame of the asked shape otherwise)."""
 
+    def __init__(self, render, gate: FrameGate):
+        self.render, self.gate = render, gate
 
-class _GatedSensor:
-    """A robosuite sensor that renders only while its gate is open."""
-
-    def __init__(self, sensor, gate: FrameGate, shape: tuple[int, ...]):
-        self.sensor, self.gate, self.shape = sensor, gate, tuple(shape)
-        self.__modality__ = getattr(sensor, "__modality__", "image")
-        self.__name__ = getattr(sensor, "__name__", "gated_sensor")
-
-    def __call__(self, obs_cache):
+    def __call__(self, width=None, height=None, *, depth=False, segmentation=False, **kwargs):
         if self.gate.open:
-            return self.sensor(obs_cache)
+            self.gate.rendered += 1
+            return self.render(width, height, depth=depth, segmentation=segmentation, **kwargs)
         self.gate.skipped += 1
-        return np.zeros(self.shape, dtype=np.uint8)
+        rgb = np.zeros((height, width, 2), np.int32) if segmentation else np.zeros((height, width, 3), np.uint8)
+        return (rgb, np.zeros((height, width), np.float32)) if depth else rgb
 
 
 class FrameGate:
@@ -70,6 +74,9 @@ class FrameGate:
         self.steps = 0  # simulator steps since the last reset / init state
         self.last_rendered = True
         self.skipped = 0  # camera renders skipped (for benchmarks and tests)
+        self.rendered = 0  # camera renders done
+        #: skip the renders of a reset that nobody reads (``False``: render them, the old behaviour)
+        self.skip_reset_renders = True
 
     def schedule(self, read_every: int | None, settle_steps: int = 0) -> None:
         """Render only the observations a policy reading every ``read_every`` steps sees.
@@ -102,22 +109,39 @@ class FrameGate:
     @contextlib.contextmanager
     def step(self, robosuite_env) -> Iterator[None]:
         """Context of one simulator step of ``robosuite_env``: open or close the gate for it."""
+        self.attach(robosuite_env)
         self.steps += 1
         render = self.will_render(self.steps)
-        if not render:
-            self._install(robosuite_env)
-        self.open = render
+        with self.only_if(render):
+            yield
+        self.last_rendered = render
+
+    @contextlib.contextmanager
+    def only_if(self, render: bool) -> Iterator[None]:
+        """Render inside this context only if ``render`` (the gate must be attached)."""
+        before, self.open = self.open, bool(render) and self.open
         try:
             yield
         finally:
-            self.open = True
-            self.last_rendered = render
+            self.open = before
 
-    def _install(self, robosuite_env) -> None:
-        # robosuite rebuilds its observables on a hard reset: (re)wrap lazily
-        for name, observable in robosuite_env._observables.items():
-            if name.endswith(_FRAME_SUFFIX) and not isinstance(observable._sensor, _GatedSensor):
-                observable._sensor = _GatedSensor(observable._sensor, self, observable._data_shape)
+    def attach(self, robosuite_env) -> None:
+        """Gate the renders of ``robosuite_env``'s simulator, now and after every hard reset (idempotent)."""
+        initialize = robosuite_env._initialize_sim
+        if getattr(initialize, "_frame_gate", None) is not self:
+            def gated_initialize(*args, **kwargs):
+                out = initialize(*args, **kwargs)
+                self._gate_sim(robosuite_env.sim)
+                return out
+
+            gated_initialize._frame_gate = self
+            robosuite_env._initialize_sim = gated_initialize  # a hard reset builds a new MjSim
+        self._gate_sim(robosuite_env.sim)
+
+    def _gate_sim(self, sim) -> None:
+        render = sim.render
+        if not (isinstance(render, _GatedRender) and render.gate is self):
+            sim.render = _GatedRender(render, self)
 
 
 def schedule_frame_reads(env, read_every: int | None) -> bool:

@@ -248,6 +248,9 @@ def make_libero_env(
         raise MissingAssetsError(
             [missing], get_libero_path("assets"), f"make_libero_env(assets=...) / ${ASSETS_ENV_VAR}"
         ) from err
+    # a reset renders only the observation the policy reads (nowwam.envs.frame_gate)
+    base.sim_env.expects_init_state = init_states is not None
+    base.sim_env.frames.settle_steps = int(settle_steps)
     env = wrap_observation_pipeline(
         base,
         image_size=image_size,

@@ -12,7 +12,9 @@ default *hard reset* rebuilds the MuJoCo model and render context on every
 
 :class:`HookedSimEnv` is a thin proxy around the ``ControlEnv`` that does
 exactly that, then re-renders so the first frame the policy sees is already
-the perturbed one. Each hook draws its episode parameters once per reset from
+the perturbed one. It renders only the reset observation the policy reads
+(none when settle steps follow, the init state's when they do not; see
+:mod:`nowwam.envs.frame_gate`). Each hook draws its episode parameters once per reset from
 a seeded generator, so both passes use the same parameters and a seed
 reproduces an episode.
 """
@@ -135,13 +137,27 @@ class HookedSimEnv:
         # LIBERO-Plus sensor noise and LIBERO placement sampling draw from the global numpy RNG
         np.random.seed(seed % 2**32)
 
-    def _observe(self) -> dict:
-        # recompute observables (renders the cameras) from the current sim state
+    #: an init state is set after every reset (the reset's own observation is never read)
+    expects_init_state: bool = False
+
+    def _reads(self, phase: str) -> bool:
+        """Whether the policy reads the observation of this reset phase (``"reset"`` / ``"init_state"``)."""
+        gate = self.frames
+        if not gate.skip_reset_renders:
+            return True
+        return gate.settle_steps == 0 and (phase == "init_state" or not self.expects_init_state)
+
+    def _observe(self, read: bool = True) -> dict:
+        # recompute observables from the current sim state; the cameras render only for the read pass
         robosuite_env = self._inner.env
+        self.frames.attach(robosuite_env)
         robosuite_env.sim.forward()
         robosuite_env._post_process()
-        robosuite_env._update_observables(force=True)
-        obs = robosuite_env._get_observations(force_update=True)
+        with self.frames.only_if(not self.frames.skip_reset_renders):
+            robosuite_env._update_observables(force=True)  # overwritten by the forced update below
+        with self.frames.only_if(read):
+            obs = robosuite_env._get_observations(force_update=True)
+        self.frames.last_rendered = read
         return self._post(obs)
 
     def _post(self, obs):
@@ -152,17 +168,24 @@ class HookedSimEnv:
 
     def reset(self):
         self.frames.restart()
-        obs = self._inner.reset()
+        self.frames.attach(self._inner.env)
+        read = self._reads("reset")
         if not self.hooks:
+            # the hard reset validates each camera twice and observes once: all unread unless ``read``
+            with self.frames.only_if(read):
+                obs = self._inner.reset()
+            self.frames.last_rendered = read
             self.last_obs = obs
             return obs
+        with self.frames.only_if(not self.frames.skip_reset_renders):
+            self._inner.reset()
         for hook in self.hooks:
             hook.sample(self._rng)
         for hook in self.hooks:
             hook.apply_model(self._inner)
         for hook in self.hooks:
             hook.apply_state(self._inner)
-        self.last_obs = self._observe()
+        self.last_obs = self._observe(read)
         return self.last_obs
 
     def set_init_state(self, init_state):
@@ -171,7 +194,7 @@ class HookedSimEnv:
         self._inner.sim.forward()
         for hook in self.hooks:
             hook.apply_state(self._inner)
-        self.last_obs = self._observe()
+        self.last_obs = self._observe(self._reads("init_state"))
         return self.last_obs
 
     def step(self, action):

@@ -36,25 +36,40 @@ class PixelPolicy(TensorDictModuleBase):
         return td
 
 
-def _run(render_every_step):
+#: camera renders of a LIBERO reset nobody reads (2 cameras x: new observable + modify_observable
+#: validation, the hard reset's observation, the init state's two observation passes)
+UNREAD_RESET_RENDERS = 2 * 5
+
+
+def _run(render_every_step, skip_reset_renders=True, counts=False):
+    from nowwam.eval.tasks import make_task_env
+
+    def env_fn(task, **options):
+        env = make_task_env(task, **options)
+        gate = env.base_env.sim_env.frames
+        gate.skip_reset_renders = skip_reset_renders
+        gate.rendered = gate.skipped = 0  # count the episode's renders, not the env construction's
+        return env
+
     policy = PixelPolicy()
-    runner = EpisodeRunner(policy, env_options=ENV_OPTIONS, render_every_step=render_every_step)
+    runner = EpisodeRunner(policy, env_fn=env_fn, env_options=ENV_OPTIONS, render_every_step=render_every_step)
     try:
         record = runner.run(EvalTask("libero_goal", 0, episode=0, seed=3))
         gate = runner._env.base_env.sim_env.frames if runner._env is not None else None
         skipped = gate.skipped if gate is not None else None
+        rendered = gate.rendered if gate is not None else None
     finally:
         runner.close()
-    return record, policy.reads, skipped
+    return (record, policy.reads, skipped, rendered) if counts else (record, policy.reads, skipped)
 
 
 def test_render_only_when_read_changes_nothing():
     always, reads_always, skipped_always = _run(render_every_step=True)
     on_read, reads_on_read, skipped_on_read = _run(render_every_step=False)
     assert always["error"] is None and on_read["error"] is None, (always["error"], on_read["error"])
-    assert skipped_always == 0 and skipped_on_read > 0  # the fast path really skipped renders
-    # 2 cameras x (3 settle + 40 steps - 4 read observations (0, 12, 24, 36)) skipped
-    assert skipped_on_read == 2 * (3 + 40 - 4)
+    assert skipped_always == UNREAD_RESET_RENDERS and skipped_on_read > skipped_always  # the fast path really skipped
+    # 2 cameras x (3 settle + 40 steps - 4 read observations (0, 12, 24, 36)) skipped, and the reset's unread ones
+    assert skipped_on_read == 2 * (3 + 40 - 4) + UNREAD_RESET_RENDERS
     drop = {"time_s"}
     assert {k: v for k, v in always.items() if k not in drop} == {k: v for k, v in on_read.items() if k not in drop}
     assert len(reads_always) == len(reads_on_read) == 4  # policy steps 0, 12, 24, 36
@@ -102,5 +117,34 @@ def test_videos_of_the_first_episode_only_keep_the_others_on_read(tmp_path):
     finally:
         runner.close()
     filmed_after = skipped[1] - skipped[0]  # the gate's counter is cumulative over the reused env
-    assert skipped[0] > 0 and filmed_after == 0  # episode 1 (first, on read) skipped renders; episode 0 (filmed) none
+    # episode 1 (first, on read) skipped renders; episode 0 (filmed) none but its reset's unread ones
+    assert skipped[0] > UNREAD_RESET_RENDERS and filmed_after == UNREAD_RESET_RENDERS
     assert list((tmp_path / "videos").glob("*")) and len(list((tmp_path / "videos").glob("*"))) == 1
+
+
+def test_a_reset_renders_only_what_the_policy_reads():
+    # the old reset rendered every camera 6 times (12 renders) before the first observation was read
+    old, reads_old, _, rendered_old = _run(render_every_step=False, skip_reset_renders=False, counts=True)
+    new, reads_new, _, rendered_new = _run(render_every_step=False, counts=True)
+    assert old["error"] is None and new["error"] is None, (old["error"], new["error"])
+    assert rendered_new == 2 * 4  # two cameras at the 4 observations read: the reset's one, then 12, 24, 36
+    assert rendered_old - rendered_new == UNREAD_RESET_RENDERS
+    drop = {"time_s"}
+    assert {k: v for k, v in old.items() if k not in drop} == {k: v for k, v in new.items() if k not in drop}
+    assert len(reads_old) == len(reads_new) == 4
+    for (img_a, wrist_a, state_a), (img_b, wrist_b, state_b) in zip(reads_old, reads_new):
+        assert img_a.float().mean() > 10
+        assert torch.equal(img_a, img_b) and torch.equal(wrist_a, wrist_b) and torch.equal(state_a, state_b)
+
+
+def test_without_settle_steps_the_init_state_frame_is_rendered_and_read():
+    env = make_libero_env("libero_goal", 0, image_size=32, render_size=64, settle_steps=0, max_steps=6, seed=0,
+                          read_every=3, init_state_mode="fixed")
+    try:
+        gate = env.base_env.sim_env.frames
+        before = gate.rendered
+        td = env.reset()
+        assert gate.rendered - before == 2 and gate.last_rendered  # both cameras, once, for policy step 0
+        assert td["observation", "image"].float().mean() > 10 and td["observation", "wrist_image"].float().mean() > 10
+    finally:
+        env.close()

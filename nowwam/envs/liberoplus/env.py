@@ -220,6 +220,8 @@ def make_liberoplus_env(
     )
     base.liberoplus_task = task
     base.sim_env = sim_env
+    sim_env.expects_init_state = True  # a reset renders only the observation the policy reads
+    sim_env.frames.settle_steps = int(settle_steps)
     fields = {"liberoplus_rollout": rollout, "init_state_file": str(init_file.relative_to(_package_root())),
               "stand_in_assets": bool(stand_ins), **({"stand_in_files": stand_ins} if stand_ins else {})}
     base.episode_record_fields = lambda: dict(fields)  # copied into every episode record by the runner
