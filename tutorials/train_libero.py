@@ -392,6 +392,16 @@ def plot_losses(history, path: Path) -> None:
     print(f"[train] loss curve {path}")
 
 
+#: the size LIBERO (and the LeRobot datasets, and the authors' rollout) renders at before downsampling to 224
+LIBERO_RENDER_SIZE = 256
+
+
+def eval_render_size(image_size: int) -> int:
+    """The side the evaluation renders at: 256 for 224-px policies (then resized, as ``eval_libero_plus.py``
+    and the authors' rollout do), the image size itself otherwise (the small CPU recipes render what they read)."""
+    return LIBERO_RENDER_SIZE if int(image_size) == 224 else int(image_size)
+
+
 def evaluate_policy(args, model, image_enc, text_enc, normalizer, out: Path, episodes: int | None = None,
                     gripper: dict | None = None, attention: bool = False, cfg=None) -> list:
     from nowwam.eval.protocol import protocol_env_options
@@ -425,12 +435,13 @@ def evaluate_policy(args, model, image_enc, text_enc, normalizer, out: Path, epi
     options = protocol_env_options(protocol, render_reflections=args.full_render, max_steps=max_steps)
     print(f"[eval] {len(tasks)} episodes of {args.suite} {args.tasks} in the simulator "
           f"(protocol {protocol}: {options['settle_steps']} settle steps, max_steps={options['max_steps']}, "
-          f"reflections={'on' if args.full_render else 'off'})")
+          f"reflections={'on' if args.full_render else 'off'}, rendered at {eval_render_size(args.image_size)} px "
+          f"for {args.image_size} px images)")
     records = evaluate(
         tasks,
         out / "eval_records.jsonl",
         policy=policy,
-        env_options={"image_size": args.image_size, "render_size": args.image_size, **options},
+        env_options={"image_size": args.image_size, "render_size": eval_render_size(args.image_size), **options},
         chunk_size=model.chunk_size,
         execute=cfg.eval.chunk_execute if cfg is not None else 12,
         video_dir=out / "videos",
@@ -444,7 +455,8 @@ def evaluate_policy(args, model, image_enc, text_enc, normalizer, out: Path, epi
     ok = sum(bool(r.get("success")) for r in records)
     summary = {"episodes": len(records), "successes": ok, "protocol": protocol,
                "settle_steps": options["settle_steps"], "max_steps": options["max_steps"],
-               "render_reflections": bool(args.full_render), "image_size": args.image_size}
+               "render_reflections": bool(args.full_render), "image_size": args.image_size,
+               "render_size": eval_render_size(args.image_size)}
     (out / "eval_summary.json").write_text(json.dumps(summary, indent=2))
     print(f"[eval] success {ok}/{len(records)} = {ok / max(len(records), 1):.0%}")
     return records
