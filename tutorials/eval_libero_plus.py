@@ -52,7 +52,7 @@ def main() -> int:
     p.add_argument("--per-category", type=int_at_least(1), default=None, help="first N tasks of each category and suite")
     p.add_argument("--all-tasks", action="store_true", help="also try tasks whose assets are missing (recorded as errors)")
     p.add_argument("--stand-in-assets", action="store_true",
-                   help="run the tasks whose files are missing on flagged stand-ins (generated in ~/.cache/nowwam; "
+                   help="run the tasks whose files are missing on flagged stand-ins (generated in ~/.cache/nowwam/liberoplus_stand_ins; "
                         "recorded and reported as NOT comparable) instead of skipping them")
     p.add_argument("--workers", type=int_at_least(0), default=0, help="parallel simulator processes")
     p.add_argument("--protocol", choices=list(EVAL_PROTOCOLS), default=None,

@@ -59,3 +59,27 @@ def test_the_real_file_wins(three, tmp_path):
     stand_in_asset_root(three[:1], cache=tmp_path)
     assert target.is_symlink() and os.path.realpath(target) == os.path.realpath(real / rel)
     assert rel not in json.loads((overlay / MANIFEST).read_text())
+
+
+def test_a_link_planted_in_the_cache_is_not_written_through(three, tmp_path):
+    import hashlib
+
+    real = configure_liberoplus_assets()
+    overlay = tmp_path / "cache" / hashlib.sha1(str(real).encode()).hexdigest()[:12] / "assets"
+    overlay.mkdir(parents=True)
+    victim = tmp_path / "victim"
+    victim.mkdir()
+    (overlay / "scenes").symlink_to(victim, target_is_directory=True)  # someone else's folder
+    (overlay / "new_objects").symlink_to(victim, target_is_directory=True)
+    built = stand_in_asset_root(three, cache=tmp_path / "cache")
+    assert built == overlay and list(victim.iterdir()) == []
+    assert os.path.realpath(built / "new_objects") != str(victim) and os.path.realpath(built / "scenes") != str(victim)
+    assert missing_assets(three[0], built) == []
+
+
+def test_never_inside_the_installed_package(three):
+    from nowwam.envs.liberoplus.tasks import _package_root
+
+    with pytest.raises(ValueError, match="installed package"):
+        stand_in_asset_root(three[:1], cache=_package_root() / "stand_ins_here")
+    assert not (_package_root() / "stand_ins_here").exists()

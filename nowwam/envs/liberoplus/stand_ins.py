@@ -41,7 +41,7 @@ from nowwam.envs.liberoplus.tasks import LiberoPlusTask, _package_root
 from nowwam.folder_lock import exclusive
 from nowwam.safe_write import atomic_write
 
-__all__ = ["STAND_IN_MARK", "MANIFEST", "stand_in_asset_root", "stand_in_files"]
+__all__ = ["CACHE_ENV_VAR", "STAND_IN_MARK", "MANIFEST", "stand_in_asset_root", "stand_in_files"]
 
 #: Written into every generated file.
 STAND_IN_MARK = "nowwam STAND-IN LIBERO-Plus asset: not the real file, episodes using it are NOT comparable"
@@ -49,8 +49,12 @@ STAND_IN_MARK = "nowwam STAND-IN LIBERO-Plus asset: not the real file, episodes 
 MANIFEST = "NOWWAM_STAND_INS.json"
 
 
+#: Environment variable naming the folder the stand-in trees are built in.
+CACHE_ENV_VAR = "NOWWAM_LIBEROPLUS_STAND_INS"
+
+
 def _default_cache() -> Path:
-    return Path(os.environ.get("NOWWAM_CACHE", Path.home() / ".cache" / "nowwam")) / "liberoplus_stand_ins"
+    return Path(os.environ.get(CACHE_ENV_VAR) or Path.home() / ".cache" / "nowwam" / "liberoplus_stand_ins")
 
 
 @functools.lru_cache(maxsize=None)
@@ -114,12 +118,12 @@ def _light_scene(path: Path, base: Path, rel: str) -> str:
 def _texture(path: Path, rel: str) -> str:
     from PIL import Image
 
+    import io
+
     colour = tuple(int(c) for c in _rng(rel).integers(40, 216, 3))
-    path.parent.mkdir(parents=True, exist_ok=True)
-    image = Image.new("RGB", (64, 64), colour)
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-    image.save(tmp, format="PNG" if path.suffix.lower() == ".png" else "JPEG")
-    os.replace(tmp, path)
+    buffer = io.BytesIO()
+    Image.new("RGB", (64, 64), colour).save(buffer, format="PNG" if path.suffix.lower() == ".png" else "JPEG")
+    atomic_write(path, buffer.getvalue())  # never through a link planted in the cache
     return "texture"
 
 
@@ -158,18 +162,27 @@ def _primitive_object(path: Path, rel: str) -> str:
     return "primitive object"
 
 
+def _sync_dir(here: Path, real: Path) -> None:
+    """Link every entry of the real folder into ``here`` (and only to the real tree)."""
+    if not real.is_dir():
+        return
+    for entry in real.iterdir():
+        link = here / entry.name
+        if link.is_symlink() and os.readlink(link) != str(entry):
+            link.unlink()
+        if not link.exists() and not link.is_symlink():
+            link.symlink_to(entry, target_is_directory=entry.is_dir())
+
+
 def _materialise(overlay: Path, root: Path, rel_dir: Path) -> None:
-    """Make ``overlay/rel_dir`` a real folder whose other entries link to the real tree's."""
+    """Make ``overlay/rel_dir`` (and its parents) real folders whose other entries link to the real tree's."""
     here, real = overlay, root
     for part in rel_dir.parts:
         here, real = here / part, real / part
         if here.is_symlink():
             here.unlink()
-        if not here.exists():
-            here.mkdir()
-            if real.is_dir():
-                for entry in real.iterdir():
-                    (here / entry.name).symlink_to(entry, target_is_directory=entry.is_dir())
+        here.mkdir(exist_ok=True)
+        _sync_dir(here, real)  # entries the real tree gained since are linked: real files win
 
 
 def _load_manifest(overlay: Path) -> dict[str, str]:
@@ -187,7 +200,8 @@ def stand_in_asset_root(
     Args:
         tasks: the tasks that must be buildable.
         assets: the real asset root (as :func:`~nowwam.envs.liberoplus.configure_liberoplus_assets`).
-        cache: where the tree is built (default ``~/.cache/nowwam/liberoplus_stand_ins``).
+        cache: where the tree is built (default ``$NOWWAM_LIBEROPLUS_STAND_INS``, else
+            ``~/.cache/nowwam/liberoplus_stand_ins``).
 
     Returns:
         The tree's root, to pass as ``assets=``; :func:`stand_in_files` says
@@ -200,15 +214,16 @@ def stand_in_asset_root(
         raise ValueError(f"refusing to write stand-in assets inside the installed package ({overlay})")
     overlay.parent.mkdir(parents=True, exist_ok=True)
     with exclusive(overlay, "LIBERO-Plus stand-in assets"):
-        if not overlay.exists():
-            overlay.mkdir()
-            for entry in root.iterdir():
-                (overlay / entry.name).symlink_to(entry, target_is_directory=entry.is_dir())
+        if overlay.is_symlink():
+            overlay.unlink()
+        overlay.mkdir(exist_ok=True)
+        _sync_dir(overlay, root)  # every real entry linked, and only to the real tree
         made = _load_manifest(overlay)
         for rel in [r for r in made if (root / r).exists()]:  # the real file appeared: it wins
             (overlay / rel).unlink(missing_ok=True)
-            (overlay / rel).symlink_to(root / rel)
             del made[rel]
+        for rel in made:
+            _materialise(overlay, root, Path(rel).parent)  # relinks what the real tree has now
         for task in tasks:
             problem, _ = _bddl_info(task.bddl_file if task.bddl_file.exists() else task.base_bddl_file)
             for _ in range(3):  # a generated scene may reveal the style textures it swaps in
