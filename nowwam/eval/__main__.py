@@ -206,13 +206,14 @@ def main(argv: list[str] | None = None) -> int:
         env_options["render"] = RenderOptions(reflections=False)
     policy_fn = _policy_fn(args.policy)
     env_fn = _load(args.env_fn, "--env-fn") if args.env_fn else make_task_env
+    skipped: list = []  # --runnable-only: a record per LIBERO-Plus task left out, for the table
     if args.benchmark == "libero":
         tasks = libero_tasks(args.suites, task_ids=args.task_ids, episodes=episodes, seed=args.seed)
     elif args.benchmark == "robocasa":
         tasks = robocasa_tasks(args.tasks, episodes=episodes, seed=args.seed)
     else:
         tasks = liberoplus_eval_tasks(suites=args.suites, categories=args.categories, runnable_only=args.runnable_only,
-                                      limit=args.limit, seed=args.seed)
+                                      limit=args.limit, seed=args.seed, skipped=skipped)
     if not tasks:
         parser.error("the arguments select no episode")
     try:
@@ -247,7 +248,7 @@ def main(argv: list[str] | None = None) -> int:
     table_dir = args.table_dir or Path(args.results).parent
     name = "success_table" if args.shard is None else f"success_table.shard-{args.shard[0]}-of-{args.shard[1]}"
     log_path = args.results if args.shard is None else shard_results_path(args.results, *args.shard)
-    _write_table(records, table_dir, name, log_path)
+    _write_table([*records, *skipped], table_dir, name, log_path)  # the table names what was not run
     return _exit_status(records)
 
 
