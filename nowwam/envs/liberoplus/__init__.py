@@ -47,7 +47,13 @@ from nowwam.envs.liberoplus.assets import (
     missing_assets,
     runnable_tasks,
 )
-from nowwam.envs.liberoplus.env import ROLLOUTS, KeepRobotInitQpos, load_init_states, make_liberoplus_env, task_init_state
+from nowwam.envs.liberoplus.env import (
+    ROLLOUTS,
+    KeepRobotInitQpos,
+    load_init_states,
+    make_liberoplus_env,
+    task_init_state,
+)
 from nowwam.envs.liberoplus.stand_ins import STAND_IN_MARK, stand_in_asset_root, stand_in_files
 from nowwam.envs.liberoplus.tasks import (
     CATEGORIES,

@@ -1,4 +1,4 @@
-"""A LIBERO-Plus task as a TorchRL env: the authors' rollout (or the perturbed robot pose kept), the sensor noise applied, init states loaded safely."""
+"""A LIBERO-Plus task as a TorchRL env: the authors' rollout (or the perturbed robot kept), sensor noise, safe init states."""
 from __future__ import annotations
 
 import os
