@@ -109,7 +109,7 @@ def perturb_cell(run: Path, category: str, args) -> Path | None:
     print(f"[ablation] {run}: perturbation {category} {PERTURBATIONS[category]}", flush=True)
     if args.dry_run:
         return None
-    from nowwam.eval.protocol import protocol_env_options
+    from nowwam.envs.protocol import protocol_env_options
     from nowwam.eval.runner import evaluate
     from nowwam.viz import save_report
     from nowwam.eval.tasks import libero_tasks

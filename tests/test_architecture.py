@@ -18,7 +18,7 @@ ALLOWED: dict[str, set[str]] = {
     "data": set(),
     "envs": set(),
     "policy_folder": {"modules", "data"},
-    "training": {"modules", "objectives", "data", "policy_folder"},
+    "training": {"modules", "objectives", "data", "envs", "policy_folder"},
     "eval": {"modules", "objectives", "data", "envs", "policy_folder"},
     "viz": {"modules", "objectives", "data", "envs", "policy_folder", "eval", "training"},
     # Tutorial infrastructure: may use the whole library; the library never imports it.

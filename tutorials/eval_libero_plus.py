@@ -33,7 +33,7 @@ from pathlib import Path
 from nowwam.envs.liberoplus import CATEGORIES, LIBEROPLUS_SUITES, ROLLOUTS, TASK_STRINGS
 from nowwam.eval.cli import int_at_least, parse_max_steps, shard_arg
 from nowwam.eval.identity import weights_digest
-from nowwam.eval.protocol import EVAL_PROTOCOLS, RENAMED_PROTOCOLS, protocol_env_options
+from nowwam.envs.protocol import EVAL_PROTOCOLS, RENAMED_PROTOCOLS, protocol_env_options
 from nowwam.eval.runner import evaluate
 from nowwam.eval.table import save_table
 from nowwam.eval.task_table import skipped_summary

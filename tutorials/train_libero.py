@@ -74,7 +74,7 @@ from nowwam.keys import (
     TEXT_MASK_KEY,
     WRIST_IMAGE_KEY,
 )
-from nowwam.eval.protocol import EVAL_PROTOCOLS, RENAMED_PROTOCOLS
+from nowwam.envs.protocol import EVAL_PROTOCOLS, RENAMED_PROTOCOLS
 from nowwam.modules.backbones import BACKBONES
 from nowwam.modules.encoders import LatentEncoderModule, TextEncoderModule
 from nowwam.modules.policy import NowWAMActor, make_nowwam_policy
@@ -415,7 +415,7 @@ def eval_render_size(image_size: int) -> int:
 
 def evaluate_policy(args, model, image_enc, text_enc, normalizer, out: Path, episodes: int | None = None,
                     gripper: dict | None = None, attention: bool = False, cfg=None) -> list:
-    from nowwam.eval.protocol import protocol_env_options
+    from nowwam.envs.protocol import protocol_env_options
     from nowwam.eval.runner import evaluate
     from nowwam.viz import save_report
     from nowwam.eval.policies import with_gripper_convention

@@ -30,7 +30,7 @@ from pathlib import Path
 
 from nowwam.eval.cli import int_at_least, parse_init_states, parse_max_steps, positive_float, shard_arg
 from nowwam.eval.policies import ConstantChunkPolicy, HoldStatePolicy, RandomChunkPolicy, policy_folder_factory
-from nowwam.eval.protocol import EVAL_PROTOCOLS, RENAMED_PROTOCOLS
+from nowwam.envs.protocol import EVAL_PROTOCOLS, RENAMED_PROTOCOLS
 from nowwam.eval.runner import WorkerStartupError, evaluate
 from nowwam.eval.setup import SetupMismatchError
 from nowwam.eval.shard import IncompleteEvaluationError, merge_shards, shard_results_path

@@ -43,7 +43,7 @@ def liberoplus_rollout(protocol: str) -> str:
         >>> liberoplus_rollout("long"), liberoplus_rollout("standard")
         ('authors', 'perturbed_robot')
     """
-    from nowwam.eval.protocol import RENAMED_PROTOCOLS
+    from nowwam.envs.protocol import RENAMED_PROTOCOLS
     from nowwam.renamed import renamed_value
 
     protocol = renamed_value(protocol, RENAMED_PROTOCOLS, "eval.protocol")

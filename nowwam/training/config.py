@@ -16,6 +16,8 @@ from typing import Any, Sequence, get_args
 from nowwam.data.augment_robocasa import AUGMENT_RECIPES
 from nowwam.data.normalize import NORMALIZER_RULES, RENAMED_NORMALIZERS
 from nowwam.data.online_augment import AUGMENT_MODES
+from nowwam.envs.liberoplus import TASK_STRINGS
+from nowwam.envs.protocol import EVAL_PROTOCOLS, RENAMED_PROTOCOLS
 from nowwam.modules.action_expert_mirrored import EXPERT_INITS, EXPERT_STYLES
 from nowwam.modules.action_heads import ACTION_HEADS, FLOW_LOSS_WEIGHTINGS
 from nowwam.modules.backbones.flux2 import RENAMED_ROPE_SLOTS, ROPE_SLOTS
@@ -312,10 +314,9 @@ FIELD_RULES: dict[type, dict[str, FieldRule]] = {
         "encoder_dtype": fatal(choice(*ENCODER_DTYPES)),
     },
     EvalConfig: {  # how the policy is evaluated, not what it is: a resumed run may change them
-        # eval's option sets are defined in nowwam.eval.protocol / nowwam.envs, which training may not
-        # import (floors); tests/training/test_config.py checks these two copies against them
-        "protocol": harmless(choice("standard", "long", renamed={"authors": "long"})),
-        "liberoplus_task_string": harmless(choice("stripped", "verbatim")),
+        # defined with the envs they configure (nowwam.envs.protocol, nowwam.envs.liberoplus)
+        "protocol": harmless(choice(*EVAL_PROTOCOLS, renamed=RENAMED_PROTOCOLS)),
+        "liberoplus_task_string": harmless(choice(*TASK_STRINGS)),
         "chunk_execute": harmless(integer(lo=1)),
     },
     ExperimentConfig: {

@@ -105,7 +105,7 @@ def test_option_sets_are_read_from_the_modules_that_interpret_them():
     assert _options("model.flow_loss_weighting") == FLOW_LOSS_WEIGHTINGS
     assert _options("loss.visual_target") == get_args(VisualTarget)
     assert _options("loss.sigma_sampling") == get_args(SigmaSampling)
-    # eval's sets live above training (which may not import eval or envs): the copies must agree
+    # defined with the envs they configure; the harness and the config read the same tables
     assert _options("eval.protocol") == tuple(EVAL_PROTOCOLS) == STEP_LIMIT_NAMES
     assert _options("eval.liberoplus_task_string") == TASK_STRINGS
     assert all(p["max_steps"] in STEP_LIMIT_NAMES for p in EVAL_PROTOCOLS.values())
