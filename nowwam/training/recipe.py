@@ -63,7 +63,7 @@ RECIPE: tuple[RecipeRow, ...] = (
               "sqrt(orig/new) of the input dim (sqrt 3; 1.5 for 9216->4096; 1.309 for 12288->7168); fused single "
               "linear1 resized over the whole dim; encoder and whole head (adaLN too) seeded uniform "
               "(training/initialization.py)", "tests/modules/test_expert_init_authors.py"),
-    RecipeRow("2 expert", "Action-expert width", "model.expert_width", 1024, "Z-Image flavour: 1280"),
+    RecipeRow("2 expert", "Action-expert width", "model.expert_width", 1024, "Z-Image flavour: 1280 (expert_style=zimage)"),
     RecipeRow("2 expert", "Backbone double blocks kept", "model.keep_double", 5, "klein-4B has 5"),
     RecipeRow("2 expert", "Backbone single blocks kept", "model.keep_single", 10, "klein-4B has 20"),
     RecipeRow("3 positions & prompt", "RoPE slots (FLUX.2)", "model.rope_slots", "edit_reference",
@@ -122,7 +122,9 @@ ROBOCASA_RECIPE: tuple[RecipeRow, ...] = (
 #: issue 25's items: (item, the authors' value and its source, ours, the test that checks it)
 ISSUE_ITEMS: tuple[tuple[str, str, str, str], ...] = (
     ("25.1 LIBERO-Plus rollout", "stored init states for layout tasks; reset() then set_init_state(base state) "
-     "for robot-init tasks (their eval/libero.py)", "open on this branch (another helper's item)", "-"),
+     "for robot-init tasks (their eval/libero.py)",
+     "the same under `--protocol long` (rollout `authors`); `perturbed_robot` (ours) keeps the perturbed joints; "
+     "records say which ran, tables count skipped tasks and stand-ins", "tests/envs/test_liberoplus_rollout.py"),
     ("25.2 expert init", "training/prepare.py resize_tensor + sqrt(orig/new) of the last dim; "
      "training/initialization.py seeded uniform encoder and head",
      "the same rule, tensor for tensor (`model.expert_init=backbone`)", "tests/modules/test_expert_init_authors.py"),
@@ -130,9 +132,13 @@ ISSUE_ITEMS: tuple[tuple[str, str, str, str], ...] = (
      "one clamp at the end", "the same (`AugmentAndEncode`, `augmented_frame_pixels`)",
      "tests/data/test_augment_at_224.py"),
     ("25.4 precision", "bf16 VAE / Qwen / MoT, fp32 residual and softmax at inference",
-     "open on this branch (another helper's item)", "-"),
+     "`data.encoder_dtype=bf16` in the authors' presets (fp32 default); `NowWAMActor(precision=...)`: fp32, bf16, "
+     "bf16_fp32_residual; Qwen's dtype always explicit",
+     "tests/modules/test_policy_precision.py, tests/policy_folder/test_encoder_spec_options.py, "
+     "tests/modules/encoders/test_text_dtype.py"),
     ("25.5 tutorial LIBERO evaluation", "render 256, downsample to 224; their rollout protocol on the command line",
-     "open on this branch (another helper's item)", "-"),
+     "the tutorial renders at 256 for a 224-px policy; `python -m nowwam.eval --protocol long`",
+     "tests/eval/test_tutorial_eval_render_size.py, tests/eval/test_cli_selection.py"),
     ("25.6 RoboCasa preset", "bell over the shifted sigma; z-score clipped to [-5, 5]; augment_image; padded steps "
      "zeroed in the first 6 dims", "bell, clipped z-score, augmentation and padded-step zeroing as theirs (table above)",
      "tests/modules/test_flow_loss_weighting.py, tests/training/test_robocasa_preset.py, "
@@ -140,15 +146,20 @@ ISSUE_ITEMS: tuple[tuple[str, str, str, str], ...] = (
     ("25.7 importer", "model.pth {mot, proprio_encoder}, dataset_stats.json, config.json (their nowwam/policy.py)",
      "`python -m nowwam.policy_folder.import_authors SRC DST --transformer-config ...` writes a policy folder",
      "tests/policy_folder/test_import_authors.py"),
-    ("25.8 reset renders", "-", "open on this branch (another helper's item)", "-"),
-    ("25.9 Z-Image flavour", "their Z-Image inference code", "open on this branch (another helper's item)", "-"),
+    ("25.8 reset renders", "-", "a reset renders what the policy reads: 2 renders for two cameras (12 before)",
+     "tests/eval/test_render_on_read.py"),
+    ("25.9 Z-Image flavour", "their Z-Image inference code: image at raw_cap_len + 1, actions at "
+     "axes_lens[0] - 16 - 1 + k, Z-Image blocks in the expert, refiner unmasked; no Z-Image backbone init",
+     "`model.expert_style=zimage`, `model.rope_slots=table_end` in `libero_zimage_authors`; chat template with "
+     "enable_thinking=True (diffusers' ZImagePipeline)", "tests/modules/test_action_expert_zimage.py"),
 )
 
 #: free-text notes rendered under the table
 NOTES: tuple[str, ...] = (
-    "- **Z-Image flavour.** The paper documents only the Z-Image expert's width (1280, 30 x 128 heads): "
-    "`--preset libero_zimage_authors` uses the generic expert at that width. The mirrored style, its backbone "
-    "initialisation and the authors' RoPE slots are FLUX.2-only (a Z-Image backbone with them is refused).",
+    "- **Z-Image flavour.** `--preset libero_zimage_authors` follows the authors' public Z-Image inference code: "
+    "`model.expert_style=zimage` (Z-Image blocks at width 1280, 30 x 128 heads) and `model.rope_slots=table_end` "
+    "(image at raw_cap_len + 1, actions at axes_lens[0] - 16 - 1 + k, context refiner unmasked). Their public code "
+    "has no Z-Image backbone initialisation, so that expert starts random.",
     "- **Augmentation primitives.** Plain torch (`nowwam/data/augment_ops.py`), not `torchvision.transforms.v2`: "
     "`pip install torch==2.13.0 torchvision==0.28.0` resolves the CPU torch beside a CUDA-linked torchvision "
     "whose `import` fails (`operator torchvision::nms does not exist`); v2's ColorJitter also draws one order and "
