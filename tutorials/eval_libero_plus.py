@@ -59,9 +59,9 @@ def main() -> int:
                    type=lambda v: renamed_value(v, RENAMED_PROTOCOLS, "--protocol"),
                    help="evaluation protocol (default: the run's eval.protocol)")
     p.add_argument("--rollout", choices=sorted(ROLLOUTS), default=None,
-                   help="how an episode starts: 'authors' (the stored init state rewrites every joint, as the "
-                        "authors' rollout) or 'perturbed_robot' (robot-init tasks keep their perturbed pose); "
-                        "default: the protocol's (long -> authors, standard -> perturbed_robot)")
+                   help="how an episode starts: 'stored_state' (the stored init state rewrites every joint, as in "
+                        "the authors' rollout) or 'perturbed_robot' (robot-init tasks keep their perturbed pose); "
+                        "default: the protocol's (long -> stored_state, standard -> perturbed_robot)")
     p.add_argument("--max-steps", type=parse_max_steps, default=None,
                    help="override the protocol's step limit: 'standard', 'long' or an int")
     p.add_argument("--task-string", choices=TASK_STRINGS, default=None,

@@ -89,11 +89,11 @@ def rollout_note(records: Iterable[dict[str, Any]]) -> str | None:
     the field and counts as ``"unrecorded"``.
 
     Examples:
-        >>> rollout_note([{"benchmark": "liberoplus", "liberoplus_rollout": "authors"}]) is None
+        >>> rollout_note([{"benchmark": "liberoplus", "liberoplus_rollout": "stored_state"}]) is None
         True
-        >>> rollout_note([{"benchmark": "liberoplus", "liberoplus_rollout": "authors"},
+        >>> rollout_note([{"benchmark": "liberoplus", "liberoplus_rollout": "stored_state"},
         ...               {"benchmark": "liberoplus", "liberoplus_rollout": "perturbed_robot"}])[:60]
-        'NOTE: this run MIXES LIBERO-Plus rollouts (authors 1, pertur'
+        'NOTE: this run MIXES LIBERO-Plus rollouts (perturbed_robot 1'
     """
     runs = Counter(str(r.get("liberoplus_rollout") or "unrecorded") for r in records
                    if r.get("benchmark") == "liberoplus" and not r.get("skipped"))

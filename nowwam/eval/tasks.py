@@ -33,7 +33,7 @@ LIBERO_INIT_STATES = 50
 #: How a LIBERO-Plus episode starts under each ``eval.protocol`` (:data:`nowwam.envs.liberoplus.ROLLOUTS`):
 #: the long protocol is the authors' rollout (a robot-init task's stored base state undoes its perturbed
 #: robot pose); the standard one keeps the perturbed pose, which is what the Robot category is meant to test.
-LIBEROPLUS_ROLLOUT_OF_PROTOCOL = {"long": "authors", "standard": "perturbed_robot"}
+LIBEROPLUS_ROLLOUT_OF_PROTOCOL = {"long": "stored_state", "standard": "perturbed_robot"}
 
 
 def liberoplus_rollout(protocol: str) -> str:
@@ -41,7 +41,7 @@ def liberoplus_rollout(protocol: str) -> str:
 
     Examples:
         >>> liberoplus_rollout("long"), liberoplus_rollout("standard")
-        ('authors', 'perturbed_robot')
+        ('stored_state', 'perturbed_robot')
     """
     from nowwam.envs.protocol import RENAMED_PROTOCOLS
     from nowwam.renamed import renamed_value

@@ -123,7 +123,7 @@ ROBOCASA_RECIPE: tuple[RecipeRow, ...] = (
 ISSUE_ITEMS: tuple[tuple[str, str, str, str], ...] = (
     ("25.1 LIBERO-Plus rollout", "stored init states for layout tasks; reset() then set_init_state(base state) "
      "for robot-init tasks (their eval/libero.py)",
-     "the same under `--protocol long` (rollout `authors`); `perturbed_robot` (ours) keeps the perturbed joints; "
+     "the same under `--protocol long` (rollout `stored_state`); `perturbed_robot` (ours) keeps the perturbed joints; "
      "records say which ran, tables count skipped tasks and stand-ins", "tests/envs/test_liberoplus_rollout.py"),
     ("25.2 expert init", "training/prepare.py resize_tensor + sqrt(orig/new) of the last dim; "
      "training/initialization.py seeded uniform encoder and head",

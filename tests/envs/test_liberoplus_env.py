@@ -25,7 +25,7 @@ def _first(category, suite="libero_spatial", **params):
     raise LookupError(category)
 
 
-@pytest.mark.parametrize("rollout", ["authors", "perturbed_robot"])
+@pytest.mark.parametrize("rollout", ["stored_state", "perturbed_robot"])
 def test_robot_init_task_start_follows_the_rollout(rollout):
     task = _first("robot")
     env = make_liberoplus_env(task.suite, task, rollout=rollout, **SMALL)

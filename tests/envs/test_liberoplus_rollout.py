@@ -39,4 +39,4 @@ def test_other_categories_use_the_base_task_states():
 
 
 def test_rollout_names():
-    assert set(ROLLOUTS) == {"authors", "perturbed_robot"}
+    assert set(ROLLOUTS) == {"stored_state", "perturbed_robot"}

@@ -19,11 +19,11 @@ def _skip(name, category, files):
 
 
 def test_skipped_tasks_are_counted_apart_and_named(tmp_path):
-    records = [_rec("camera", liberoplus_rollout="authors"),
+    records = [_rec("camera", liberoplus_rollout="stored_state"),
                _skip("a_light_1", "light", ["scenes/lights/a_light_sync_modified_1.xml"]),
                _skip("a_light_2", "light", ["scenes/lights/a_light_sync_modified_2.xml"]),
                _skip("a_table_3", "background", ["textures/Wood_3.png"]),
-               _rec("background", liberoplus_rollout="authors")]
+               _rec("background", liberoplus_rollout="stored_state")]
     table = success_table(records)
     assert table["All"]["Light"] == {"n": 0, "success": 0, "errors": 0, "skipped": 2, "sr": None}
     assert table["All"]["Bkg."]["skipped"] == 1 and table["All"]["Bkg."]["sr"] == 100.0
@@ -43,11 +43,11 @@ def test_skipped_tasks_are_counted_apart_and_named(tmp_path):
 
 
 def test_a_run_that_mixes_rollouts_is_marked(tmp_path):
-    same = [_rec("robot", liberoplus_rollout="authors"), _rec("camera", liberoplus_rollout="authors")]
+    same = [_rec("robot", liberoplus_rollout="stored_state"), _rec("camera", liberoplus_rollout="stored_state")]
     assert rollout_note(same) is None and result_notes(same) == []
     mixed = same + [_rec("robot", False, liberoplus_rollout="perturbed_robot")]
     note = rollout_note(mixed)
-    assert "MIXES" in note and "authors 2" in note and "perturbed_robot 1" in note
+    assert "MIXES" in note and "stored_state 2" in note and "perturbed_robot 1" in note
     assert "unrecorded 1" in rollout_note(same + [_rec("layout")])  # an old record without the field
     paths = save_table(mixed, tmp_path)
     assert paths["txt"].read_text().startswith("NOTE: this run MIXES LIBERO-Plus rollouts")

@@ -23,7 +23,7 @@ Pitfalls handled here (each has a test):
   initstate 0"): :func:`task_instruction` returns the clean base instruction.
 * Robot-init tasks load a robot class whose ``init_qpos`` is perturbed, but the
   base task's stored init state then overwrites all joints. The authors'
-  rollout does exactly that (``rollout="authors"``: the robot starts from the
+  rollout does exactly that (``rollout="stored_state"``: the robot starts from the
   base pose); ``rollout="perturbed_robot"`` re-applies the perturbed joints
   after the init state (:class:`KeepRobotInitQpos`). See :data:`ROLLOUTS`.
 * Layout tasks move or add objects: each has its own stored init state

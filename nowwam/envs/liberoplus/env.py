@@ -23,7 +23,7 @@ __all__ = ["ROLLOUTS", "KeepRobotInitQpos", "load_init_states", "make_liberoplus
 ROLLOUTS = {
     # the authors' eval/libero.py: reset(), then set_init_state(stored state), which rewrites every
     # qpos, the robot's included: a robot-init task then starts from the base task's robot pose
-    "authors": "reset, then the stored init state rewrites every joint (robot-init perturbation undone)",
+    "stored_state": "reset, then the stored init state rewrites every joint (robot-init perturbation undone)",
     # ours: the same, then the robot class's perturbed init_qpos put back (what the category is meant to test)
     "perturbed_robot": "reset, the stored init state, then the robot-init task's perturbed init_qpos re-applied",
 }
@@ -128,7 +128,7 @@ def make_liberoplus_env(
     env_kwargs: dict | None = None,
     device=None,
     task_string: str = "stripped",
-    rollout: str = "authors",
+    rollout: str = "stored_state",
     stand_in_assets: bool = False,
     stand_in_cache: str | os.PathLike | None = None,
 ):
@@ -145,7 +145,7 @@ def make_liberoplus_env(
         task_string: ``"stripped"`` (:func:`task_instruction`, file-name suffix
             removed) or ``"verbatim"`` (:func:`verbatim_instruction`, as the
             authors passed it).
-        rollout: how an episode starts, one of :data:`ROLLOUTS`: ``"authors"``
+        rollout: how an episode starts, one of :data:`ROLLOUTS`: ``"stored_state"``
             (the stored init state rewrites every joint, so robot-init tasks
             start from the base robot pose, as in the authors' rollout) or
             ``"perturbed_robot"`` (robot-init tasks keep their perturbed pose).
