@@ -61,6 +61,7 @@ from nowwam.data import (
 )
 from nowwam.data.normalize import NORMALIZER_RULES, NORMALIZER_STATISTIC
 from nowwam.data.cache import GatherFromTable, frame_pixels
+from nowwam.data.frame_size import stored_frame_size
 from nowwam.folder_lock import exclusive
 from nowwam.keys import (
     ACTION_CHUNK_KEY,
@@ -253,8 +254,10 @@ def main() -> None:
         from nowwam.demos.generate import demo_init_states
 
         args.train_init_states = demo_init_states(folder)  # recorded in the run and checked by the evaluation
-    ds = load_datasets(sources, frames_root / conversion_name(sources), key_map=args.features, gripper=gripper,
-                       chunk_size=cfg.model.chunk_size)
+    # frames stored at the size they train at (resized as the env resizes); augmented recipes keep the 256 -> 224 margin
+    stored = stored_frame_size(cfg.data.image_size, cfg.data.augment)
+    ds = load_datasets(sources, frames_root / f"{conversion_name(sources)}_{stored}px", key_map=args.features,
+                       gripper=gripper, chunk_size=cfg.model.chunk_size, image_size=stored)
     print(f"[data] {len(ds)} frames from {len(sources)} dataset(s), {len(ds.tasks)} task(s): {ds.tasks}; "
           f"gripper {(ds.info.get('gripper') or {}).get('convention')}")
 

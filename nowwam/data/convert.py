@@ -9,6 +9,10 @@ fingerprint, task table, episode list, and a generator of episode arrays);
 * every frame records its ``"source"`` (the plan's position) and its
   ``"source_episode"`` (the episode's own index in that source);
 * the statistics (min / max / mean / std) are over the union;
+* camera frames are resized to ``image_size`` while converting (as the
+  evaluation environments resize, see :mod:`nowwam.data.frame_size`); the
+  stored size is recorded in ``info["frame_size"]`` and a conversion at
+  another size is refused by name;
 * the gripper convention of each source is declared or inferred
   (:mod:`nowwam.data.gripper`) and recorded in ``info["gripper"]``; sources
   declared in another convention than the first are mapped to it while
@@ -28,10 +32,16 @@ from typing import Any
 import torch
 
 from nowwam.folder_lock import exclusive
-from nowwam.data.dataset import SOURCE_KEY, FrameDataset
+from nowwam.data.dataset import _META_NAME, SOURCE_KEY, DatasetMismatchError, FrameDataset
 from nowwam.data.fingerprint import files_fingerprint
+from nowwam.data.frame_size import frame_size_pair, is_camera_frames, resize_frames
 from nowwam.data.frame_writer import build_frame_dataset, remove_conversion
-from nowwam.data.gripper import check_gripper_convention, convert_gripper, infer_gripper_convention
+from nowwam.data.gripper import (
+    NoGripperConventionError,
+    check_gripper_convention,
+    convert_gripper,
+    infer_gripper_convention,
+)
 from nowwam.keys import ACTION_KEY
 
 __all__ = ["SourcePlan", "convert_sources", "GRIPPER_AUTO", "GRIPPER_NONE"]
@@ -100,6 +110,7 @@ def convert_sources(
     gripper_index: int = -1,
     overwrite: bool = False,
     progress: bool = True,
+    image_size: int | Sequence[int] | None = None,
 ) -> FrameDataset:
     """Convert ``plans`` into one memory-mapped dataset at ``out_dir`` (once).
 
@@ -119,6 +130,12 @@ def convert_sources(
             (before ``pad_action_dim``).
         overwrite: replace a conversion of other sources / options.
         progress: tqdm bar.
+        image_size: store every camera frame (``uint8 [T, 3, H, W]``) at this
+            side or ``(H, W)``, resized as the evaluation environments resize
+            (:func:`~nowwam.data.frame_size.resize_frames`); ``None`` keeps the
+            source's size. Recorded in ``info["frame_size"]``; an ``out_dir``
+            holding frames at another size raises
+            :class:`~nowwam.data.DatasetMismatchError` naming both sizes.
 
     Returns:
         the dataset; ``ds.sources`` describes each source (kind, path, gripper
@@ -132,7 +149,10 @@ def convert_sources(
     target = declared[0] if declared and len(declared) == len(grippers) else None
     # only a mapping changes the stored frames: declaring a source's own convention does not re-convert it
     mapped_to = target if target is not None and any(g != target for g in grippers) else None
+    size = frame_size_pair(image_size)
     options = {"chunk_size": chunk_size, "pad": pad, "pad_action_dim": pad_action_dim, "format": 2}
+    if size is not None:  # only when asked, so conversions at the source size keep their fingerprints
+        options["image_size"] = list(size)
     if mapped_to is not None:
         options.update(gripper_index=gripper_index, gripper_mapped_to=mapped_to)
     if len(plans) == 1:
@@ -144,6 +164,7 @@ def convert_sources(
             h.update(p.fingerprint().encode())
         fingerprint = h.hexdigest()[:20]
     if not overwrite:
+        _check_stored_size(out_dir, size)
         # A finished conversion is read without the lock, so one on read-only storage (or another
         # user's) is reusable; only converting (or recording the gripper) takes the lock, and looks again.
         ds = FrameDataset.check_existing(out_dir, fingerprint)
@@ -157,7 +178,7 @@ def convert_sources(
         ds = FrameDataset.check_existing(out_dir, fingerprint)
         if ds is None:
             ds = _build(plans, out_dir, fingerprint, grippers, target, chunk_size=chunk_size, pad=pad,
-                        pad_action_dim=pad_action_dim, gripper_index=gripper_index, progress=progress)
+                        pad_action_dim=pad_action_dim, gripper_index=gripper_index, progress=progress, size=size)
             log.info("converted %s into %s (%d episodes, %d frames)", ", ".join(p.path for p in plans), out_dir,
                      len(ds.episodes), len(ds))
         else:
@@ -167,7 +188,26 @@ def convert_sources(
     return ds
 
 
-def _build(plans, out_dir, fingerprint, grippers, target, *, chunk_size, pad, pad_action_dim, gripper_index, progress):
+def _check_stored_size(out_dir, size: tuple[int, int] | None) -> None:
+    """Refuse, by name, an ``out_dir`` whose frames are stored at another size than ``size``."""
+    meta_path = Path(out_dir) / _META_NAME
+    if not meta_path.is_file():
+        return
+    try:
+        stored = json.loads(meta_path.read_text()).get("info", {}).get("frame_size")
+    except (json.JSONDecodeError, AttributeError):
+        return  # a corrupted sidecar is reported by FrameDataset itself
+    stored = tuple(stored) if stored is not None else None
+    if stored != size:
+        def _say(s):
+            return "the source size" if s is None else f"{s[0]}x{s[1]}"
+        raise DatasetMismatchError(
+            f"{out_dir} holds frames stored at {_say(stored)}, but this run asks for {_say(size)} (image_size): "
+            "pass overwrite=True to re-convert at the new size, or choose another out_dir (e.g. one per size).")
+
+
+def _build(plans, out_dir, fingerprint, grippers, target, *, chunk_size, pad, pad_action_dim, gripper_index, progress,
+           size=None):
     tasks: list[str] = []
     for p in plans:
         for t in p.tasks:
@@ -188,6 +228,8 @@ def _build(plans, out_dir, fingerprint, grippers, target, *, chunk_size, pad, pa
                     action = arrays[ACTION_KEY].float().clone()
                     action[:, gripper_index] = convert_gripper(action[:, gripper_index], grippers[s], target)
                     arrays[ACTION_KEY] = action
+                if size is not None:
+                    arrays = {k: resize_frames(v, size) if is_camera_frames(v) else v for k, v in arrays.items()}
                 yield arrays, remap[int(task)], {"name": where, "source": s, "source_episode": source_episode}
 
     source = plans[0].path if len(plans) == 1 else f"{len(plans)} sources"
@@ -195,6 +237,7 @@ def _build(plans, out_dir, fingerprint, grippers, target, *, chunk_size, pad, pa
     fps = {p.info.get("fps") for p in plans if p.info.get("fps") is not None}
     if len(fps) == 1:
         info["fps"] = fps.pop()
+    info["frame_size"] = list(size) if size is not None else None
     return build_frame_dataset(
         _episodes(), total_frames=total, out_dir=out_dir, tasks=tasks, fingerprint=fingerprint, info=info,
         chunk_size=chunk_size, pad=pad, pad_action_dim=pad_action_dim, progress=progress,
@@ -231,6 +274,14 @@ def _gripper_record(ds: FrameDataset, plans, grippers, target, gripper_index: in
         stored = target if target is not None else declared  # what the converted frames hold
         try:
             inferred = infer_gripper_convention(float(v.min()), float(v.max()), where=f"{plan.path} (action dim {index})")
+        except NoGripperConventionError as err:
+            if declared != GRIPPER_AUTO:
+                raise
+            # not a LIBERO gripper (an SO-101 set stores degrees): train on it as is, and say so; a LIBERO
+            # evaluation refuses a policy without a convention
+            log.warning("%s; recording no gripper convention (gripper='auto').", str(err).split("; check")[0])
+            per_source.append(GRIPPER_NONE)
+            continue
         except ValueError as err:
             if declared != GRIPPER_AUTO and "reads the same" in str(err):
                 per_source.append(declared)  # declared, and the values do not contradict it

@@ -34,6 +34,7 @@ __all__ = [
     "gripper_to_env",
     "infer_gripper_convention",
     "check_gripper_convention",
+    "NoGripperConventionError",
     "with_gripper_convention",
 ]
 
@@ -44,6 +45,14 @@ GRIPPER_CONVENTIONS: dict[str, str] = {
 }
 
 _TOL = 1e-3
+
+
+class NoGripperConventionError(ValueError):
+    """The stored gripper values fit neither convention (e.g. an SO-101 set storing the gripper in degrees).
+
+    With ``gripper="auto"`` the conversion records *no convention* (and warns)
+    instead of failing; a LIBERO evaluation then refuses the policy by name.
+    """
 
 
 def check_gripper_convention(convention: str) -> str:
@@ -70,10 +79,14 @@ def infer_gripper_convention(low: float, high: float, where: str = "dataset") ->
     Examples:
         >>> infer_gripper_convention(-1.0, 1.0), infer_gripper_convention(0.0, 1.0)
         ('pm1', 'unit')
+        >>> infer_gripper_convention(0.16, 39.6)  # an SO-101 gripper in degrees  # doctest: +ELLIPSIS
+        Traceback (most recent call last):
+        ...
+        nowwam.data.gripper.NoGripperConventionError: dataset: gripper action values span [0.16, 39.6], outside [-1, 1]...
     """
     low, high = float(low), float(high)
     if low < -1 - _TOL or high > 1 + _TOL:
-        raise ValueError(f"{where}: gripper action values span [{low:g}, {high:g}], outside [-1, 1]: neither the 'pm1' "
+        raise NoGripperConventionError(f"{where}: gripper action values span [{low:g}, {high:g}], outside [-1, 1]: neither the 'pm1' "
                          "nor the 'unit' convention; check the action's gripper dim (gripper_index) or the key map, or pass "
                          "gripper='none' (--gripper none) for actions without a LIBERO gripper.")
     if low < -_TOL:

@@ -16,7 +16,10 @@ keys in dotted form (see :func:`parse_key_map`).
 """
 from __future__ import annotations
 
+import json
+import os
 from collections.abc import Mapping
+from pathlib import Path
 
 from tensordict.utils import NestedKey
 
@@ -28,6 +31,8 @@ __all__ = [
     "LIBERO_HDF5_LAYOUT",
     "LAYOUTS",
     "get_layout",
+    "guess_layout",
+    "layout_for_features",
     "parse_key_map",
 ]
 
@@ -118,3 +123,53 @@ def parse_key_map(text: str | Mapping[str, NestedKey]) -> dict[str, NestedKey]:
     if not out:
         raise ValueError(f"empty feature map {text!r}.")
     return out
+
+
+def layout_for_features(features, where: str = "dataset") -> dict[str, NestedKey]:
+    """The named layout a LeRobot dataset with these feature names has (physical-intelligence first).
+
+    A dataset in LeRobot's own naming (``action``, ``observation.state``,
+    ``observation.images.image`` / ``wrist_image``) that lacks one of those
+    gets the ``"lerobot"`` layout restricted to the features it has, provided
+    it has ``action`` and every camera it holds is one the layout names (a
+    camera is never dropped silently); anything else is refused, naming the
+    features and how to map them.
+
+    Examples:
+        >>> sorted(layout_for_features(["observation.images.image", "observation.state", "action", "timestamp"]))
+        ['action', 'observation.images.image', 'observation.state']
+        >>> layout_for_features(["image", "wrist_image", "state", "actions"])["actions"]
+        'action'
+    """
+    features = set(features)
+    for name in ("physical-intelligence", "lerobot"):
+        if set(LAYOUTS[name]) <= features:
+            return get_layout(name)
+    partial = {f: k for f, k in LEROBOT_LAYOUT.items() if f in features}
+    cameras = {f for f in features if f.startswith("observation.images.")}
+    if "action" in partial and len(partial) > 1 and cameras <= set(partial):
+        return partial
+    raise ValueError(
+        f"dataset {where}: its features {sorted(features)} match no named layout "
+        f"({', '.join(f'{n}: {sorted(LAYOUTS[n])}' for n in ('physical-intelligence', 'lerobot'))}); pass a feature map, "
+        "e.g. --features 'observation.images.top=observation.image,observation.state=observation.state,action=action'."
+    )
+
+
+def guess_layout(root: str | os.PathLike) -> dict[str, NestedKey]:
+    """:func:`layout_for_features` of the features a LeRobot dataset's ``meta/info.json`` lists.
+
+    Examples:
+        >>> import tempfile, pathlib, json
+        >>> d = pathlib.Path(tempfile.mkdtemp()); (d / "meta").mkdir()
+        >>> _ = (d / "meta" / "info.json").write_text(json.dumps({"features": {
+        ...     "observation.images.image": {}, "observation.state": {}, "action": {}}}))
+        >>> sorted(guess_layout(d))
+        ['action', 'observation.images.image', 'observation.state']
+    """
+    path = Path(root) / "meta" / "info.json"
+    try:
+        features = set(json.loads(path.read_text()).get("features", {}))
+    except (OSError, json.JSONDecodeError, AttributeError) as err:
+        raise ValueError(f"cannot read the features of {path}: {err}") from err
+    return layout_for_features(features, str(root))

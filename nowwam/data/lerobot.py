@@ -34,7 +34,7 @@ from tensordict.utils import NestedKey
 
 from nowwam.data.convert import SourcePlan, convert_sources
 from nowwam.data.dataset import FrameDataset, key_to_str
-from nowwam.data.layouts import PHYSICAL_INTELLIGENCE_LAYOUT
+from nowwam.data.layouts import PHYSICAL_INTELLIGENCE_LAYOUT, layout_for_features, parse_key_map
 from nowwam.data.lerobot_meta import EpisodeRef, LeRobotFormatError, LeRobotMeta, _pq
 from nowwam.data.lerobot_writer import LeRobotWriter
 from nowwam.data.video import decode_video_at
@@ -294,7 +294,7 @@ def load_lerobot(
     root: str | os.PathLike,
     out_dir: str | os.PathLike,
     *,
-    key_map: Mapping[str, NestedKey] = LIBERO_LEROBOT_KEY_MAP,
+    key_map: Mapping[str, NestedKey] | str | None = None,
     episodes: Sequence[int] | None = None,
     chunk_size: int | None = 16,
     pad: str = "repeat",
@@ -302,6 +302,7 @@ def load_lerobot(
     gripper: str | None = None,
     overwrite: bool = False,
     progress: bool = True,
+    image_size: int | Sequence[int] | None = None,
 ) -> FrameDataset:
     """Convert a local LeRobot v2.x or v3.0 dataset into a memory-mapped :class:`FrameDataset`.
 
@@ -314,8 +315,13 @@ def load_lerobot(
         root: the LeRobot dataset folder (absolute or relative).
         out_dir: where the converted frames go.
         key_map: LeRobot feature name -> nowwam key (only mapped features are
-            read); must map something to ``"action"``. See
-            :mod:`nowwam.data.layouts` for the common layouts.
+            read; must map something to ``"action"``), or a layout name. See
+            :mod:`nowwam.data.layouts` for the common layouts. Default: the
+            layout ``meta/info.json``'s feature names match
+            (:func:`~nowwam.data.layouts.guess_layout`, as
+            :func:`~nowwam.data.load_datasets` guesses): LeRobot's own names
+            (``observation.images.*``, ``observation.state``, ``action``) or
+            the physical-intelligence ones.
         episodes: subset of ``episode_index`` values (default: all); each
             episode keeps its index as ``"source_episode"``.
         chunk_size / pad / pad_action_dim: see
@@ -325,6 +331,9 @@ def load_lerobot(
         overwrite: replace a conversion of another source / other options
             (only the conversion in ``out_dir`` is deleted).
         progress: show a tqdm bar.
+        image_size: store the camera frames at this side or ``(H, W)``,
+            resized as evaluation resizes (see
+            :mod:`nowwam.data.frame_size`); ``None``: the source's size.
 
     Examples:
         >>> import tempfile, torch
@@ -338,6 +347,8 @@ def load_lerobot(
         >>> ds.data["observation", "image"].shape, ds.tasks
         (torch.Size([3, 3, 8, 8]), ['pick'])
     """
+    # a broken meta/ is reported by LeRobotMeta (LeRobotFormatError) before any guess
+    key_map = parse_key_map(key_map) if key_map is not None else layout_for_features(LeRobotMeta(root).features, str(root))
     plan = lerobot_plan(root, key_map=key_map, episodes=episodes, gripper=gripper)
     return convert_sources([plan], out_dir, chunk_size=chunk_size, pad=pad, pad_action_dim=pad_action_dim,
-                           overwrite=overwrite, progress=progress)
+                           overwrite=overwrite, progress=progress, image_size=image_size)

@@ -273,6 +273,7 @@ def load_libero_hdf5(
     gripper: str | None = None,
     overwrite: bool = False,
     progress: bool = True,
+    image_size: int | Sequence[int] | None = None,
 ) -> FrameDataset:
     """Convert raw LIBERO HDF5 demo files into a memory-mapped :class:`FrameDataset`.
 
@@ -289,6 +290,9 @@ def load_libero_hdf5(
         overwrite: replace a conversion of another source / other options
             (only the conversion in ``out_dir`` is deleted).
         progress: show a tqdm bar.
+        image_size: store the camera frames at this side or ``(H, W)``,
+            resized as evaluation resizes (see
+            :mod:`nowwam.data.frame_size`); ``None``: the source's size.
 
     Examples:
         >>> import h5py, json, tempfile, numpy as np, os
@@ -304,4 +308,4 @@ def load_libero_hdf5(
     """
     plan = libero_hdf5_plan(files, key_map=key_map, rotate_180=rotate_180, max_demos_per_file=max_demos_per_file, gripper=gripper)
     return convert_sources([plan], out_dir, chunk_size=chunk_size, pad=pad, pad_action_dim=pad_action_dim,
-                           overwrite=overwrite, progress=progress)
+                           overwrite=overwrite, progress=progress, image_size=image_size)

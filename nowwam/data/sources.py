@@ -22,7 +22,7 @@ from tensordict.utils import NestedKey
 
 from nowwam.data.convert import GRIPPER_AUTO, SourcePlan, convert_sources
 from nowwam.data.dataset import FrameDataset
-from nowwam.data.layouts import LAYOUTS, LIBERO_HDF5_LAYOUT, get_layout, parse_key_map
+from nowwam.data.layouts import LIBERO_HDF5_LAYOUT, guess_layout, parse_key_map
 from nowwam.data.lerobot import lerobot_plan
 from nowwam.data.libero_hdf5 import libero_hdf5_plan
 
@@ -83,23 +83,6 @@ def source_kind(path: str | os.PathLike) -> str:
             return "libero_hdf5"
         raise ValueError(f"dataset {p}: a file that is not .hdf5; pass a LeRobot dataset folder or HDF5 demo files.")
     raise FileNotFoundError(f"dataset {p} not found.")
-
-
-def guess_layout(root: str | os.PathLike) -> dict[str, NestedKey]:
-    """The named layout whose features a LeRobot dataset has (physical-intelligence first)."""
-    path = Path(root) / "meta" / "info.json"
-    try:
-        features = set(json.loads(path.read_text()).get("features", {}))
-    except (OSError, json.JSONDecodeError) as err:
-        raise ValueError(f"cannot read the features of {path}: {err}") from err
-    for name in ("physical-intelligence", "lerobot"):
-        if set(LAYOUTS[name]) <= features:
-            return get_layout(name)
-    raise ValueError(
-        f"dataset {root}: its features {sorted(features)} match no named layout "
-        f"({', '.join(f'{n}: {sorted(LAYOUTS[n])}' for n in ('physical-intelligence', 'lerobot'))}); pass a feature map, "
-        "e.g. --features 'observation.images.top=observation.image,observation.state=observation.state,action=action'."
-    )
 
 
 def resolve_sources(
@@ -175,6 +158,7 @@ def load_datasets(
     pad_action_dim: int | None = None,
     overwrite: bool = False,
     progress: bool = True,
+    image_size: int | Sequence[int] | None = None,
 ) -> FrameDataset:
     """Convert several LeRobot / HDF5 sources into one memory-mapped :class:`~nowwam.data.FrameDataset`.
 
@@ -188,6 +172,9 @@ def load_datasets(
             :func:`~nowwam.data.frame_writer.build_frame_dataset`.
         overwrite: replace a conversion of other sources / options.
         progress: tqdm bar.
+        image_size: store the camera frames at this side or ``(H, W)``,
+            resized as evaluation resizes (see
+            :mod:`nowwam.data.frame_size`); ``None``: the source's size.
 
     Returns:
         the dataset: frames of all sources (``"source"`` says which),
@@ -212,4 +199,4 @@ def load_datasets(
     """
     plans = resolve_sources(sources, key_map=key_map, gripper=gripper, rotate_180=rotate_180)
     return convert_sources(plans, out_dir, chunk_size=chunk_size, pad=pad, pad_action_dim=pad_action_dim,
-                           gripper_index=gripper_index, overwrite=overwrite, progress=progress)
+                           gripper_index=gripper_index, overwrite=overwrite, progress=progress, image_size=image_size)
