@@ -53,6 +53,28 @@ __all__ = ["EpisodeRunner", "WorkerStartupError", "chunked", "evaluate", "video_
 log = logging.getLogger(__name__)
 
 
+#: benchmarks whose simulator takes the LIBERO gripper command (exactly -1 open / +1 close)
+_LIBERO_GRIPPER_BENCHMARKS = ("libero", "liberoplus")
+
+
+def _check_gripper_convention(policy: Any, tasks: Sequence[EvalTask]) -> None:
+    """Refuse a policy folder's policy that records no gripper convention on a LIBERO benchmark.
+
+    A policy trained on data whose gripper fits neither convention (``gripper="auto"`` on, e.g., an
+    SO-101 set in degrees) would send unmapped values to the simulator's gripper. Policies that do not
+    come from a policy folder (no ``recipe``) are the caller's business and pass.
+    """
+    recipe = getattr(policy, "recipe", None)
+    if not isinstance(recipe, Mapping) or "data.gripper" not in recipe or recipe["data.gripper"] is not None:
+        return
+    benchmarks = sorted({t.benchmark for t in tasks if t.benchmark in _LIBERO_GRIPPER_BENCHMARKS})
+    if benchmarks:
+        raise ValueError(
+            f"evaluate: the policy records no gripper convention (policy.json 'gripper': null; its training data's "
+            f"gripper fit neither 'pm1' nor 'unit'), so its gripper dim cannot be mapped to the {'/'.join(benchmarks)} "
+            "simulator's -1 / +1; train on data with a LIBERO gripper, or declare it (--gripper pm1 | unit).")
+
+
 def _check_run_args(num_workers, chunk_size, execute, episode_timeout) -> None:
     if not isinstance(num_workers, int) or num_workers < 0:
         raise ValueError(f"num_workers must be an int >= 0 (0: run in this process), got {num_workers!r}")
@@ -216,6 +238,7 @@ def evaluate(
             # the weights that run are part of the run's identity: built once, here or in each worker
             if num_workers == 0:
                 policy = policy if policy is not None else policy_fn()
+                _check_gripper_convention(policy, tasks)
                 policy_digest = weights_digest(policy) if policy_digest is None else policy_digest
             else:
                 pool = WorkerPool(policy_fn, runner_kwargs, min(num_workers, max(len(tasks), 1)))
