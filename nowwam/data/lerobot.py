@@ -206,11 +206,16 @@ def read_lerobot_episode(
         if dtype == "video":
             vpath, start = ref.videos[feature]
             ts = np.asarray(table.column("timestamp").to_numpy(zero_copy_only=False), dtype=np.float64)
-            end = ref.video_ends.get(feature)
-            if end is not None and start + ts.max() > end - 0.5 / meta.fps:
-                # the frame would belong to the next episode of the same mp4
-                raise LeRobotFormatError(f"LeRobot dataset: {name}: timestamps reach {start + ts.max():.3f} s of {vpath}, "
+            end, nxt = ref.video_ends.get(feature), ref.video_next.get(feature)
+            last, half = start + ts.max(), 0.5 / meta.fps
+            # to_timestamp is exclusive as LeRobot writes it, inclusive as other tools do: a last frame up to half
+            # a frame past it is the episode's own, unless the next episode of the same mp4 starts there
+            if end is not None and last > end + half:
+                raise LeRobotFormatError(f"LeRobot dataset: {name}: timestamps reach {last:.3f} s of {vpath}, "
                                          f"past the episode's videos/{feature}/to_timestamp {end:.3f} s.")
+            if nxt is not None and last > nxt - half:
+                raise LeRobotFormatError(f"LeRobot dataset: {name}: timestamps reach {last:.3f} s of {vpath}, where the "
+                                         f"next episode's frames start (its videos/{feature}/from_timestamp {nxt:.3f} s).")
             try:
                 frames = decode_video_at(vpath, start + ts, meta.fps, where=f"{name}, feature {feature!r}")
             except ValueError as err:

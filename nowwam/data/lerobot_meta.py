@@ -92,8 +92,13 @@ class EpisodeRef:
             ``index`` values of its rows; ``None`` for v2.x.
         videos: ``{feature: (mp4 file, from_timestamp)}``: the frame of row
             ``timestamp = t`` is the one shown at ``from_timestamp + t``.
-        video_ends: v3.0 ``{feature: to_timestamp}`` (where the next
-            episode's frames start in the same mp4).
+        video_ends: v3.0 ``{feature: to_timestamp}``: where the episode ends
+            in the mp4. LeRobot writes it exclusive (``from + length / fps``);
+            other tools write it inclusive (the last frame's time), so the
+            reader accepts timestamps up to half a frame past it.
+        video_next: v3.0 ``{feature: from_timestamp}`` of the episode that
+            follows this one in the same mp4 (absent for the last): no frame
+            of this episode may reach it.
     """
 
     index: int
@@ -102,6 +107,7 @@ class EpisodeRef:
     index_range: tuple[int, int] | None = None
     videos: dict[str, tuple[Path, float]] = field(default_factory=dict)
     video_ends: dict[str, float] = field(default_factory=dict)
+    video_next: dict[str, float] = field(default_factory=dict)
 
     def describe(self, root: Path) -> str:
         """``"episode 2 (data/chunk-000/episode_000002.parquet)"``, for error messages."""
@@ -217,3 +223,12 @@ class LeRobotMeta:
                 data_file = self.root / data_path.format(chunk_index=int(row["data/chunk_index"]), file_index=int(row["data/file_index"]))
                 self.episodes[e] = EpisodeRef(e, int(row["length"]), data_file, (lo, hi), videos, ends)
         self.episodes = dict(sorted(self.episodes.items()))
+        for f in self.video_features():  # where the next episode of the same mp4 starts
+            by_file: dict[Path, list[tuple[float, int]]] = {}
+            for e, ref in self.episodes.items():
+                if f in ref.videos:
+                    by_file.setdefault(ref.videos[f][0], []).append((ref.videos[f][1], e))
+            for starts in by_file.values():
+                starts.sort()
+                for (_, e), (nxt, _) in zip(starts, starts[1:]):
+                    self.episodes[e].video_next[f] = nxt

@@ -52,12 +52,15 @@ def write_lerobot_v3(
     chunks_size: int = 1000,
     shuffle_rows: bool = False,
     task_column: str = "task",
+    inclusive_to_timestamp: bool = False,
 ) -> Path:
     """Write ``episodes`` (``({feature: array [T, ...]}, task)``, images ``[T, H, W, 3]``) in the v3.0 layout.
 
     ``names`` renames the features (e.g. ``{"image": "observation.images.image"}``);
     ``shuffle_rows`` stores each data file's rows in a random order (the
     ``frame_index`` / ``index`` columns still say where each belongs).
+    ``inclusive_to_timestamp`` writes ``videos/*/to_timestamp`` as the last
+    frame's time (as some other tools do) instead of LeRobot's exclusive end.
     """
     root = Path(root)
     names = names or {}
@@ -114,7 +117,8 @@ def write_lerobot_v3(
                 for e in group:
                     ep_rows[e].update({f"videos/{rename(cam)}/chunk_index": c, f"videos/{rename(cam)}/file_index": f,
                                        f"videos/{rename(cam)}/from_timestamp": offset / fps,
-                                       f"videos/{rename(cam)}/to_timestamp": (offset + lengths[e]) / fps})
+                                       f"videos/{rename(cam)}/to_timestamp":
+                                           (offset + lengths[e] - int(inclusive_to_timestamp)) / fps})
                     offset += lengths[e]
 
     # episode metadata, several parquet files

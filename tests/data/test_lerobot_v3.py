@@ -84,7 +84,30 @@ def test_v3_video_timestamps_past_the_episode_refused(tmp_path):
     root = write_lerobot_v3(tmp_path / "v3", eps, video=True)
     path = root / "meta" / "episodes" / "chunk-000" / "file-000.parquet"
     rows = pq.read_table(path).to_pylist()
-    rows[0]["videos/image/to_timestamp"] = 0.3  # says episode 0 has 3 frames in the mp4, the rows have 4
+    # says episode 0 has 3 frames in the mp4 (0.3 exclusive or 0.2 inclusive both would), the rows have 4
+    rows[0]["videos/image/to_timestamp"] = 0.2
     pq.write_table(pa.Table.from_pylist(rows), path)
     with pytest.raises(LeRobotFormatError, match=r"episode 0 \(data/chunk-000/file-000.parquet\): timestamps reach 0.300 s"):
         load_lerobot(root, tmp_path / "out", progress=False)
+
+
+def test_v3_inclusive_to_timestamp_loads_the_same_frames(tmp_path):
+    """Other tools write to_timestamp as the last frame's time: the frames are in the mp4, so it loads, exactly."""
+    eps = [(make_episode(4, 0, smooth=True), "a"), (make_episode(3, 1, smooth=True), "a"), (make_episode(5, 2, smooth=True), "b")]
+    exclusive = load_lerobot(write_lerobot_v3(tmp_path / "ex", eps, video=True), tmp_path / "o1", progress=False)
+    inclusive = load_lerobot(write_lerobot_v3(tmp_path / "in", eps, video=True, inclusive_to_timestamp=True),
+                             tmp_path / "o2", progress=False)
+    for key in (IMAGE_KEY, WRIST_IMAGE_KEY):
+        assert torch.equal(inclusive.data[key], exclusive.data[key])
+    assert len(inclusive) == 12
+
+
+def test_v3_video_timestamps_reaching_the_next_episode_refused(tmp_path):
+    eps = [(make_episode(4, 0), "a"), (make_episode(3, 1), "a")]
+    root = write_lerobot_v3(tmp_path / "v3", eps, video=True, inclusive_to_timestamp=True)
+    path = root / "meta" / "episodes" / "chunk-000" / "file-000.parquet"
+    rows = pq.read_table(path).to_pylist()
+    rows[1]["videos/image/from_timestamp"] = 0.3  # episode 1 claims episode 0's last frame
+    pq.write_table(pa.Table.from_pylist(rows), path)
+    with pytest.raises(LeRobotFormatError, match=r"episode 0 .*timestamps reach 0.300 s .* where the next episode's frames start"):
+        load_lerobot(root, tmp_path / "out", episodes=[0], progress=False)
