@@ -23,7 +23,7 @@ from nowwam.data.dataset import (
     TaskToInstruction,
 )
 from nowwam.data.fingerprint import files_fingerprint
-from nowwam.data.frame_writer import build_frame_dataset, remove_conversion
+from nowwam.data.frame_writer import STATE_DIM_MASK_KEY, build_frame_dataset, remove_conversion
 from nowwam.data.gripper import GRIPPER_CONVENTIONS, GripperToEnv, gripper_to_env, infer_gripper_convention
 from nowwam.data.layouts import LAYOUTS, LEROBOT_LAYOUT, PHYSICAL_INTELLIGENCE_LAYOUT, parse_key_map
 from nowwam.data.lerobot import LIBERO_LEROBOT_KEY_MAP, LeRobotFormatError, LeRobotWriter, load_lerobot, read_lerobot_episode
@@ -53,6 +53,7 @@ __all__ = [
     "build_frame_dataset",
     "files_fingerprint",
     "remove_conversion",
+    "STATE_DIM_MASK_KEY",
     "GRIPPER_CONVENTIONS",
     "GripperToEnv",
     "gripper_to_env",

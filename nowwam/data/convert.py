@@ -111,6 +111,7 @@ def convert_sources(
     overwrite: bool = False,
     progress: bool = True,
     image_size: int | Sequence[int] | None = None,
+    pad_state_dim: int | None = None,
 ) -> FrameDataset:
     """Convert ``plans`` into one memory-mapped dataset at ``out_dir`` (once).
 
@@ -136,6 +137,8 @@ def convert_sources(
             source's size. Recorded in ``info["frame_size"]``; an ``out_dir``
             holding frames at another size raises
             :class:`~nowwam.data.DatasetMismatchError` naming both sizes.
+        pad_state_dim: zero-pad the state to this many dims, with the mask
+            ``"state_dim_is_valid"`` (the state twin of ``pad_action_dim``).
 
     Returns:
         the dataset; ``ds.sources`` describes each source (kind, path, gripper
@@ -153,6 +156,8 @@ def convert_sources(
     options = {"chunk_size": chunk_size, "pad": pad, "pad_action_dim": pad_action_dim, "format": 2}
     if size is not None:  # only when asked, so conversions at the source size keep their fingerprints
         options["image_size"] = list(size)
+    if pad_state_dim is not None:
+        options["pad_state_dim"] = pad_state_dim
     if mapped_to is not None:
         options.update(gripper_index=gripper_index, gripper_mapped_to=mapped_to)
     if len(plans) == 1:
@@ -178,7 +183,8 @@ def convert_sources(
         ds = FrameDataset.check_existing(out_dir, fingerprint)
         if ds is None:
             ds = _build(plans, out_dir, fingerprint, grippers, target, chunk_size=chunk_size, pad=pad,
-                        pad_action_dim=pad_action_dim, gripper_index=gripper_index, progress=progress, size=size)
+                        pad_action_dim=pad_action_dim, gripper_index=gripper_index, progress=progress, size=size,
+                        pad_state_dim=pad_state_dim)
             log.info("converted %s into %s (%d episodes, %d frames)", ", ".join(p.path for p in plans), out_dir,
                      len(ds.episodes), len(ds))
         else:
@@ -207,7 +213,7 @@ def _check_stored_size(out_dir, size: tuple[int, int] | None) -> None:
 
 
 def _build(plans, out_dir, fingerprint, grippers, target, *, chunk_size, pad, pad_action_dim, gripper_index, progress,
-           size=None):
+           size=None, pad_state_dim=None):
     tasks: list[str] = []
     for p in plans:
         for t in p.tasks:
@@ -240,7 +246,7 @@ def _build(plans, out_dir, fingerprint, grippers, target, *, chunk_size, pad, pa
     info["frame_size"] = list(size) if size is not None else None
     return build_frame_dataset(
         _episodes(), total_frames=total, out_dir=out_dir, tasks=tasks, fingerprint=fingerprint, info=info,
-        chunk_size=chunk_size, pad=pad, pad_action_dim=pad_action_dim, progress=progress,
+        chunk_size=chunk_size, pad=pad, pad_action_dim=pad_action_dim, pad_state_dim=pad_state_dim, progress=progress,
         source=f"{_KIND_NAMES.get(plans[0].kind, plans[0].kind)} {source}" if len(plans) == 1 else source,
         sources=[p.describe() for p in plans],
     )

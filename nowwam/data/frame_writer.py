@@ -35,10 +35,14 @@ from nowwam.data.dataset import (
     FrameDataset,
 )
 from nowwam.data.memmap_storage import _str_to_key, key_to_str, memmap_file_sizes
-from nowwam.keys import ACTION_CHUNK_KEY, ACTION_DIM_MASK_KEY, ACTION_IS_PAD_KEY, ACTION_KEY
+from nowwam.keys import ACTION_CHUNK_KEY, ACTION_DIM_MASK_KEY, ACTION_IS_PAD_KEY, ACTION_KEY, STATE_KEY
 from nowwam.safe_write import atomic_write
 
-__all__ = ["build_frame_dataset", "remove_conversion"]
+__all__ = ["build_frame_dataset", "remove_conversion", "STATE_DIM_MASK_KEY"]
+
+#: Which state dims are real ``bool [N, S]`` (False on the zeros ``pad_state_dim`` appends): the state twin of
+#: ``"action_dim_is_valid"``, so datasets of several embodiments (a 6-dim and a 26-dim state) train together.
+STATE_DIM_MASK_KEY: NestedKey = "state_dim_is_valid"
 
 
 def remove_conversion(out_dir: str | os.PathLike) -> None:
@@ -110,6 +114,7 @@ def _episode_frames(
     pad: str,
     pad_action_dim: int | None,
     source: str,
+    pad_state_dim: int | None = None,
 ) -> TensorDict:
     """Turn one episode's mapped arrays into the frame layout.
 
@@ -144,6 +149,17 @@ def _episode_frames(
         valid = torch.cat([valid, torch.zeros(t, extra, dtype=torch.bool)], -1)
         td.set(ACTION_KEY, action)
     td.set(ACTION_DIM_MASK_KEY, valid)
+    if pad_state_dim is not None:
+        if STATE_KEY not in td.keys(True, True):
+            raise KeyError(f"{source}: pad_state_dim={pad_state_dim} but {name} has no {STATE_KEY!r} entry.")
+        state = td.get(STATE_KEY)
+        if state.ndim != 2:
+            raise ValueError(f"{source}: states must be [T, S] to pad, got shape {tuple(state.shape)} in {name}.")
+        s = state.shape[-1]
+        if pad_state_dim < s:
+            raise ValueError(f"{source}: pad_state_dim={pad_state_dim} is smaller than the state dim {s} of {name}.")
+        td.set(STATE_KEY, torch.cat([state, state.new_zeros(t, pad_state_dim - s)], -1))
+        td.set(STATE_DIM_MASK_KEY, torch.arange(pad_state_dim).expand(t, pad_state_dim) < s)
     if chunk_size is not None:
         chunk, is_pad = action_chunks(action, chunk_size, pad=pad)
         td.set(ACTION_CHUNK_KEY, chunk)
@@ -170,6 +186,7 @@ def build_frame_dataset(
     chunk_size: int | None = 16,
     pad: str = "repeat",
     pad_action_dim: int | None = None,
+    pad_state_dim: int | None = None,
     stats_keys: Sequence[NestedKey] | None = None,
     progress: bool = False,
     source: str = "dataset",
@@ -200,6 +217,8 @@ def build_frame_dataset(
         pad: chunk padding at episode ends, ``"repeat"`` or ``"zero"``.
         pad_action_dim: zero-pad actions to this many dims, marking the extra
             dims invalid in ``"action_dim_is_valid"``.
+        pad_state_dim: the same for ``("observation", "state")``, with the
+            mask in ``"state_dim_is_valid"`` (:data:`STATE_DIM_MASK_KEY`).
         stats_keys: keys whose per-dim min/max/mean/std are recorded.
             Defaults to every floating-point key except the chunk.
         progress: show a tqdm bar.
@@ -221,7 +240,8 @@ def build_frame_dataset(
     try:
         return _write_frames(episodes, tmp, out_dir, meta_path, total_frames=total_frames, tasks=tasks,
                              fingerprint=fingerprint, info=info, chunk_size=chunk_size, pad=pad,
-                             pad_action_dim=pad_action_dim, stats_keys=stats_keys, progress=progress,
+                             pad_action_dim=pad_action_dim, pad_state_dim=pad_state_dim, stats_keys=stats_keys,
+                             progress=progress,
                              source=source, sources=sources)
     finally:
         _remove(tmp)  # renamed to frames/ on success; a failed build's partial frames go
@@ -229,7 +249,7 @@ def build_frame_dataset(
 
 def _write_frames(episodes: Iterable[tuple], tmp: Path, out_dir: Path, meta_path: Path, *, total_frames: int,
                   tasks: Sequence[str], fingerprint: str, info: Mapping[str, Any] | None, chunk_size: int | None,
-                  pad: str, pad_action_dim: int | None, stats_keys: Sequence[NestedKey] | None, progress: bool,
+                  pad: str, pad_action_dim: int | None, pad_state_dim: int | None, stats_keys: Sequence[NestedKey] | None, progress: bool,
                   source: str, sources: Sequence[Mapping[str, Any]] | None) -> FrameDataset:
     """:func:`build_frame_dataset`'s work: fill ``tmp``, rename it to ``frames/``, then write the sidecar."""
     data: TensorDictBase | None = None
@@ -249,7 +269,7 @@ def _write_frames(episodes: Iterable[tuple], tmp: Path, out_dir: Path, meta_path
             raise ValueError(f"{source}: {name} has task_index {task_index} outside the task table of size {len(tasks)}.")
         td = _episode_frames(
             arrays, episode_index=ep_idx, task_index=int(task_index), chunk_size=chunk_size,
-            pad=pad, pad_action_dim=pad_action_dim, source=source, name=name,
+            pad=pad, pad_action_dim=pad_action_dim, pad_state_dim=pad_state_dim, source=source, name=name,
             source_index=int(about.get("source", 0)), source_episode=about.get("source_episode"),
         )
         t = td.shape[0]
@@ -301,6 +321,7 @@ def _write_frames(episodes: Iterable[tuple], tmp: Path, out_dir: Path, meta_path
         "chunk_size": chunk_size,
         "pad": pad,
         "pad_action_dim": pad_action_dim,
+        "pad_state_dim": pad_state_dim,
         "stats": {k: _finish_stats(v) for k, v in stats.items()},
         "files": memmap_file_sizes(final),
         "info": dict(info or {}),

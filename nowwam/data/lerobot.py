@@ -308,6 +308,7 @@ def load_lerobot(
     overwrite: bool = False,
     progress: bool = True,
     image_size: int | Sequence[int] | None = None,
+    pad_state_dim: int | None = None,
 ) -> FrameDataset:
     """Convert a local LeRobot v2.x or v3.0 dataset into a memory-mapped :class:`FrameDataset`.
 
@@ -339,6 +340,8 @@ def load_lerobot(
         image_size: store the camera frames at this side or ``(H, W)``,
             resized as evaluation resizes (see
             :mod:`nowwam.data.frame_size`); ``None``: the source's size.
+        pad_state_dim: zero-pad the state to this many dims, marking the
+            padding in ``"state_dim_is_valid"`` (mixed embodiments).
 
     Examples:
         >>> import tempfile, torch
@@ -356,4 +359,5 @@ def load_lerobot(
     key_map = parse_key_map(key_map) if key_map is not None else layout_for_features(LeRobotMeta(root).features, str(root))
     plan = lerobot_plan(root, key_map=key_map, episodes=episodes, gripper=gripper)
     return convert_sources([plan], out_dir, chunk_size=chunk_size, pad=pad, pad_action_dim=pad_action_dim,
-                           overwrite=overwrite, progress=progress, image_size=image_size)
+                           overwrite=overwrite, progress=progress, image_size=image_size,
+                           pad_state_dim=pad_state_dim)

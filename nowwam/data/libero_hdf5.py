@@ -274,6 +274,7 @@ def load_libero_hdf5(
     overwrite: bool = False,
     progress: bool = True,
     image_size: int | Sequence[int] | None = None,
+    pad_state_dim: int | None = None,
 ) -> FrameDataset:
     """Convert raw LIBERO HDF5 demo files into a memory-mapped :class:`FrameDataset`.
 
@@ -293,6 +294,8 @@ def load_libero_hdf5(
         image_size: store the camera frames at this side or ``(H, W)``,
             resized as evaluation resizes (see
             :mod:`nowwam.data.frame_size`); ``None``: the source's size.
+        pad_state_dim: zero-pad the state to this many dims, marking the
+            padding in ``"state_dim_is_valid"`` (mixed embodiments).
 
     Examples:
         >>> import h5py, json, tempfile, numpy as np, os
@@ -308,4 +311,5 @@ def load_libero_hdf5(
     """
     plan = libero_hdf5_plan(files, key_map=key_map, rotate_180=rotate_180, max_demos_per_file=max_demos_per_file, gripper=gripper)
     return convert_sources([plan], out_dir, chunk_size=chunk_size, pad=pad, pad_action_dim=pad_action_dim,
-                           overwrite=overwrite, progress=progress, image_size=image_size)
+                           overwrite=overwrite, progress=progress, image_size=image_size,
+                           pad_state_dim=pad_state_dim)

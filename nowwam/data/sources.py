@@ -159,6 +159,7 @@ def load_datasets(
     overwrite: bool = False,
     progress: bool = True,
     image_size: int | Sequence[int] | None = None,
+    pad_state_dim: int | None = None,
 ) -> FrameDataset:
     """Convert several LeRobot / HDF5 sources into one memory-mapped :class:`~nowwam.data.FrameDataset`.
 
@@ -175,6 +176,8 @@ def load_datasets(
         image_size: store the camera frames at this side or ``(H, W)``,
             resized as evaluation resizes (see
             :mod:`nowwam.data.frame_size`); ``None``: the source's size.
+        pad_state_dim: zero-pad the state to this many dims, marking the
+            padding in ``"state_dim_is_valid"`` (mixed embodiments).
 
     Returns:
         the dataset: frames of all sources (``"source"`` says which),
@@ -199,4 +202,5 @@ def load_datasets(
     """
     plans = resolve_sources(sources, key_map=key_map, gripper=gripper, rotate_180=rotate_180)
     return convert_sources(plans, out_dir, chunk_size=chunk_size, pad=pad, pad_action_dim=pad_action_dim,
-                           gripper_index=gripper_index, overwrite=overwrite, progress=progress, image_size=image_size)
+                           gripper_index=gripper_index, overwrite=overwrite, progress=progress, image_size=image_size,
+                           pad_state_dim=pad_state_dim)

@@ -41,3 +41,21 @@ def test_load_lerobot_defaults_to_the_layout_info_json_names(tmp_path):
     keys = set(ds.data.keys(True, True))
     assert {IMAGE_KEY, WRIST_IMAGE_KEY, STATE_KEY, ACTION_KEY} <= keys
     assert ds.data[ACTION_KEY].shape[-1] == 6
+
+
+def test_mixed_embodiments_pad_the_state_with_a_mask(tmp_path):
+    from data_helpers import write_lerobot
+    from nowwam.data import STATE_DIM_MASK_KEY
+
+    six = make_episode(3, 0, size=8, action_dim=6)
+    six["state"] = six["state"][:, :6]
+    a = write_lerobot(tmp_path / "so101", [(six, "fold")])
+    b = write_lerobot(tmp_path / "libero", [(make_episode(4, 1, size=8), "pick")])
+    ds = load_datasets([a, b], tmp_path / "out", gripper=None, pad_action_dim=7, pad_state_dim=8, progress=False)
+    state, mask = ds.data[STATE_KEY], ds.data[STATE_DIM_MASK_KEY]
+    assert state.shape == (7, 8) and mask.dtype == torch.bool
+    assert mask[:3].tolist() == [[True] * 6 + [False] * 2] * 3 and bool(mask[3:].all())
+    assert torch.equal(state[:3, :6], six["state"]) and bool((state[:3, 6:] == 0).all())
+    assert ds.data["action_dim_is_valid"][:3, 6].tolist() == [False] * 3
+    with pytest.raises(ValueError, match=r"pad_state_dim=4 is smaller than the state dim 6"):
+        load_datasets([a], tmp_path / "out2", gripper=None, pad_state_dim=4, progress=False)
