@@ -70,7 +70,8 @@ class SourcePlan:
         episodes: ``(name, source_episode, length)`` per episode, in order;
             ``name`` says where it lives for error messages.
         read: generator of ``(arrays, local_task_index)`` per episode, in
-            the order of ``episodes``.
+            the order of ``episodes``; ``read(skip)`` starts after the first
+            ``skip`` episodes (a resumed conversion).
         info: reader metadata recorded in the converted dataset.
         gripper: ``"pm1"``, ``"unit"``, ``"auto"`` (infer) or ``"none"``.
     """
@@ -82,7 +83,7 @@ class SourcePlan:
     options: dict[str, Any]
     tasks: list[str]
     episodes: list[tuple[str, int, int]]
-    read: Callable[[], Iterator[tuple[Mapping, int]]]
+    read: Callable[..., Iterator[tuple[Mapping, int]]]
     info: dict[str, Any] = field(default_factory=dict)
     gripper: str | None = None
 
@@ -221,11 +222,16 @@ def _build(plans, out_dir, fingerprint, grippers, target, *, chunk_size, pad, pa
                 tasks.append(t)
     total = sum(n for p in plans for _, _, n in p.episodes)
 
-    def _episodes():
+    def _episodes(skip: int = 0):
+        # a resumed conversion starts after the episodes already written, without reading them again
         for s, plan in enumerate(plans):
             remap = [tasks.index(t) for t in plan.tasks]
-            items = plan.read()
-            for (name, source_episode, _), (arrays, task) in zip(plan.episodes, items, strict=True):
+            here = min(skip, len(plan.episodes))
+            skip -= here
+            if here == len(plan.episodes):
+                continue
+            items = plan.read(here) if here else plan.read()
+            for (name, source_episode, _), (arrays, task) in zip(plan.episodes[here:], items, strict=True):
                 where = name if len(plans) == 1 else f"{plan.path}: {name}"
                 if not 0 <= int(task) < len(remap):
                     raise ValueError(f"{where} has task index {task} outside its source's task table of {len(remap)}.")
@@ -245,7 +251,7 @@ def _build(plans, out_dir, fingerprint, grippers, target, *, chunk_size, pad, pa
         info["fps"] = fps.pop()
     info["frame_size"] = list(size) if size is not None else None
     return build_frame_dataset(
-        _episodes(), total_frames=total, out_dir=out_dir, tasks=tasks, fingerprint=fingerprint, info=info,
+        _episodes, total_frames=total, out_dir=out_dir, tasks=tasks, fingerprint=fingerprint, info=info,
         chunk_size=chunk_size, pad=pad, pad_action_dim=pad_action_dim, pad_state_dim=pad_state_dim, progress=progress,
         source=f"{_KIND_NAMES.get(plans[0].kind, plans[0].kind)} {source}" if len(plans) == 1 else source,
         sources=[p.describe() for p in plans],

@@ -9,10 +9,11 @@ nothing else.
 """
 from __future__ import annotations
 
+import itertools
 import json
+import logging
 import os
 import shutil
-import tempfile
 from collections.abc import Iterable, Mapping, Sequence
 from pathlib import Path
 from typing import Any
@@ -22,6 +23,13 @@ from tensordict import TensorDict, TensorDictBase
 from tensordict.utils import NestedKey
 
 from nowwam.data.chunking import action_chunks
+from nowwam.data.conversion_progress import (
+    ConversionProgress,
+    ResumeJournal,
+    check_disk_space,
+    frame_bytes,
+    partial_dir,
+)
 from nowwam.data.dataset import (
     _DATA_DIR,
     _FORMAT_VERSION,
@@ -34,25 +42,29 @@ from nowwam.data.dataset import (
     TASK_INDEX_KEY,
     FrameDataset,
 )
-from nowwam.data.memmap_storage import _str_to_key, key_to_str, memmap_file_sizes
+from nowwam.data.memmap_storage import _str_to_key, key_to_str, load_memmap_checked, memmap_file_sizes, verify_memmap
 from nowwam.keys import ACTION_CHUNK_KEY, ACTION_DIM_MASK_KEY, ACTION_IS_PAD_KEY, ACTION_KEY, STATE_KEY
 from nowwam.safe_write import atomic_write
 
 __all__ = ["build_frame_dataset", "remove_conversion", "STATE_DIM_MASK_KEY"]
+
+log = logging.getLogger(__name__)
 
 #: Which state dims are real ``bool [N, S]`` (False on the zeros ``pad_state_dim`` appends): the state twin of
 #: ``"action_dim_is_valid"``, so datasets of several embodiments (a 6-dim and a 26-dim state) train together.
 STATE_DIM_MASK_KEY: NestedKey = "state_dim_is_valid"
 
 
-def remove_conversion(out_dir: str | os.PathLike) -> None:
+def remove_conversion(out_dir: str | os.PathLike, keep: Sequence[str | os.PathLike] = ()) -> None:
     """Delete a conversion written by :func:`build_frame_dataset`, and nothing else.
 
-    Removes only ``frames/``, the hidden ``.frames.*.tmp/`` of an interrupted
-    conversion (and ``frames.tmp/`` of older versions) and the
+    Removes only ``frames/``, the hidden ``.frames.*.tmp/`` and
+    ``.frames.<fingerprint>.partial/`` (+ its ``.json`` journal) of an
+    interrupted conversion (and ``frames.tmp/`` of older versions) and the
     ``nowwam_dataset.json`` sidecar, so an ``out_dir`` that also holds other
     files (a cache, a user's notes) keeps them. A symlink at one of these names
-    is removed, never followed.
+    is removed, never followed. ``keep`` names leftovers to keep (the partial
+    conversion being resumed).
 
     Examples:
         >>> import tempfile, pathlib
@@ -65,8 +77,11 @@ def remove_conversion(out_dir: str | os.PathLike) -> None:
     out_dir = Path(out_dir)
     for name in (_DATA_DIR, f"{_DATA_DIR}.tmp", _META_NAME, _META_NAME + ".tmp"):
         _remove(out_dir / name)
-    for leftover in out_dir.glob(f".{_DATA_DIR}.*.tmp"):
-        _remove(leftover)
+    kept = {Path(k).name for k in keep}
+    for pattern in (f".{_DATA_DIR}.*.tmp", f".{_DATA_DIR}.*.partial", f".{_DATA_DIR}.*.partial.json"):
+        for leftover in out_dir.glob(pattern):
+            if leftover.name not in kept:
+                _remove(leftover)
 
 
 def _remove(path: Path) -> None:
@@ -191,13 +206,18 @@ def build_frame_dataset(
     progress: bool = False,
     source: str = "dataset",
     sources: Sequence[Mapping[str, Any]] | None = None,
+    resume: bool = True,
 ) -> "FrameDataset":
     """Write episodes into a memory-mapped :class:`FrameDataset` folder.
 
-    The frames are written into a fresh hidden ``out_dir/.frames.<random>.tmp``
+    The frames are written into a hidden ``out_dir/.frames.<fingerprint>.partial``
     and the folder is renamed, and the JSON sidecar written (atomically, see
     :func:`~nowwam.safe_write.atomic_write`), only once every episode is in:
-    an interrupted conversion never leaves a folder that looks complete.
+    an interrupted conversion never leaves a folder that looks complete. A
+    conversion killed half-way resumes at the first episode its journal does
+    not list (at most ~5 s of work is redone); the file system's free space is
+    checked before the frames are allocated, and progress reports frames/s and
+    the time left (:mod:`nowwam.data.conversion_progress`).
 
     Args:
         episodes: iterable of ``(arrays, task_index)`` or
@@ -225,43 +245,70 @@ def build_frame_dataset(
         source: a name for error messages.
         sources: one JSON-serialisable description per source of a
             multi-source conversion (recorded in the sidecar).
+        resume: continue a partial conversion of the same ``fingerprint``
+            left in ``out_dir``. ``episodes`` may be a callable ``skip ->
+            iterable`` that starts after the ``skip`` episodes already written
+            (so they are not read again); an iterable is read and its first
+            ``skip`` items dropped.
 
     Returns:
         the opened :class:`FrameDataset`.
     """
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
-    # callers hold the conversion's lock, so what an earlier build left is stale
-    remove_conversion(out_dir)
-    meta_path = out_dir / _META_NAME
-    # a fresh, uniquely named folder (mkdtemp: O_EXCL semantics), so a link planted at a fixed
-    # name cannot send the frames elsewhere
-    tmp = Path(tempfile.mkdtemp(dir=out_dir, prefix=f".{_DATA_DIR}.", suffix=".tmp"))
+    partial = partial_dir(out_dir, _DATA_DIR, fingerprint)
+    journal_path = partial.with_name(partial.name + ".json")
+    journal = ResumeJournal.load(partial, journal_path, fingerprint, total_frames) if resume else None
+    # callers hold the conversion's lock, so what an earlier build left is stale -- except the partial
+    # conversion of these very sources and options, which is resumed
+    remove_conversion(out_dir, keep=[partial, journal_path] if journal is not None else ())
+    if journal is None:
+        partial.mkdir()  # exclusive: nothing is at this name any more (a planted link was removed, not followed)
+        journal = ResumeJournal(partial, journal_path, fingerprint, total_frames)
+    else:
+        verify_memmap(partial, journal.files, f"the partial conversion {partial}")
+        log.info("resuming the conversion in %s after %d episodes (%d of %d frames)", out_dir, len(journal.episodes),
+                 journal.cursor, total_frames)
     try:
-        return _write_frames(episodes, tmp, out_dir, meta_path, total_frames=total_frames, tasks=tasks,
+        return _write_frames(episodes, journal, out_dir, total_frames=total_frames, tasks=tasks,
                              fingerprint=fingerprint, info=info, chunk_size=chunk_size, pad=pad,
                              pad_action_dim=pad_action_dim, pad_state_dim=pad_state_dim, stats_keys=stats_keys,
-                             progress=progress,
-                             source=source, sources=sources)
-    finally:
-        _remove(tmp)  # renamed to frames/ on success; a failed build's partial frames go
+                             progress=progress, source=source, sources=sources)
+    except (KeyboardInterrupt, SystemExit, OSError):
+        # interrupted (or out of space): what is in stays for the next call to resume
+        if journal.files:
+            try:
+                journal.write(force=True)
+            except OSError as err:  # e.g. the disk is full: the last journal written still holds
+                log.warning("could not record the conversion's progress in %s: %s", journal.path, err)
+        raise
+    except BaseException:
+        # bad data: the same episode would fail again, and the source must change -- start afresh next time
+        remove_conversion(out_dir)
+        raise
 
 
-def _write_frames(episodes: Iterable[tuple], tmp: Path, out_dir: Path, meta_path: Path, *, total_frames: int,
+def _write_frames(episodes, journal: ResumeJournal, out_dir: Path, *, total_frames: int,
                   tasks: Sequence[str], fingerprint: str, info: Mapping[str, Any] | None, chunk_size: int | None,
-                  pad: str, pad_action_dim: int | None, pad_state_dim: int | None, stats_keys: Sequence[NestedKey] | None, progress: bool,
+                  pad: str, pad_action_dim: int | None, pad_state_dim: int | None,
+                  stats_keys: Sequence[NestedKey] | None, progress: bool,
                   source: str, sources: Sequence[Mapping[str, Any]] | None) -> FrameDataset:
-    """:func:`build_frame_dataset`'s work: fill ``tmp``, rename it to ``frames/``, then write the sidecar."""
+    """:func:`build_frame_dataset`'s work: fill the partial folder, rename it to ``frames/``, then write the sidecar."""
+    tmp, meta_path = journal.folder, out_dir / _META_NAME
     data: TensorDictBase | None = None
-    cursor = 0
-    stats: dict[str, dict | None] = {}
-    episode_rows = []
-    it: Iterable = episodes
-    if progress:
-        from tqdm.auto import tqdm
-
-        it = tqdm(episodes, desc=f"converting {source}", unit="episode")
-    for ep_idx, item in enumerate(it):
+    skip = len(journal.episodes)
+    cursor = journal.cursor
+    stats: dict[str, dict | None] = dict(journal.stats)
+    episode_rows = journal.episodes
+    if skip:
+        data = load_memmap_checked(tmp, f"the partial conversion {tmp}")  # sizes verified against the journal
+        it: Iterable = episodes(skip) if callable(episodes) else itertools.islice(iter(episodes), skip, None)
+        # the bytes still to be written: the files are sparse, so only what is written takes space
+        check_disk_space(out_dir, sum(journal.files.values()) * (total_frames - cursor) // total_frames, source)
+    else:
+        it = episodes() if callable(episodes) else episodes
+    meter = ConversionProgress(total_frames, cursor, desc=f"converting {source}", bar=progress)
+    for ep_idx, item in enumerate(it, start=skip):
         arrays, task_index = item[0], item[1]
         about = dict(item[2]) if len(item) > 2 else {}
         name = about.get("name", f"episode {ep_idx}")
@@ -274,8 +321,11 @@ def _write_frames(episodes: Iterable[tuple], tmp: Path, out_dir: Path, meta_path
         )
         t = td.shape[0]
         if data is None:
+            # before any frame is written: room for all of them, from the first episode's bytes per frame
+            check_disk_space(out_dir, frame_bytes(td) * total_frames, source)
             # pre-allocate every key from the first episode's shapes and dtypes
             data = td[0].expand(total_frames).memmap_like(tmp)
+            journal.files = memmap_file_sizes(tmp)
             if stats_keys is None:
                 stats_keys = [
                     k for k, v in td.items(True, True)
@@ -303,11 +353,16 @@ def _write_frames(episodes: Iterable[tuple], tmp: Path, out_dir: Path, meta_path
                              "source": int(about.get("source", 0)),
                              "source_episode": int(about.get("source_episode", ep_idx)), "name": name})
         cursor += t
+        journal.cursor, journal.stats = cursor, stats
+        journal.write()  # every few seconds: a kill loses at most those episodes
+        meter.update(t)
+    meter.close()
     if data is None:
         raise ValueError(f"{source}: no episodes to convert.")
     if cursor != total_frames:
         raise ValueError(f"{source}: episodes hold {cursor} frames but {total_frames} were declared.")
     del data
+    journal.remove()
     final = out_dir / _DATA_DIR
     _remove(final)
     os.replace(tmp, final)

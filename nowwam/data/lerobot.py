@@ -274,8 +274,8 @@ def lerobot_plan(
     task_ids = sorted(meta.tasks)
     remap = {t: i for i, t in enumerate(task_ids)}
 
-    def _read():
-        for e in chosen:
+    def _read(skip: int = 0):
+        for e in chosen[skip:]:
             arrays, task = read_lerobot_episode(root, e, key_map=key_map, _meta=meta)
             if task not in remap:
                 raise LeRobotFormatError(f"load_lerobot: {meta.episodes[e].describe(root)} has task_index {task}, "

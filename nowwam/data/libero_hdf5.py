@@ -240,10 +240,13 @@ def libero_hdf5_plan(
     common = Path(os.path.commonpath([str(p.resolve().parent) for p in paths]))
     key_map_str = {k: key_to_str(v) for k, v in key_map.items()}
 
-    def _read():
+    def _read(skip: int = 0):
+        todo = plan[skip:]
         for path in paths:
+            if not any(p == path for p, _, _ in todo):
+                continue
             with _open(path) as f:
-                for p, demo, _ in plan:
+                for p, demo, _ in todo:
                     if p == path:
                         yield _read_demo(f["data"][demo], key_map, rotate_180, f"{path}:data/{demo}"), task_of[path]
 
