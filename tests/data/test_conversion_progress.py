@@ -79,3 +79,15 @@ def test_out_of_disk_named_before_writing(tmp_path, monkeypatch):
     needed = int(str(err.value).split("(")[1].split(" >")[0])
     assert needed > 56 * 2 * 3 * 8 * 8  # at least the two cameras of every frame
     assert not list(out.rglob("*.memmap"))  # nothing allocated
+
+
+def test_a_link_planted_at_the_partial_name_is_not_followed(tmp_path):
+    src = _source(tmp_path)
+    fp = load_datasets([src], tmp_path / "first", key_map="physical-intelligence", gripper=None, progress=False).fingerprint
+    outside, out = tmp_path / "outside", tmp_path / "out"
+    outside.mkdir(), out.mkdir()
+    (out / f".frames.{fp}.partial").symlink_to(outside, target_is_directory=True)
+    (out / f".frames.{fp}.partial.json").write_text('{"fingerprint": "%s", "total_frames": 56, "cursor": 5}' % fp)
+    ds = load_datasets([src], out, key_map="physical-intelligence", gripper=None, progress=False)
+    assert len(ds) == 56 and not list(outside.iterdir())
+    assert not list(out.glob(".frames.*.partial*"))
