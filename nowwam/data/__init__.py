@@ -4,7 +4,12 @@ Every reader converts its source into one memory-mapped
 :class:`FrameDataset` (see :mod:`nowwam.data.dataset` for the frame layout),
 which serves TorchRL replay buffers; :func:`load_datasets` converts several
 sources (LeRobot v2.x / v3.0 folders, LIBERO HDF5 files) into one, recording
-each source's gripper convention (:mod:`nowwam.data.gripper`). Sample construction (chunks,
+each source's gripper convention (:mod:`nowwam.data.gripper`). Frames are
+stored at the size they are trained at (``image_size``, resized as the
+evaluation resizes: :mod:`nowwam.data.frame_size`); conversions resume after a
+kill and check the disk first (:mod:`nowwam.data.conversion_progress`); or the
+cameras are not stored at all and are decoded from the dataset's mp4 files on
+read (:mod:`nowwam.data.decode_on_read`). Sample construction (chunks,
 normalisation, delta actions, augmentations) are TorchRL transforms applied to
 sampled batches.
 """
