@@ -4,7 +4,12 @@ Every reader converts its source into one memory-mapped
 :class:`FrameDataset` (see :mod:`nowwam.data.dataset` for the frame layout),
 which serves TorchRL replay buffers; :func:`load_datasets` converts several
 sources (LeRobot v2.x / v3.0 folders, LIBERO HDF5 files) into one, recording
-each source's gripper convention (:mod:`nowwam.data.gripper`). Sample construction (chunks,
+each source's gripper convention (:mod:`nowwam.data.gripper`). Frames are
+stored at the size they are trained at (``image_size``, resized as the
+evaluation resizes: :mod:`nowwam.data.frame_size`); conversions resume after a
+kill and check the disk first (:mod:`nowwam.data.conversion_progress`); or the
+cameras are not stored at all and are decoded from the dataset's mp4 files on
+read (:mod:`nowwam.data.decode_on_read`). Sample construction (chunks,
 normalisation, delta actions, augmentations) are TorchRL transforms applied to
 sampled batches.
 """
@@ -23,7 +28,7 @@ from nowwam.data.dataset import (
     TaskToInstruction,
 )
 from nowwam.data.fingerprint import files_fingerprint
-from nowwam.data.frame_writer import build_frame_dataset, remove_conversion
+from nowwam.data.frame_writer import STATE_DIM_MASK_KEY, build_frame_dataset, remove_conversion
 from nowwam.data.gripper import GRIPPER_CONVENTIONS, GripperToEnv, gripper_to_env, infer_gripper_convention
 from nowwam.data.layouts import LAYOUTS, LEROBOT_LAYOUT, PHYSICAL_INTELLIGENCE_LAYOUT, parse_key_map
 from nowwam.data.lerobot import LIBERO_LEROBOT_KEY_MAP, LeRobotFormatError, LeRobotWriter, load_lerobot, read_lerobot_episode
@@ -53,6 +58,7 @@ __all__ = [
     "build_frame_dataset",
     "files_fingerprint",
     "remove_conversion",
+    "STATE_DIM_MASK_KEY",
     "GRIPPER_CONVENTIONS",
     "GripperToEnv",
     "gripper_to_env",

@@ -34,7 +34,7 @@ from tensordict.utils import NestedKey
 
 from nowwam.data.convert import SourcePlan, convert_sources
 from nowwam.data.dataset import FrameDataset, key_to_str
-from nowwam.data.layouts import PHYSICAL_INTELLIGENCE_LAYOUT
+from nowwam.data.layouts import PHYSICAL_INTELLIGENCE_LAYOUT, layout_for_features, parse_key_map
 from nowwam.data.lerobot_meta import EpisodeRef, LeRobotFormatError, LeRobotMeta, _pq
 from nowwam.data.lerobot_writer import LeRobotWriter
 from nowwam.data.video import decode_video_at
@@ -206,11 +206,16 @@ def read_lerobot_episode(
         if dtype == "video":
             vpath, start = ref.videos[feature]
             ts = np.asarray(table.column("timestamp").to_numpy(zero_copy_only=False), dtype=np.float64)
-            end = ref.video_ends.get(feature)
-            if end is not None and start + ts.max() > end - 0.5 / meta.fps:
-                # the frame would belong to the next episode of the same mp4
-                raise LeRobotFormatError(f"LeRobot dataset: {name}: timestamps reach {start + ts.max():.3f} s of {vpath}, "
+            end, nxt = ref.video_ends.get(feature), ref.video_next.get(feature)
+            last, half = start + ts.max(), 0.5 / meta.fps
+            # to_timestamp is exclusive as LeRobot writes it, inclusive as other tools do: a last frame up to half
+            # a frame past it is the episode's own, unless the next episode of the same mp4 starts there
+            if end is not None and last > end + half:
+                raise LeRobotFormatError(f"LeRobot dataset: {name}: timestamps reach {last:.3f} s of {vpath}, "
                                          f"past the episode's videos/{feature}/to_timestamp {end:.3f} s.")
+            if nxt is not None and last > nxt - half:
+                raise LeRobotFormatError(f"LeRobot dataset: {name}: timestamps reach {last:.3f} s of {vpath}, where the "
+                                         f"next episode's frames start (its videos/{feature}/from_timestamp {nxt:.3f} s).")
             try:
                 frames = decode_video_at(vpath, start + ts, meta.fps, where=f"{name}, feature {feature!r}")
             except ValueError as err:
@@ -269,8 +274,8 @@ def lerobot_plan(
     task_ids = sorted(meta.tasks)
     remap = {t: i for i, t in enumerate(task_ids)}
 
-    def _read():
-        for e in chosen:
+    def _read(skip: int = 0):
+        for e in chosen[skip:]:
             arrays, task = read_lerobot_episode(root, e, key_map=key_map, _meta=meta)
             if task not in remap:
                 raise LeRobotFormatError(f"load_lerobot: {meta.episodes[e].describe(root)} has task_index {task}, "
@@ -294,7 +299,7 @@ def load_lerobot(
     root: str | os.PathLike,
     out_dir: str | os.PathLike,
     *,
-    key_map: Mapping[str, NestedKey] = LIBERO_LEROBOT_KEY_MAP,
+    key_map: Mapping[str, NestedKey] | str | None = None,
     episodes: Sequence[int] | None = None,
     chunk_size: int | None = 16,
     pad: str = "repeat",
@@ -302,6 +307,8 @@ def load_lerobot(
     gripper: str | None = None,
     overwrite: bool = False,
     progress: bool = True,
+    image_size: int | Sequence[int] | None = None,
+    pad_state_dim: int | None = None,
 ) -> FrameDataset:
     """Convert a local LeRobot v2.x or v3.0 dataset into a memory-mapped :class:`FrameDataset`.
 
@@ -314,8 +321,13 @@ def load_lerobot(
         root: the LeRobot dataset folder (absolute or relative).
         out_dir: where the converted frames go.
         key_map: LeRobot feature name -> nowwam key (only mapped features are
-            read); must map something to ``"action"``. See
-            :mod:`nowwam.data.layouts` for the common layouts.
+            read; must map something to ``"action"``), or a layout name. See
+            :mod:`nowwam.data.layouts` for the common layouts. Default: the
+            layout ``meta/info.json``'s feature names match
+            (:func:`~nowwam.data.layouts.guess_layout`, as
+            :func:`~nowwam.data.load_datasets` guesses): LeRobot's own names
+            (``observation.images.*``, ``observation.state``, ``action``) or
+            the physical-intelligence ones.
         episodes: subset of ``episode_index`` values (default: all); each
             episode keeps its index as ``"source_episode"``.
         chunk_size / pad / pad_action_dim: see
@@ -325,6 +337,11 @@ def load_lerobot(
         overwrite: replace a conversion of another source / other options
             (only the conversion in ``out_dir`` is deleted).
         progress: show a tqdm bar.
+        image_size: store the camera frames at this side or ``(H, W)``,
+            resized as evaluation resizes (see
+            :mod:`nowwam.data.frame_size`); ``None``: the source's size.
+        pad_state_dim: zero-pad the state to this many dims, marking the
+            padding in ``"state_dim_is_valid"`` (mixed embodiments).
 
     Examples:
         >>> import tempfile, torch
@@ -338,6 +355,9 @@ def load_lerobot(
         >>> ds.data["observation", "image"].shape, ds.tasks
         (torch.Size([3, 3, 8, 8]), ['pick'])
     """
+    # a broken meta/ is reported by LeRobotMeta (LeRobotFormatError) before any guess
+    key_map = parse_key_map(key_map) if key_map is not None else layout_for_features(LeRobotMeta(root).features, str(root))
     plan = lerobot_plan(root, key_map=key_map, episodes=episodes, gripper=gripper)
     return convert_sources([plan], out_dir, chunk_size=chunk_size, pad=pad, pad_action_dim=pad_action_dim,
-                           overwrite=overwrite, progress=progress)
+                           overwrite=overwrite, progress=progress, image_size=image_size,
+                           pad_state_dim=pad_state_dim)

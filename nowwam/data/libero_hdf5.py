@@ -240,10 +240,13 @@ def libero_hdf5_plan(
     common = Path(os.path.commonpath([str(p.resolve().parent) for p in paths]))
     key_map_str = {k: key_to_str(v) for k, v in key_map.items()}
 
-    def _read():
+    def _read(skip: int = 0):
+        todo = plan[skip:]
         for path in paths:
+            if not any(p == path for p, _, _ in todo):
+                continue
             with _open(path) as f:
-                for p, demo, _ in plan:
+                for p, demo, _ in todo:
                     if p == path:
                         yield _read_demo(f["data"][demo], key_map, rotate_180, f"{path}:data/{demo}"), task_of[path]
 
@@ -273,6 +276,8 @@ def load_libero_hdf5(
     gripper: str | None = None,
     overwrite: bool = False,
     progress: bool = True,
+    image_size: int | Sequence[int] | None = None,
+    pad_state_dim: int | None = None,
 ) -> FrameDataset:
     """Convert raw LIBERO HDF5 demo files into a memory-mapped :class:`FrameDataset`.
 
@@ -289,6 +294,11 @@ def load_libero_hdf5(
         overwrite: replace a conversion of another source / other options
             (only the conversion in ``out_dir`` is deleted).
         progress: show a tqdm bar.
+        image_size: store the camera frames at this side or ``(H, W)``,
+            resized as evaluation resizes (see
+            :mod:`nowwam.data.frame_size`); ``None``: the source's size.
+        pad_state_dim: zero-pad the state to this many dims, marking the
+            padding in ``"state_dim_is_valid"`` (mixed embodiments).
 
     Examples:
         >>> import h5py, json, tempfile, numpy as np, os
@@ -304,4 +314,5 @@ def load_libero_hdf5(
     """
     plan = libero_hdf5_plan(files, key_map=key_map, rotate_180=rotate_180, max_demos_per_file=max_demos_per_file, gripper=gripper)
     return convert_sources([plan], out_dir, chunk_size=chunk_size, pad=pad, pad_action_dim=pad_action_dim,
-                           overwrite=overwrite, progress=progress)
+                           overwrite=overwrite, progress=progress, image_size=image_size,
+                           pad_state_dim=pad_state_dim)
