@@ -25,6 +25,7 @@ __all__ = [
     "ACTION_IS_PAD_KEY",
     "ACTION_KEY",
     "ACTION_DIM_MASK_KEY",
+    "STATE_DIM_MASK_KEY",
     "IMAGE_KEY",
     "WRIST_IMAGE_KEY",
     "INSTRUCTION_KEY",
@@ -51,5 +52,8 @@ TEXT_EMBEDS_KEY: NestedKey = ("observation", "text_embeds")
 TEXT_MASK_KEY: NestedKey = ("observation", "text_mask")
 #: Per-dimension validity of the action vector, ``bool [*B, action_dim]``.
 ACTION_DIM_MASK_KEY: NestedKey = "action_dim_is_valid"
+#: Per-dimension validity of the proprio state, ``bool [*B, state_dim]`` (``pad_state_dim``: datasets of
+#: several embodiments padded to one state size).
+STATE_DIM_MASK_KEY: NestedKey = "state_dim_is_valid"
 #: Default namespace of :class:`~nowwam.modules.FlowNoiser` outputs.
 NOISER_NAMESPACE: str = "noiser"

@@ -43,16 +43,13 @@ from nowwam.data.dataset import (
     FrameDataset,
 )
 from nowwam.data.memmap_storage import _str_to_key, key_to_str, load_memmap_checked, memmap_file_sizes, verify_memmap
-from nowwam.keys import ACTION_CHUNK_KEY, ACTION_DIM_MASK_KEY, ACTION_IS_PAD_KEY, ACTION_KEY, STATE_KEY
+from nowwam.keys import ACTION_CHUNK_KEY, ACTION_DIM_MASK_KEY, ACTION_IS_PAD_KEY, ACTION_KEY, STATE_DIM_MASK_KEY, STATE_KEY
 from nowwam.safe_write import atomic_write
 
 __all__ = ["build_frame_dataset", "remove_conversion", "STATE_DIM_MASK_KEY"]
 
 log = logging.getLogger(__name__)
 
-#: Which state dims are real ``bool [N, S]`` (False on the zeros ``pad_state_dim`` appends): the state twin of
-#: ``"action_dim_is_valid"``, so datasets of several embodiments (a 6-dim and a 26-dim state) train together.
-STATE_DIM_MASK_KEY: NestedKey = "state_dim_is_valid"
 
 
 def remove_conversion(out_dir: str | os.PathLike, keep: Sequence[str | os.PathLike] = ()) -> None:

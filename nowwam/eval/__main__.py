@@ -93,6 +93,10 @@ def _folder_policy(parser: argparse.ArgumentParser, args: argparse.Namespace):
         parser.error(f"--policy {args.policy!r}: {err}")
     grip = doc["gripper"]
     recipe = derive_recipe(doc["config"], doc["encoders"], grip and grip["convention"])
+    if grip is None and args.benchmark != "robocasa":  # checked here too: with --workers the policy is built there
+        parser.error(f"--policy {args.policy!r}: the policy records no gripper convention (its training data's "
+                     "gripper fit neither 'pm1' nor 'unit'), so its gripper dim cannot be mapped to the LIBERO "
+                     "simulator's -1 / +1")
     requested = {"data.image_size": args.image_size, "model.chunk_size": args.chunk_size,
                  "data.render_reflections": False if args.no_reflections else None}
     try:

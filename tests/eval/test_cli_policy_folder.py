@@ -125,3 +125,15 @@ def test_precision_reaches_the_folders_actor_and_the_records(tmp_path, folder):
     assert records[0]["setup"]["precision"] == "bf16"
     with pytest.raises(SystemExit):
         main(["--results", str(tmp_path / "x.jsonl"), "--policy", str(folder), "--precision", "fp16", *BASE])
+
+
+def test_a_folder_without_gripper_convention_is_refused_before_any_worker_starts(tmp_path, capsys):
+    torch.manual_seed(0)
+    model = NowWAM.from_config(CONFIG["model"], text_dim=48)
+    norm = BoundsNormalize({ACTION_CHUNK_KEY: (-torch.ones(7), 2 * torch.ones(7)), STATE_KEY: (torch.zeros(8), torch.ones(8))})
+    path = tmp_path / "no_gripper"
+    NowWAMPolicy.from_parts(model, CONFIG, SPEC, norm, gripper=None).save_pretrained(path)
+    with pytest.raises(SystemExit):
+        main(["--results", str(tmp_path / "r.jsonl"), "--policy", str(path), "--workers", "1", *BASE])
+    assert "records no gripper convention" in capsys.readouterr().err
+    assert not (tmp_path / "r.jsonl").exists()
