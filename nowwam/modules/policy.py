@@ -16,9 +16,18 @@ from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase, TensorDictSequential
 from tensordict.utils import NestedKey
 
-from nowwam.keys import ACTION_CHUNK_KEY, ACTION_KEY, LATENT_KEY, STATE_KEY, TEXT_EMBEDS_KEY, TEXT_MASK_KEY
+from nowwam.keys import (
+    ACTION_CHUNK_KEY,
+    ACTION_KEY,
+    LATENT_KEY,
+    STATE_DIM_MASK_KEY,
+    STATE_KEY,
+    TEXT_EMBEDS_KEY,
+    TEXT_MASK_KEY,
+)
 from nowwam.modules.checks import value_checks_enabled
 from nowwam.modules.model import NowWAM
+from nowwam.modules.state_mask import mask_state
 from nowwam.modules.precision import cast_model, check_precision, run_precision
 
 __all__ = ["NowWAMActor", "make_nowwam_policy"]
@@ -150,6 +159,9 @@ class NowWAMActor(TensorDictModuleBase):
             state = self._read(td, self.state_key, batch, 1).float()
             if self.normalizer is not None:
                 state = self.normalizer.normalize(self.state_key, state)
+            dims = td.get(STATE_DIM_MASK_KEY, None)  # a mixed-embodiment policy: padded dims read as 0
+            if dims is not None:
+                state = mask_state(state, dims.reshape(-1, dims.shape[-1]) if dims.ndim > 1 else dims)
         if self.precision == "bf16":  # the authors cast the MoT's and the proprio projection's inputs
             latent, text = latent.bfloat16(), text.bfloat16()
             state = None if state is None else state.bfloat16()

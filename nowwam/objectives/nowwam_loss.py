@@ -16,6 +16,7 @@ from nowwam.keys import (
     ACTION_IS_PAD_KEY,
     LATENT_KEY,
     NOISER_NAMESPACE,
+    STATE_DIM_MASK_KEY,
     STATE_KEY,
     TARGET_LATENT_KEY,
     TEXT_EMBEDS_KEY,
@@ -24,6 +25,7 @@ from nowwam.keys import (
 from nowwam.modules.model import NowWAM
 from nowwam.modules.checks import check_finite
 from nowwam.modules.noiser import FlowNoiser
+from nowwam.modules.state_mask import mask_state
 from nowwam.objectives.functional import masked_action_mse, per_sample_mse
 from nowwam.value_checks import value_checks, value_checks_enabled
 
@@ -126,6 +128,9 @@ class NowWAMLoss(LossModule):
             action: clean (normalised) action chunk ``[B, T, A]``.
             action_is_pad: ``bool [B, T]``, True for padded steps (optional in the batch).
             action_dim_mask: ``bool [A]`` / ``[B, A]`` valid dims (optional in the batch).
+            state_dim_mask: ``bool [B, state_dim]`` valid state dims (optional in the batch;
+                ``pad_state_dim`` writes it): masked dims reach the model as 0 whatever their
+                normalised value, so datasets of several embodiments share one state input.
             noiser: namespace of pre-computed visual noiser outputs (``apply_noiser=False``).
             action_noiser: namespace of pre-computed action noiser outputs
                 (``apply_noiser=False``; see ``loss.action_noiser``).
@@ -139,6 +144,7 @@ class NowWAMLoss(LossModule):
         action: NestedKey = ACTION_CHUNK_KEY
         action_is_pad: NestedKey = ACTION_IS_PAD_KEY
         action_dim_mask: NestedKey = ACTION_DIM_MASK_KEY
+        state_dim_mask: NestedKey = STATE_DIM_MASK_KEY
         noiser: NestedKey = NOISER_NAMESPACE
         action_noiser: NestedKey = "action_noiser"
 
@@ -313,6 +319,8 @@ class NowWAMLoss(LossModule):
         text = self._get(td, k.text_embeds, "text_embeds", floating=True)
         text_mask = self._get(td, k.text_mask, "text_mask")
         state = self._get(td, k.state, "state", floating=True) if k.state is not None else None
+        if state is not None:
+            state = mask_state(state, td.get(k.state_dim_mask, None))
         actions = self._get(td, k.action, "action", floating=True)
         is_pad = td.get(k.action_is_pad, None)
         dim_mask = td.get(k.action_dim_mask, None)
