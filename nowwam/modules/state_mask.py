@@ -21,8 +21,8 @@ def mask_state(state: torch.Tensor, mask: torch.Tensor | None) -> torch.Tensor:
         mask: ``bool [*B, S]`` or ``[S]``, True for real dims; None when the batch has no mask.
 
     Examples:
-        >>> mask_state(torch.tensor([[0.5, -1.2, 3.0]]), torch.tensor([[True, True, False]])).tolist()
-        [[0.5, -1.2, 0.0]]
+        >>> mask_state(torch.tensor([[0.5, -1.5, 3.0]]), torch.tensor([[True, True, False]])).tolist()
+        [[0.5, -1.5, 0.0]]
         >>> mask_state(torch.ones(2), None).tolist()
         [1.0, 1.0]
     """
