@@ -18,7 +18,8 @@ from torch import nn
 
 from nowwam.modules.precision import attention
 
-__all__ = ["ATTENTION_OBSERVERS", "ActionExpertConfig", "ActionExpert", "ActionExpertBlock", "mixed_attention"]
+__all__ = ["ATTENTION_OBSERVERS", "ActionExpertConfig", "ActionExpert", "ActionExpertBlock", "check_expert_inputs",
+           "mixed_attention"]
 
 #: Callables ``observe(query, key, mask)`` shown the inputs of every :func:`mixed_attention` call
 #: (``query`` ``[B, S_act, H, D]``, ``key`` ``[B, S_ctx + S_act, H, D]``, ``mask`` ``bool [B, 1, 1, S_k]``).
@@ -122,6 +123,31 @@ class ActionExpertBlock(nn.Module):
         return x
 
 
+def check_expert_inputs(expert: nn.Module, actions: torch.Tensor, action_time: torch.Tensor,
+                        context: list, num_layers: int) -> None:
+    """The input contract every action expert shares: ``[B, T, action_dim]`` actions, ``[B]`` times, one
+    ``(k, v)`` context per expert layer (the expert is depth-matched to the pruned backbone).
+
+    Examples:
+        >>> from types import SimpleNamespace
+        >>> expert = SimpleNamespace(cfg=SimpleNamespace(action_dim=7))
+        >>> check_expert_inputs(expert, torch.zeros(2, 16, 7), torch.zeros(2), [None] * 3, 3)
+        >>> check_expert_inputs(expert, torch.zeros(2, 16, 7), torch.zeros(2), [None] * 2, 3)
+        Traceback (most recent call last):
+        ...
+        ValueError: SimpleNamespace has 3 layers but got context for 2 backbone layers; the expert must be depth-matched to the (pruned) backbone.
+    """
+    name = type(expert).__name__
+    b, _, a = actions.shape
+    if a != expert.cfg.action_dim:
+        raise ValueError(f"{name}: actions last dim {a} != action_dim {expert.cfg.action_dim}.")
+    if len(context) != num_layers:
+        raise ValueError(f"{name} has {num_layers} layers but got context for {len(context)} backbone layers; "
+                         "the expert must be depth-matched to the (pruned) backbone.")
+    if action_time.shape != (b,):
+        raise ValueError(f"{name}: action_time must be [{b}], got {tuple(action_time.shape)}.")
+
+
 class ActionExpert(nn.Module):
     """Action DiT paired 1:1 with the backbone's attention layers.
 
@@ -169,16 +195,7 @@ class ActionExpert(nn.Module):
         Returns ``[B, T, A]``: the clean chunk for the regression head, the
         velocity ``noise - actions`` for the flow head (the heads decide).
         """
-        b, t, a = actions.shape
-        if a != self.cfg.action_dim:
-            raise ValueError(f"ActionExpert: actions last dim {a} != action_dim {self.cfg.action_dim}.")
-        if len(context) != len(self.blocks):
-            raise ValueError(
-                f"ActionExpert has {len(self.blocks)} layers but got context for {len(context)} backbone layers; "
-                "the expert must be depth-matched to the (pruned) backbone."
-            )
-        if action_time.shape != (b,):
-            raise ValueError(f"ActionExpert: action_time must be [{b}], got {tuple(action_time.shape)}.")
+        check_expert_inputs(self, actions, action_time, context, len(self.blocks))
         x = self.action_in(actions.to(self.action_in.weight.dtype))
         temb = self.embed_time(action_time)
         for block, (k, v) in zip(self.blocks, context):

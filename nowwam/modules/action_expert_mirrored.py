@@ -41,7 +41,7 @@ import torch.nn.functional as F
 from diffusers.models.embeddings import TimestepEmbedding, Timesteps, apply_rotary_emb
 from torch import nn
 
-from nowwam.modules.action_expert import mixed_attention
+from nowwam.modules.action_expert import check_expert_inputs, mixed_attention
 
 __all__ = ["MirroredExpertConfig", "MirroredActionExpert", "resize_dim", "resize_like", "EXPERT_STYLES", "EXPERT_INITS"]
 
@@ -301,13 +301,7 @@ class MirroredActionExpert(nn.Module):
         rope: tuple[torch.Tensor, torch.Tensor] | None = None,
     ) -> torch.Tensor:
         """Same contract as :meth:`nowwam.modules.ActionExpert.forward`."""
-        b, _, a = actions.shape
-        if a != self.cfg.action_dim:
-            raise ValueError(f"MirroredActionExpert: actions last dim {a} != action_dim {self.cfg.action_dim}.")
-        if len(context) != self.cfg.num_layers:
-            raise ValueError(f"MirroredActionExpert has {self.cfg.num_layers} blocks but got context for {len(context)} backbone layers.")
-        if action_time.shape != (b,):
-            raise ValueError(f"MirroredActionExpert: action_time must be [{b}], got {tuple(action_time.shape)}.")
+        check_expert_inputs(self, actions, action_time, context, self.cfg.num_layers)
         x = self.action_in(actions.to(self.action_in.weight.dtype))
         temb = F.silu(self.embed_time(action_time))
         mod_d = self.double_modulation(temb)[:, None].chunk(6, dim=-1)

@@ -34,7 +34,7 @@ from diffusers.models.normalization import RMSNorm
 from diffusers.models.transformers.transformer_z_image import TimestepEmbedder
 from torch import nn
 
-from nowwam.modules.action_expert import mixed_attention
+from nowwam.modules.action_expert import check_expert_inputs, mixed_attention
 
 __all__ = ["ZImageExpertConfig", "ZImageExpertBlock", "ZImageActionExpert"]
 
@@ -134,14 +134,7 @@ class ZImageActionExpert(nn.Module):
         rope: tuple[torch.Tensor, torch.Tensor] | None = None,
     ) -> torch.Tensor:
         """Same contract as :meth:`nowwam.modules.ActionExpert.forward`."""
-        b, _, a = actions.shape
-        if a != self.cfg.action_dim:
-            raise ValueError(f"ZImageActionExpert: actions last dim {a} != action_dim {self.cfg.action_dim}.")
-        if len(context) != self.cfg.num_layers:
-            raise ValueError(f"ZImageActionExpert has {self.cfg.num_layers} blocks but got context for "
-                             f"{len(context)} backbone layers.")
-        if action_time.shape != (b,):
-            raise ValueError(f"ZImageActionExpert: action_time must be [{b}], got {tuple(action_time.shape)}.")
+        check_expert_inputs(self, actions, action_time, context, self.cfg.num_layers)
         vec = self.embed_time(action_time)
         x = self.action_encoder(actions.to(self.action_encoder.weight.dtype))
         x = x + vec[:, None].to(x.dtype)  # the time embedding joins the action tokens, as in the authors' pre_dit
