@@ -69,6 +69,7 @@ from nowwam.keys import (
     ACTION_KEY,
     IMAGE_KEY,
     LATENT_KEY,
+    STATE_DIM_MASK_KEY,
     STATE_KEY,
     TARGET_LATENT_KEY,
     TEXT_EMBEDS_KEY,
@@ -343,6 +344,8 @@ def training_buffer(args, cfg, ds, image_enc, text_table, normalizer):
         raise SystemExit(f"loss.visual_target={cfg.loss.visual_target!r} needs data.augment=none in this tutorial "
                          f"(got {mode!r}): pass --augment none")
     keys = [STATE_KEY, ACTION_CHUNK_KEY, ACTION_IS_PAD_KEY, ACTION_DIM_MASK_KEY]
+    if STATE_DIM_MASK_KEY in ds.data.keys(True, True):  # mixed embodiments: the loss zeroes padded state dims
+        keys.append(STATE_DIM_MASK_KEY)
     rb_kw = dict(sampler=EpochShuffleSampler(seed=cfg.train.seed), attach_instruction=False)
     enc_id = f"{type(image_enc).__name__}:{args.vae or 'tiny-seed0'}{pocket_weights_tag(args.vae)}"
     enc_id += "" if image_enc.dtype == torch.float32 else f":{image_enc.dtype}"  # bf16 latents: another cache
