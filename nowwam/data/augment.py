@@ -47,6 +47,7 @@ from torchrl.envs.transforms import Transform
 from nowwam.batch_slice import current_slice, draw_global
 from nowwam.data import augment_ops as ops
 from nowwam.data.augment_ops import hsv_to_rgb, rgb_to_hsv
+from nowwam.data.generator_state import GeneratorState
 from nowwam.camera_images import concat_cameras
 from nowwam.keys import IMAGE_KEY, WRIST_IMAGE_KEY
 
@@ -84,7 +85,7 @@ class AugmentDraws:
         return self.augment & (self.choice != 1)
 
 
-class ImageAugment(Transform):
+class ImageAugment(GeneratorState, Transform):
     """The authors' per-sample augmentation of camera images (see the module docstring).
 
     Args:
@@ -162,14 +163,6 @@ class ImageAugment(Transform):
                 f"g={self.gamma},ev={self.exposure_ev},n={self.noise_std},crop={self.crop_side},rot={self.rotation_deg})")
 
     # the generator's state travels with checkpoints (Trainer extra_state): exact resume
-    def get_extra_state(self) -> dict:
-        return {"generator": self.generator.get_state()} if self.generator is not None else {}
-
-    def set_extra_state(self, state: dict) -> None:
-        if state.get("generator") is not None:
-            if self.generator is None:
-                self.generator = torch.Generator()
-            self.generator.set_state(state["generator"])
 
     # -- random draws (CPU generator) -------------------------------------------
     # inside a per-rank batch slice (nowwam.batch_slice) every per-sample draw is made for the global batch

@@ -26,6 +26,7 @@ from torchrl.envs.transforms import Transform
 
 from nowwam.batch_slice import draw_global
 from nowwam.data import augment_ops as ops
+from nowwam.data.generator_state import GeneratorState
 from nowwam.keys import IMAGE_KEY
 
 __all__ = ["RoboCasaAugment", "RoboCasaDraws", "AUGMENT_RECIPES"]
@@ -48,7 +49,7 @@ class RoboCasaDraws:
     hue: torch.Tensor
 
 
-class RoboCasaAugment(Transform):
+class RoboCasaAugment(GeneratorState, Transform):
     """Crop 95 %, squash to ``size``, jitter: the authors' RoboCasa augmentation (module docstring).
 
     Args:
@@ -88,13 +89,6 @@ class RoboCasaAugment(Transform):
         return (f"robocasa-aug(size={self.size},crop={self.crop},b={self.brightness},c={self.contrast},"
                 f"s={self.saturation},h={self.hue})")
 
-    def get_extra_state(self) -> dict:
-        return {"generator": self.generator.get_state()} if self.generator is not None else {}
-
-    def set_extra_state(self, state: dict) -> None:
-        if state.get("generator") is not None:
-            self.generator = self.generator or torch.Generator()
-            self.generator.set_state(state["generator"])
 
     def _u(self, n: int, low: float, high: float) -> torch.Tensor:
         return draw_global(lambda k: low + (high - low) * torch.rand(k, generator=self.generator), n)

@@ -23,6 +23,7 @@ from torchrl.envs.transforms import Transform
 
 from nowwam.batch_slice import draw_global
 from nowwam.data.augment import ImageAugment
+from nowwam.data.generator_state import GeneratorState
 from nowwam.camera_images import concat_cameras, resize_camera
 from nowwam.keys import IMAGE_KEY, LATENT_KEY, WRIST_IMAGE_KEY
 
@@ -155,7 +156,7 @@ def _params(aug: ImageAugment) -> dict:
                 rotation_deg=aug.rotation_deg)
 
 
-class PickAugmentedVariant(Transform):
+class PickAugmentedVariant(GeneratorState, Transform):
     """Replace ``[B, K, ...]`` cached variants by one uniformly drawn variant per sample.
 
     Examples:
@@ -171,13 +172,6 @@ class PickAugmentedVariant(Transform):
         super().__init__(in_keys=[in_key], out_keys=[out_key])
         self.generator = generator
 
-    def get_extra_state(self) -> dict:
-        return {"generator": self.generator.get_state()} if self.generator is not None else {}
-
-    def set_extra_state(self, state: dict) -> None:
-        if state.get("generator") is not None:
-            self.generator = self.generator or torch.Generator()
-            self.generator.set_state(state["generator"])
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         v = tensordict.get(self.in_keys[0], None)
