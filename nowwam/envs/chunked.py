@@ -21,7 +21,7 @@ from __future__ import annotations
 import torch
 from collections.abc import Callable
 
-from torchrl.envs import BatchSizeTransform, EnvBase, InitTracker, TransformedEnv
+from torchrl.envs import BatchSizeTransform, Compose, EnvBase, InitTracker, TransformedEnv
 
 __all__ = ["for_chunked_policy", "for_chunked_policy_of"]
 
@@ -31,7 +31,8 @@ def _batch_of_one(data):
 
 
 def _has_transform(env: TransformedEnv, kind: type) -> bool:
-    return any(isinstance(t, kind) for t in env.transform) if env.transform is not None else False
+    transform = env.transform
+    return any(isinstance(t, kind) for t in (transform if isinstance(transform, Compose) else [transform]))
 
 
 def for_chunked_policy(env: EnvBase) -> TransformedEnv:

@@ -141,8 +141,7 @@ class GymnasiumEnv(gymnasium.Env):
             return
         if not 0 <= init_state_id < len(states):
             raise ValueError(f"init_state_id {init_state_id} out of range ({len(states)} init states)")
-        # `fixed` makes the chosen state explicit; the episode counter is what `cycle` reads.
-        base.init_state_mode, base.init_state_id, base._episode_count = "fixed", init_state_id, 0
+        base.init_state_mode, base.init_state_id = "fixed", init_state_id  # the chosen state, every reset
 
     def _observation(self, td) -> dict[str, Any]:
         obs = {"image": _channel_last(td.get(IMAGE_KEY))}

@@ -62,3 +62,4 @@ def test_a_liberoplus_task_passes_check_env():
         assert env.observation_space.contains(obs)
     finally:
         env.close()
+
