@@ -14,16 +14,21 @@ downloaded offline, so this builds a pocket-sized one from LIBERO renders:
 4. writes the result with ``Flux2KleinPipeline.save_pretrained`` to
    ``<cache>/pocket/stack`` (transformer/, vae/, text_encoder/, tokenizer/, scheduler/).
 
-``tutorials/train_libero.py`` then adapts this stack by default (the same
-``from_pretrained`` code as for the real klein), or pass it explicitly::
+A built stack ships with the repository (``nowwam/pocket/shipped``, see
+:mod:`nowwam.pocket.shipped`) and ``tutorials/train_libero.py`` adapts it by
+default (the same ``from_pretrained`` code as for the real klein). Adapt the one
+built here with::
 
-    python tutorials/train_libero.py --pretrained DIR --vae DIR --text-encoder DIR
+    python tutorials/train_libero.py --pocket ~/.cache/nowwam/pocket/stack
+
+and replace the shipped one (float16 weights, held-out frames, manifest) with
+``--ship``; the command that built the committed one is in its ``pocket.json``.
 
 The training stages stop at a step budget (``--vae-steps 2500``,
 ``--dit-steps 4000``) or at a wall-clock cap (``--vae-minutes 14``,
 ``--dit-minutes 10``), whichever comes first; the script warns when the cap cut a
-stage short (a slow or busy machine gives a weaker stack). Rendering (70 tasks x
-24 two-camera frames by default) is fixed-size and is the part that grows on a busy machine -- shrink it with
+stage short (a slow or busy machine gives a weaker stack). Rendering (85 tasks x
+48 two-camera frames by default) is fixed-size and is the part that grows on a busy machine -- shrink it with
 ``--libero90-stride``, ``--episodes-per-task`` or ``--frames-per-episode``. Every
 finished stage (and every rendered task) is cached and reused on the next run.
 """
@@ -41,12 +46,14 @@ import torch
 from nowwam.pocket.build import PocketConfig, build_pocket, default_stack_dir
 from nowwam.pocket.captions import PRETRAIN_SUITES
 from nowwam.pocket.data import RenderConfig
+from nowwam.pocket.shipped import SHIPPED_DIR, ship_stack
 from nowwam.pocket.t2i import T2IConfig
 from nowwam.pocket.vae import VAEConfig
 
+_REPO = Path(__file__).resolve().parents[1]
 DEFAULT_CACHE = Path(os.environ.get("NOWWAM_CACHE", Path.home() / ".cache" / "nowwam"))
-#: libero_90 tasks rendered by default: every third one (30 tasks, all its scene types), to fit the time budget.
-DEFAULT_LIBERO90_STRIDE = 3
+#: libero_90 tasks rendered by default: every second one (45 tasks, all its scene types), to fit the time budget.
+DEFAULT_LIBERO90_STRIDE = 2
 
 
 def _positive(kind):
@@ -67,9 +74,9 @@ def parse_args(argv=None) -> argparse.Namespace:
     d.add_argument("--libero90-stride", type=_positive(int), default=DEFAULT_LIBERO90_STRIDE,
                    help="render every k-th libero_90 task (1: all 90)")
     d.add_argument("--task-ids", type=int, nargs="+", help="only these task ids in every suite (quick runs)")
-    d.add_argument("--episodes-per-task", type=_positive(int), default=4, help="init states visited per task")
-    d.add_argument("--frames-per-episode", type=_positive(int), default=6)
-    d.add_argument("--steps-between-frames", type=_positive(int), default=15)
+    d.add_argument("--episodes-per-task", type=_positive(int), default=6, help="init states visited per task")
+    d.add_argument("--frames-per-episode", type=_positive(int), default=8)
+    d.add_argument("--steps-between-frames", type=_positive(int), default=12)
     d.add_argument("--image-size", type=_positive(int), default=64, help="camera side (the tutorial's default)")
     d.add_argument("--workers", type=int, default=2, help="simulator processes (0: in this process)")
     t = p.add_argument_group("training budgets")
@@ -82,6 +89,8 @@ def parse_args(argv=None) -> argparse.Namespace:
                    help="torch CPU threads (default: torch's, all cores); on a machine shared with other jobs use 1 "
                         "(two threads per job on 2 shared cores were ~10x slower per step)")
     t.add_argument("--seed", type=int, default=0)
+    p.add_argument("--ship", nargs="?", const=str(SHIPPED_DIR), default=None, metavar="DIR",
+                   help=f"also write the compact shipped copy (default DIR: {SHIPPED_DIR.relative_to(_REPO)})")
     p.add_argument("--quiet", action="store_true", help="no progress bars")
     args = p.parse_args(argv)
     if args.image_size % 16:
@@ -116,10 +125,21 @@ def main(argv=None) -> int:
     print(f"[pocket]   DiT held-out flow loss {meta['dit']['held_out_loss_initial']:.4f} -> "
           f"{meta['dit']['held_out_loss_best']:.4f}")
     print(f"[pocket]   images: {out / 'reconstructions.png'}, {out / 'samples.png'}")
-    if args.out is None or Path(args.out) == default_stack_dir(args.cache):
-        print("[pocket] tutorials/train_libero.py now adapts this stack by default")
-    else:
-        print(f"[pocket] use it with: python tutorials/train_libero.py --pretrained {out} --vae {out} --text-encoder {out}")
+    print(f"[pocket]   DiT caption use: held-out loss {meta['dit']['held_out_loss_captioned']:.4f} with the "
+          f"caption, {meta['dit']['held_out_loss_null']:.4f} with the empty one, "
+          f"{meta['dit']['held_out_loss_wrong_caption']:.4f} with another task's")
+    if args.ship:
+        from nowwam.pocket.data import load_frames, render_frames
+
+        frames = load_frames(render_frames(cfg.render, Path(args.cache) / "pocket", workers=args.workers,
+                                           progress=False))  # cached: no rendering
+        _, held_idx = frames.split(cfg.held_out)
+        command = "python tutorials/pretrain_pocket.py " + " ".join(sys.argv[1:] if argv is None else argv)
+        shipped = ship_stack(out, args.ship, frames, held_idx, command=command.strip())
+        m = json.loads((shipped / "pocket.json").read_text())
+        print(f"[pocket] shipped copy {shipped} ({m['shipped_bytes'] / 1e6:.2f} MB of weights): "
+              f"{m['shipped_metrics']}")
+    print(f"[pocket] adapt it with: python tutorials/train_libero.py --pocket {out}")
     return 0
 
 

@@ -6,11 +6,11 @@ With no arguments this runs the *embedded default*, offline, on a CPU:
    real simulator (once; cached under ``--cache``),
 2. they are read back as a LeRobot dataset into a memory-mapped replay buffer,
 3. VAE latents and text features are precomputed once (cached, verified) with
-   the pocket-pretrained FLUX.2-shaped stack when it is built
-   (``python tutorials/pretrain_pocket.py``, ~35 min), else with tiny *random*
-   encoders (the script says which),
+   the pocket-pretrained FLUX.2-shaped stack shipped in ``nowwam/pocket/shipped``
+   (rebuilt by ``python tutorials/pretrain_pocket.py``; ``--no-pocket``: tiny
+   *random* encoders),
 4. a tiny FLUX.2-shaped NowWAM is trained (current-frame denoising + action
-   regression, EMA), adapting the pocket DiT when it is there,
+   regression, EMA), adapting the pocket DiT,
 5. the EMA policy is evaluated for a few episodes in the simulator with chunk
    execution (16 planned, 12 executed) and a success table is printed,
 
@@ -80,7 +80,8 @@ from nowwam.envs.protocol import EVAL_PROTOCOLS, RENAMED_PROTOCOLS
 from nowwam.modules.backbones import BACKBONES
 from nowwam.modules.encoders import LatentEncoderModule, TextEncoderModule
 from nowwam.modules.policy import NowWAMActor, make_nowwam_policy
-from nowwam.pocket.build import TINY_TEXT, BUILD_COMMAND, default_stack_dir, find_pocket_stack, pocket_weights_tag
+from nowwam.pocket.build import TINY_TEXT, BUILD_COMMAND, pocket_weights_tag
+from nowwam.pocket.shipped import SHIPPED_DIR, shipped_stack
 from nowwam.renamed import renamed_value
 from nowwam.training import PRESETS, EpochShuffleSampler, Trainer, apply_overrides, build_loss, build_model
 from nowwam.training.bundle import EncoderSpec, write_policy_bundle
@@ -102,7 +103,7 @@ def parse_args() -> tuple[argparse.Namespace, list[str]]:
     src.add_argument("--hdf5", nargs="+", help="raw LIBERO HDF5 demo files or folders")
     src.add_argument("--suite", default="libero_object")
     src.add_argument("--tasks", type=int, nargs="+", default=[0], help="task ids (scripted demos and evaluation)")
-    src.add_argument("--demos", type=int, default=12, help="scripted demonstrations per task")
+    src.add_argument("--demos", type=int, default=24, help="scripted demonstrations per task")
     src.add_argument("--image-size", type=int, default=None,
                      help="side of each camera image (default: the preset's data.image_size: 64 cpu_default, 224 authors)")
     src.add_argument("--full-render", action=argparse.BooleanOptionalAction, default=None,
@@ -119,10 +120,13 @@ def parse_args() -> tuple[argparse.Namespace, list[str]]:
     mdl.add_argument("--pretrained", help="diffusers folder / hub id of the backbone (default: tiny random)")
     mdl.add_argument("--vae", help="diffusers folder / hub id holding the VAE (default: tiny random)")
     mdl.add_argument("--text-encoder", help="folder / hub id with text_encoder/ and tokenizer/ (default: tiny random)")
+    mdl.add_argument("--pocket", metavar="DIR", default=None,
+                     help="pocket stack to adapt (default: the one shipped in nowwam/pocket/shipped; "
+                          "tutorials/pretrain_pocket.py builds others)")
     mdl.add_argument("--no-pocket", action="store_true",
-                     help="random tiny weights even when the pocket stack (tutorials/pretrain_pocket.py) is built")
+                     help="random tiny weights instead of the pocket-pretrained stack")
     ev = p.add_argument_group("evaluation")
-    ev.add_argument("--eval-episodes", type=int, default=10, help="episodes per task (0 skips evaluation)")
+    ev.add_argument("--eval-episodes", type=int, default=20, help="episodes per task (0 skips evaluation)")
     ev.add_argument("--eval-workers", type=int, default=0)
     ev.add_argument("--protocol", choices=list(EVAL_PROTOCOLS), default=None,
                     type=lambda v: renamed_value(v, RENAMED_PROTOCOLS, "--protocol"),
@@ -141,7 +145,8 @@ def make_config(args, overrides):
         cfg.model.tiny_kwargs = {"num_attention_heads": 4, "attention_head_dim": 16, "num_layers": 2,
                                  "num_single_layers": 2}
         cfg.model.expert_width = 64
-        cfg.train.steps, cfg.train.batch_size, cfg.train.ckpt_every = 3000, 16, 500
+        cfg.train.steps, cfg.train.batch_size, cfg.train.ckpt_every = 5000, 16, 500
+        cfg.eval.chunk_execute = 8  # replan after 8 of the 16 planned steps: a missed grasp is corrected sooner
     cfg.train.out_dir = args.out
     if args.backbone:
         cfg.model.backbone = args.backbone
@@ -173,10 +178,11 @@ def demo_attempt_states(args) -> list[int]:
 def scripted_dataset(args) -> Path:
     """Generate (once) and return the folder of scripted LeRobot demonstrations."""
     from nowwam.demos.generate import generate_demos
+    from nowwam.demos.scripted_expert import expert_fingerprint
 
     states = demo_attempt_states(args)
     tag = f"{args.suite}_t{'-'.join(map(str, args.tasks))}_n{args.demos}_s{args.image_size}"
-    tag += ("_full" if args.full_render else "_fast") + f"_init{states[-1]}-{states[0]}"
+    tag += ("_full" if args.full_render else "_fast") + f"_init{states[-1]}-{states[0]}_expert{expert_fingerprint()}"
     folder = Path(args.cache) / "demos" / tag
     done = folder / "generation_report.json"
     with exclusive(folder, "scripted demonstrations"):  # torchrun ranks: one generates, the others reuse
@@ -191,25 +197,31 @@ def scripted_dataset(args) -> Path:
 
 
 def use_pocket_stack(args) -> dict | None:
-    """Default to the pocket-pretrained stack when it is built and no weights were asked for.
+    """Adapt the pocket-pretrained stack (``--pocket``; default: the one shipped in the repository).
 
     Sets ``--pretrained/--vae/--text-encoder`` to its folder and returns its
-    ``pocket.json``; otherwise says that the weights are random and how to build it.
+    ``pocket.json``; ``--no-pocket`` (or another backbone, preset or weights) trains
+    from random weights instead, and says so.
     """
     if args.pretrained or args.vae or args.text_encoder or args.backbone == "zimage" or args.preset != "cpu_default":
         return None
-    found = None if args.no_pocket else find_pocket_stack(args.cache)
-    if found is not None and found[1].get("image_size") != args.image_size:
-        print(f"[model] the pocket stack in {found[0]} is for {found[1].get('image_size')} px images, not "
-              f"{args.image_size}: not using it")
-        found = None
+    if args.no_pocket:
+        print("[model] --no-pocket: RANDOM weights for the backbone, VAE and text encoder (nothing pretrained is adapted)")
+        return None
+    folder = Path(args.pocket).expanduser() if args.pocket else SHIPPED_DIR
+    found = shipped_stack(folder)
     if found is None:
-        cache = "" if Path(args.cache) == DEFAULT_CACHE else f" --cache {args.cache}"
-        why = "--no-pocket" if args.no_pocket else f"no pocket stack in {default_stack_dir(args.cache)}"
-        print(f"[model] {why}: falling back to RANDOM weights for the backbone, VAE and text encoder "
-              f"(nothing pretrained is adapted). Build the pocket stack with: {BUILD_COMMAND}{cache}")
+        if args.pocket:  # asked for by name: an error, not a silent fallback
+            raise SystemExit(f"--pocket {args.pocket}: not a pocket stack folder (it needs pocket.json, transformer/, "
+                             f"vae/, text_encoder/ and tokenizer/); build one with: {BUILD_COMMAND}")
+        print(f"[model] the shipped pocket stack is missing from {folder}: falling back to RANDOM weights. "
+              f"Rebuild it with: {BUILD_COMMAND} --ship")
         return None
     folder, meta = found
+    if meta.get("image_size") != args.image_size:
+        raise SystemExit(f"--image-size {args.image_size}: the pocket stack in {folder} is for {meta.get('image_size')} "
+                         "px images; pass --no-pocket, or build a stack for this size with "
+                         f"{BUILD_COMMAND} --image-size {args.image_size}")
     args.pretrained = args.vae = args.text_encoder = str(folder)
     print(f"[model] adapting the pocket-pretrained FLUX.2 stack in {folder} (VAE held-out PSNR "
           f"{meta['vae']['psnr_held_out']:.1f} dB); --no-pocket trains from random weights")

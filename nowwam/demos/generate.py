@@ -46,7 +46,7 @@ import os
 import sys
 import time
 from collections.abc import Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
@@ -326,6 +326,7 @@ def generate_demos(
     fast_render: bool = False,
     noise: float = 0.0,
     seed: int = 0,
+    expert: ExpertConfig | None = None,
     verbose: bool = True,
 ) -> GenerationReport:
     """Write ``episodes`` successful demonstrations per task into a LeRobot dataset.
@@ -351,6 +352,8 @@ def generate_demos(
         fast_render: reflections off (faster; different pixels from the eval env).
         noise: std of position-command noise (diverse demonstrations).
         seed: base seed of the expert noise.
+        expert: the expert's gains and clearances (default :class:`ExpertConfig`'s);
+            ``noise`` and the per-attempt seed replace its own.
         verbose: show the one line per attempt it logs (INFO), on stdout when the
             program configured no logging (:func:`nowwam.progress.shown`).
 
@@ -392,7 +395,7 @@ def generate_demos(
                     if entry["successes"] >= episodes:
                         break
                     init = init_states[attempt] if init_states is not None else init_offset + attempt
-                    cfg = ExpertConfig(noise=noise, seed=seed + 1000 * int(task_id) + init)
+                    cfg = replace(expert or ExpertConfig(), noise=noise, seed=seed + 1000 * int(task_id) + init)
                     entry["attempts"] += 1
                     res = run_episode(task, init, expert_config=cfg, record=True, image_size=image_size,
                                       frame_stride=frame_stride)

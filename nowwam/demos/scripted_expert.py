@@ -41,6 +41,7 @@ from nowwam.demos.geometry import (
 
 __all__ = [
     "ExpertConfig",
+    "expert_fingerprint",
     "Phase",
     "PickPlaceGoal",
     "PickPlaceExpert",
@@ -127,6 +128,11 @@ class ExpertConfig:
         pos_gain: action per metre of position error (action 1 = 5 cm OSC goal offset).
         rot_gain: action per radian of orientation error (action 1 = 0.5 rad).
         max_pos_action: clip of the position command (slower, smoother motion below 1).
+        min_pos_action: floor of the position command's size while a waypoint is still
+            ``pos_tol``-far or more (0: a pure proportional approach, which slows toward
+            every waypoint without end). The floor makes the expert *arrive*: a policy that
+            imitates an asymptotic approach stalls just short of the grasp point and never
+            sees the pose where the gripper closes (``benchmarks/diagnose_rollouts.py``).
         max_rot_action: clip of the rotation command.
         hover: height of the approach waypoint above the grasp point.
         carry_clearance: clearance of the held object above every other object while carrying.
@@ -144,6 +150,7 @@ class ExpertConfig:
     pos_gain: float = 10.0
     rot_gain: float = 2.0
     max_pos_action: float = 1.0
+    min_pos_action: float = 0.25
     max_rot_action: float = 0.5
     hover: float = 0.08
     carry_clearance: float = 0.05
@@ -159,6 +166,26 @@ class ExpertConfig:
     pos_tol: float = 0.01
     noise: float = 0.0
     seed: int | None = None
+
+
+def expert_fingerprint(config: ExpertConfig | None = None) -> str:
+    """Six hex digits naming the expert's settings, for demonstration caches.
+
+    A cache of demonstrations recorded with other gains (or an older default) has
+    another name, so changing the expert never reuses its stale demonstrations.
+
+    Examples:
+        >>> expert_fingerprint() == expert_fingerprint(ExpertConfig())
+        True
+        >>> expert_fingerprint() != expert_fingerprint(ExpertConfig(min_pos_action=0.0))
+        True
+    """
+    import hashlib
+    import json
+    from dataclasses import asdict
+
+    fields = asdict(config or ExpertConfig())
+    return hashlib.sha256(json.dumps(fields, sort_keys=True).encode()).hexdigest()[:6]
 
 
 class PickPlaceExpert:
@@ -373,9 +400,14 @@ class PickPlaceExpert:
     # -- control -----------------------------------------------------------------------
     def _command(self, target_pos: np.ndarray, target_rot: np.ndarray, gripper: float, max_pos: float | None = None) -> np.ndarray:
         pos, rot = self._eef()
-        dp = np.clip(self.cfg.pos_gain * (target_pos - pos), -1.0, 1.0)
+        err = target_pos - pos
+        dp = np.clip(self.cfg.pos_gain * err, -1.0, 1.0)
         lim = self.cfg.max_pos_action if max_pos is None else max_pos
         dp = np.clip(dp, -lim, lim)
+        size, dist = float(np.linalg.norm(dp)), float(np.linalg.norm(err))
+        floor = min(self.cfg.min_pos_action, lim)
+        if 0.0 < size < floor and dist >= self.cfg.pos_tol:  # keep moving until the waypoint is reached
+            dp = dp * (floor / size)
         if self.cfg.noise > 0:
             dp = np.clip(dp + self._rng.normal(0.0, self.cfg.noise, 3), -1.0, 1.0)
         dr = np.clip(self.cfg.rot_gain * rotation_error(target_rot, rot), -self.cfg.max_rot_action, self.cfg.max_rot_action)

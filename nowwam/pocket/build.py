@@ -172,7 +172,7 @@ def _vae_stage(cfg: PocketConfig, frames: PocketFrames, folder: Path, log, progr
 
 
 def _sample_grid(backbone, image_enc, text_enc, frames: PocketFrames, held_idx, path: Path, steps: int,
-                 per_row: int = 4) -> list[str]:
+                 per_row: int = 4, guidance_scale: float = 1.0) -> list[str]:
     from PIL import Image
 
     from nowwam.pocket.t2i import sample_latents
@@ -186,9 +186,11 @@ def _sample_grid(backbone, image_enc, text_enc, frames: PocketFrames, held_idx, 
     g = torch.Generator().manual_seed(0)
     h, w = frames.images.shape[-2:]
     shape = image_enc.latent_shape(h, w)
+    null_text, null_mask = text_enc.encode([""])
     for k in chosen:
         text, mask = text_enc.encode([frames.instructions[k]] * per_row)
-        z = sample_latents(backbone, text, mask, shape, steps=steps, generator=g)
+        z = sample_latents(backbone, text, mask, shape, steps=steps, generator=g, guidance_scale=guidance_scale,
+                           null_text=null_text, null_mask=null_mask)
         fake = image_enc.decode(z).clamp(-1, 1)
         pool = held_idx[frames.task_index[held_idx] == k]
         pool = pool if len(pool) else (frames.task_index == k).nonzero().flatten()
@@ -221,21 +223,53 @@ def _dit_stage(cfg: PocketConfig, frames: PocketFrames, vae, text_enc, folder: P
         latents = torch.cat([image_enc.encode(frames.images[i : i + 64].float().div(127.5).sub(1))
                              for i in range(0, len(frames), 64)])
     text, mask = text_enc.encode(frames.instructions)
+    null_text, null_mask = text_enc.encode([""])  # the classifier-free guidance caption
     transformer = make_transformer(cfg.t2i, in_channels=image_enc.out_channels, text_dim=text_enc.embed_dim)
     backbone = Flux2Backbone(transformer, state_dim=None)
     n_params = sum(p.numel() for p in transformer.parameters())
     log(f"training the DiT ({n_params / 1e6:.2f} M parameters) on {len(latents)} latents "
         f"{tuple(latents.shape[1:])}, {len(frames.instructions)} captions, budget {cfg.t2i.minutes:g} min")
-    report = train_t2i(backbone, latents, frames.task_index, text, mask, held_idx, cfg.t2i, progress=progress)
+    report = train_t2i(backbone, latents, frames.task_index, text, mask, held_idx, cfg.t2i, null_text=null_text,
+                       null_mask=null_mask, progress=progress)
     report["parameters"] = n_params
+    report.update(caption_use(backbone, latents[held_idx], frames.task_index[held_idx], text, mask, null_text,
+                              null_mask, seed=cfg.t2i.seed + 1))
     report["sampled_instructions"] = _sample_grid(backbone, image_enc, text_enc, frames, held_idx,
-                                                  folder / "samples.png", cfg.t2i.sample_steps)
+                                                  folder / "samples.png", cfg.t2i.sample_steps,
+                                                  guidance_scale=cfg.t2i.guidance_scale)
     backbone.transformer.save_pretrained(folder / "transformer")
     _write_json(report_path, report)
     log(f"DiT: held-out flow loss {report['held_out_loss_initial']:.4f} -> {report['held_out_loss_best']:.4f} "
-        f"(best at step {report['best_step']} of {report['steps']}, {report['seconds']:.0f} s)")
+        f"(best at step {report['best_step']} of {report['steps']}, {report['seconds']:.0f} s); with the empty "
+        f"caption {report['held_out_loss_null']:.4f}, with another task's {report['held_out_loss_wrong_caption']:.4f}")
     _warn_if_cut_short("DiT", report["steps"], cfg.t2i, "--dit-minutes", log)
     return transformer, report
+
+
+def caption_use(backbone, z, task, text, mask, null_text, null_mask, seed: int) -> dict[str, float]:
+    """Held-out flow loss with each frame's caption, the empty one, and another task's (same noise).
+
+    A prior that uses its caption scores lower with the right one than with either other.
+    """
+    from nowwam.pocket.t2i import flow_loss
+    from nowwam.modules.flow import logit_normal_sigma
+
+    g = torch.Generator().manual_seed(seed)
+    sigma, noise = logit_normal_sigma(len(z), generator=g), torch.randn(z.shape, generator=g)
+    cases = [("held_out_loss_captioned", text[task], mask[task]),
+             ("held_out_loss_null", null_text.expand(len(z), -1, -1), null_mask.expand(len(z), -1))]
+    if len(text) > 1:
+        wrong = (task + 1 + torch.randint(len(text) - 1, task.shape, generator=g)) % len(text)  # never its own
+        cases.append(("held_out_loss_wrong_caption", text[wrong], mask[wrong]))
+    out = {"held_out_loss_wrong_caption": float("nan")}
+    with torch.no_grad():
+        for name, t, m in cases:
+            total = 0.0
+            for i in range(0, len(z), 256):
+                sl = slice(i, i + 256)
+                total += float(flow_loss(backbone, z[sl], t[sl], m[sl], sigma[sl], noise[sl])) * len(z[sl])
+            out[name] = total / len(z)
+    return out
 
 
 def save_stack(folder: Path, vae, transformer, text_enc, meta: dict, pngs: dict[str, Path] | None = None) -> None:

@@ -42,7 +42,7 @@ class RenderConfig:
     Attributes:
         suites: LIBERO suites; every task of each is rendered.
         task_ids: restrict every suite to these task ids (``None``: all).
-        libero90_stride: render every k-th libero_90 task (3: 30 tasks covering its
+        libero90_stride: render every k-th libero_90 task (2: 45 tasks covering its
             scenes; 1: all 90), applied when ``task_ids`` is None.
         episodes_per_task: init states visited per task (spread over the benchmark's 50).
         frames_per_episode: frames kept per episode (both cameras each).
@@ -56,10 +56,10 @@ class RenderConfig:
 
     suites: tuple[str, ...] = PRETRAIN_SUITES
     task_ids: tuple[int, ...] | None = None
-    libero90_stride: int = 3
-    episodes_per_task: int = 4
-    frames_per_episode: int = 6
-    steps_between_frames: int = 15
+    libero90_stride: int = 2
+    episodes_per_task: int = 6
+    frames_per_episode: int = 8
+    steps_between_frames: int = 12
     scripted_fraction: float = 0.5
     image_size: int = 64
     reflections: bool = False

@@ -8,6 +8,12 @@ it with, so text padding is masked the same way in pretraining and in
 fine-tuning. Targets follow the backbone's convention: ``x_s = (1 - s) z + s e``
 and the velocity ``e - z``; the flow maths is :mod:`nowwam.modules.flow`'s.
 
+Classifier-free guidance (Ho & Salimans, 2022): a share of the training captions
+(``caption_dropout``) is replaced by the empty caption, so the same network learns
+the unconditional flow too; sampling then extrapolates from it toward the caption,
+``v = v_null + w (v_text - v_null)``. Without it a DiT this small learns little more
+than each caption's mean frame.
+
 Tutorial infrastructure, not part of the library API (see :mod:`nowwam.pocket`).
 """
 from __future__ import annotations
@@ -41,6 +47,9 @@ class T2IConfig:
         eval_every: steps between held-out evaluations; the weights with the
             best held-out loss are kept.
         sample_steps: Euler steps of :func:`sample_latents`.
+        caption_dropout: share of training captions replaced by the empty one
+            (classifier-free guidance; 0 trains a text-only model).
+        guidance_scale: guidance weight of the samples the build shows (1: none).
         seed: initialisation / noise seed.
     """
 
@@ -54,6 +63,8 @@ class T2IConfig:
     max_steps: int | None = 4000
     eval_every: int = 100
     sample_steps: int = 30
+    caption_dropout: float = 0.1
+    guidance_scale: float = 3.0
     seed: int = 0
 
     def __post_init__(self) -> None:
@@ -61,6 +72,10 @@ class T2IConfig:
             raise ValueError(f"T2IConfig.max_steps must be positive or None (no step budget), got {self.max_steps}")
         if self.minutes <= 0 and not self.max_steps:
             raise ValueError("T2IConfig: give a step budget (max_steps) or a positive wall-clock cap (minutes)")
+        if not 0.0 <= self.caption_dropout < 1.0:
+            raise ValueError(f"T2IConfig.caption_dropout must be in [0, 1), got {self.caption_dropout!r}")
+        if self.guidance_scale < 0:
+            raise ValueError(f"T2IConfig.guidance_scale must be >= 0, got {self.guidance_scale!r}")
         if self.attention_head_dim != sum(TINY_FLUX2_CONFIG["axes_dims_rope"]):
             raise ValueError(f"T2IConfig.attention_head_dim must equal the RoPE size "
                              f"{sum(TINY_FLUX2_CONFIG['axes_dims_rope'])}, got {self.attention_head_dim}")
@@ -118,6 +133,8 @@ def train_t2i(
     held_out: Tensor,
     cfg: T2IConfig,
     *,
+    null_text: Tensor | None = None,
+    null_mask: Tensor | None = None,
     progress: bool = True,
 ) -> dict:
     """Train ``backbone`` in place; the best held-out weights are loaded at the end.
@@ -129,6 +146,8 @@ def train_t2i(
         text, mask: frozen text features ``[T, L, D]`` / ``[T, L]`` of the captions.
         held_out: indices of held-out frames (the rest train).
         cfg: budget and optimiser.
+        null_text, null_mask: ``[1, L, D]`` / ``[1, L]`` features of the empty caption; with
+            ``cfg.caption_dropout > 0`` that share of every batch is trained on them.
 
     Returns:
         ``{steps, seconds, best_step, held_out_loss_initial, held_out_loss_best, history}``.
@@ -141,6 +160,9 @@ def train_t2i(
     train_idx = (~is_held).nonzero().flatten()
     if len(train_idx) == 0 or len(held_out) == 0:
         raise ValueError("train_t2i: need training and held-out frames")
+    if cfg.caption_dropout > 0 and (null_text is None or null_mask is None):
+        raise ValueError(f"train_t2i: caption_dropout={cfg.caption_dropout} needs the empty caption's features "
+                         "(null_text, null_mask)")
     z_ho, task_ho = latents[held_out], task_index[held_out]
     g = torch.Generator().manual_seed(cfg.seed)
     opt = torch.optim.AdamW(backbone.parameters(), lr=cfg.lr, weight_decay=0.0)
@@ -162,7 +184,12 @@ def train_t2i(
         idx = train_idx[torch.randint(len(train_idx), (cfg.batch_size,), generator=g)]
         z = latents[idx]
         t = task_index[idx]
-        loss = flow_loss(backbone, z, text[t], mask[t], _sigmas(len(z), g), torch.randn(z.shape, generator=g))
+        cond, cond_mask = text[t], mask[t]
+        if cfg.caption_dropout > 0:
+            drop = torch.rand(len(z), generator=g) < cfg.caption_dropout
+            cond = torch.where(drop[:, None, None], null_text.to(cond.dtype), cond)
+            cond_mask = torch.where(drop[:, None], null_mask.to(cond_mask.dtype), cond_mask)
+        loss = flow_loss(backbone, z, cond, cond_mask, _sigmas(len(z), g), torch.randn(z.shape, generator=g))
         opt.zero_grad(set_to_none=True)
         loss.backward()
         torch.nn.utils.clip_grad_norm_(backbone.parameters(), 1.0)
@@ -187,7 +214,8 @@ def train_t2i(
 
 @torch.no_grad()
 def sample_latents(backbone: Flux2Backbone, text: Tensor, mask: Tensor, shape: tuple[int, int, int], *,
-                   steps: int = 30, generator: torch.Generator | None = None) -> Tensor:
+                   steps: int = 30, generator: torch.Generator | None = None, guidance_scale: float = 1.0,
+                   null_text: Tensor | None = None, null_mask: Tensor | None = None) -> Tensor:
     """Euler integration of the learned flow from noise (``s = 1``) to data (``s = 0``).
 
     Args:
@@ -195,12 +223,37 @@ def sample_latents(backbone: Flux2Backbone, text: Tensor, mask: Tensor, shape: t
         text, mask: ``[B, L, D]`` / ``[B, L]`` text features, one sample per row.
         shape: ``(C, h, w)`` of one latent.
         steps: Euler steps.
+        generator: noise generator.
+        guidance_scale: classifier-free guidance weight ``w`` (1: the conditional flow alone).
+        null_text, null_mask: ``[1, L, D]`` / ``[1, L]`` empty-caption features, needed when
+            ``guidance_scale != 1``.
 
     Returns:
         latents ``[B, C, h, w]`` (decode them with the pocket VAE).
+
+    Examples:
+        >>> from nowwam.modules.backbones import Flux2Backbone
+        >>> bb = Flux2Backbone(make_transformer(T2IConfig(), in_channels=8, text_dim=12), state_dim=None)
+        >>> text, mask = torch.randn(2, 5, 12), torch.ones(2, 5, dtype=torch.bool)
+        >>> z = sample_latents(bb, text, mask, (8, 2, 2), steps=2, guidance_scale=3.0,
+        ...                    null_text=torch.zeros(1, 5, 12), null_mask=mask[:1])
+        >>> z.shape
+        torch.Size([2, 8, 2, 2])
     """
+    guided = guidance_scale != 1.0
+    if guided and (null_text is None or null_mask is None):
+        raise ValueError(f"sample_latents: guidance_scale={guidance_scale} needs null_text and null_mask")
     x = torch.randn((text.shape[0], *shape), generator=generator)
     levels = euler_sigmas(steps)
+    b = len(x)
+    if guided:  # one batch of 2B: the caption rows, then the empty caption's
+        text = torch.cat([text, null_text.expand(b, -1, -1).to(text.dtype)])
+        mask = torch.cat([mask, null_mask.expand(b, -1).to(mask.dtype)])
     for s, s_next in zip(levels[:-1], levels[1:]):
-        x = euler_step(x, backbone(x, text, mask, s.expand(len(x))).velocity, s, s_next)
+        if guided:
+            v_text, v_null = backbone(torch.cat([x, x]), text, mask, s.expand(2 * b)).velocity.chunk(2)
+            v = v_null + guidance_scale * (v_text - v_null)
+        else:
+            v = backbone(x, text, mask, s.expand(b)).velocity
+        x = euler_step(x, v, s, s_next)
     return x

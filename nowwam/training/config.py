@@ -124,6 +124,9 @@ class OptimConfig(_Checked):
     grad_clip: float = 1.0
     ema_decay: float | None = 0.9999  #: None disables EMA
     warmup_offset: int = 1  #: warm-up factor (step + offset) / warmup_steps (authors: 0, i.e. step / 2110)
+    #: the generative backbone's learning rate as a fraction of ``lr`` (1: one rate for all, the authors'); below 1
+    #: a pretrained prior moves less than the freshly initialised action expert
+    backbone_lr_scale: float = 1.0
 
 
 @dataclass
@@ -278,6 +281,7 @@ FIELD_RULES: dict[type, dict[str, FieldRule]] = {
         "grad_clip": fatal(real(lo=0.0, lo_open=True)),
         "ema_decay": fatal(optional(real(lo=0.0, hi=1.0, lo_open=True, hi_open=True))),
         "warmup_offset": fatal(integer(lo=0)),
+        "backbone_lr_scale": fatal(real(lo=0.0, hi=1.0, lo_open=True)),
     },
     TrainConfig: {
         "steps": harmless(_steps),

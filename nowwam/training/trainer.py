@@ -39,7 +39,40 @@ from nowwam.training.metrics_log import MetricsSink
 from nowwam.training.parallel import make_parallel
 from nowwam.training.run_state import RunStateMixin
 
-__all__ = ["Trainer", "lr_lambda", "NonFiniteError", "ResumeConfigError"]
+__all__ = ["Trainer", "lr_lambda", "backbone_lr_groups", "NonFiniteError", "ResumeConfigError"]
+
+#: module names that wrappers (DDP, torch.compile, FSDP) put in front of the model's own parameter names
+_WRAPPER_NAMES = frozenset({"module", "_orig_mod", "_fsdp_wrapped_module", "_checkpoint_wrapped_module"})
+
+
+def backbone_lr_groups(model: nn.Module, lr: float, backbone_scale: float = 1.0) -> list:
+    """The optimiser's parameters: one list, or two groups when the backbone gets ``backbone_scale * lr``.
+
+    The first group is everything but the backbone (the action expert and head), so
+    the ``lr`` the trainer logs is the expert's.
+
+    Examples:
+        >>> net = nn.ModuleDict({"backbone": nn.Linear(2, 2), "expert": nn.Linear(2, 1)})
+        >>> [g["lr"] for g in backbone_lr_groups(net, 1e-3, 0.1)]
+        [0.001, 0.0001]
+        >>> len(backbone_lr_groups(net, 1e-3))
+        4
+    """
+    named = [(n, p) for n, p in model.named_parameters() if p.requires_grad]
+    if backbone_scale == 1.0:
+        return [p for _, p in named]
+
+    def in_backbone(name: str) -> bool:
+        parts = [x for x in name.split(".") if x not in _WRAPPER_NAMES]
+        return bool(parts) and parts[0] == "backbone"
+
+    backbone = [p for n, p in named if in_backbone(n)]
+    rest = [p for n, p in named if not in_backbone(n)]
+    if not backbone or not rest:
+        raise ValueError(f"optim.backbone_lr_scale={backbone_scale}: the model has "
+                         f"{'no backbone' if not backbone else 'only backbone'} parameters (names: "
+                         f"{[n for n, _ in named[:3]]}...); a separate backbone rate needs both")
+    return [{"params": rest, "lr": lr}, {"params": backbone, "lr": lr * backbone_scale}]
 
 
 class Trainer(RunStateMixin):
@@ -104,7 +137,7 @@ class Trainer(RunStateMixin):
         self.batch_transform = batch_transform
         self.extra_state = extra_state or {}
         self.data_identity = dict(data_identity or {})
-        params = [p for p in self.model.parameters() if p.requires_grad]
+        params = backbone_lr_groups(self.model, oc.lr, oc.backbone_lr_scale)
         self.optimizer = torch.optim.AdamW(params, lr=oc.lr, betas=tuple(oc.betas), weight_decay=oc.weight_decay)
         self.strategy.attach(self.optimizer)
         self.scheduler = torch.optim.lr_scheduler.LambdaLR(

@@ -2,6 +2,7 @@
 import sys
 from pathlib import Path
 
+import pytest
 import torch
 
 from nowwam.modules.encoders import Flux2LatentEncoder
@@ -83,23 +84,86 @@ def _args(module, monkeypatch, *argv):
     return module.parse_args()[0]
 
 
-def test_train_libero_uses_the_stack_by_default_and_says_when_it_falls_back(tmp_path, monkeypatch, capsys):
-    module = load_tutorial("train_libero")
-    args = _args(module, monkeypatch, "--cache", str(tmp_path), "--image-size", "32")
-    assert module.use_pocket_stack(args) is None and args.pretrained is None
-    said = capsys.readouterr().out
-    assert "RANDOM weights" in said and BUILD_COMMAND in said and f"--cache {tmp_path}" in said
+def test_train_libero_adapts_the_shipped_stack_by_default_and_another_by_name(tmp_path, monkeypatch, capsys):
+    import pytest
 
-    folder, *_ = write_stack(tmp_path)
-    args = _args(module, monkeypatch, "--cache", str(tmp_path), "--image-size", "32")
-    meta = module.use_pocket_stack(args)
-    assert meta is not None and args.pretrained == args.vae == args.text_encoder == str(folder)
+    from nowwam.pocket.shipped import SHIPPED_DIR
+
+    module = load_tutorial("train_libero")
+    args = _args(module, monkeypatch, "--cache", str(tmp_path))
+    meta = module.use_pocket_stack(args)  # no build needed: the committed one
+    assert meta is not None and args.pretrained == args.vae == args.text_encoder == str(SHIPPED_DIR)
     assert "adapting the pocket-pretrained" in capsys.readouterr().out
+
+    folder, *_ = write_stack(tmp_path)  # a user's own build, asked for by name
+    args = _args(module, monkeypatch, "--pocket", str(folder), "--image-size", "32")
+    meta = module.use_pocket_stack(args)
+    assert meta is not None and args.pretrained == str(folder)
     spec = module.encoder_spec(args, "flux2", pocket=meta)
     assert spec.text_hidden_layers == (1, 2, 3) and spec.text_max_length == TINY_TEXT["max_length"]
 
-    # explicit weights, --no-pocket, or another resolution leave it alone
-    for argv in (["--no-pocket"], ["--image-size", "64"], ["--vae", str(folder)]):
-        args = _args(module, monkeypatch, "--cache", str(tmp_path), *(["--image-size", "32"] if "--image-size" not in argv else []), *argv)
+    # a folder that is not a stack, or a stack of another resolution, is an error that names it
+    with pytest.raises(SystemExit, match="not a pocket stack"):
+        module.use_pocket_stack(_args(module, monkeypatch, "--pocket", str(tmp_path)))
+    with pytest.raises(SystemExit, match="for 32 px images"):
+        module.use_pocket_stack(_args(module, monkeypatch, "--pocket", str(folder), "--image-size", "64"))
+
+    # explicit weights or --no-pocket leave it alone, and --no-pocket says the weights are random
+    for argv in (["--no-pocket"], ["--vae", str(folder)]):
+        args = _args(module, monkeypatch, *argv)
         module.use_pocket_stack(args)
         assert args.pretrained is None, argv
+    assert "RANDOM weights" in capsys.readouterr().out
+
+
+def test_ship_stack_writes_half_precision_weights_frames_and_a_manifest_it_measured(tmp_path):
+    import json
+
+    from nowwam.pocket.data import PocketFrames
+    from nowwam.pocket.shipped import HELD_OUT_FILE, measure_stack, ship_stack, shipped_stack
+
+    folder, vae, transformer, text_enc = write_stack(tmp_path)
+    meta = json.loads((folder / "pocket.json").read_text())
+    meta["config"] = {"render": {"suites": ["libero_object"]}}
+    (folder / "pocket.json").write_text(json.dumps(meta))
+    images = torch.cat([smooth_images(6), smooth_images(6).flip(-1)])
+    frames = PocketFrames(images, torch.arange(12) % 2, torch.arange(12) // 3,
+                          ["put the ketchup in the basket", "put the butter in the basket"], fingerprint="fp")
+    dest = ship_stack(folder, tmp_path / "shipped", frames, torch.arange(6, 12), command="pretrain --test",
+                      held_out_frames=4)
+    found = shipped_stack(dest)
+    assert found is not None
+    manifest = found[1]
+    assert manifest["build"]["command"] == "pretrain --test" and manifest["build"]["commit"]
+    assert manifest["build"]["frames"]["count"] == 12 and manifest["shipped_metrics"]["held_out_frames"] == 4
+    weights = list(dest.rglob("*.safetensors"))
+    assert {w.parent.name for w in weights} >= {"vae", "transformer"} and (dest / HELD_OUT_FILE).is_file()
+    from safetensors import safe_open
+
+    with safe_open(str(dest / "vae" / "diffusion_pytorch_model.safetensors"), "pt") as f:
+        assert {f.get_tensor(k).dtype for k in f.keys() if f.get_tensor(k).is_floating_point()} == {torch.float16}
+    again = measure_stack(dest)
+    for name, value in manifest["shipped_metrics"].items():
+        if name.startswith(("vae_", "flow_")):
+            assert again[name] == pytest.approx(value, rel=1e-5), name
+    # the float32 loaders upcast: what the tutorial builds matches the float16-rounded originals
+    loaded = Flux2LatentEncoder.from_pretrained(dest)
+    assert next(loaded.parameters()).dtype == torch.float32
+    for name, p in vae.state_dict().items():
+        if p.is_floating_point():
+            assert torch.equal(loaded.vae.state_dict()[name], p.half().float()), name
+
+
+def test_measure_stack_refuses_frames_it_cannot_use(tmp_path):
+    from safetensors.torch import save_file
+
+    from nowwam.pocket.shipped import HELD_OUT_FILE, measure_stack
+
+    folder, *_ = write_stack(tmp_path)
+    with pytest.raises(FileNotFoundError, match="held-out frames"):
+        measure_stack(folder)
+    save_file({"images": torch.zeros(2, 3, 32, 64), "task": torch.zeros(2, dtype=torch.long)}, str(folder / HELD_OUT_FILE))
+    with pytest.raises(ValueError, match="uint8"):
+        measure_stack(folder)
+    with pytest.raises(ValueError, match="task indices"):
+        measure_stack(folder, torch.zeros(2, 3, 32, 64, dtype=torch.uint8), torch.tensor([0, 3]), ["a", "b"])

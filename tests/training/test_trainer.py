@@ -117,3 +117,24 @@ def test_presets_and_overrides_round_trip():
     assert again == cfg and again.optim.betas == (0.9, 0.95)
     with pytest.raises(ValueError, match="true/false"):
         apply_overrides(cfg, ["train.bf16=3"])
+
+
+def test_a_backbone_lr_scale_moves_the_backbone_less_than_the_expert(tmp_path):
+    # optim.backbone_lr_scale: the pretrained prior trains at a fraction of the fresh expert's rate
+    trainer = make_trainer(str(tmp_path / "scaled"), steps=4, overrides=("optim.backbone_lr_scale=0.1",))
+    groups = trainer.optimizer.param_groups
+    assert len(groups) == 2 and groups[1]["lr"] == pytest.approx(0.1 * groups[0]["lr"])
+    backbone_ids = {id(p) for p in trainer.model.backbone.parameters()}
+    assert {id(p) for p in groups[1]["params"]} == backbone_ids
+    assert not backbone_ids & {id(p) for p in groups[0]["params"]}
+    run = trainer.train()
+    assert run[-1]["lr"] == pytest.approx(groups[0]["lr"])  # the logged rate is the expert's
+    # the warm-up / schedule scales both groups alike
+    assert groups[1]["lr"] == pytest.approx(0.1 * groups[0]["lr"])
+    assert len(make_trainer(str(tmp_path / "plain"), steps=1).optimizer.param_groups) == 1
+
+
+@pytest.mark.parametrize("bad", ["0", "-0.5", "1.5"])
+def test_a_backbone_lr_scale_outside_0_1_is_refused(bad):
+    with pytest.raises(ValueError, match="backbone_lr_scale"):
+        apply_overrides(ExperimentConfig(), [f"optim.backbone_lr_scale={bad}"])
