@@ -146,7 +146,6 @@ def make_config(args, overrides):
                                  "num_single_layers": 2}
         cfg.model.expert_width = 64
         cfg.train.steps, cfg.train.batch_size, cfg.train.ckpt_every = 5000, 16, 500
-        cfg.eval.chunk_execute = 8  # replan after 8 of the 16 planned steps: a missed grasp is corrected sooner
     cfg.train.out_dir = args.out
     if args.backbone:
         cfg.model.backbone = args.backbone

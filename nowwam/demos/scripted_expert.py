@@ -140,7 +140,11 @@ class ExpertConfig:
         gripper_open_width: objects narrower than this are grasped across; wider ones by the rim.
         grasp_depth: how far below an object's top the fingers close (capped by its height).
         rim_inset: distance inside the rim's outer edge for rim grasps.
-        close_steps / release_steps: gripper actuation time.
+        close_steps / release_steps: gripper actuation time (``close_steps`` at most: the
+            lift starts as soon as the fingers have stopped closing, after ``min_close_steps``,
+            so that no stretch of identical observations ends on a timer only the expert sees).
+        min_close_steps: gripper steps before the fingers' stillness ends the close.
+        close_still_width: finger-width change per step (m) below which the fingers are still.
         phase_timeout: steps before a moving phase gives up on its waypoint and moves on.
         max_grasp_attempts: re-grasps after a failed lift.
         pos_tol: waypoint reached when the position error is below this.
@@ -159,6 +163,8 @@ class ExpertConfig:
     grasp_depth: float = 0.03
     rim_inset: float = 0.012
     close_steps: int = 12
+    min_close_steps: int = 4
+    close_still_width: float = 2e-4
     release_steps: int = 10
     retreat_height: float = 0.08
     phase_timeout: int = 80
@@ -395,6 +401,7 @@ class PickPlaceExpert:
         self._t = 0
         self._stall = 0
         self._last_pos = None
+        self._last_width: float | None = None  # the CLOSE phase's previous finger width
         self.log.append(phase.value)
 
     # -- control -----------------------------------------------------------------------
@@ -447,7 +454,11 @@ class PickPlaceExpert:
         if ph is Phase.CLOSE:
             tgt = np.array([*self.grasp_xy, self.grasp_z])
             a = self._command(tgt, self.grasp_rot, 1.0)
-            if self._t >= cfg.close_steps:
+            width = self._gripper_width()
+            still = self._last_width is not None and abs(width - self._last_width) < cfg.close_still_width
+            settled = self._t >= cfg.min_close_steps and still
+            self._last_width = width
+            if self._t >= cfg.close_steps or settled:
                 pos = self._eef()[0]
                 self.hold_offset = obj_pos[:2] - pos[:2]
                 self.hold_bottom = pos[2] - float(self._points(self.goal.obj)[:, 2].min())
