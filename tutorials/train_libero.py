@@ -159,6 +159,13 @@ def make_config(args, overrides):
             setattr(cfg.data, field, getattr(args, flag))
     if args.protocol is not None:
         cfg.eval.protocol = args.protocol
+    asked = args.augment is not None or any(o.split("=", 1)[0] == "data.augment" for o in overrides)
+    if cfg.loss.visual_target in ("future", "past") and cfg.data.augment != "none" and not asked:
+        # a future/past target is read from un-augmented latents (training_buffer), so the preset's default
+        # augmentation steps aside; an explicit --augment is still refused there, by name
+        print(f"[data] loss.visual_target={cfg.loss.visual_target}: the preset's data.augment={cfg.data.augment} is "
+              "turned off (the target frames are not augmented); pass --augment none to silence this")
+        cfg.data.augment = "none"
     args.image_size, args.full_render = cfg.data.image_size, cfg.data.render_reflections
     return cfg
 

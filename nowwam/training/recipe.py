@@ -164,12 +164,13 @@ NOTES: tuple[str, ...] = (
     "`pip install torch==2.13.0 torchvision==0.28.0` resolves the CPU torch beside a CUDA-linked torchvision "
     "whose `import` fails (`operator torchvision::nms does not exist`); v2's ColorJitter also draws one order and "
     "one parameter set per call, not per sample, and rotates with one fixed fill value, not each image's own mean.",
-    "- **CPU default.** `cpu_default` keeps `data.augment=none`: online augmentation re-encodes every batch "
-    "(+~150 ms per step at 64 px on one core, about +8 min over the tutorial's 3,000 steps). "
-    "`--augment cached` (K = `data.augment_variants` seeded variants per frame, cached like the latents) is the "
-    "cheap alternative for CPU runs.",
+    "- **CPU default.** `cpu_default` augments with `data.augment=cached`: K = `data.augment_variants` (4) seeded "
+    "variants per frame, drawn by the authors' LIBERO recipe and cached like the latents (~1 min of encoding for "
+    "the tutorial's 24 demonstrations). Online augmentation re-encodes every batch (+~150 ms per step at 64 px on "
+    "one core). Without augmentation a random-weights tutorial run scored 7/20 held-out episodes, with it 13/20 "
+    "(docs/ablation.md).",
     "- **`cpu_default` column.** The preset's values; `tutorials/train_libero.py` further shrinks the model for "
-    "the CPU tutorial (expert width 64, 3,000 steps).",
+    "the CPU tutorial (expert width 64, 5,000 steps).",
 )
 
 
