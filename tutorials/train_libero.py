@@ -224,6 +224,13 @@ def use_pocket_stack(args) -> dict | None:
               f"Rebuild it with: {BUILD_COMMAND} --ship")
         return None
     folder, meta = found
+    if meta.get("image_size") != args.image_size and not args.pocket:
+        # the shipped default does not fit this run's images (a user's own dataset, another --image-size):
+        # training still works, from random weights, and the user is told why and how to get a prior
+        print(f"[model] the shipped pocket stack is for {meta.get('image_size')} px images, this run's are "
+              f"{args.image_size} px: RANDOM weights for the backbone, VAE and text encoder. Build a prior for "
+              f"this size with: {BUILD_COMMAND} --image-size {args.image_size}, then pass --pocket <its folder>")
+        return None
     if meta.get("image_size") != args.image_size:
         raise SystemExit(f"--image-size {args.image_size}: the pocket stack in {folder} is for {meta.get('image_size')} "
                          "px images; pass --no-pocket, or build a stack for this size with "

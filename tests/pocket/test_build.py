@@ -81,7 +81,9 @@ def test_rebuilding_the_stack_changes_the_latent_cache_tag(tmp_path):
 
 def _args(module, monkeypatch, *argv):
     monkeypatch.setattr(sys, "argv", ["train_libero.py", *argv])
-    return module.parse_args()[0]
+    args, overrides = module.parse_args()
+    module.make_config(args, overrides)  # as main() does: resolves --image-size from the preset
+    return args
 
 
 def test_train_libero_adapts_the_shipped_stack_by_default_and_another_by_name(tmp_path, monkeypatch, capsys):
@@ -107,6 +109,12 @@ def test_train_libero_adapts_the_shipped_stack_by_default_and_another_by_name(tm
         module.use_pocket_stack(_args(module, monkeypatch, "--pocket", str(tmp_path)))
     with pytest.raises(SystemExit, match="for 32 px images"):
         module.use_pocket_stack(_args(module, monkeypatch, "--pocket", str(folder), "--image-size", "64"))
+
+    # the shipped default on a run of another image size (a user's own dataset): random weights, said plainly
+    capsys.readouterr()
+    args = _args(module, monkeypatch, "--image-size", "16")
+    assert module.use_pocket_stack(args) is None and args.pretrained is None
+    assert "is for 64 px images" in capsys.readouterr().out
 
     # explicit weights or --no-pocket leave it alone, and --no-pocket says the weights are random
     for argv in (["--no-pocket"], ["--vae", str(folder)]):
