@@ -43,7 +43,7 @@ OBJECTIVES = {
     "clean": ["loss.sigma_sampling=clean"],
     # ImageWAM-style: denoise the latent 16 frames ahead (clamped to the episode), actions read the clean current frame
     # (its target table is read from un-augmented latents, so this cell trains without the default augmentation)
-    "future16": ["loss.visual_target=future", "loss.target_offset=16", "--augment", "none"],
+    "future16": ["loss.visual_target=future", "loss.target_offset=16", "data.augment=none"],
     # not in the paper: NowWAM with a 10x smaller denoising weight, to tell "denoising hurts" from "its weight is
     # too large for a model this small" (the denoising MSE is ~40x the action MSE here)
     "lowvis": ["loss.lambda_vis=0.05"],

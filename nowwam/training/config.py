@@ -435,9 +435,14 @@ def resume_conflicts(stored: dict[str, Any], requested: dict[str, Any]) -> tuple
     return fatal_lines, harmless_lines
 
 
-def _parse(value: str, current: Any, name: str) -> Any:
-    if value.lower() in ("none", "null"):
-        return None
+def _admits_none(field: dataclasses.Field) -> bool:
+    kind = field.type if isinstance(field.type, str) else repr(field.type)
+    return "None" in kind or "Optional" in kind or kind == "Any"
+
+
+def _parse(value: str, current: Any, name: str, field: dataclasses.Field | None = None) -> Any:
+    if value.lower() in ("none", "null") and (field is None or _admits_none(field)):
+        return None  # a field that cannot be None keeps the word: data.augment=none is the mode "none"
     try:
         parsed = json.loads(value)
     except json.JSONDecodeError:
@@ -458,6 +463,8 @@ def apply_overrides(cfg: ExperimentConfig, overrides: Sequence[str]) -> Experime
         >>> cfg = apply_overrides(ExperimentConfig(), ["train.steps=5", "model.backbone=zimage", "optim.lr=3e-4"])
         >>> cfg.train.steps, cfg.model.backbone, cfg.optim.lr
         (5, 'zimage', 0.0003)
+        >>> apply_overrides(cfg, ["data.augment=none"]).data.augment  # a mode named "none", not None
+        'none'
         >>> apply_overrides(cfg, ["train.stepz=1"])  # doctest: +ELLIPSIS
         Traceback (most recent call last):
         ...
@@ -475,11 +482,11 @@ def apply_overrides(cfg: ExperimentConfig, overrides: Sequence[str]) -> Experime
         if len(parts) != 2 or not hasattr(cfg, parts[0]):
             raise ValueError(f"override {item!r}: expected one of model.*, loss.*, optim.*, train.*, data.*, eval.*")
         section = getattr(cfg, parts[0])
-        names = [f.name for f in dataclasses.fields(section)]
-        if parts[1] not in names:
-            raise ValueError(f"unknown config field {path!r}; {parts[0]} has: {', '.join(names)}")
+        fields = {f.name: f for f in dataclasses.fields(section)}
+        if parts[1] not in fields:
+            raise ValueError(f"unknown config field {path!r}; {parts[0]} has: {', '.join(fields)}")
         try:
-            setattr(section, parts[1], _parse(value, getattr(section, parts[1]), path))
+            setattr(section, parts[1], _parse(value, getattr(section, parts[1]), path, fields[parts[1]]))
         except ConfigError as err:
             raise ConfigError(f"override {item!r}: {err}") from None
     return cfg.check()

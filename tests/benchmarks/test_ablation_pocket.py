@@ -22,6 +22,7 @@ def test_every_cell_is_a_valid_config_of_the_tutorial():
         build_loss(model, cfg.loss, apply_noiser=False)  # as train_libero.py builds it (the trainer noises the batch)
         if objective == "future16":
             assert (cfg.loss.visual_target, cfg.loss.target_offset) == ("future", 16)
+            assert cfg.data.augment == "none"  # its target table is read from un-augmented latents
         if objective == "clean":
             assert cfg.loss.sigma_sampling == "clean"
         if objective == "lowvis":

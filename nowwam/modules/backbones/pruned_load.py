@@ -39,6 +39,17 @@ logger = logging.getLogger(__name__)
 _SINGLE = "diffusion_pytorch_model.safetensors"
 _INDEX = "diffusion_pytorch_model.safetensors.index.json"
 
+# torch's CPU allocator aligns every storage to 64 bytes, and its GEMM kernels may round
+# differently for an unaligned operand. safetensors >= 0.8 hands out tensors whose buffers are
+# not aligned, so a parameter taken from it as is could give a forward that differs in the last
+# bit from the same weights in torch-allocated tensors (measured: 1e-7 on the tiny FLUX.2).
+_ALIGNMENT = 64
+
+
+def _owned(t: torch.Tensor) -> torch.Tensor:
+    """``t`` in a buffer of torch's own allocation (a copy only when ``t``'s is unaligned)."""
+    return t.clone() if t.data_ptr() % _ALIGNMENT else t
+
 
 def resolve_model_folder(path_or_id: str | os.PathLike, subfolder: str | None, *,
                          hub_kwargs: Mapping[str, Any] | None = None) -> Path:
@@ -146,7 +157,7 @@ def load_pruned_transformer(model_cls: type, folder: Path, *, config_overrides: 
                     shapes.append(f"{name}: {shape} stored, {tuple(want.shape)} in the model")
                     continue
                 keep_dtype = want.dtype if not want.is_floating_point() else dtype
-                state[target] = f.get_tensor(name).to(keep_dtype)
+                state[target] = _owned(f.get_tensor(name).to(keep_dtype))
     missing = [k for k in expected if k not in state]
     if missing or unexpected or shapes:
         parts = [f"{len(v)} {what}: {'; '.join(v[:5])}" for what, v in

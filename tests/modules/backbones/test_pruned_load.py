@@ -46,7 +46,13 @@ def test_streamed_pruned_load_is_bit_equal_to_full_load_then_prune(tmp_path, fam
     _assert_same(old.transformer, new.transformer)
     assert next(new.transformer.parameters()).dtype == (dtype or torch.float32)
     assert dict(new.transformer.config) == dict(old.transformer.config)  # the pruned sizes round-trip
-    # the same model, not only the same tensors: one forward gives the same velocity and context
+    # the streamed parameters live in torch-allocated (64-byte aligned) buffers, not in safetensors' unaligned ones
+    assert all(p.data_ptr() % 64 == 0 for p in new.transformer.parameters())
+    # the same model, not only the same tensors: one forward gives the same velocity and context. diffusers' own
+    # load (the reference) may keep a few tensors in safetensors' unaligned buffers, and CPU kernels can round
+    # those differently in the last bit, so the reference's tensors are re-homed first (values unchanged)
+    for p in old.transformer.parameters():
+        p.data = p.data.clone()
     model_old, model_new = NowWAM(old, chunk_size=4), NowWAM(new, chunk_size=4)
     model_new.load_state_dict(model_old.state_dict())  # the expert is random: share it
     text = old.text_dim
