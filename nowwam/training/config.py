@@ -498,7 +498,8 @@ def _cpu_default() -> ExperimentConfig:
     cfg.train = TrainConfig(steps=600, batch_size=16, ckpt_every=200, device="cpu")
     # 64 px cameras rendered without reflections (identically for demos and evaluation). The authors'
     # augmentation, as 4 cached variants per frame: on the tutorial's 24 demonstrations it lifted a
-    # random-weights run from 7/20 to 13/20 held-out episodes (docs/ablation.md), for ~1 min of encoding.
+    # random-weights run from 7/20 to 13/20 held-out episodes (docs/ablation.md), for ~3 min of encoding
+    # through the shipped pocket VAE.
     cfg.data = DataConfig(image_size=64, render_reflections=False, augment="cached")
     return cfg
 

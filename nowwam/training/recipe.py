@@ -165,10 +165,11 @@ NOTES: tuple[str, ...] = (
     "whose `import` fails (`operator torchvision::nms does not exist`); v2's ColorJitter also draws one order and "
     "one parameter set per call, not per sample, and rotates with one fixed fill value, not each image's own mean.",
     "- **CPU default.** `cpu_default` augments with `data.augment=cached`: K = `data.augment_variants` (4) seeded "
-    "variants per frame, drawn by the authors' LIBERO recipe and cached like the latents (~1 min of encoding for "
-    "the tutorial's 24 demonstrations). Online augmentation re-encodes every batch (+~150 ms per step at 64 px on "
-    "one core). Without augmentation a random-weights tutorial run scored 7/20 held-out episodes, with it 13/20 "
-    "(docs/ablation.md).",
+    "variants per frame, drawn by the authors' LIBERO recipe and cached like the latents (12,988 frames for the "
+    "tutorial's 24 demonstrations: 3.3 min through the shipped pocket VAE on two idle cores, 1 min through the "
+    "tiny random one). Online augmentation re-encodes every batch (+~150 ms per step at 64 px on "
+    "one core). Without augmentation a random-weights tutorial run scored 7/20 held-out episodes, with it 13/20; "
+    "the default with the shipped prior scores 14, 14 and 18 of 20 over three seeds (docs/ablation.md).",
     "- **`cpu_default` column.** The preset's values; `tutorials/train_libero.py` further shrinks the model for "
     "the CPU tutorial (expert width 64, 5,000 steps).",
 )
