@@ -77,6 +77,7 @@ from nowwam.keys import (
     WRIST_IMAGE_KEY,
 )
 from nowwam.envs.protocol import EVAL_PROTOCOLS, RENAMED_PROTOCOLS
+from nowwam.eval.cli import int_at_least
 from nowwam.modules.backbones import BACKBONES
 from nowwam.modules.encoders import LatentEncoderModule, TextEncoderModule
 from nowwam.modules.policy import NowWAMActor, make_nowwam_policy
@@ -104,6 +105,9 @@ def parse_args() -> tuple[argparse.Namespace, list[str]]:
     src.add_argument("--suite", default="libero_object")
     src.add_argument("--tasks", type=int, nargs="+", default=[0], help="task ids (scripted demos and evaluation)")
     src.add_argument("--demos", type=int, default=24, help="scripted demonstrations per task")
+    src.add_argument("--demo-workers", type=int_at_least(0), default=None,
+                     help="processes rendering the scripted demonstrations (default: one per CPU core, at most 8; "
+                          "0: render in this process); the dataset is the same for any number")
     src.add_argument("--image-size", type=int, default=None,
                      help="side of each camera image (default: the preset's data.image_size: 64 cpu_default, 224 authors)")
     src.add_argument("--full-render", action=argparse.BooleanOptionalAction, default=None,
@@ -181,6 +185,17 @@ def demo_attempt_states(args) -> list[int]:
     return tail_init_states(attempts)
 
 
+def default_demo_workers(demos: int) -> int:
+    """One render process per core this process may use (at most 8, at most one per demonstration).
+
+    The simulation itself stays in this process (it is ~1/8 of the work), so on two
+    cores two renderers and the simulator share the machine.
+    """
+    cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
+    workers = min(cores, 8, demos)
+    return workers if workers > 1 else 0  # one renderer would only add its start-up to the in-process loop
+
+
 def scripted_dataset(args) -> Path:
     """Generate (once) and return the folder of scripted LeRobot demonstrations."""
     from nowwam.demos.generate import generate_demos
@@ -196,8 +211,9 @@ def scripted_dataset(args) -> Path:
             print(f"[data] reusing scripted demonstrations in {folder}")
             return folder
         print(f"[data] generating {args.demos} scripted demonstrations per task of {args.suite} {args.tasks} -> {folder}")
+        workers = default_demo_workers(args.demos) if args.demo_workers is None else args.demo_workers
         report = generate_demos(args.suite, args.tasks, args.demos, folder, image_size=args.image_size, init_states=states,
-                                fast_render=not args.full_render, mode="overwrite", verbose=True)
+                                fast_render=not args.full_render, mode="overwrite", workers=workers, verbose=True)
         print(report.summary())
     return folder
 

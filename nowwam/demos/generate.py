@@ -9,7 +9,9 @@ Rendering dominates the cost on CPU (~0.1-0.2 s per camera frame against
 ~15 ms per control step), so an attempt runs without cameras and saves the
 physics state of every stored step; only a successful attempt is rendered,
 by setting those states back one by one (no re-simulation, so nothing can
-diverge). ``frame_stride=k`` stores every k-th control step.
+diverge). ``frame_stride=k`` stores every k-th control step. ``workers=n`` hands the
+rendering to ``n`` processes while the physics goes on here, in order, so the
+dataset does not depend on ``n``.
 
 Stored per frame (the LeRobot LIBERO schema, ``physical-intelligence/libero``):
 
@@ -45,6 +47,7 @@ import logging
 import os
 import sys
 import time
+from collections import deque
 from collections.abc import Sequence
 from dataclasses import dataclass, field, replace
 from pathlib import Path
@@ -269,6 +272,36 @@ def run_episode(
         image_size: camera side when recording.
         frame_stride: store every k-th control step.
     """
+    rollout = _simulate(task, init_index, expert_config, record, frame_stride)
+    images = _render_states(task, rollout.physics, image_size) if rollout.recorded else None
+    return rollout.result(images)
+
+
+@dataclass
+class _Rollout:
+    """An expert rollout before its cameras are rendered."""
+
+    success: bool
+    steps: int
+    log: list[str]
+    physics: list[np.ndarray]  # the flattened sim state of every stored step
+    eef: list[np.ndarray]
+    actions: list[np.ndarray]
+
+    @property
+    def recorded(self) -> bool:
+        """A successful episode with stored steps: the one kind that is rendered and written."""
+        return self.success and bool(self.actions)
+
+    def result(self, images: dict[str, np.ndarray] | None) -> EpisodeResult:
+        frames: dict[str, np.ndarray] = {}
+        if self.recorded:
+            frames = {**images, "state": np.stack(self.eef), "actions": np.stack(self.actions)}
+        return EpisodeResult(self.success, self.steps, frames, self.log)
+
+
+def _simulate(task: LiberoTask, init_index: int, expert_config: ExpertConfig | None, record: bool,
+              frame_stride: int) -> _Rollout:
     if frame_stride < 1:
         raise ValueError(f"frame_stride must be >= 1, got {frame_stride}")
     obs = task.reset(init_index)
@@ -292,19 +325,20 @@ def run_episode(
         if task.env.check_success():
             success = True
             break
-    frames: dict[str, np.ndarray] = {}
-    if record and success and actions:
-        frames = {k: [] for k in CAMERAS}
-        for flat in states:
-            # the images of the recorded state: set it back and render (no stepping)
-            sim.set_state_from_flattened(flat)
-            sim.forward()
-            for feature, camera in CAMERAS.items():
-                frames[feature].append(task.render(camera, image_size))
-        frames = {k: np.stack(v) for k, v in frames.items()}
-        frames["state"] = np.stack(eef)
-        frames["actions"] = np.stack(actions)
-    return EpisodeResult(success, steps, frames, list(expert.log))
+    return _Rollout(success, steps, list(expert.log), states, eef, actions)
+
+
+def _render_states(task: LiberoTask, states: Sequence[np.ndarray], image_size: int) -> dict[str, np.ndarray]:
+    """The camera frames of recorded physics states: ``{feature: uint8 [T, S, S, 3]}``."""
+    sim = task.env.env.sim
+    frames: dict[str, list[np.ndarray]] = {k: [] for k in CAMERAS}
+    for flat in states:
+        # the images of the recorded state: set it back and render (no stepping)
+        sim.set_state_from_flattened(flat)
+        sim.forward()
+        for feature, camera in CAMERAS.items():
+            frames[feature].append(task.render(camera, image_size))
+    return {k: np.stack(v) for k, v in frames.items()}
 
 
 def generate_demos(
@@ -327,6 +361,7 @@ def generate_demos(
     noise: float = 0.0,
     seed: int = 0,
     expert: ExpertConfig | None = None,
+    workers: int = 0,
     verbose: bool = True,
 ) -> GenerationReport:
     """Write ``episodes`` successful demonstrations per task into a LeRobot dataset.
@@ -354,11 +389,17 @@ def generate_demos(
         seed: base seed of the expert noise.
         expert: the expert's gains and clearances (default :class:`ExpertConfig`'s);
             ``noise`` and the per-attempt seed replace its own.
+        workers: render processes (0: render in this process). Rendering is most of
+            the cost; the physics still runs here, in attempt order, so the dataset is
+            byte for byte the one of ``workers=0``: only the wall time changes.
         verbose: show the one line per attempt it logs (INFO), on stdout when the
             program configured no logging (:func:`nowwam.progress.shown`).
 
     Returns:
         The per-task report (also written to ``out/generation_report.json``).
+
+    Raises:
+        RuntimeError: a render process died (the message names the episode).
     """
     from nowwam.data.lerobot import LeRobotWriter
 
@@ -366,6 +407,8 @@ def generate_demos(
         raise ValueError(f"episodes must be >= 1, got {episodes}")
     if image_size < 8:
         raise ValueError(f"image_size must be >= 8, got {image_size}")
+    if isinstance(workers, bool) or not isinstance(workers, int) or workers < 0:
+        raise ValueError(f"workers must be an int >= 0 (0: render in this process), got {workers!r}")
     if init_states is not None:
         init_states = [int(s) for s in init_states]
         if not init_states or any(s < 0 for s in init_states):
@@ -382,45 +425,144 @@ def generate_demos(
     settings = dict(image_size=image_size, frame_stride=frame_stride, max_steps=max_steps, settle_steps=settle_steps,
                     noise=noise, fast_render=fast_render, fps=fps)
     # one line per attempt, logged; shown on stdout when verbose and the program configured no logging
-    with shown(_log, verbose):
-        for task_id in task_ids:
-            spec = task_spec(suite, task_id)
-            task = LiberoTask(spec, max_steps=max_steps, settle_steps=settle_steps, fast_render=fast_render)
-            entry = {"suite": suite, "task_id": int(task_id), "instruction": spec.instruction, "attempts": 0,
-                     "successes": 0, "episode_indices": [], "init_states": [], "steps_per_episode": [],
-                     "settings": settings}
-            t0 = time.time()
-            try:
-                for attempt in range(max_attempts):
-                    if entry["successes"] >= episodes:
-                        break
-                    init = init_states[attempt] if init_states is not None else init_offset + attempt
-                    cfg = replace(expert or ExpertConfig(), noise=noise, seed=seed + 1000 * int(task_id) + init)
-                    entry["attempts"] += 1
-                    res = run_episode(task, init, expert_config=cfg, record=True, image_size=image_size,
-                                      frame_stride=frame_stride)
-                    _log.info("[%s %s] init %s: %s in %s steps (%s)", suite, task_id, init,
-                              "ok" if res.success else "FAIL", res.steps, res.log[-1] if res.log else "")
-                    if res.success:
-                        ep = writer.add_episode(res.frames, task=spec.instruction)
-                        entry["successes"] += 1
-                        entry["episode_indices"].append(ep)
-                        entry["init_states"].append(init % len(spec.init_states))
-                        entry["steps_per_episode"].append(res.steps)
-            finally:
-                task.close()
-            entry["seconds"] = round(time.time() - t0, 1)
-            report.tasks = [t for t in report.tasks
-                            if not (t["suite"] == suite and t["task_id"] == int(task_id) and mode != "append")]
-            report.tasks.append(entry)
-            out.mkdir(parents=True, exist_ok=True)
-            report_path.write_text(json.dumps({"tasks": report.tasks}, indent=1))
-        writer.close()
-        _log.info("%s", report.summary())
+    renderer = _RenderPool(workers) if workers else None
+    try:
+        with shown(_log, verbose):
+            for task_id in task_ids:
+                report.tasks = [t for t in report.tasks
+                                if not (t["suite"] == suite and t["task_id"] == int(task_id) and mode != "append")]
+                report.tasks.append(_record_task(suite, int(task_id), episodes, max_attempts, init_states, init_offset,
+                                                 expert, noise, seed, settings, writer, renderer))
+                out.mkdir(parents=True, exist_ok=True)
+                report_path.write_text(json.dumps({"tasks": report.tasks}, indent=1))
+            writer.close()
+            _log.info("%s", report.summary())
+    finally:
+        if renderer is not None:
+            renderer.close()
     return report
 
 
+def _record_task(suite, task_id, episodes, max_attempts, init_states, init_offset, expert, noise, seed, settings,
+                 writer, renderer) -> dict:
+    """Attempt one task until ``episodes`` successes; write them in attempt order; return its report entry."""
+    spec = task_spec(suite, task_id)
+    image_size, frame_stride = settings["image_size"], settings["frame_stride"]
+    task = LiberoTask(spec, max_steps=settings["max_steps"], settle_steps=settings["settle_steps"],
+                      fast_render=settings["fast_render"])
+    entry = {"suite": suite, "task_id": task_id, "instruction": spec.instruction, "attempts": 0,
+             "successes": 0, "episode_indices": [], "init_states": [], "steps_per_episode": [],
+             "settings": settings}
+    pending: deque = deque()  # (init, rollout, frames future) of episodes being rendered elsewhere
+
+    def write(init: int, rollout: _Rollout, images: dict[str, np.ndarray]) -> None:
+        ep = writer.add_episode(rollout.result(images).frames, task=spec.instruction)
+        entry["successes"] += 1
+        entry["episode_indices"].append(ep)
+        entry["init_states"].append(init % len(spec.init_states))
+        entry["steps_per_episode"].append(rollout.steps)
+
+    t0 = time.time()
+    simulated = 0  # successes simulated (written or being rendered)
+    try:
+        for attempt in range(max_attempts):
+            if simulated >= episodes:
+                break
+            init = init_states[attempt] if init_states is not None else init_offset + attempt
+            cfg = replace(expert or ExpertConfig(), noise=noise, seed=seed + 1000 * task_id + init)
+            entry["attempts"] += 1
+            rollout = _simulate(task, init, cfg, True, frame_stride)
+            _log.info("[%s %s] init %s: %s in %s steps (%s)", suite, task_id, init,
+                      "ok" if rollout.success else "FAIL", rollout.steps, rollout.log[-1] if rollout.log else "")
+            if not rollout.recorded:
+                continue
+            simulated += 1
+            if renderer is None:
+                write(init, rollout, _render_states(task, rollout.physics, image_size))
+                continue
+            # The physics stays here, in attempt order: an attempt's rollout depends (by ~1e-4) on the
+            # episodes the same simulator ran before it, so simulating in the workers would make the
+            # data depend on the worker count. Only the rendering, a pure function of a state, moves.
+            pending.append((init, rollout, renderer.submit(spec, settings, rollout.physics, init)))
+            while pending and (pending[0][2].done() or len(pending) > 2 * renderer.workers):
+                init_, rollout_, frames = pending.popleft()
+                write(init_, rollout_, frames.result())
+        while pending:
+            init_, rollout_, frames = pending.popleft()
+            write(init_, rollout_, frames.result())
+    finally:
+        task.close()
+    entry["seconds"] = round(time.time() - t0, 1)
+    return entry
+
+
+#: The task envs of this render process, built on first use.
+_RENDER_TASKS: dict[tuple, LiberoTask] = {}
+
+
+def _render_chunk(spec: TaskSpec, settings: dict, states: list[np.ndarray]) -> dict[str, np.ndarray]:
+    key = (spec.suite, spec.task_id, settings["max_steps"], settings["settle_steps"], settings["fast_render"])
+    if key not in _RENDER_TASKS:
+        for old in _RENDER_TASKS.values():  # tasks come one after another: keep one env per process
+            old.close()
+        _RENDER_TASKS.clear()
+        task = LiberoTask(spec, max_steps=settings["max_steps"], settle_steps=settings["settle_steps"],
+                          fast_render=settings["fast_render"])
+        task.env.reset()
+        _RENDER_TASKS[key] = task
+    return _render_states(_RENDER_TASKS[key], states, settings["image_size"])
+
+
+def _render_worker_init() -> None:
+    import torch
+
+    torch.set_num_threads(1)  # one renderer per core
+
+
+class _RenderedEpisode:
+    """The frames of one episode, rendered in chunks by the pool's processes."""
+
+    def __init__(self, futures: list, what: str):
+        self.futures, self.what = futures, what
+
+    def done(self) -> bool:
+        return all(f.done() for f in self.futures)
+
+    def result(self) -> dict[str, np.ndarray]:
+        from concurrent.futures.process import BrokenProcessPool
+
+        try:
+            parts = [f.result() for f in self.futures]
+        except BrokenProcessPool as e:
+            raise RuntimeError(f"a render process died while rendering {self.what} (out of memory, or a crash in "
+                               f"the simulator or its renderer); rerun with workers=0 to see the error in this "
+                               f"process") from e
+        return {k: np.concatenate([p[k] for p in parts]) for k in CAMERAS}
+
+
+class _RenderPool:
+    """``spawn``-ed processes that render recorded physics states (a forked MuJoCo/EGL context is unsafe)."""
+
+    def __init__(self, workers: int, render=_render_chunk):
+        import multiprocessing as mp
+        from concurrent.futures import ProcessPoolExecutor
+
+        self.workers = workers
+        self._render = render
+        self._pool = ProcessPoolExecutor(workers, mp_context=mp.get_context("spawn"), initializer=_render_worker_init)
+
+    def submit(self, spec: TaskSpec, settings: dict, states: list[np.ndarray], init: int) -> _RenderedEpisode:
+        chunks = [c for c in np.array_split(np.arange(len(states)), self.workers) if len(c)]
+        futures = [self._pool.submit(self._render, spec, settings, [states[i] for i in c]) for c in chunks]
+        return _RenderedEpisode(futures, f"{spec.suite} task {spec.task_id} init state {init}")
+
+    def close(self) -> None:
+        self._pool.shutdown(wait=True, cancel_futures=True)
+
+
 def _parser() -> argparse.ArgumentParser:
+    from nowwam.eval.cli import int_at_least
+
     p = argparse.ArgumentParser(prog="python -m nowwam.demos.generate", description=__doc__.split("\n\n")[0])
     p.add_argument("--suite", required=True, help="libero_object, libero_spatial, ...")
     p.add_argument("--tasks", type=int, nargs="+", required=True, help="task indices inside the suite")
@@ -440,6 +582,8 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--fast-render", action="store_true", help="reflections off (faster, different pixels)")
     p.add_argument("--noise", type=float, default=0.0, help="std of position-command noise")
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--workers", type=int_at_least(0), default=0,
+                   help="render processes (0: this process); the dataset is the same for any number")
     return p
 
 
@@ -450,7 +594,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         args.suite, args.tasks, args.episodes, args.out, image_size=args.image_size, frame_stride=args.frame_stride,
         max_attempts=args.max_attempts, init_offset=args.init_offset, init_states=args.init_states, max_steps=args.max_steps,
         settle_steps=args.settle_steps, video=args.video, mode=args.mode, fps=args.fps,
-        fast_render=args.fast_render, noise=args.noise, seed=args.seed,
+        fast_render=args.fast_render, noise=args.noise, seed=args.seed, workers=args.workers,
     )
     return 0 if all(t["successes"] >= args.episodes for t in report.tasks) else 1
 

@@ -90,3 +90,47 @@ def test_one_scripted_episode_is_a_lerobot_dataset(tmp_path):
     assert img.float().std() > 5 and not np.array_equal(img.numpy(), arrays[("observation", "wrist_image")].numpy())
     ds = load_lerobot(out, tmp_path / "frames", progress=False)
     assert ds.data["action"].shape[0] == t and ds.tasks == [entry["instruction"]]
+
+
+def _die(*args):  # a render process that crashes hard (a simulator segfault, the OOM killer)
+    import os
+
+    os._exit(3)
+
+
+def test_a_dead_render_process_is_named():
+    from nowwam.demos.generate import _RenderPool
+
+    pool = _RenderPool(2, render=_die)
+    try:
+        spec = task_spec("libero_object", 0)
+        frames = pool.submit(spec, {}, [np.zeros(3)] * 4, init=49)
+        with pytest.raises(RuntimeError, match="render process died while rendering libero_object task 0 init state 49"):
+            frames.result()
+    finally:
+        pool.close()
+
+
+def test_bad_workers_value(tmp_path):
+    with pytest.raises(ValueError, match="workers must be an int >= 0"):
+        generate_demos("libero_object", [0], 1, tmp_path / "x", workers=-1)
+    with pytest.raises(SystemExit):
+        main(["--suite", "libero_object", "--tasks", "0", "--out", str(tmp_path / "y"), "--workers", "-2"])
+
+
+@pytest.mark.slow
+@pytest.mark.timeout(600)
+def test_workers_record_the_same_dataset(tmp_path):
+    """Two render processes write, byte for byte, the dataset of the in-process loop."""
+    from nowwam.demos.generate import tail_init_states
+
+    kwargs = dict(image_size=16, frame_stride=8, init_states=tail_init_states(3), verbose=False)
+    here = generate_demos("libero_object", [0], 2, tmp_path / "here", **kwargs)
+    side = generate_demos("libero_object", [0], 2, tmp_path / "side", workers=2, **kwargs)
+    strip = lambda report: [{k: v for k, v in t.items() if k != "seconds"} for t in report.tasks]  # noqa: E731
+    assert strip(here) == strip(side) and here.tasks[0]["successes"] == 2
+    files = sorted(p.relative_to(tmp_path / "here") for p in (tmp_path / "here").rglob("*")
+                   if p.is_file() and p.name != "generation_report.json")
+    assert any(str(f).endswith(".parquet") for f in files)
+    for f in files:
+        assert (tmp_path / "here" / f).read_bytes() == (tmp_path / "side" / f).read_bytes(), f
