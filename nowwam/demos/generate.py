@@ -508,15 +508,11 @@ def _render_chunk(spec: TaskSpec, settings: dict, states: list[np.ndarray]) -> d
         _RENDER_TASKS.clear()
         task = LiberoTask(spec, max_steps=settings["max_steps"], settle_steps=settings["settle_steps"],
                           fast_render=settings["fast_render"])
+        # A freshly built env renders some states differently from one that has been reset (a flattened
+        # state does not carry everything reset sets up); the recording env always has been.
         task.env.reset()
         _RENDER_TASKS[key] = task
     return _render_states(_RENDER_TASKS[key], states, settings["image_size"])
-
-
-def _render_worker_init() -> None:
-    import torch
-
-    torch.set_num_threads(1)  # one renderer per core
 
 
 class _RenderedEpisode:
@@ -549,7 +545,7 @@ class _RenderPool:
 
         self.workers = workers
         self._render = render
-        self._pool = ProcessPoolExecutor(workers, mp_context=mp.get_context("spawn"), initializer=_render_worker_init)
+        self._pool = ProcessPoolExecutor(workers, mp_context=mp.get_context("spawn"))
 
     def submit(self, spec: TaskSpec, settings: dict, states: list[np.ndarray], init: int) -> _RenderedEpisode:
         chunks = [c for c in np.array_split(np.arange(len(states)), self.workers) if len(c)]
