@@ -64,8 +64,9 @@ def floor_table(shape_name, batch, device, bf16, measured_step_s) -> str:
     dtype = torch.bfloat16 if bf16 else torch.float32
     rate = matmul_rate(device, dtype, 8192 if torch.device(device).type == "cuda" else 512)
     floor = flops / rate
-    rows = [[batch, f"{flops / 1e12:.3f}", f"{rate / 1e12:.2f}", round(floor, 4),
-             "n/a" if measured_step_s is None else round(measured_step_s, 4),
+    # significant digits, not decimals: the tiny CPU shape's floor is far below 1e-4 s
+    rows = [[batch, f"{flops / 1e12:.3g}", f"{rate / 1e12:.3g}", f"{floor:.3g}",
+             "n/a" if measured_step_s is None else f"{measured_step_s:.3g}",
              "n/a" if measured_step_s is None else f"{measured_step_s / floor:.2f}x"]]
     del model, loss, data
     return format_table(["batch", "TFLOP / step (fwd+bwd)", f"measured {dtype} matmul TFLOP/s", "floor s/step",

@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import importlib.util
+import os
 from pathlib import Path
 from types import ModuleType
 
@@ -41,8 +42,6 @@ def robocasa_python() -> str:
     is built with stand-in assets on a fresh machine (about a minute), so
     ``pytest`` alone exercises RoboCasa on CI.
     """
-    import os
-
     from nowwam.envs.robocasa.assets import check_assets, missing_assets_message
     from nowwam.envs.robocasa.settings import PYTHON_ENV_VAR
     from nowwam.envs.robocasa.venv import build_robocasa_venv
@@ -52,6 +51,35 @@ def robocasa_python() -> str:
     if not report["complete"]:
         pytest.fail(f"${PYTHON_ENV_VAR}={python} lacks RoboCasa assets:\n{missing_assets_message(report)}")
     return python
+
+
+def pytest_collection_modifyitems(config, items):
+    """Order and group the suite for ``pytest -n auto --dist loadgroup`` (the README's test command).
+
+    * A test that uses a module-scoped fixture (a simulator env, a trained run, a spawned
+      cluster) joins its module's ``xdist_group``: xdist then runs the module on one worker
+      and builds the fixture once, instead of once per worker that draws one of its tests.
+    * Slow tests (``@pytest.mark.slow``) go first: the long ones then run while short ones fill
+      the other core, rather than leaving one core idle at the end. The order is otherwise
+      unchanged, and the same on every worker (xdist requires it).
+    Without xdist both only reorder; every test still runs.
+    """
+    for item in items:
+        infos = getattr(item, "_fixtureinfo", None)
+        shared = infos is not None and any(
+            d.scope == "module" for defs in infos.name2fixturedefs.values() for d in defs)
+        if shared and not any(True for _ in item.iter_markers("xdist_group")):
+            item.add_marker(pytest.mark.xdist_group(item.nodeid.split("::", 1)[0]))
+    items.sort(key=lambda item: item.get_closest_marker("slow") is None)  # stable: slow ones first
+
+
+@pytest.fixture
+def umask():
+    """``umask(mask)`` sets the process umask for one test (it is process-wide); the old one comes back after."""
+    old = os.umask(0o022)
+    os.umask(old)
+    yield lambda mask: os.umask(mask)
+    os.umask(old)
 
 
 @pytest.fixture(autouse=True)

@@ -53,12 +53,12 @@ from tensordict import TensorDict
 from tensordict.nn import TensorDictModule, TensorDictSequential
 from torch import nn
 from torchrl.data import LazyTensorStorage, ReplayBuffer
-from tqdm import tqdm
 
 from nowwam.envs.dmc_reacher import ReacherExpert, make_reacher_env
 from nowwam.keys import ACTION_CHUNK_KEY, ACTION_KEY, STATE_KEY
 from nowwam.modules.flow import euler_sigmas
 from nowwam.modules.noiser import FlowNoiser
+from nowwam.progress_bar import progress_bar
 
 ACTION_DIM, STATE_DIM = 2, 4
 PIXELS_KEY = "pixels"
@@ -98,7 +98,7 @@ def collect_demos(episodes: int, *, chunk: int, noise: float, seed: int, image_s
         TensorDictModule(noised, in_keys=[EXPERT_KEY], out_keys=[ACTION_KEY]),
     )
     parts, reached = [], 0
-    for episode in tqdm(range(episodes), desc="expert demonstrations", mininterval=2.0):
+    for episode in progress_bar(range(episodes), desc="expert demonstrations", mininterval=2.0):
         env.set_seed(seed + episode)
         rollout = env.rollout(10_000, actor)
         reached += bool((rollout["next", "reward"] > 0).any())
@@ -187,7 +187,7 @@ def train(objective: str, demos: TensorDict, *, steps: int, batch_size: int, lr:
     policy = ChunkPolicy(chunk)
     opt = torch.optim.AdamW(policy.parameters(), lr=lr, weight_decay=1e-4)
     sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, steps)
-    bar = tqdm(range(steps), desc=f"train {objective}", mininterval=2.0)
+    bar = progress_bar(range(steps), desc=f"train {objective}", unit="step", mininterval=2.0)
     for _ in bar:
         batch = rb.sample()
         if objective == "flow":
@@ -228,7 +228,7 @@ def evaluate(actor, *, episodes: int, seed: int, image_size: int, time_limit: fl
     """Run ``actor`` (a TensorDict module writing ``"action"``) on ``episodes`` fixed seeds."""
     env = make_reacher_env(seed, image_size=image_size, time_limit=time_limit)
     returns, reached, at_end = [], [], []
-    for episode in tqdm(range(episodes), desc=f"evaluate {desc}", mininterval=2.0):
+    for episode in progress_bar(range(episodes), desc=f"evaluate {desc}", mininterval=2.0):
         env.set_seed(seed + EVAL_SEED_OFFSET + episode)
         reward = env.rollout(10_000, actor)["next", "reward"].squeeze(-1)
         returns.append(reward.sum().item())

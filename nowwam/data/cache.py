@@ -40,6 +40,7 @@ from nowwam.camera_images import concat_cameras
 from nowwam.data.memmap_storage import DatasetMismatchError, load_memmap_checked, memmap_file_sizes, verify_memmap
 from nowwam.folder_lock import exclusive
 from nowwam.keys import IMAGE_KEY, LATENT_KEY, WRIST_IMAGE_KEY
+from nowwam.progress_bar import progress_bar
 from nowwam.safe_write import atomic_write, resolve_inside
 
 __all__ = ["CacheKey", "CacheMismatchError", "LatentCache", "build_cache", "frame_pixels", "GatherFromTable"]
@@ -86,6 +87,23 @@ class CacheKey:
         """Readable, collision-safe folder name."""
         digest = hashlib.sha256(json.dumps(self.to_json(), sort_keys=True).encode()).hexdigest()[:16]
         slug = re.sub(r"[^A-Za-z0-9._-]+", "_", self.cache_id)[:48]
+        res = "x".join(map(str, self.resolution)) or "na"
+        return f"{slug}-{res}-{digest}"
+
+    def display_name(self) -> str:
+        """The folder name with any absolute path in ``cache_id`` cut to its last component, for logs.
+
+        ``cache_id`` often holds where the encoder's weights live; a log line shared with a
+        colleague (a CI log, a cluster job's output) should not carry this machine's paths.
+        The digest still tells two caches apart.
+
+        Examples:
+            >>> CacheKey("fp", "Vae:/home/me/stack/vae:K4", (64, 128), 10).display_name()[:-17]
+            'Vae_vae_K4-64x128'
+        """
+        short = re.sub(r"(?<![A-Za-z0-9])(?:[A-Za-z]:)?[\\/][^:\s]*[\\/]", "", self.cache_id)
+        digest = self.folder_name().rsplit("-", 1)[-1]
+        slug = re.sub(r"[^A-Za-z0-9._-]+", "_", short)[:48]
         res = "x".join(map(str, self.resolution)) or "na"
         return f"{slug}-{res}-{digest}"
 
@@ -299,10 +317,8 @@ def _build_cache(path, key, inputs, encode, *, num_items, batch_size, out_key, c
         except DatasetMismatchError as err:
             raise CacheMismatchError(f"{err}. Pass rebuild=True to start it over.") from err
     bar = None
-    if progress:
-        from tqdm.auto import tqdm
-
-        bar = tqdm(total=num_items, initial=done, desc=f"caching {cache_id}", unit="item")
+    if progress:  # named by the key's folder name: no machine path from the cache_id in a log
+        bar = progress_bar(total=num_items, initial=done, desc=f"caching {key.display_name()}", unit="item")
     try:
         with torch.no_grad():
             for i in range(done, num_items, batch_size):

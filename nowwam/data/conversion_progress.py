@@ -30,6 +30,7 @@ from typing import Any
 
 import torch
 
+from nowwam.progress_bar import progress_bar
 from nowwam.safe_write import atomic_write
 
 __all__ = ["check_disk_space", "ConversionProgress", "ResumeJournal", "partial_dir", "frame_bytes"]
@@ -92,13 +93,13 @@ def check_disk_space(folder: Path, needed: int, where: str) -> None:
 
 
 class ConversionProgress:
-    """Frames/s and the time left of a conversion: a tqdm bar (optional) and a log line every 30 s.
+    """Frames/s and the time left of a conversion: a progress bar (optional) and a log line every 30 s.
 
     Args:
         total: frames to convert.
         done: frames already converted (a resumed conversion).
         desc: what is converted (shown and logged).
-        bar: show a tqdm bar.
+        bar: show a progress bar (:func:`nowwam.progress_bar.progress_bar`).
     """
 
     def __init__(self, total: int, done: int = 0, desc: str = "converting", bar: bool = False) -> None:
@@ -106,10 +107,8 @@ class ConversionProgress:
         self.start_done, self.t0 = self.done, time.monotonic()
         self.last_log = self.t0
         self.bar = None
-        if bar:
-            from tqdm.auto import tqdm
-
-            self.bar = tqdm(total=self.total, initial=self.done, desc=desc, unit="frame", unit_scale=True)
+        if bar:  # a tqdm bar on a terminal; plain lines every 30 s or 10 % in a log file
+            self.bar = progress_bar(total=self.total, initial=self.done, desc=desc, unit="frame", unit_scale=True)
 
     def rate(self) -> float:
         """Frames per second since this conversion (or resume) started."""

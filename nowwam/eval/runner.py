@@ -47,6 +47,7 @@ from nowwam.eval.shard import parse_shard, protocol_digest, shard_results_path, 
 from nowwam.eval.tasks import EvalTask, make_task_env, reused_training_states
 from nowwam.eval.workers import WorkerPool, WorkerStartupError
 from nowwam.folder_lock import FolderLock, lock_path_beside
+from nowwam.progress_bar import progress_bar
 
 __all__ = ["EpisodeRunner", "WorkerStartupError", "chunked", "evaluate", "video_keys"]
 
@@ -103,11 +104,9 @@ class _Progress:
     """
 
     def __init__(self, total: int, done: int, enabled: bool, verbose: bool):
-        from tqdm.auto import tqdm
-
-        interactive = sys.stderr.isatty()
-        self.bar = tqdm(total=total + done, initial=done, desc="eval", unit="episode", dynamic_ncols=True,
-                        disable=not enabled, mininterval=0.1 if interactive else 30.0)
+        # a bar on a terminal; in a log file a plain line every 30 s or 10 % of the episodes
+        self.bar = progress_bar(total=total + done, initial=done, desc="eval", unit="episode", dynamic_ncols=True,
+                                disable=not enabled, mininterval=0.1)
         self.verbose, self.counts = verbose, {"ok": 0, "fail": 0, "error": 0}
         self._handler, self._level = None, log.level
         if verbose and not log.hasHandlers():

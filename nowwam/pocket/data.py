@@ -28,6 +28,7 @@ import numpy as np
 import torch
 
 from nowwam.pocket.captions import PRETRAIN_SUITES
+from nowwam.progress_bar import progress_bar
 
 __all__ = ["RenderConfig", "PocketFrames", "render_task", "render_frames", "load_frames"]
 
@@ -239,8 +240,6 @@ def render_frames(cfg: RenderConfig, root: str | os.PathLike, *, workers: int = 
         workers: simulator processes (0: render in this process).
         progress: show a tqdm bar (one tick per task).
     """
-    from tqdm.auto import tqdm
-
     folder = Path(root) / f"frames_{cfg.fingerprint()}"
     if (folder / _MANIFEST).exists():
         return folder
@@ -251,7 +250,7 @@ def render_frames(cfg: RenderConfig, root: str | os.PathLike, *, workers: int = 
     jobs = _jobs(cfg)
     todo = [j for j in jobs if not _task_file(tasks_dir, *j).exists()]
     cfg_dict = asdict(cfg)
-    bar = tqdm(total=len(jobs), initial=len(jobs) - len(todo), desc="[pocket] render tasks", unit="task",
+    bar = progress_bar(total=len(jobs), initial=len(jobs) - len(todo), desc="[pocket] render tasks", unit="task",
                disable=not progress, dynamic_ncols=True)
     t0 = time.time()
     payload = [(s, i, cfg_dict) for s, i in todo]

@@ -29,6 +29,7 @@ from torch import Tensor
 from nowwam.modules.backbones.flux2 import TINY_FLUX2_CONFIG, Flux2Backbone
 from nowwam.modules.flow import euler_sigmas, euler_step, interpolate, logit_normal_sigma, velocity_target
 from nowwam.pocket.budget import Budget, cosine_to_tenth
+from nowwam.progress_bar import progress_bar
 
 __all__ = ["T2IConfig", "make_transformer", "flow_loss", "train_t2i", "sample_latents"]
 
@@ -152,8 +153,6 @@ def train_t2i(
     Returns:
         ``{steps, seconds, best_step, held_out_loss_initial, held_out_loss_best, history}``.
     """
-    from tqdm.auto import tqdm
-
     n = len(latents)
     is_held = torch.zeros(n, dtype=torch.bool)
     is_held[held_out] = True
@@ -171,7 +170,7 @@ def train_t2i(
     initial, best_step, best_state = best, 0, copy.deepcopy(backbone.state_dict())
     history: list[dict] = [{"step": 0, "seconds": 0.0, "held_out_loss": best}]
     backbone.train()
-    bar = tqdm(total=cfg.max_steps, desc="[pocket] dit", unit="step", disable=not progress, dynamic_ncols=True,
+    bar = progress_bar(total=cfg.max_steps, desc="[pocket] dit", unit="step", disable=not progress, dynamic_ncols=True,
                mininterval=5.0)
     budget = Budget(cfg.minutes, cfg.max_steps)
     step = 0

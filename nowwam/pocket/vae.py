@@ -18,6 +18,7 @@ from torch import Tensor
 
 from nowwam.modules.encoders import Flux2LatentEncoder
 from nowwam.pocket.budget import Budget, cosine_to_tenth
+from nowwam.progress_bar import progress_bar
 
 __all__ = ["VAEConfig", "make_vae", "train_vae", "set_latent_stats", "reconstruction_psnr", "save_reconstructions"]
 
@@ -132,8 +133,6 @@ def train_vae(
     ``psnr_mean_image`` (baseline), ``psnr_initial`` and ``history``
     (``[{step, seconds, loss, mse, kl, psnr_held_out?}]``).
     """
-    from tqdm.auto import tqdm
-
     if len(train_images) == 0 or len(held_out_images) == 0:
         raise ValueError("train_vae: need at least one training and one held-out image")
     g = torch.Generator().manual_seed(cfg.seed)
@@ -143,7 +142,7 @@ def train_vae(
     vae.train()
     budget = Budget(cfg.minutes, cfg.max_steps)
     step = 0
-    bar = tqdm(total=cfg.max_steps, desc="[pocket] vae", unit="step", disable=not progress, dynamic_ncols=True,
+    bar = progress_bar(total=cfg.max_steps, desc="[pocket] vae", unit="step", disable=not progress, dynamic_ncols=True,
                mininterval=5.0)
     while True:
         frac = budget.progress(step)

@@ -12,7 +12,8 @@ from nowwam.eval import EvalTask  # noqa: E402
 from nowwam.eval.runner import EpisodeRunner  # noqa: E402
 from nowwam.keys import ACTION_CHUNK_KEY, IMAGE_KEY, STATE_KEY, WRIST_IMAGE_KEY  # noqa: E402
 
-pytestmark = pytest.mark.slow
+# one worker runs the module: the on-read episode of libero_goal task 0 is run once and shared
+pytestmark = [pytest.mark.slow, pytest.mark.xdist_group("render_on_read")]
 
 ENV_OPTIONS = {"max_steps": 40, "image_size": 32, "render_size": 64, "settle_steps": 3}
 
@@ -41,7 +42,19 @@ class PixelPolicy(TensorDictModuleBase):
 UNREAD_RESET_RENDERS = 2 * 5
 
 
+_EPISODES: dict[tuple[bool, bool], tuple] = {}
+
+
 def _run(render_every_step, skip_reset_renders=True, counts=False):
+    """One episode of libero_goal task 0 in this configuration (run once per module; the tests only read it)."""
+    key = (bool(render_every_step), bool(skip_reset_renders))
+    if key not in _EPISODES:
+        _EPISODES[key] = _run_episode(*key)
+    record, reads, skipped, rendered = _EPISODES[key]
+    return (record, reads, skipped, rendered) if counts else (record, reads, skipped)
+
+
+def _run_episode(render_every_step, skip_reset_renders):
     from nowwam.eval.tasks import make_task_env
 
     def env_fn(task, **options):
@@ -60,7 +73,7 @@ def _run(render_every_step, skip_reset_renders=True, counts=False):
         rendered = gate.rendered if gate is not None else None
     finally:
         runner.close()
-    return (record, policy.reads, skipped, rendered) if counts else (record, policy.reads, skipped)
+    return record, policy.reads, skipped, rendered
 
 
 def test_render_only_when_read_changes_nothing():

@@ -2,6 +2,7 @@
 import importlib.util
 import os
 import re
+import shutil
 import subprocess
 import sys
 from pathlib import Path
@@ -55,31 +56,70 @@ def test_custom_trainer_loop_reduces_action_loss():
     assert len(actions) >= 2 and actions[-1] < 0.5 * actions[0], out
 
 
+NEEDS_LIBERO = pytest.mark.skipif(not HAS_LIBERO, reason="needs the [libero] extra (CI installs it)")
+
+
+@pytest.fixture(scope="session")
+def shortened_run(tmp_path_factory) -> tuple[Path, str]:
+    """One shortened ``train_libero.py`` run (1 demonstration, 8 steps, 1 episode): its cache, run folder and output.
+
+    Built once for the whole ``pytest -n`` session: the first worker that needs it runs it under a
+    lock in the folder the workers share; the others wait for it, then read the same folder. The
+    tests below only read the run (the later runs write their own ``--out``).
+    """
+    from nowwam.folder_lock import exclusive
+
+    shared = tmp_path_factory.getbasetemp()
+    if os.environ.get("PYTEST_XDIST_WORKER"):
+        shared = shared.parent  # one base folder per worker, under one per session
+    root = shared / "train_libero_shortened"
+    done = root / "stdout.txt"
+    with exclusive(root, "the shortened tutorial run"):
+        if not done.exists():
+            root.mkdir(exist_ok=True)
+            out = run("train_libero.py", "--demos", "1", "--eval-episodes", "1", "--cache", str(root / "cache"),
+                      "--out", str(root / "out"), "train.steps=8", "train.ckpt_every=4", "--max-steps", "24")
+            done.write_text(out)
+    return root, done.read_text()
+
+
 @pytest.mark.slow
-@pytest.mark.skipif(not HAS_LIBERO, reason="needs the [libero] extra (CI installs it)")
-def test_train_libero_end_to_end_shortened(tmp_path):
-    out = run("train_libero.py", "--demos", "1", "--eval-episodes", "1", "--cache", str(tmp_path / "cache"),
-              "--out", str(tmp_path / "out"), "train.steps=8", "train.ckpt_every=4", "--max-steps", "24")
+@NEEDS_LIBERO
+def test_train_libero_end_to_end_shortened(shortened_run):
+    root, out = shortened_run
     assert "[eval] success" in out
-    produced = {p.name for p in (tmp_path / "out").iterdir()}
+    produced = {p.name for p in (root / "out").iterdir()}
     assert {"checkpoints", "loss_curve.png", "eval_records.jsonl", "success_table.txt", "config.json"} <= produced
-    assert list((tmp_path / "out" / "videos").glob("*"))
+    assert list((root / "out" / "videos").glob("*"))
     # plots beside the table, attention maps of the evaluation and the one-file report (nowwam.viz)
     assert {"report.html", "run_info.json", "eval_success.png", "eval_episode_lengths.png"} <= produced
-    assert (tmp_path / "out" / "attention" / "attention.json").exists() and "[report]" in out
-    # the LIBERO-Plus evaluation rebuilds the trained policy from the run folder
-    plus = run("eval_libero_plus.py", "--run", str(tmp_path / "out"), "--suites", "libero_object",
-               "--categories", "camera", "--per-category", "1", "--max-steps", "12")
-    assert "Camera" in plus and (tmp_path / "out" / "liberoplus_table.txt").exists()
+    assert (root / "out" / "attention" / "attention.json").exists() and "[report]" in out
     # the exported policy folder loads in one call into a ready actor, with its recipe
     from nowwam.training.export import NowWAMPolicy
 
-    policy = NowWAMPolicy.from_pretrained(tmp_path / "out" / "policy", expect={"data.image_size": 64})
+    policy = NowWAMPolicy.from_pretrained(root / "out" / "policy", expect={"data.image_size": 64})
     assert policy.recipe["data.render_reflections"] is False and policy.recipe["data.normalizer"] == "minmax"
-    # a second run reuses the demonstrations; online and cached augmentation run in the training path
-    again = run("train_libero.py", "--demos", "1", "--eval-episodes", "0", "--cache", str(tmp_path / "cache"),
-                "--out", str(tmp_path / "out2"), "train.steps=2", "--augment", "online")
-    assert "reusing scripted demonstrations" in again and "image augmentation: online" in again
-    cached = run("train_libero.py", "--demos", "1", "--eval-episodes", "0", "--cache", str(tmp_path / "cache"),
-                 "--out", str(tmp_path / "out3"), "train.steps=2", "--augment", "cached", "data.augment_variants=2")
-    assert "image augmentation: cached" in cached
+
+
+@pytest.mark.slow
+@NEEDS_LIBERO
+def test_the_liberoplus_evaluation_rebuilds_the_trained_policy_from_the_run(shortened_run, tmp_path):
+    root, _ = shortened_run
+    shutil.copytree(root / "out", tmp_path / "out", symlinks=True)  # it writes its table into the run folder
+    plus = run("eval_libero_plus.py", "--run", str(tmp_path / "out"), "--suites", "libero_object",
+               "--categories", "camera", "--per-category", "1", "--max-steps", "12")
+    assert "Camera" in plus and (tmp_path / "out" / "liberoplus_table.txt").exists()
+
+
+@pytest.mark.slow
+@NEEDS_LIBERO
+@pytest.mark.parametrize("augment", ["online", "cached"])
+def test_a_second_run_reuses_the_demonstrations_with_augmentation(shortened_run, tmp_path, augment):
+    """Online and cached augmentation run in the training path, on the first run's demonstrations."""
+    root, _ = shortened_run
+    cache = tmp_path / "cache"
+    shutil.copytree(root / "cache", cache, symlinks=True)  # the latent cache of "cached" is written here
+    extra = ["data.augment_variants=2"] if augment == "cached" else []
+    again = run("train_libero.py", "--demos", "1", "--eval-episodes", "0", "--cache", str(cache),
+                "--out", str(tmp_path / "out"), "train.steps=2", "--augment", augment, *extra)
+    assert "reusing scripted demonstrations" in again and f"image augmentation: {augment}" in again
