@@ -12,7 +12,10 @@ and says for whom.
 ``flock`` dies with its process: a lock file left by a killed process is not
 held, and the next process takes it over (and logs whose it was). The lock
 file is opened with ``O_NOFOLLOW``, so a symlink planted at its name is
-refused, never truncated through.
+refused, never truncated through, and with ``O_NONBLOCK``, then checked to be
+a regular file: a FIFO planted at its name would otherwise block the read of
+the holder's record for ever, and a device would be written into. It is
+created with the mode ``open()`` gives (``0o666`` less the umask).
 
 Why not the ``filelock`` package: its Unix lock opens the lock file with
 ``O_TRUNC`` *before* trying the lock, so every waiting process erases the
@@ -26,6 +29,7 @@ import json
 import logging
 import os
 import socket
+import stat
 import sys
 import time
 from collections.abc import Iterator
@@ -45,6 +49,21 @@ def lock_path_beside(target: str | os.PathLike) -> Path:
     """``dir/name`` -> ``dir/.name.lock``: a hidden sidecar, so listings of ``dir`` show only the builds."""
     target = Path(target)
     return target.parent / f".{target.name}.lock"
+
+
+#: O_NOFOLLOW: a link at the name is refused; O_NONBLOCK: opening a FIFO there returns at once (then refused)
+_OPEN_FLAGS = getattr(os, "O_NOFOLLOW", 0) | getattr(os, "O_NONBLOCK", 0) | getattr(os, "O_CLOEXEC", 0)
+
+
+def _refuse_unless_regular(fd: int, path: Path, what: str) -> None:
+    """Close ``fd`` and raise :class:`FolderBusyError` unless it is a regular file."""
+    mode = os.fstat(fd).st_mode
+    if not stat.S_ISREG(mode):
+        os.close(fd)
+        kind = "a FIFO" if stat.S_ISFIFO(mode) else "a socket" if stat.S_ISSOCK(mode) else \
+            "a device" if stat.S_ISCHR(mode) or stat.S_ISBLK(mode) else "not a regular file"
+        raise FolderBusyError(f"refusing the lock file {path} of the {what}: it is {kind}, not a regular file; "
+                              "remove it")
 
 
 def _pid_alive(pid: int) -> bool:
@@ -82,8 +101,11 @@ class FolderLock:
     def holder(self) -> dict[str, Any] | None:
         """The record written by the process that holds (or last held) the lock, if readable."""
         try:
-            fd = os.open(self.path, os.O_RDONLY | getattr(os, "O_NOFOLLOW", 0))
+            fd = os.open(self.path, os.O_RDONLY | _OPEN_FLAGS)
         except OSError:
+            return None
+        if not stat.S_ISREG(os.fstat(fd).st_mode):  # a FIFO would block the read; nothing to read there
+            os.close(fd)
             return None
         try:
             raw = os.read(fd, 4096)
@@ -118,14 +140,14 @@ class FolderLock:
         except ImportError:  # Windows: no flock; concurrent use stays the user's business there
             return self
         self.path.parent.mkdir(parents=True, exist_ok=True)
-        flags = os.O_RDWR | os.O_CREAT | getattr(os, "O_NOFOLLOW", 0)
         try:
-            fd = os.open(self.path, flags, 0o644)
+            fd = os.open(self.path, os.O_RDWR | os.O_CREAT | _OPEN_FLAGS, 0o666)  # the umask applies, as for open()
         except OSError as err:
             if self.path.is_symlink():
                 raise FolderBusyError(f"refusing the lock file {self.path} of the {self.what}: it is a symlink") from err
             raise OSError(err.errno, f"cannot create the lock file {self.path} of the {self.what}: "
                                      f"{err.strerror or err}") from err
+        _refuse_unless_regular(fd, self.path, self.what)
         try:
             try:
                 fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)

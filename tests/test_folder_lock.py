@@ -60,3 +60,31 @@ def test_release_lets_the_next_holder_in(tmp_path):
     first.release()
     with FolderLock(tmp_path / ".lock") as second:
         assert second.held
+
+
+def test_a_fifo_at_the_lock_name_is_refused_without_hanging(tmp_path):
+    # a FIFO planted at the name blocked the read of the holder's record for ever
+    os.mkfifo(tmp_path / ".lock")
+    code = textwrap.dedent(f"""
+        from nowwam.folder_lock import FolderBusyError, FolderLock
+        try:
+            FolderLock({str(tmp_path / ".lock")!r}, "run folder").acquire()
+        except FolderBusyError as err:
+            print("refused:", err)
+    """)
+    try:
+        out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
+    except subprocess.TimeoutExpired:
+        pytest.fail("FolderLock hung on a FIFO at its name")
+    assert "refused:" in out.stdout and "FIFO" in out.stdout and ".lock" in out.stdout, out.stdout + out.stderr
+    assert FolderLock(tmp_path / ".lock").holder() is None  # reading the record does not block either
+
+
+def test_the_lock_file_gets_the_mode_open_gives(tmp_path):
+    old = os.umask(0o002)
+    try:
+        with FolderLock(tmp_path / ".lock"):
+            pass
+    finally:
+        os.umask(old)
+    assert os.stat(tmp_path / ".lock").st_mode & 0o777 == 0o664

@@ -41,6 +41,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import shutil
 import time
 from pathlib import Path
 
@@ -88,7 +89,7 @@ from nowwam.training import PRESETS, EpochShuffleSampler, Trainer, apply_overrid
 from nowwam.training.bundle import EncoderSpec, write_policy_bundle
 from nowwam.training.config import field_options
 from nowwam.training.export import export_policy
-from nowwam.training.run_dir import prepare_run_dir
+from nowwam.training.run_dir import LOCK_NAME, prepare_run_dir
 
 DEFAULT_CACHE = Path(os.environ.get("NOWWAM_CACHE", Path.home() / ".cache" / "nowwam"))
 
@@ -102,6 +103,12 @@ def parse_args() -> tuple[argparse.Namespace, list[str]]:
     src.add_argument("--gripper", nargs="+", default=["auto"], choices=sorted(GRIPPER_CONVENTIONS) + ["auto", "none"],
                      help="gripper convention, one for all datasets or one per dataset (default: inferred from the values)")
     src.add_argument("--hdf5", nargs="+", help="raw LIBERO HDF5 demo files or folders")
+    src.add_argument("--pad-state-dim", type=int_at_least(1), default=None,
+                     help="mixed embodiments: zero-pad every dataset's state to this many dims (the padding is "
+                          "masked in the loss); must equal model.state_dim (default 8)")
+    src.add_argument("--pad-action-dim", type=int_at_least(1), default=None,
+                     help="mixed embodiments: zero-pad every dataset's action to this many dims (masked in the "
+                          "loss); must equal model.action_dim (default 7)")
     src.add_argument("--suite", default="libero_object")
     src.add_argument("--tasks", type=int, nargs="+", default=[0], help="task ids (scripted demos and evaluation)")
     src.add_argument("--demos", type=int, default=24, help="scripted demonstrations per task")
@@ -174,6 +181,58 @@ def make_config(args, overrides):
     return cfg
 
 
+def check_args(args, cfg, image_downsample: int) -> None:
+    """Refuse flags that cannot work, by name, before any data is generated, converted or written.
+
+    ``image_downsample``: the side the image encoder needs images to be a multiple of.
+    """
+    if cfg.data.image_size % image_downsample:
+        lower = cfg.data.image_size // image_downsample * image_downsample
+        hint = f"{lower} or {lower + image_downsample}" if lower else str(image_downsample)
+        raise SystemExit(f"--image-size {cfg.data.image_size}: the {cfg.model.backbone} image encoder needs a multiple "
+                         f"of {image_downsample} (e.g. {hint})")
+    for flag, value, field in (("--pad-state-dim", args.pad_state_dim, "state_dim"),
+                               ("--pad-action-dim", args.pad_action_dim, "action_dim")):
+        if value is not None and value != getattr(cfg.model, field):
+            raise SystemExit(f"{flag} {value}: the model reads model.{field}={getattr(cfg.model, field)} dims; pass "
+                             f"model.{field}={value} too, or pad to {getattr(cfg.model, field)}")
+    if not (args.dataset or args.hdf5):  # the scripted expert: only the pick-and-place tasks it can solve
+        from nowwam.demos.scripted_expert import UnsupportedTaskError
+        from nowwam.demos.supported_tasks import check_scripted_tasks
+
+        try:
+            check_scripted_tasks(args.suite, list(args.tasks))
+        except (UnsupportedTaskError, ValueError) as err:
+            raise SystemExit(f"--suite {args.suite} --tasks {' '.join(map(str, args.tasks))}: {err}") from None
+
+
+#: what the frame writer says when datasets disagree on a feature's shape (nowwam.data.frame_writer)
+_SHAPE_MISMATCH = "but the first episode had"
+
+
+def load_sources(args, cfg, sources, gripper, stored: int):
+    """``load_datasets`` with the padding flags; datasets of other state/action sizes get an error naming them."""
+    pads = {"pad_state_dim": args.pad_state_dim, "pad_action_dim": args.pad_action_dim}
+    tag = "".join(f"_{k.split('_')[1]}{v}" for k, v in pads.items() if v is not None)  # another conversion
+    try:
+        return load_datasets(sources, Path(args.cache) / "frames" / f"{conversion_name(sources)}_{stored}px{tag}",
+                             key_map=args.features, gripper=gripper, chunk_size=cfg.model.chunk_size,
+                             image_size=stored, **pads)
+    except ValueError as err:
+        if _SHAPE_MISMATCH not in str(err):
+            raise
+        raise SystemExit(f"{err}\nThe datasets have different state or action sizes (mixed embodiments): pass "
+                         f"--pad-state-dim N / --pad-action-dim N (N = the largest; with model.state_dim / "
+                         f"model.action_dim = N if that is not {cfg.model.state_dim} / {cfg.model.action_dim}) to "
+                         "zero-pad them, the padding masked in the loss") from None
+
+
+def remove_if_left_empty(folder: Path) -> None:
+    """After a failed run: remove ``folder`` (created by this run) if it holds no file but the run lock."""
+    if folder.is_dir() and not any(f.is_file() and f.name != LOCK_NAME for f in folder.rglob("*")):
+        shutil.rmtree(folder, ignore_errors=True)
+
+
 def demo_attempt_states(args) -> list[int]:
     """Init states the scripted demonstrations may use: the tail of LIBERO's 50, disjoint from evaluation's head."""
     from nowwam.demos.generate import NUM_INIT_STATES, tail_init_states
@@ -212,8 +271,14 @@ def scripted_dataset(args) -> Path:
             return folder
         print(f"[data] generating {args.demos} scripted demonstrations per task of {args.suite} {args.tasks} -> {folder}")
         workers = default_demo_workers(args.demos) if args.demo_workers is None else args.demo_workers
-        report = generate_demos(args.suite, args.tasks, args.demos, folder, image_size=args.image_size, init_states=states,
-                                fast_render=not args.full_render, mode="overwrite", workers=workers, verbose=True)
+        try:
+            report = generate_demos(args.suite, args.tasks, args.demos, folder, image_size=args.image_size,
+                                    init_states=states, fast_render=not args.full_render, mode="overwrite",
+                                    workers=workers, verbose=True)
+        except BaseException:
+            # an unfinished dataset (no report) is rewritten from scratch next time: do not leave its empty meta/
+            shutil.rmtree(folder, ignore_errors=True)
+            raise
         print(report.summary())
     return folder
 
@@ -280,14 +345,28 @@ def main() -> None:
     pocket = use_pocket_stack(args)
     if pocket is not None:
         cfg.model.pretrained = args.pretrained
+    # the encoders first: their image-size rule is checked with the other flags, before any data work
+    spec = encoder_spec(args, cfg.model.backbone, cfg.data.chat_template, pocket, cfg.data.encoder_dtype)
+    image_enc, text_enc = spec.build()
+    check_args(args, cfg, image_enc.downsample)
     out = Path(args.out)
+    out_existed = out.exists()
+    try:
+        run(args, cfg, pocket, spec, image_enc, text_enc, out, t_start)
+    except BaseException:
+        if not out_existed and int(os.environ.get("RANK", 0)) == 0:
+            remove_if_left_empty(out)  # a failed first run leaves no empty --out behind
+        raise
+
+
+def run(args, cfg, pocket, spec, image_enc, text_enc, out: Path, t_start: float) -> None:
+    """Steps 1-5 of the module docstring, once the flags are checked and the encoders built."""
     # writable? a fresh run in a used folder refused (or the old run moved aside) before anything is written
     if int(os.environ.get("RANK", 0)) == 0:  # torchrun: one process owns the folder
         prepare_run_dir(out, resume=cfg.train.resume, used_out_dir=cfg.train.used_out_dir)
     torch.manual_seed(cfg.train.seed)
 
     # 1-2. data -> memory-mapped frames (chunks of 16 with padding masks are built here)
-    frames_root = Path(args.cache) / "frames"
     sources = (args.dataset or []) + (args.hdf5 or [])
     gripper = args.gripper  # one for all datasets, or one per dataset
     if not sources:  # the scripted expert commands the gripper as the simulator does: -1 open, +1 close
@@ -298,14 +377,11 @@ def main() -> None:
         args.train_init_states = demo_init_states(folder)  # recorded in the run and checked by the evaluation
     # frames stored at the size they train at (resized as the env resizes); augmented recipes keep the 256 -> 224 margin
     stored = stored_frame_size(cfg.data.image_size, cfg.data.augment)
-    ds = load_datasets(sources, frames_root / f"{conversion_name(sources)}_{stored}px", key_map=args.features,
-                       gripper=gripper, chunk_size=cfg.model.chunk_size, image_size=stored)
+    ds = load_sources(args, cfg, sources, gripper, stored)
     print(f"[data] {len(ds)} frames from {len(sources)} dataset(s), {len(ds.tasks)} task(s): {ds.tasks}; "
           f"gripper {(ds.info.get('gripper') or {}).get('convention')}")
 
     # 3. cached latents and text features (re-used on the next run, rebuilt if the encoder changes)
-    spec = encoder_spec(args, cfg.model.backbone, cfg.data.chat_template, pocket, cfg.data.encoder_dtype)
-    image_enc, text_enc = spec.build()
     embeds, mask = text_enc.encode(list(ds.tasks))
     text_table = TensorDict({TEXT_EMBEDS_KEY: embeds, TEXT_MASK_KEY: mask}, [len(ds.tasks)])
     normalizer = MinMaxNormalize.from_dataset(ds, {ACTION_CHUNK_KEY: ACTION_KEY, STATE_KEY: STATE_KEY},

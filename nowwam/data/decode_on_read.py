@@ -17,6 +17,13 @@ a frame), resized like the converting readers resize
 (:func:`~nowwam.data.frame_size.resize_frames`): decode-on-read and a memmap
 conversion serve the same pixels.
 
+The mp4 files must lie under the dataset's folder, as the converting reader
+requires (:func:`~nowwam.data.fingerprint.files_fingerprint`): an absolute or
+``..`` ``video_path`` in ``meta/info.json`` (a dataset someone sent you, or one
+edited by hand) would serve another dataset's frames under this one's actions,
+and is refused by name. As there, the path is compared as written first (the
+hub's cache keeps every file as a link into ``blobs/``), then resolved.
+
 :class:`DecodeOnRead` is a map-style :class:`torch.utils.data.Dataset` for a
 :class:`~torch.utils.data.DataLoader` with worker processes (each worker opens
 its own files; nothing open is pickled); :meth:`DecodeOnRead.loader` builds one.
@@ -43,6 +50,14 @@ from nowwam.data.lerobot_meta import LeRobotFormatError, LeRobotMeta
 from nowwam.data.video import _av
 
 __all__ = ["DecodeOnRead", "load_lerobot_decode_on_read"]
+
+
+def _under(path: Path, root: Path) -> bool:
+    """Whether ``path`` is under ``root``, as written (links kept) or resolved (a root given through a link)."""
+    for candidate, base in ((Path(os.path.abspath(path)), Path(os.path.abspath(root))), (path.resolve(), root.resolve())):
+        if base in candidate.parents:
+            return True
+    return False
 
 
 class _FrameDecoder:
@@ -152,6 +167,12 @@ class DecodeOnRead(torch.utils.data.Dataset):
             if ref is None or ref.length != int(row["length"]):
                 raise LeRobotFormatError(f"DecodeOnRead: episode {e} of {dataset.path} ({row['length']} frames) is not "
                                          f"in {self.root / 'meta'} with that length: the conversion is of another dataset.")
+            for f in self.cameras:
+                if not _under(Path(ref.videos[f][0]), self.root):
+                    raise LeRobotFormatError(
+                        f"DecodeOnRead: the video of {f!r} for episode {e} is {ref.videos[f][0]}, not under the dataset "
+                        f"{self.root} (video_path {meta.info.get('video_path')!r} in {self.root / 'meta' / 'info.json'}); "
+                        "a dataset's videos must be its own files, named relative to its folder.")
             self.refs.append((e, {f: (str(ref.videos[f][0]), float(ref.videos[f][1])) for f in self.cameras}))
         self._meta = meta
         self._timestamps: dict[int, np.ndarray] = {}

@@ -29,6 +29,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from nowwam.hub_cache import check_links, hub_repository
+
 __all__ = ["EpisodeRef", "LeRobotFormatError", "LeRobotMeta"]
 
 _V2_DATA_PATH = "data/chunk-{episode_chunk:03d}/episode_{episode_index:06d}.parquet"
@@ -135,6 +137,8 @@ class LeRobotMeta:
         meta = self.root / "meta"
         if not self.root.is_dir():
             raise FileNotFoundError(f"LeRobot dataset: folder {self.root} not found.")
+        if hub_repository(self.root) is not None:  # a snapshot in the hub's cache: its links stay in its repository
+            check_links(self.root, "LeRobot dataset file")
         self.info = _read_json(meta / "info.json")
         self.version = str(self.info.get("codebase_version", ""))
         for name in ("fps", "features"):

@@ -19,7 +19,10 @@ values clamped to ``[-5, 5]`` and a dimension with range ``< 1e-4`` mapped to ``
 """
 from __future__ import annotations
 
+import json
+import os
 from collections.abc import Mapping, Sequence
+from pathlib import Path
 from typing import Any
 
 import torch
@@ -30,7 +33,7 @@ from torchrl.envs.transforms import Transform
 from nowwam.keys import ACTION_CHUNK_KEY, ACTION_KEY, STATE_KEY
 
 __all__ = ["BoundsNormalize", "MinMaxNormalize", "compute_min_max", "NORMALIZER_RULES", "NORMALIZER_STATISTIC",
-           "RENAMED_NORMALIZERS"]
+           "RENAMED_NORMALIZERS", "NORMALIZER_JSON_MAX_BYTES", "read_normalizer_json"]
 
 #: ``data.normalizer`` values -> :class:`BoundsNormalize` options
 NORMALIZER_RULES: dict[str, dict[str, Any]] = {
@@ -46,6 +49,46 @@ NORMALIZER_STATISTIC: dict[str, str] = {"minmax": "minmax", "minmax_clamped": "m
                                           "zscore_clamped": "zscore"}
 #: Old ``data.normalizer`` names, still accepted (with a warning) where a config is read
 RENAMED_NORMALIZERS: dict[str, str] = {"authors": "minmax_clamped"}
+#: largest ``normalizer.json`` read: the biggest state and action sizes a model may have (MODEL_BOUNDS) take a few
+#: MB as indented JSON; a file read whole must not be allowed to ask for more
+NORMALIZER_JSON_MAX_BYTES = 16 << 20
+
+
+def read_normalizer_json(path: str | os.PathLike, *, max_bytes: int = NORMALIZER_JSON_MAX_BYTES) -> Any:
+    """The content of a stored ``normalizer.json`` (for :meth:`BoundsNormalize.from_json`), its size checked first.
+
+    The size is read with ``stat`` before the file is: a shared policy folder
+    cannot make the loader read hundreds of megabytes.
+
+    Raises:
+        ValueError: the file is larger than ``max_bytes``, unreadable, or not
+            UTF-8 JSON (each naming ``path``).
+
+    Examples:
+        >>> import tempfile
+        >>> path = Path(tempfile.mkdtemp()) / "normalizer.json"
+        >>> _ = path.write_text("null")
+        >>> read_normalizer_json(path) is None
+        True
+        >>> read_normalizer_json(path, max_bytes=2)  # doctest: +ELLIPSIS
+        Traceback (most recent call last):
+        ...
+        ValueError: .../normalizer.json is 4 bytes, more than the 2 a normalizer.json may hold
+    """
+    path = Path(path)
+    try:
+        size = path.stat().st_size
+        if size > max_bytes:
+            raise ValueError(f"{path} is {size} bytes, more than the {max_bytes} a normalizer.json may hold")
+        with open(path, "rb") as f:
+            raw = f.read(max_bytes + 1)  # bounded even if the file grew after stat
+        if len(raw) > max_bytes:
+            raise ValueError(f"{path} grew past the {max_bytes} bytes a normalizer.json may hold while being read")
+        return json.loads(raw.decode("utf-8"))
+    except OSError as err:
+        raise ValueError(f"{path} cannot be read: {err}") from None
+    except (UnicodeDecodeError, json.JSONDecodeError) as err:
+        raise ValueError(f"{path} is not JSON: {err}") from None
 
 
 def _count(value: Any) -> Any:

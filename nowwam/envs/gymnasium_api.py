@@ -11,7 +11,10 @@ pipeline; nothing is re-implemented) and :func:`register_envs` registers:
   keywords to :func:`~nowwam.envs.liberoplus.make_liberoplus_env`.
 
 Importing this module registers them; ``gymnasium.make("nowwam.envs.gymnasium_api:nowwam/LIBERO-v0")``
-imports it for you.
+imports it for you. A bare ``gymnasium.make("nowwam/LIBERO-v0")`` needs that import first: gymnasium
+>= 1.0 (which LIBERO requires) removed the ``gymnasium.envs`` entry-point plugins through which a
+package could register ids when gymnasium is imported. ``docs/envs.md`` ("Through gymnasium") shows
+both forms.
 
 Observations are a ``spaces.Dict``: ``"image"`` and ``"wrist_image"`` as ``uint8 (H, W, 3)``
 (gymnasium's channel-last convention; the TorchRL env is channel-first), ``"state"`` (8 floats)

@@ -20,11 +20,13 @@ from __future__ import annotations
 import os
 from collections.abc import Sequence
 
+from tensordict import TensorDictBase
 from torchrl.envs import Compose, TransformedEnv
 from torchrl.envs.libs.libero import LiberoEnv
 from torchrl.envs.transforms import Transform
 
 from nowwam.envs._mujoco_gl import ensure_headless_gl
+from nowwam.envs.chunked import for_chunked_policy
 from nowwam.envs.frame_gate import schedule_frame_reads
 from nowwam.envs.image import ResizeImages, SideBySideImages
 from nowwam.envs.paths import ASSETS_ENV_VAR, MissingAssetsError, configure_libero_paths, missing_file_from_error
@@ -113,6 +115,18 @@ class HookedLiberoEnv(LiberoEnv):
             self.task_suite, self.task_id = task_suite, task_id
         return HookedSimEnv(env, self._sim_hooks, seed=self._hook_seed)
 
+    def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
+        action = tensordict.get("action")
+        expected = tuple(self.full_action_spec["action"].shape)
+        if tuple(action.shape) != expected:
+            # typically MultiStepActorWrapper on this unbatched env: robosuite would only say "expected 7, got 1"
+            raise ValueError(
+                f"LIBERO action of shape {tuple(action.shape)}, expected {expected}. A chunk-executing policy "
+                "(torchrl's MultiStepActorWrapper) needs the env wrapped by nowwam.envs.for_chunked_policy(env), "
+                "or make_libero_env(..., chunked=True); see docs/torchrl_patterns.md"
+            )
+        return super()._step(tensordict)
+
     @property
     def sim_env(self) -> HookedSimEnv:
         """The hooked LIBERO ``ControlEnv`` (``.inner`` is the raw one)."""
@@ -141,6 +155,7 @@ def make_libero_env(
     env_kwargs: dict | None = None,
     device=None,
     read_every: int | None = None,
+    chunked: bool = False,
 ) -> TransformedEnv:
     """Build one LIBERO task as a :class:`~torchrl.envs.TransformedEnv`.
 
@@ -182,6 +197,11 @@ def make_libero_env(
             rendered frames are identical to an always-rendering env's.
             ``None`` (default): render every step. See
             :mod:`nowwam.envs.frame_gate`.
+        chunked: ready for a chunk-executing policy (TorchRL's ``MultiStepActorWrapper``, what
+            ``NowWAMPolicy`` is run with): the env gets an ``InitTracker`` and a batch dimension of
+            one, ``for_chunked_policy(env)`` (:mod:`nowwam.envs.chunked`). Without it that wrapper
+            stops with ``KeyError: No init key``. Default ``False``: an unbatched env, one action
+            per step.
 
     Returns:
         The transformed env. ``env.base_env.sim_env`` is the hooked LIBERO env.
@@ -262,7 +282,7 @@ def make_libero_env(
     )
     if read_every is not None:
         schedule_frame_reads(env, read_every)
-    return env
+    return for_chunked_policy(env) if chunked else env
 
 
 def wrap_observation_pipeline(

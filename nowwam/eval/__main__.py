@@ -28,7 +28,8 @@ import os
 import sys
 from pathlib import Path
 
-from nowwam.eval.cli import int_at_least, parse_init_states, parse_max_steps, positive_float, shard_arg
+from nowwam.eval.cli import (expand_init_states, init_state_ranges, int_at_least, parse_max_steps, positive_float,
+                             shard_arg)
 from nowwam.eval.policies import ConstantChunkPolicy, HoldStatePolicy, RandomChunkPolicy, policy_folder_factory
 from nowwam.envs.protocol import EVAL_PROTOCOLS, RENAMED_PROTOCOLS
 from nowwam.eval.runner import WorkerStartupError, evaluate
@@ -138,7 +139,7 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--episodes", type=int_at_least(1, LIBERO_INIT_STATES), default=None,
                         help="LIBERO init states per task: the first N of 50 (default: 50); "
                              "RoboCasa: episodes per task")
-    parser.add_argument("--init-states", nargs="+", type=parse_init_states, default=None, metavar="SPEC",
+    parser.add_argument("--init-states", nargs="+", type=init_state_ranges, default=None, metavar="SPEC",
                         help="the init states (RoboCasa: episode seeds) themselves instead of the first N, "
                              "e.g. 10-29 or 0-4 40 45")
     parser.add_argument("--seed", type=int_at_least(0), default=0, help="base seed of the episodes")
@@ -190,12 +191,10 @@ def _check(parser: argparse.ArgumentParser, args: argparse.Namespace) -> None:
     if args.init_states is not None:
         if args.episodes is not None:
             parser.error("pass --episodes or --init-states, not both")
-        args.init_states = sorted({i for spec in args.init_states for i in spec})
-        if args.benchmark == "libero" and args.init_states[-1] >= LIBERO_INIT_STATES:
-            parser.error(f"--init-states: LIBERO stores init states 0..{LIBERO_INIT_STATES - 1}, "
-                         f"got {args.init_states[-1]}")
-        if args.benchmark == "liberoplus":
-            parser.error("--init-states does not apply to --benchmark liberoplus (one trial per task)")
+        try:  # ranges checked against the benchmark before they are listed
+            args.init_states = expand_init_states(args.init_states, args.benchmark)
+        except ValueError as err:
+            parser.error(str(err))
     if args.benchmark == "robocasa":
         if args.protocol is not None:
             parser.error("--protocol applies to LIBERO / LIBERO-Plus only")

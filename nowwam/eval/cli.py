@@ -2,11 +2,19 @@
 from __future__ import annotations
 
 import argparse
+from collections.abc import Iterable
 
 from nowwam.eval.shard import parse_shard
+from nowwam.eval.tasks import LIBERO_INIT_STATES
 from nowwam.renamed import renamed_value
 
-__all__ = ["int_at_least", "parse_init_states", "parse_max_steps", "positive_float", "shard_arg"]
+__all__ = ["int_at_least", "init_state_ranges", "expand_init_states", "parse_init_states", "parse_max_steps",
+           "positive_float", "shard_arg", "ROBOCASA_MAX_EPISODES", "ROBOCASA_MAX_SEED"]
+
+#: RoboCasa: any seed is an episode, so what is bounded is how many per task (24 tasks x 720 steps each)
+ROBOCASA_MAX_EPISODES = 10_000
+#: RoboCasa: the largest episode index (its reset seed, also the policy's), within every RNG's seed range
+ROBOCASA_MAX_SEED = 2**31 - 1
 
 
 def int_at_least(minimum: int, maximum: int | None = None):
@@ -66,17 +74,21 @@ def parse_max_steps(text: str) -> str | int:
     return value
 
 
-def parse_init_states(text: str) -> list[int]:
-    """An argparse ``type=`` for ``--init-states``: ``"10-29"``, ``"3"`` or ``"1,4,7-9"`` -> the indices.
+def init_state_ranges(text: str) -> list[range]:
+    """An argparse ``type=`` for ``--init-states``: ``"10-29"``, ``"3"`` or ``"1,4,7-9"`` -> ranges, not yet expanded.
+
+    Kept as ranges so that :func:`expand_init_states` checks them against the
+    benchmark before a single index is listed (``0-999999999`` is refused,
+    not materialised).
 
     Examples:
-        >>> parse_init_states("10-12"), parse_init_states("1,4,7-8")
-        ([10, 11, 12], [1, 4, 7, 8])
-        >>> parse_init_states("12-10")
+        >>> init_state_ranges("1,4,7-9")
+        [range(1, 2), range(4, 5), range(7, 10)]
+        >>> init_state_ranges("12-10")
         Traceback (most recent call last):
         argparse.ArgumentTypeError: expected init states like 10-29, 3 or 1,4,7-9 (each range low-high with low <= high), got '12-10'
     """
-    out: list[int] = []
+    out: list[range] = []
     for part in text.split(","):
         low, dash, high = part.strip().partition("-")
         try:
@@ -86,8 +98,69 @@ def parse_init_states(text: str) -> list[int]:
         if first < 0 or last < first:
             raise argparse.ArgumentTypeError(f"expected init states like 10-29, 3 or 1,4,7-9 (each range low-high "
                                              f"with low <= high), got {text!r}")
-        out.extend(range(first, last + 1))
+        out.append(range(first, last + 1))
     return out
+
+
+def _spelled(r: range) -> str:
+    return str(r.start) if len(r) == 1 else f"{r.start}-{r.stop - 1}"
+
+
+def expand_init_states(specs: Iterable[Iterable[range]], benchmark: str = "libero") -> list[int]:
+    """The sorted distinct indices of ``--init-states`` values, checked against ``benchmark`` before listing them.
+
+    LIBERO stores :data:`~nowwam.eval.tasks.LIBERO_INIT_STATES` init states
+    per task; RoboCasa's episode ``k`` resets with seed ``k`` (any seed is an
+    episode), so at most :data:`ROBOCASA_MAX_EPISODES` per task, each at most
+    :data:`ROBOCASA_MAX_SEED`; LIBERO-Plus has one trial per task and takes none.
+
+    Raises:
+        ValueError: naming the flag, the range and the count, before anything is allocated.
+
+    Examples:
+        >>> expand_init_states([init_state_ranges("10-12"), init_state_ranges("11,20")])
+        [10, 11, 12, 20]
+        >>> expand_init_states([init_state_ranges("0-999999999")])
+        Traceback (most recent call last):
+        ...
+        ValueError: --init-states 0-999999999: LIBERO stores 50 init states per task (0..49)
+    """
+    ranges = sorted((r for spec in specs for r in spec), key=lambda r: r.start)
+    if benchmark == "liberoplus":
+        raise ValueError("--init-states does not apply to --benchmark liberoplus (one trial per task)")
+    if benchmark == "libero":
+        bad = [r for r in ranges if r.stop > LIBERO_INIT_STATES]
+        if bad:
+            raise ValueError(f"--init-states {' '.join(map(_spelled, bad))}: LIBERO stores {LIBERO_INIT_STATES} "
+                             f"init states per task (0..{LIBERO_INIT_STATES - 1})")
+    elif benchmark == "robocasa":
+        bad = [r for r in ranges if r.stop - 1 > ROBOCASA_MAX_SEED]
+        if bad:
+            raise ValueError(f"--init-states {' '.join(map(_spelled, bad))}: RoboCasa episode seeds are "
+                             f"0..{ROBOCASA_MAX_SEED}")
+        covered, end = 0, 0  # the distinct indices, counted over the merged ranges
+        for r in ranges:
+            covered += max(0, r.stop - max(r.start, end))
+            end = max(end, r.stop)
+        if covered > ROBOCASA_MAX_EPISODES:
+            raise ValueError(f"--init-states {' '.join(map(_spelled, ranges))}: {covered} RoboCasa episodes per task, "
+                             f"more than {ROBOCASA_MAX_EPISODES} (the protocol runs 50)")
+    else:
+        raise ValueError(f"--init-states: unknown benchmark {benchmark!r}")
+    return sorted({i for r in ranges for i in r})
+
+
+def parse_init_states(text: str, benchmark: str = "libero") -> list[int]:
+    """``"10-29"``, ``"3"`` or ``"1,4,7-9"`` -> the indices, within ``benchmark``'s (see :func:`expand_init_states`).
+
+    Examples:
+        >>> parse_init_states("10-12"), parse_init_states("1,4,7-8")
+        ([10, 11, 12], [1, 4, 7, 8])
+    """
+    try:
+        return expand_init_states([init_state_ranges(text)], benchmark)
+    except ValueError as err:
+        raise argparse.ArgumentTypeError(str(err)) from None
 
 
 def shard_arg(text: str) -> tuple[int, int]:

@@ -10,6 +10,12 @@ was recorded exactly once (by exactly one shard), with one setup, one policy
 (a digest of its weights, :mod:`nowwam.eval.identity`) and one run id, and
 then writes the merged records to ``results`` -- the file an unsharded run
 would have written.
+
+A merge or a shard killed half-way through a write leaves a hidden
+``.<name>.<random>.tmp`` beside the file it was writing (never half a file).
+The merge holds the locks of the merged file and of every shard, so no writer
+of those names is alive: it removes their leftovers and logs a warning naming
+them.
 """
 from __future__ import annotations
 
@@ -163,6 +169,29 @@ def _find_manifests(results: Path) -> dict[tuple[int, int], Path]:
     return found
 
 
+def _clean_stale_temps(targets: Sequence[Path]) -> list[Path]:
+    """Remove the ``.<name>.<8 chars>.tmp`` leftovers of killed writes of ``targets`` (their locks are held)."""
+    stale = []
+    for folder in sorted({t.parent for t in targets}):
+        names = [t.name for t in targets if t.parent == folder]
+        # a listing and a regex, not a glob (glob characters in a name); the random part of
+        # atomic_write's (and the older mkstemp's) temp names is 8 characters
+        pattern = re.compile(r"\.(?:" + "|".join(re.escape(n) for n in names) + r")\.[A-Za-z0-9_]{8}\.tmp")
+        try:
+            entries = sorted(os.listdir(folder))
+        except FileNotFoundError:
+            continue
+        for entry in entries:
+            path = folder / entry
+            if pattern.fullmatch(entry) and (path.is_symlink() or path.is_file()):  # a link itself, never its target
+                path.unlink(missing_ok=True)
+                stale.append(path)
+    if stale:
+        log.warning("removed %d temporary file(s) left by a killed merge or shard in %s: %s", len(stale),
+                    stale[0].parent, ", ".join(p.name for p in stale))
+    return stale
+
+
 def _check_identity(manifests: dict[int, dict[str, Any]], paths: dict[int, Path]) -> list[str]:
     """Problems with the shards' policies and run ids (one policy, one run), as messages naming the manifests."""
     old = [k for k, m in manifests.items() if "policy_digest" not in m]
@@ -227,6 +256,8 @@ def merge_shards(results: str | os.PathLike, *, overwrite: bool = False) -> list
     with contextlib.ExitStack() as locks:
         for path in [results] + [shard_results_path(results, k, num) for k in range(1, num + 1)]:
             locks.enter_context(FolderLock(lock_path_beside(path), f"results file {path}").acquire(wait=False))
+        # nobody writes these names now: a temp file of one is what a killed merge or shard left
+        _clean_stale_temps([results] + list(paths.values()))
         by_key, problems = _collect(results, num, manifests)
         problems += _check_identity(manifests, paths)
         missing = [key for key in protocol if key not in by_key]

@@ -13,6 +13,7 @@ from typing import Protocol
 
 import torch
 from tensordict import TensorDictBase
+from torch import nn
 from tensordict.nn import TensorDictModuleBase, TensorDictSequential
 from tensordict.utils import NestedKey
 
@@ -30,7 +31,7 @@ from nowwam.modules.model import NowWAM
 from nowwam.modules.state_mask import mask_state
 from nowwam.modules.precision import cast_model, check_precision, run_precision
 
-__all__ = ["NowWAMActor", "make_nowwam_policy"]
+__all__ = ["NowWAMActor", "make_nowwam_policy", "set_noise_seed"]
 
 
 class _Normalizer(Protocol):
@@ -57,6 +58,14 @@ class NowWAMActor(TensorDictModuleBase):
             the state is normalised under ``state_key`` before the model and the
             chunk un-normalised under ``chunk_key`` after it.
         generator: optional ``torch.Generator`` for the head's noise.
+        noise_seed: ``None`` (default): the head's input noise is drawn afresh at every call, so
+            the same observation gives a different chunk call to call (the LIBERO regression head
+            maps pure noise to the chunk; a policy folder's actor draws from one seeded
+            generator, so a *sequence* of calls repeats, a single call does not). An int: the
+            deterministic mode, the noise is re-drawn from this seed at every call, so the same
+            observation (at the same place in the same batch shape) gives the same chunk every
+            time, whatever ran before. Settable later (``actor.noise_seed = 0``, or
+            :func:`set_noise_seed` on a whole policy such as ``NowWAMPolicy``).
         no_grad: run under ``torch.no_grad`` (default True).
         precision: ``"fp32"`` (default), ``"bf16"`` (weights and inputs in
             bf16) or ``"bf16_fp32_residual"`` (bf16 weights, fp32 residual
@@ -74,6 +83,9 @@ class NowWAMActor(TensorDictModuleBase):
         ...     "text_embeds": torch.randn(5, 48), "text_mask": torch.ones(5, dtype=torch.bool)}}, [])
         >>> actor(td)["vla_action", "chunk"].shape, td["action"].shape
         (torch.Size([16, 7]), torch.Size([7]))
+        >>> actor.noise_seed = 0  # deterministic: one observation, one chunk
+        >>> torch.equal(actor(td.clone())["action"], actor(td.clone())["action"])
+        True
     """
 
     def __init__(
@@ -88,6 +100,7 @@ class NowWAMActor(TensorDictModuleBase):
         action_key: NestedKey | None = ACTION_KEY,
         normalizer: _Normalizer | None = None,
         generator: torch.Generator | None = None,
+        noise_seed: int | None = None,
         no_grad: bool = True,
         precision: str = "fp32",
     ) -> None:
@@ -100,6 +113,7 @@ class NowWAMActor(TensorDictModuleBase):
         self.out_keys = [chunk_key] + ([action_key] if action_key is not None else [])
         self.normalizer = normalizer
         self.generator = generator
+        self.noise_seed = noise_seed
         self.no_grad = no_grad
         self._act = model.act
         self._compiled = False
@@ -119,13 +133,25 @@ class NowWAMActor(TensorDictModuleBase):
             >>> actor._compiled
             True
         """
-        if self.generator is not None:
+        if self.generator is not None or self.noise_seed is not None:
             raise ValueError("NowWAMActor.compile: torch.compile cannot trace a torch.Generator; build the actor "
-                             "without generator= (seed with torch.manual_seed) to compile it.")
+                             "without generator= / noise_seed= (seed with torch.manual_seed) to compile it.")
         compile_kwargs.setdefault("fullgraph", True)
         self._act = torch.compile(self.model.act, **compile_kwargs)
         self._compiled = True
         return self
+
+    def _call_generator(self) -> torch.Generator | None:
+        """This call's noise generator: ``generator`` as it stands, or one re-seeded with ``noise_seed``."""
+        if self.noise_seed is None:
+            return self.generator
+        if not isinstance(self.noise_seed, int) or isinstance(self.noise_seed, bool):
+            raise TypeError(f"NowWAMActor: noise_seed must be an int or None, got {self.noise_seed!r}")
+        if self._compiled:
+            raise ValueError("NowWAMActor: noise_seed cannot be used on a compiled actor (torch.compile cannot trace "
+                             "a torch.Generator)")
+        generator = self.generator if self.generator is not None else torch.Generator()
+        return generator.manual_seed(self.noise_seed)
 
     def _read(self, td: TensorDictBase, key: NestedKey, batch: torch.Size | None, trailing: int) -> torch.Tensor:
         """The input at ``key``, its leading (batch) dims flattened to one."""
@@ -167,11 +193,13 @@ class NowWAMActor(TensorDictModuleBase):
             state = None if state is None else state.bfloat16()
         with run_precision(self.model, self.precision, latent.device.type):
             if self._compiled:
+                if self.noise_seed is not None:
+                    self._call_generator()  # refuses, by name
                 if value_checks_enabled():  # once per call, outside the compiled graph
                     self.model.backbone.check_values(latent, text, mask, state=state)
                 chunk = self._act(latent, text, mask, state)
             else:
-                chunk = self._act(latent, text, mask, state, generator=self.generator)
+                chunk = self._act(latent, text, mask, state, generator=self._call_generator())
         chunk = chunk.float()
         if self.normalizer is not None:
             chunk = self.normalizer.unnormalize(self.chunk_key, chunk)
@@ -180,6 +208,25 @@ class NowWAMActor(TensorDictModuleBase):
         if self.action_key is not None:
             td.set(self.action_key, chunk[..., 0, :])
         return td
+
+
+def set_noise_seed(policy: nn.Module, seed: int | None) -> int:
+    """Set ``noise_seed`` on every :class:`NowWAMActor` inside ``policy`` (e.g. a ``NowWAMPolicy``); returns how many.
+
+    ``seed`` an int: the deterministic mode (same observation, same chunk, every call); ``None``:
+    fresh noise per call again. See :class:`NowWAMActor`.
+
+    Examples:
+        >>> policy = make_nowwam_policy(NowWAMActor(NowWAM.tiny()))
+        >>> set_noise_seed(policy, 0), policy[-1].noise_seed
+        (1, 0)
+    """
+    actors = [m for m in policy.modules() if isinstance(m, NowWAMActor)]
+    if not actors:
+        raise ValueError(f"set_noise_seed: no NowWAMActor inside the {type(policy).__name__} given")
+    for actor in actors:
+        actor.noise_seed = seed
+    return len(actors)
 
 
 def make_nowwam_policy(actor: NowWAMActor, *encoders: TensorDictModuleBase) -> TensorDictSequential:

@@ -119,6 +119,8 @@ def assemble_policy(
         expect_where: how that error names the policy (default: ``where``).
         precision: the actor's inference precision (:data:`~nowwam.modules.precision.PRECISIONS`).
     """
+    # absolute at once: a relative folder joined to a relative part ("./" -> "run/policy/run/policy/vae") doubled
+    folder = None if folder is None else Path(os.path.abspath(folder))
     config = document["config"]
     model_cfg = dict(config.get("model", {}))
     backbone_cfg = (document.get("backbone") or {}).get("config")

@@ -14,6 +14,16 @@ revision; it holds no local absolute path, so it loads the same after a move
 to another machine. ``from_pretrained`` takes a folder or a hub id (resolved
 with ``huggingface_hub.snapshot_download``, ``revision=`` as everywhere on the
 hub); every write goes through :func:`nowwam.safe_write.atomic_write`.
+
+A save is whole or absent: the folder is written beside the target and
+swapped in complete (:mod:`nowwam.policy_folder.swap`), so a process killed
+mid-save leaves the old policy or the new one, never new weights beside an
+old normaliser. What is shared holds no path of the saving machine
+(:mod:`nowwam.policy_folder.machine_paths`). A folder is read by the one link
+rule of :mod:`nowwam.hub_cache`: its links may resolve inside the folder, or,
+for a snapshot in the hub's cache, inside the hub cache root holding its repository
+(``snapshots/<rev>/`` files are links into ``../../blobs/``). Relative and
+absolute paths load alike, from any working directory.
 """
 from __future__ import annotations
 
@@ -30,19 +40,25 @@ import torch
 from huggingface_hub import ModelCardData, ModelHubMixin
 from tensordict.nn import TensorDictSequential
 
+from nowwam.data.normalize import read_normalizer_json
+from nowwam.hub_cache import check_links
 from nowwam.modules.model import backbone_architecture
 from nowwam.modules.policy import NowWAMActor
 from nowwam.policy_folder.assemble import assemble_policy
 from nowwam.policy_folder.document import policy_document, read_document
+from nowwam.policy_folder.machine_paths import shareable_config, shareable_part_file
 from nowwam.policy_folder.spec import EncoderSpec, is_hub_id, split_revision
+from nowwam.policy_folder.swap import swapped_in_folder
 from nowwam.safe_write import atomic_write
 
-__all__ = ["NowWAMPolicy", "FOLDER_FILES", "model_card", "update_model_card"]
+__all__ = ["NowWAMPolicy", "FOLDER_FILES", "PART_FOLDERS", "model_card", "update_model_card"]
 
 logger = logging.getLogger(__name__)
 
 #: the files every policy folder holds
 FOLDER_FILES = ("config.json", "model.safetensors", "normalizer.json", "README.md")
+#: the folders of frozen parts stored in a policy folder (pipeline layout)
+PART_FOLDERS = ("vae", "text_encoder", "tokenizer")
 
 
 class NowWAMPolicy(TensorDictSequential, ModelHubMixin, library_name="nowwam", tags=["robotics", "nowwam"]):
@@ -66,6 +82,10 @@ class NowWAMPolicy(TensorDictSequential, ModelHubMixin, library_name="nowwam", t
         >>> NowWAMPolicy.from_pretrained(folder).recipe["data.image_size"]
         32
     """
+
+    #: attributes that do not change the policy's actions, left out of its evaluation digest
+    #: (:func:`nowwam.eval.identity.weights_digest`): the model card gains an evaluation table after saving
+    identity_skip = ("card",)
 
     recipe: dict[str, Any]
     config: dict[str, Any]
@@ -107,8 +127,9 @@ class NowWAMPolicy(TensorDictSequential, ModelHubMixin, library_name="nowwam", t
             raise ValueError("NowWAMPolicy.save_pretrained: the policy's config.json is derived from the policy "
                              "itself; do not pass config=")
         out = Path(save_directory)
-        out.mkdir(parents=True, exist_ok=True)
-        self._save_pretrained(out, card_extra=model_card_kwargs)
+        # written whole beside `out`, then swapped in: a kill mid-save leaves the old folder or the new one
+        with swapped_in_folder(out, owned={*FOLDER_FILES, *PART_FOLDERS}) as stage:
+            self._save_pretrained(stage, card_extra=model_card_kwargs)
         if push_to_hub:
             return self.push_to_hub(repo_id=repo_id or out.name, model_card_kwargs=model_card_kwargs,
                                     **push_to_hub_kwargs)
@@ -135,6 +156,7 @@ class NowWAMPolicy(TensorDictSequential, ModelHubMixin, library_name="nowwam", t
         pretrained = config.get("model", {}).get("pretrained")
         if pretrained is not None and _is_local(str(pretrained)):
             config["model"]["pretrained"] = None  # the architecture and weights are in the folder; no local path
+        config = shareable_config(config)  # train.out_dir and any other path of this machine: its last component
         doc = policy_document(config, spec, self.gripper, backbone_config=backbone_architecture(actor.model),
                               card=self.card)
         weights = {k: v.detach().cpu().contiguous().clone() for k, v in actor.model.state_dict().items()}
@@ -185,14 +207,12 @@ class NowWAMPolicy(TensorDictSequential, ModelHubMixin, library_name="nowwam", t
         cfg_path = folder / "config.json"
         if not cfg_path.is_file():
             raise FileNotFoundError(f"{cfg_path} not found: is {folder} a policy folder (NowWAMPolicy.save_pretrained)?")
+        check_links(folder, "policy file")  # inside the folder, or inside the cache root of a hub snapshot
         doc = read_document(cfg_path)
         for name in ("model.safetensors", "normalizer.json"):
             if not (folder / name).is_file():
                 raise FileNotFoundError(f"{folder / name} is missing: the policy folder is incomplete")
-        try:
-            stats = json.loads((folder / "normalizer.json").read_text(encoding="utf-8"))
-        except (UnicodeDecodeError, json.JSONDecodeError) as err:
-            raise ValueError(f"{folder / 'normalizer.json'} is not JSON: {err}") from None
+        stats = read_normalizer_json(folder / "normalizer.json")  # its size checked before it is read
         legacy = doc["version"] < 2
         if legacy:
             logger.warning("%s: format version %d names its frozen parts by local paths; re-save it "
@@ -230,15 +250,19 @@ def update_model_card(folder: str | os.PathLike, *, eval_table: str | None = Non
 
 
 def _resolve_folder(name: str | os.PathLike, **hub: Any) -> Path:
-    """A local folder as is; a hub id through ``snapshot_download`` (honours ``HF_HUB_OFFLINE`` and the cache)."""
+    """A local folder made absolute; a hub id through ``snapshot_download`` (honours ``HF_HUB_OFFLINE``, the cache).
+
+    Absolute at once, so that nothing below joins a relative folder to itself
+    (``run/policy/run/policy/vae``) or to another working directory.
+    """
     if isinstance(name, os.PathLike) or os.path.isdir(name):
-        return Path(name)
+        return Path(os.path.abspath(name))
     if not is_hub_id(str(name)):
         raise FileNotFoundError(f"{name}: no such policy folder, and not a hub id ('org/name')")
     from huggingface_hub import snapshot_download
 
     try:
-        return Path(snapshot_download(repo_id=str(name), **hub))
+        return Path(os.path.abspath(snapshot_download(repo_id=str(name), **hub)))
     except Exception as err:  # the hub's errors (offline, not found, gated) do not always say which repository
         rev = f" at revision {hub.get('revision')!r}" if hub.get("revision") else ""
         raise FileNotFoundError(f"policy {name!r}{rev}: not a local folder, and the hub could not provide it: "
@@ -252,11 +276,11 @@ def _is_local(value: str) -> bool:
 
 
 def _copy_tree(src: Path, dst: Path) -> None:
-    """Copy every file of ``src`` under ``dst`` through :func:`atomic_write` (a planted link is not followed)."""
+    """Copy every file of ``src`` under ``dst`` through :func:`atomic_write`, without the saving machine's paths."""
     for path in sorted(p for p in src.rglob("*") if p.is_file()):
         target = dst / path.relative_to(src)
         target.parent.mkdir(parents=True, exist_ok=True)
-        atomic_write(target, path.read_bytes(), root=dst)
+        atomic_write(target, shareable_part_file(path.name, path.read_bytes()), root=dst)
 
 
 def model_card(doc: Mapping[str, Any], base_model: str | None = None, **extra: Any) -> str:

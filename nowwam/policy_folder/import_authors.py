@@ -31,6 +31,19 @@ folder that :meth:`NowWAMPolicy.from_pretrained` loads.
 Nothing is unpickled: ``model.pth`` is read with ``torch.load(weights_only=True)``
 (tensors and plain containers only), and anything but a dict of the two
 groups of named tensors is refused, naming the file and the key.
+
+Nothing is allocated from their sizes unchecked: the JSON files are read
+only below :data:`AUTHORS_JSON_MAX_BYTES`, every size in ``config.json`` is
+bounded (:data:`~nowwam.modules.model.MODEL_BOUNDS`, the error naming their
+field), and the model is first built on the ``meta`` device and every
+tensor of ``model.pth`` compared with it, so the real model is never larger
+than the checkpoint it is filled from.
+
+The encoders must be the ones the checkpoint was trained with: encoders
+whose feature sizes do not fit its transformer are refused before anything
+is written, and a folder with random (tiny) encoders says so in its card
+and on the console. On the command line, ``--vae`` and a text encoder
+(``--text-encoder`` or their config's ``text_encoder``) are required.
 """
 from __future__ import annotations
 
@@ -45,12 +58,13 @@ import torch
 
 from nowwam.data.normalize import NORMALIZER_RULES, BoundsNormalize
 from nowwam.keys import ACTION_CHUNK_KEY, STATE_KEY
-from nowwam.modules.model import NowWAM
+from nowwam.modules.encoders import LatentEncoderModule, TextEncoderModule
+from nowwam.modules.model import MODEL_BOUNDS, NowWAM, check_model_sizes
 from nowwam.policy_folder.folder import NowWAMPolicy
 from nowwam.policy_folder.spec import EncoderSpec
 
 __all__ = ["import_authors", "read_authors_checkpoint", "authors_state_to_nowwam", "authors_normalizer",
-           "authors_model_config", "AUTHORS_FILES", "ROBOCASA_STATE_DIMS"]
+           "authors_model_config", "random_encoders", "AUTHORS_FILES", "AUTHORS_JSON_MAX_BYTES", "ROBOCASA_STATE_DIMS"]
 
 logger = logging.getLogger(__name__)
 
@@ -59,6 +73,12 @@ AUTHORS_FILES = ("model.pth", "dataset_stats.json", "config.json")
 #: state dims their RoboCasa z-score touches (``training/robocasa_data.py``, ``STATE_INDICES``)
 ROBOCASA_STATE_DIMS = (0, 1, 2, 9, 10, 11)
 _GROUPS = {"mot", "proprio_encoder"}
+#: largest ``config.json`` / ``dataset_stats.json`` read (theirs hold a few settings and per-dim vectors: kilobytes)
+AUTHORS_JSON_MAX_BYTES = 16 << 20
+#: their config's size fields -> ours (bounded by MODEL_BOUNDS before anything is built)
+_SIZE_FIELDS = {"double_blocks": "keep_double", "single_blocks": "keep_single", "action_hidden_dim": "expert_width",
+                "action_dim": "action_dim", "proprio_dim": "state_dim", "action_horizon": "chunk_size",
+                "num_inference_steps": "flow_steps"}
 
 Fn = Callable[[torch.Tensor], torch.Tensor]
 
@@ -143,6 +163,10 @@ def _action_map(n_double: int, n_single: int) -> dict[str, tuple[str, Fn]]:
 def _read_json(path: Path) -> dict[str, Any]:
     if not path.is_file():
         raise FileNotFoundError(f"{path} not found: an authors' checkpoint folder holds {', '.join(AUTHORS_FILES)}")
+    size = path.stat().st_size  # before reading: a JSON file is read whole
+    if size > AUTHORS_JSON_MAX_BYTES:
+        raise ValueError(f"{path} is {size} bytes, more than the {AUTHORS_JSON_MAX_BYTES} read from an authors' "
+                         "checkpoint's JSON file")
     try:
         data = json.loads(path.read_text(encoding="utf-8"))
     except (UnicodeDecodeError, json.JSONDecodeError) as err:
@@ -182,7 +206,13 @@ def read_authors_checkpoint(folder: str | os.PathLike) -> tuple[dict[str, dict[s
 def _need(cfg: Mapping[str, Any], key: str, where: str) -> Any:
     if key not in cfg:
         raise KeyError(f"{where}: the authors' config has no {key!r}")
-    return cfg[key]
+    value = cfg[key]
+    if key in _SIZE_FIELDS:  # a size: an int within our bound, refused by their name before anything is built
+        bound = MODEL_BOUNDS[_SIZE_FIELDS[key]]
+        if isinstance(value, bool) or not isinstance(value, int) or not 1 <= value <= bound:
+            raise ValueError(f"{where}: {key}={value!r} must be an int in 1..{bound} (the bound of our "
+                             f"model.{_SIZE_FIELDS[key]})")
+    return value
 
 
 def authors_model_config(cfg: Mapping[str, Any], *, where: str = "config.json") -> dict[str, Any]:
@@ -201,7 +231,8 @@ def authors_model_config(cfg: Mapping[str, Any], *, where: str = "config.json") 
              "keep_single": int(_need(cfg, "single_blocks", where)),
              "expert_width": int(_need(cfg, "action_hidden_dim", where)), "expert_style": "mirrored",
              "action_dim": int(_need(cfg, "action_dim", where)), "state_dim": int(_need(cfg, "proprio_dim", where)),
-             "chunk_size": int(cfg.get("action_horizon", 16)), "rope_slots": "edit_reference"}
+             "chunk_size": int(_need({"action_horizon": 16, **cfg}, "action_horizon", where)),
+             "rope_slots": "edit_reference"}
     if _need(cfg, "action_regression", where):
         model["head"] = "regression"
     else:  # their flow sampler: shifted sigmas, Euler steps (nowwam/policy.py klein_forward)
@@ -264,7 +295,8 @@ def authors_state_to_nowwam(state: Mapping[str, Mapping[str, torch.Tensor]], mod
         if name not in proprio:
             raise KeyError(f"{where}: proprio_encoder has no {name!r}")
         out[f"backbone.state_proj.{name}"] = proprio[name].to(torch.float32)
-    out["expert.action_out.bias"] = torch.zeros_like(ours["expert.action_out.bias"])  # their head has no bias
+    # their head has no bias; zeros of our shape (``model`` may be a meta-device shape check)
+    out["expert.action_out.bias"] = torch.zeros(ours["expert.action_out.bias"].shape)
     for alias in ("double_blocks.", "single_blocks."):  # the video expert registers its blocks twice
         for k in [k for k in mot if k.startswith(f"mixtures.video.{alias}")]:
             twin = k.replace("mixtures.video.", "mixtures.video.transformer.", 1)
@@ -307,8 +339,12 @@ def import_authors(source: str | os.PathLike, destination: str | os.PathLike, *,
                          f"{list(encoders.text_hidden_layers)}")
     model_cfg = authors_model_config(cfg, where=where)
     arch = {**dict(backbone_config), "num_layers": model_cfg["keep_double"], "num_single_layers": model_cfg["keep_single"]}
-    model = NowWAM.from_config({**model_cfg, "expert_init": "random"}, backbone_config=arch)
-    weights = authors_state_to_nowwam(state, model, where=str(Path(source) / "model.pth"))
+    check_model_sizes(model_cfg, arch, where=f"{where} with the transformer config given")
+    build_cfg = {**model_cfg, "expert_init": "random"}
+    with torch.device("meta"):  # shapes only: every tensor of theirs is checked before memory is spent
+        shapes = NowWAM.from_config(build_cfg, backbone_config=arch)
+    weights = authors_state_to_nowwam(state, shapes, where=str(Path(source) / "model.pth"))
+    model = NowWAM.from_config(build_cfg, backbone_config=arch)  # no larger than the checkpoint: it fits every tensor
     model.load_state_dict(weights)
     norm, rule = authors_normalizer(stats, where=str(Path(source) / "dataset_stats.json"))
     data = {"normalizer": rule, "image_size": encoders.image_size, "chat_template": encoders.use_chat_template}
@@ -317,16 +353,59 @@ def import_authors(source: str | os.PathLike, destination: str | os.PathLike, *,
     config = {"model": model_cfg, "data": data,
               "eval": {"chunk_execute": int(cfg.get("replan_steps", model_cfg["chunk_size"]))}}
     gripper = "unit" if model_cfg["action_dim"] == 7 else None  # their LIBERO eval sends sign(-(2a - 1))
+    random_parts = random_encoders(encoders)
+    trained_on = {"imported from": f"{Path(source).name} (the authors' format, github xmz111/NowWAM)"}
+    if random_parts:
+        trained_on["encoders"] = _random_note(random_parts)
     policy = NowWAMPolicy.from_parts(model, config, encoders, norm, gripper=gripper,
                                      card={"imported_from": {"format": "authors (github xmz111/NowWAM)",
-                                                             "source": Path(source).name}})
+                                                             "source": Path(source).name},
+                                           "trained_on": trained_on})
+    _check_encoders_fit(policy, weights, encoders, where)  # before writing: a folder that fails its first call
     policy.save_pretrained(destination)
+    if random_parts:
+        logger.warning("%s: %s", destination, _random_note(random_parts))
     logger.info("imported %s -> %s (%d tensors)", source, destination, len(weights))
     return NowWAMPolicy.from_pretrained(destination)
 
 
+def random_encoders(encoders: EncoderSpec) -> list[str]:
+    """The frozen parts ``encoders`` leaves to the seeded tiny random encoder (``"vae"``, ``"text_encoder"``)."""
+    return [name for name in ("vae", "text_encoder") if getattr(encoders, name) is None]
+
+
+def _random_note(parts: list[str]) -> str:
+    names = " and ".join({"vae": "VAE", "text_encoder": "text encoder"}[p] for p in parts)
+    return (f"RANDOM {names}: the seeded tiny random encoder(s), not the ones the checkpoint was trained with; "
+            "its actions are not the authors' policy's")
+
+
+def _check_encoders_fit(policy: NowWAMPolicy, weights: Mapping[str, torch.Tensor], encoders: EncoderSpec,
+                        where: str) -> None:
+    """Refuse encoders whose feature sizes are not the ones the checkpoint's transformer reads."""
+    text = next(m for m in policy.module if isinstance(m, TextEncoderModule)).encoder
+    image = next(m for m in policy.module if isinstance(m, LatentEncoderModule)).encoder
+    wants = {"text_encoder": (text.embed_dim, weights["backbone.transformer.context_embedder.weight"].shape[1],
+                              "text features", "--text-encoder (a Qwen3 hub id or folder)"),
+             "vae": (image.out_channels, weights["backbone.transformer.x_embedder.weight"].shape[1],
+                     "latent channels", "--vae (the FLUX.2 VAE: a hub id or folder)")}
+    bad = {name: w for name, w in wants.items() if w[0] != w[1]}
+    if bad:
+        problems = "; ".join(
+            f"the {'tiny random encoder' if getattr(encoders, name) is None else repr(getattr(encoders, name))} "
+            f"({name}) gives {got} {what}, the checkpoint reads {want}" for name, (got, want, what, _) in bad.items())
+        flags = " and ".join(w[3] for w in bad.values())
+        raise ValueError(f"{where}: the encoders do not fit the checkpoint: {problems}. Pass the encoders it was "
+                         f"trained with (EncoderSpec(vae=..., text_encoder=...); on the command line {flags})")
+
+
 def main(argv: list[str] | None = None) -> int:
-    """``python -m nowwam.policy_folder.import_authors SOURCE DEST --transformer-config ... [--vae ...]``."""
+    """``python -m nowwam.policy_folder.import_authors SOURCE DEST --transformer-config ... --vae ...``.
+
+    ``--vae`` and a text encoder (``--text-encoder``, or their config's
+    ``text_encoder``) are required: without them the folder would hold random
+    encoders its transformer cannot read (exit 2, naming the flags).
+    """
     import argparse
 
     p = argparse.ArgumentParser(description="Import an authors' released NowWAM checkpoint into a policy folder.")
@@ -334,12 +413,23 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("destination", help="the policy folder to write")
     p.add_argument("--transformer-config", required=True,
                    help="diffusers config.json of the FLUX.2-klein-base-4B transformer (layer counts are taken from theirs)")
-    p.add_argument("--vae", default=None, help="FLUX.2 VAE (hub id or folder)")
-    p.add_argument("--text-encoder", default=None, help="Qwen3 (default: their config's text_encoder)")
+    p.add_argument("--vae", default=None,
+                   help="FLUX.2 VAE the checkpoint was trained with (hub id or folder; required)")
+    p.add_argument("--text-encoder", default=None,
+                   help="Qwen3 text encoder (hub id or folder; default: their config's text_encoder, required when "
+                        "it names none)")
     p.add_argument("--image-size", type=int, default=224)
     args = p.parse_args(argv)
     cfg = _read_json(Path(args.source) / "config.json")
-    spec = EncoderSpec(image_size=args.image_size, vae=args.vae, text_encoder=args.text_encoder or cfg.get("text_encoder"),
+    text_encoder = args.text_encoder or cfg.get("text_encoder")
+    # without them the folder would hold tiny random encoders and fail on its first call: refused, by flag
+    missing = [flag for flag, value in (("--vae", args.vae), ("--text-encoder", text_encoder)) if not value]
+    if missing:
+        default = (f"; {Path(args.source) / 'config.json'} names no 'text_encoder' to default to"
+                   if "--text-encoder" in missing else "")
+        p.error(f"{' and '.join(missing)} required: the checkpoint's transformer reads the latents of the FLUX.2 VAE "
+                f"and the features of the Qwen3 text encoder it was trained with (hub ids or folders){default}")
+    spec = EncoderSpec(image_size=args.image_size, vae=args.vae, text_encoder=text_encoder,
                        text_hidden_layers=tuple(cfg.get("qwen_hidden_layers", (9, 18, 27))),
                        text_max_length=cfg.get("qwen_context_len"), use_chat_template=True)
     import_authors(args.source, args.destination, encoders=spec, backbone_config=_read_json(Path(args.transformer_config)))

@@ -33,9 +33,10 @@ from typing import Any
 
 import torch
 
-from nowwam.safe_write import resolve_inside
+from nowwam.hub_cache import resolve_link
 
-__all__ = ["EncoderSpec", "ENCODER_DTYPES", "resolve_part", "is_hub_id", "split_revision"]
+__all__ = ["EncoderSpec", "ENCODER_DTYPES", "TINY_TEXT_OPTIONS", "TINY_TEXT_MAX_BYTES", "check_tiny_text",
+           "tiny_text_size", "resolve_part", "is_hub_id", "split_revision"]
 
 #: weight dtypes of the frozen encoders: fp32 (the default, and what every run stored before the
 #: field existed) or bf16 (the authors': their VAE and Qwen run in bf16, ``nowwam/policy.py`` of
@@ -44,6 +45,16 @@ ENCODER_DTYPES = {"fp32": "float32", "bf16": "bfloat16"}
 #: fields added after runs were stored: left out of :meth:`EncoderSpec.to_dict` at their default, so
 #: a stored identity or policy document written before them compares equal to the same spec today
 _LATER_FIELDS = {"dtype": "fp32"}
+
+#: the options of the seeded tiny random text encoder (``Qwen3TextEncoder.tiny``) and their defaults there
+TINY_TEXT_OPTIONS: dict[str, int] = {"hidden_size": 32, "num_layers": 3, "num_heads": 2, "head_dim": 16,
+                                     "max_length": 128, "seed": 0}
+#: largest tiny random text encoder a spec may ask for: its fp32 weights plus one prompt's activations.
+#: Each option is bounded alone, but their product is what is allocated (hidden_size x num_layers ...);
+#: the tiny encoders of tests and tutorials take well under a megabyte.
+TINY_TEXT_MAX_BYTES = 1 << 30
+#: an upper bound of the tiny tokenizer's vocabulary (about 1.1 k words), so no tokenizer is built to estimate
+_TINY_VOCAB_BOUND = 4096
 
 _HUB_ID = re.compile(r"^[A-Za-z0-9][\w.-]{0,95}(/[A-Za-z0-9][\w.-]{0,95})?(@[\w./-]{1,128})?$")
 #: the folders a frozen part's files sit in (pipeline layout)
@@ -85,10 +96,10 @@ def resolve_part(value: str | None, folder: str | os.PathLike | None, what: str)
     if not isinstance(value, str) or not value:
         raise ValueError(f"{where} must be a hub id, '.' or null")
     if value == "." or value.startswith("./"):
-        root = resolve_inside(Path(folder) / value, folder, f"encoders.{what}")
+        root = resolve_link(Path(folder) / value, folder, f"encoders.{what}")
         for sub in _SUBFOLDERS.get(what, ()):
             for path in [root / sub, *(root / sub).rglob("*")] if (root / sub).exists() else []:
-                resolve_inside(path, folder, f"encoders.{what} file")
+                resolve_link(path, folder, f"encoders.{what} file")
         return str(root)
     if os.path.isabs(value) or value.startswith("~"):
         raise ValueError(f"{where} is a local absolute path; a policy folder names a frozen part by a hub id or a "
@@ -96,6 +107,58 @@ def resolve_part(value: str | None, folder: str | os.PathLike | None, what: str)
     if not is_hub_id(value):
         raise ValueError(f"{where} is neither a hub id ('org/name[@revision]') nor a path inside the folder ('./...')")
     return split_revision(value)
+
+
+def tiny_text_size(tiny: Mapping[str, int]) -> tuple[int, int]:
+    """``(parameters, bytes)`` the tiny random text encoder with options ``tiny`` allocates, from the values alone.
+
+    The parameters are those of the ``Qwen3Model`` that ``Qwen3TextEncoder.tiny``
+    builds (tied embeddings, ``intermediate_size = 2 * hidden_size``, half as
+    many key/value heads); the bytes count them in fp32 plus the activations of
+    one prompt padded to ``max_length`` (every layer's hidden states, which
+    the encoder keeps, and one layer's attention weights).
+
+    Examples:
+        >>> tiny_text_size({"hidden_size": 16, "head_dim": 8})[0] < 100_000
+        True
+    """
+    o = {**TINY_TEXT_OPTIONS, **tiny}
+    h, n, heads, hd, length = o["hidden_size"], o["num_layers"], o["num_heads"], o["head_dim"], o["max_length"]
+    kv = max(1, heads // 2)
+    per_layer = 2 * h * heads * hd + 2 * h * kv * hd + 3 * h * (2 * h) + 2 * h + 2 * hd
+    params = _TINY_VOCAB_BOUND * h + n * per_layer + h
+    activations = (n + 1) * length * h + heads * length * length + 2 * length * h
+    return params, 4 * (params + activations)
+
+
+def check_tiny_text(tiny: Any, *, where: str = "encoders") -> None:
+    """Refuse tiny text options that are unknown, not ints in 1..65536, or together too large to build.
+
+    Checked before anything is allocated (a policy folder's ``config.json``
+    is read through :meth:`EncoderSpec.from_dict`, which calls this), so a
+    small config cannot ask for gigabytes.
+
+    Raises:
+        ValueError: naming the option(s) and, for a too large encoder, the estimate and the bound.
+
+    Examples:
+        >>> check_tiny_text({"hidden_size": 16, "head_dim": 8})
+        >>> check_tiny_text({"hidden_size": 8192, "num_layers": 64})
+        Traceback (most recent call last):
+        ...
+        ValueError: encoders.tiny_text: hidden_size=8192, num_layers=64 ask for a tiny text encoder of about 25.9 G parameters (103.7 GB), beyond the bound of 1.1 GB
+    """
+    if not isinstance(tiny, Mapping) or not all(
+            isinstance(v, int) and not isinstance(v, bool) and 0 < v <= 65536 for v in tiny.values()):
+        raise ValueError(f"{where}.tiny_text must map options to ints in 1..65536, got {tiny!r}")
+    unknown = sorted(set(tiny) - set(TINY_TEXT_OPTIONS))
+    if unknown:
+        raise ValueError(f"{where}.tiny_text: unknown option(s) {unknown}; known: {sorted(TINY_TEXT_OPTIONS)}")
+    params, size = tiny_text_size(tiny)
+    if size > TINY_TEXT_MAX_BYTES:
+        fields = ", ".join(f"{k}={v}" for k, v in tiny.items() if k != "seed")
+        raise ValueError(f"{where}.tiny_text: {fields} ask for a tiny text encoder of about {params / 1e9:.1f} G "
+                         f"parameters ({size / 1e9:.1f} GB), beyond the bound of {TINY_TEXT_MAX_BYTES / 1e9:.1f} GB")
 
 
 @dataclass
@@ -165,10 +228,7 @@ class EncoderSpec:
         for name in ("backbone", "vae", "text_encoder"):
             if out.get(name) is not None and not isinstance(out[name], str):
                 raise ValueError(f"{where}.{name} must be a string or null, got {out[name]!r}")
-        tiny = out.get("tiny_text", {})
-        if not isinstance(tiny, Mapping) or not all(
-                isinstance(v, int) and not isinstance(v, bool) and 0 < v <= 65536 for v in tiny.values()):
-            raise ValueError(f"{where}.tiny_text must map options to ints in 1..65536, got {tiny!r}")
+        check_tiny_text(out.get("tiny_text", {}), where=where)  # before anything is built: the product is bounded
         length = out.get("text_max_length")
         if length is not None and (isinstance(length, bool) or not isinstance(length, int) or not 0 < length <= 65536):
             raise ValueError(f"{where}.text_max_length must be an int in 1..65536 or null, got {length!r}")
@@ -203,6 +263,7 @@ class EncoderSpec:
             text = Qwen3TextEncoder.from_pretrained(text_src, hidden_layers=layers, load_kwargs=load, dtype=dtype,
                                                     **length, **chat)
         else:
+            check_tiny_text(self.tiny_text, where="EncoderSpec")  # a spec made in code, not read by from_dict
             text = Qwen3TextEncoder.tiny(hidden_layers=layers, **self.tiny_text, **chat).to(dtype)
         return image, text
 

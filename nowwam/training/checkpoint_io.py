@@ -20,6 +20,7 @@ from typing import Any
 import torch
 
 from nowwam.safe_load import NUMPY_ARRAY_GLOBALS
+from nowwam.safe_write import create_temp_beside
 
 __all__ = ["CheckpointError", "atomic_save", "read_checkpoint_file"]
 
@@ -34,7 +35,9 @@ def atomic_save(obj: Any, path: str | os.PathLike) -> Path:
     A crash at any point leaves either the old file or the new one, never a
     half-written file under ``path`` (a leftover ``.<name>.*.tmp`` is removed by
     :func:`~nowwam.training.checkpoint.clean_stale_temp_files`). A write error
-    (e.g. a full disk) is raised as an ``OSError`` naming ``path``.
+    (e.g. a full disk) is raised as an ``OSError`` naming ``path``. The file gets
+    the mode ``open()`` would give it (``0o666`` less the umask), not ``0600``,
+    so a colleague sharing the run folder can read it.
 
     Examples:
         >>> folder = Path(tempfile.mkdtemp())
@@ -43,7 +46,7 @@ def atomic_save(obj: Any, path: str | os.PathLike) -> Path:
     """
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    fd, tmp = create_temp_beside(path)  # unlike mkstemp's 0600, honours the umask as open() does
     try:
         with os.fdopen(fd, "wb") as f:
             torch.save(obj, f)

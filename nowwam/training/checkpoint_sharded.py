@@ -37,7 +37,6 @@ import json
 import os
 import pickle
 import shutil
-import tempfile
 import zlib
 from pathlib import Path
 from typing import Any
@@ -50,7 +49,7 @@ from torch.distributed.checkpoint.default_planner import DefaultLoadPlanner, _Em
 from torch.distributed.checkpoint._traverse import set_element  # what DefaultLoadPlanner.load_bytes uses
 from torch.distributed.checkpoint.metadata import StorageMeta
 
-from nowwam.safe_write import UnsafePathError, resolve_inside
+from nowwam.safe_write import UnsafePathError, make_temp_dir_beside, resolve_inside
 from nowwam.training.checkpoint_io import CheckpointError, atomic_save, read_checkpoint_file
 
 __all__ = [
@@ -223,8 +222,7 @@ def save_sharded(tensors: dict[str, Any], trainer_state: dict[str, Any], directo
     tmp = None
     if _rank() == 0:
         directory.mkdir(parents=True, exist_ok=True)
-        tmp = tempfile.mkdtemp(dir=directory, prefix=f".{final.name}.", suffix=".tmp")
-        os.chmod(tmp, 0o755)  # mkdtemp's 0700 would follow the folder through the rename
+        tmp = make_temp_dir_beside(final)  # mkdir's mode less the umask: mkdtemp's 0700 would survive the rename
     tmp = Path(_broadcast(tmp))
     try:
         dcp.save(tensors, storage_writer=FileSystemWriter(tmp, sync_files=True))

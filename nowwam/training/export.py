@@ -6,6 +6,11 @@ frozen parts in the folder or by hub id, on huggingface_hub's
 ``save_pretrained`` / ``from_pretrained`` / ``push_to_hub`` conventions).
 :func:`export_policy` is the training side's one-call writer; ``NowWAMPolicy``
 is re-exported here for code written against this module.
+
+A loaded ``NowWAMPolicy`` is not deterministic by default: its LIBERO (regression) head maps
+noise drawn at every call to the chunk, so one observation gives different actions call to call
+(a fresh load repeats the same *sequence*). ``nowwam.modules.policy.set_noise_seed(policy, 0)``
+switches it to a fixed noise per call (same observation, same chunk); ``None`` switches back.
 """
 from __future__ import annotations
 

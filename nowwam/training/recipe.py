@@ -144,7 +144,7 @@ ISSUE_ITEMS: tuple[tuple[str, str, str, str], ...] = (
      "tests/modules/test_flow_loss_weighting.py, tests/training/test_robocasa_preset.py, "
      "tests/data/test_augment_robocasa.py, tests/data/test_pad_zero.py"),
     ("25.7 importer", "model.pth {mot, proprio_encoder}, dataset_stats.json, config.json (their nowwam/policy.py)",
-     "`python -m nowwam.policy_folder.import_authors SRC DST --transformer-config ...` writes a policy folder",
+     "`python -m nowwam.policy_folder.import_authors SRC DST --transformer-config ... --vae ... --text-encoder ...` writes a policy folder (without the encoders it refuses by name)",
      "tests/policy_folder/test_import_authors.py"),
     ("25.8 reset renders", "-", "a reset renders what the policy reads: 2 renders for two cameras (12 before)",
      "tests/eval/test_render_on_read.py"),

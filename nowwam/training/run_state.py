@@ -8,10 +8,13 @@ newest valid checkpoint with the config compared.
 """
 from __future__ import annotations
 
+import logging
+import sys
 import warnings
 from pathlib import Path
 from typing import Any
 
+from nowwam.progress import shown
 from nowwam.training.config import resume_conflicts
 from nowwam.training.errors import ResumeConfigError
 from nowwam.training.resume_state import (
@@ -25,6 +28,8 @@ from nowwam.training.resume_state import (
 from nowwam.training.run_dir import lock_run_dir, on_main_rank, prepare_run_dir
 
 __all__ = ["RunStateMixin"]
+
+_log = logging.getLogger(__name__)
 
 
 class RunStateMixin:
@@ -128,7 +133,8 @@ class RunStateMixin:
         compared with this trainer's: a difference in a field that changes the
         model, objective or data raises :class:`ResumeConfigError` listing it;
         other differences (step budget, cadences, logging) are allowed and
-        reported.
+        reported. A resume says so: ``resuming from step N (<checkpoint>)``
+        (logged; on stderr when the program configured no logging).
         """
         sampler = getattr(self.rb, "sampler", None)
         found = self.strategy.find_checkpoint(self.out_dir / "checkpoints",
@@ -154,4 +160,7 @@ class RunStateMixin:
                           stacklevel=2)
         self.load_state_dict(state)
         self.strategy.note_saved(self.step)
+        if self.rank == 0:  # a rerun that silently went on from an old run would surprise
+            with shown(_log, stream=sys.stderr):
+                _log.info("resuming from step %d (%s)", self.step, path)
         return True

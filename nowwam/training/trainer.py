@@ -19,7 +19,9 @@ See ``docs/distributed.md``.
 from __future__ import annotations
 
 import contextlib
+import logging
 import math
+import signal
 import sys
 import time
 import warnings
@@ -29,17 +31,22 @@ from typing import Any, Callable
 import torch
 from tensordict import TensorDictBase
 from torch import nn
-from tqdm.auto import tqdm
 
 from nowwam.batch_slice import batch_slice
+from nowwam.progress import shown
+from nowwam.progress_bar import progress_bar
 from nowwam.training.config import ExperimentConfig
 from nowwam.training.errors import NonFiniteError, ResumeConfigError
 from nowwam.training.lr_schedule import lr_lambda
 from nowwam.training.metrics_log import MetricsSink
 from nowwam.training.parallel import make_parallel
 from nowwam.training.run_state import RunStateMixin
+from nowwam.training.stop_signals import StopRequest, TrainingInterrupted, stop_on_signals
 
-__all__ = ["Trainer", "lr_lambda", "backbone_lr_groups", "NonFiniteError", "ResumeConfigError"]
+__all__ = ["Trainer", "lr_lambda", "backbone_lr_groups", "NonFiniteError", "ResumeConfigError",
+           "TrainingInterrupted"]
+
+_log = logging.getLogger(__name__)
 
 #: module names that wrappers (DDP, torch.compile, FSDP) put in front of the model's own parameter names
 _WRAPPER_NAMES = frozenset({"module", "_orig_mod", "_fsdp_wrapped_module", "_checkpoint_wrapped_module"})
@@ -146,6 +153,7 @@ class Trainer(RunStateMixin):
         self.step = 0
         self.skipped_steps = 0  # non-finite steps skipped (train.nonfinite="skip"), over the whole run
         self._skips_in_a_row = 0
+        self._stop = StopRequest()  # a SIGTERM / SIGINT received while train() runs (stop_signals.py)
         self._started = False
         self._lock = None  # the run folder's lock (held by rank 0), taken by start()
         self._locked = False  # start() has taken it (on every rank: the taking is a collective)
@@ -212,7 +220,13 @@ class Trainer(RunStateMixin):
             (total / tc.grad_accum).backward()
             for k, v in out.items():
                 totals[k] = totals.get(k, 0.0) + float(v.detach()) / tc.grad_accum
+        # every rank learns whether any rank got a stop signal, in the all-reduce the step makes anyway,
+        # so that all of them save the same step and stop together
+        totals["stop_signal"] = float(self._stop.signum)
         self.strategy.average(totals)
+        stop_signal = totals.pop("stop_signal")
+        if stop_signal and not self._stop.requested:
+            self._stop.signum = int(signal.SIGTERM)  # another rank's signal (the mean of the numbers is no signal)
         grad_norm = self.strategy.clip_gradients(self.cfg.optim.grad_clip)
         totals["loss"] = sum(v for k, v in totals.items() if k.startswith("loss_"))
         totals["grad_norm"] = grad_norm
@@ -251,18 +265,30 @@ class Trainer(RunStateMixin):
 
     # -- loop ---------------------------------------------------------------------------
     def train(self) -> list[dict[str, float]]:
-        """Run until ``train.steps``; returns the per-step metrics of this call (:attr:`metrics` holds the run's)."""
+        """Run until ``train.steps``; returns the per-step metrics of this call (:attr:`metrics` holds the run's).
+
+        SIGTERM and SIGINT (a scheduler's pre-emption, Ctrl-C) stop the run at the next step boundary:
+        a checkpoint of that step is written, then :class:`TrainingInterrupted` is raised (a
+        ``SystemExit`` with code ``128 + signal``: 143 for SIGTERM, 130 for SIGINT). Rerunning with
+        ``train.resume`` (the default) goes on from that step. The handlers are set only while this
+        call runs, only in the main thread, and the previous ones are put back after.
+
+        Raises:
+            TrainingInterrupted: a stop signal arrived; the checkpoint it names holds the last step.
+        """
         try:
-            return self._train()
+            with stop_on_signals() as self._stop:
+                return self._train()
         finally:
+            self._stop = StopRequest()
             self.close()
 
     def _train(self) -> list[dict[str, float]]:
         tc = self.cfg.train
         self.start()
-        # in a log file (no TTY) refresh rarely instead of writing a line per step
-        bar = tqdm(total=tc.steps, initial=self.step, disable=self.rank != 0, desc="train", dynamic_ncols=True,
-                   mininterval=0.1 if sys.stderr.isatty() else 30.0)
+        # a bar on a terminal; in a log file (no TTY) a plain line every 30 s or 10 % of the steps
+        bar = progress_bar(total=tc.steps, initial=self.step, disable=self.rank != 0, desc="train", unit="step",
+                           dynamic_ncols=True, mininterval=0.1)
         t0, n0 = time.perf_counter(), self.step
         run: list[dict[str, float]] = []
         while self.step < tc.steps:
@@ -274,13 +300,25 @@ class Trainer(RunStateMixin):
             bar.update(1)
             bar.set_postfix(loss=f"{metrics['loss']:.4f}", lr=f"{metrics['lr']:.2e}", samples_s=f"{rate:.1f}",
                             refresh=False)
+            saved = None
             if tc.ckpt_every and (self.step % tc.ckpt_every == 0 or self.step == tc.steps):
-                self.save()
+                saved = self.save()
             if self.eval_fn is not None and tc.eval_every and self.step % tc.eval_every == 0:
                 self._evaluate()
+            if self._stop.requested and self.step < tc.steps:
+                bar.close()
+                self._stop_at_boundary(saved if saved is not None else self.save())
         bar.close()
         self.strategy.finish()  # e.g. gathers sharded weights, so that eval_model works after train()
         return run
+
+    def _stop_at_boundary(self, checkpoint: Path | None) -> None:
+        """Report this step's ``checkpoint`` (just written) and raise :class:`TrainingInterrupted`."""
+        stop = TrainingInterrupted(self._stop.signum, self.step, checkpoint)
+        if self.rank == 0:
+            with shown(_log, stream=sys.stderr):
+                _log.info("%s", stop)
+        raise stop
 
     def _evaluate(self) -> None:
         results = self.strategy.evaluate(self.eval_fn, self.step)  # every rank takes part; rank 0 evaluates

@@ -5,6 +5,11 @@
 * ``report RUN_DIR [--out HTML]``: the self-contained HTML run report;
 * ``attention RUN_DIR [--suite S --tasks 0 --episodes 1 --layers 0 1 --head H]``: roll the run's
   policy out in LIBERO and save attention strips / videos (``RUN_DIR/attention_maps``).
+
+Every file is written with :func:`nowwam.safe_write.atomic_write`; an ``--out``
+folder (or the folder of an ``--out`` file) that is a symlink leading elsewhere
+is refused (:func:`~nowwam.safe_write.refuse_folder_link`), so nothing is
+written where a planted link points.
 """
 from __future__ import annotations
 
@@ -12,7 +17,7 @@ import argparse
 import sys
 from pathlib import Path
 
-from nowwam.safe_write import UnsafePathError
+from nowwam.safe_write import UnsafePathError, refuse_folder_link
 from nowwam.viz.eval_plots import save_eval_plots
 from nowwam.viz.report import write_report
 from nowwam.viz.train_plots import plot_training
@@ -43,6 +48,10 @@ def main(argv: list[str] | None = None) -> int:
     att.add_argument("--out", help="output folder (default: RUN_DIR/attention_maps)")
     args = parser.parse_args(argv)
     try:
+        if args.out and args.command in ("plots", "attention"):
+            refuse_folder_link(args.out, "--out folder")
+        elif args.out:
+            refuse_folder_link(Path(args.out).parent, "folder of --out")
         if args.command == "plots":
             out = Path(args.out) if args.out else Path(args.records).parent
             for name, path in save_eval_plots(args.records, out).items():

@@ -11,10 +11,12 @@ per scalar).
 """
 from __future__ import annotations
 
+import io
 import math
 import os
 from pathlib import Path
 
+from nowwam.safe_write import atomic_write
 from nowwam.training.metrics_log import read_metrics
 
 __all__ = ["find_scalars", "plot_training", "read_scalar_csv", "smooth"]
@@ -79,7 +81,16 @@ def smooth(values: list[float], weight: float = 0.9) -> list[float]:
 def plot_training(run_dir: str | os.PathLike, path: str | os.PathLike | None = None, weight: float = 0.9) -> Path:
     """Loss terms (raw and smoothed), learning rate and periodic eval success over steps, one PNG.
 
-    Writes ``RUN/training_curves.png`` by default.
+    Writes ``RUN/training_curves.png`` by default. The figure is rendered in
+    memory and written with :func:`~nowwam.safe_write.atomic_write` (``savefig``
+    to a path follows a link planted at its name): a link there is replaced
+    when it stays inside the run folder (or, for ``path``, the folder it is
+    written in) and refused when it leads out of it.
+
+    Raises:
+        FileNotFoundError: the run has no training logs.
+        ValueError: the logs hold nothing to plot.
+        nowwam.safe_write.UnsafePathError: the PNG's name is a link out of its folder.
     """
     import matplotlib
 
@@ -114,8 +125,11 @@ def plot_training(run_dir: str | os.PathLike, path: str | os.PathLike | None = N
         ax.set_xlabel("step")
         ax.legend(fontsize=7, loc="best")
     fig.tight_layout()
-    path = Path(run_dir) / "training_curves.png" if path is None else Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
-    return path
+    buffer = io.BytesIO()
+    try:
+        fig.savefig(buffer, format="png", dpi=120)
+    finally:
+        plt.close(fig)
+    if path is None:
+        return atomic_write(Path(run_dir) / "training_curves.png", buffer.getvalue(), root=run_dir)
+    return atomic_write(path, buffer.getvalue())

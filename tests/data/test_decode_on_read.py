@@ -62,3 +62,22 @@ def test_decode_on_read_needs_video_features(tmp_path):
     src = write_lerobot(tmp_path / "png", [(make_episode(3, 0, size=8), "a")])
     with pytest.raises(ValueError, match="has no video features"):
         load_lerobot_decode_on_read(src, tmp_path / "o", gripper=None, progress=False)
+
+
+@pytest.mark.parametrize("escape", ["absolute", "dotdot"])
+def test_a_video_path_outside_the_dataset_is_refused(tmp_path, escape):
+    # issue "policies and runs as users keep and share them", item 6: info.json's video_path pointing at
+    # another dataset served its frames; the converting reader refuses it, and so must decode-on-read
+    import json
+
+    from nowwam.data import LeRobotFormatError
+
+    src, other = _v2(tmp_path / "src"), _v2(tmp_path / "other")
+    info = json.loads((src / "meta" / "info.json").read_text())
+    template = info["video_path"]
+    info["video_path"] = str(other.resolve() / template) if escape == "absolute" else f"../other/{template}"
+    (src / "meta" / "info.json").write_text(json.dumps(info))
+    with pytest.raises(ValueError, match="not under the dataset root"):  # the converting reader
+        load_lerobot(src, tmp_path / "mm", gripper=None, progress=False)
+    with pytest.raises(LeRobotFormatError, match=r"not under the dataset .*video_path"):
+        load_lerobot_decode_on_read(src, tmp_path / "dor", gripper=None, progress=False)

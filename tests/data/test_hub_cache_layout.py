@@ -80,3 +80,37 @@ def test_files_outside_the_root_are_still_refused(tmp_path):
     (tmp_path / "other.txt").write_text("x")
     with pytest.raises(ValueError, match="not under the dataset root"):
         files_fingerprint(root, [tmp_path / "other.txt"])
+
+
+def test_a_dataset_laid_out_by_huggingface_hub_loads(tmp_path, episodes):
+    """The layout made with huggingface_hub's own functions (repo folder name, relative links)."""
+    from tests.hub_cache_helpers import as_hub_cache
+
+    plain = write_lerobot(tmp_path / "plain", episodes)
+    snapshot = as_hub_cache(plain, tmp_path / "hub", "someone/toy", kind="dataset")
+    assert snapshot.parts[-3] == "datasets--someone--toy"
+    assert len(load_lerobot(snapshot, tmp_path / "out", progress=False)) == 43
+
+
+@pytest.mark.parametrize("relative", [True, False])
+def test_a_link_leaving_the_cache_root_is_refused_before_anything_is_read(tmp_path, snapshot, relative):
+    """The one link rule of policy folders and datasets (nowwam.hub_cache): inside the cache root, never out."""
+    from nowwam.safe_write import UnsafePathError
+
+    tasks = next(p for p in (snapshot / "meta").iterdir() if p.name.startswith("tasks"))
+    planted = tmp_path / f"planted{tasks.suffix}"  # beside the cache root (tmp_path / "hub")
+    planted.write_bytes(tasks.read_bytes())  # readable: only the rule can stop it
+    tasks.unlink()
+    tasks.symlink_to(os.path.relpath(planted, tasks.parent) if relative else planted)
+    with pytest.raises(UnsafePathError, match=f"{tasks.name} resolves outside the hub cache root"):
+        load_lerobot(snapshot, tmp_path / "out", progress=False)
+    assert not (tmp_path / "out").exists() or not any((tmp_path / "out").iterdir())
+
+
+def test_a_link_to_another_place_inside_the_cache_root_is_followed(tmp_path, snapshot):
+    tasks = next(p for p in (snapshot / "meta").iterdir() if p.name.startswith("tasks"))
+    planted = tmp_path / "hub" / f"shared{tasks.suffix}"  # in the cache root, outside the repository
+    planted.write_bytes(tasks.read_bytes())
+    tasks.unlink()
+    tasks.symlink_to(os.path.relpath(planted, tasks.parent))
+    assert len(load_lerobot(snapshot, tmp_path / "out", progress=False)) == 43

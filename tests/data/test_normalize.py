@@ -1,6 +1,8 @@
 """Min/max normalisation: range, constant dims, checkpoint round trip."""
 from __future__ import annotations
 
+import json
+
 import pytest
 import torch
 from tensordict import TensorDict
@@ -112,3 +114,21 @@ def test_a_stored_state_missing_a_field_names_it():
     state.pop("eps")
     with pytest.raises(ValueError, match="'eps'"):
         MinMaxNormalize().set_extra_state(state)
+
+
+def test_an_oversized_normalizer_json_is_refused_before_it_is_read(tmp_path):
+    """Issue "Policies and runs as users keep and share them", item 5: a 600 MB normalizer.json was read whole."""
+    from nowwam.data.normalize import NORMALIZER_JSON_MAX_BYTES, BoundsNormalize, read_normalizer_json
+
+    norm = MinMaxNormalize({ACTION_KEY: (torch.zeros(2), torch.ones(2))})
+    path = tmp_path / "normalizer.json"
+    path.write_text(json.dumps(norm.to_json(), indent=2))
+    assert BoundsNormalize.from_json(read_normalizer_json(path)).keys == norm.keys
+    with open(path, "r+b") as f:  # sparse: 600 MB on record, nothing written
+        f.truncate(600 << 20)
+    with pytest.raises(ValueError, match=rf"normalizer.json is {600 << 20} bytes, more than the "
+                                         rf"{NORMALIZER_JSON_MAX_BYTES} a normalizer.json may hold"):
+        read_normalizer_json(path)
+    path.write_bytes(b"\xff{")
+    with pytest.raises(ValueError, match=r"normalizer.json is not JSON"):
+        read_normalizer_json(path)

@@ -7,7 +7,7 @@ import pytest
 
 from nowwam.eval import read_records
 from nowwam.eval.__main__ import main
-from nowwam.eval.cli import parse_init_states
+from nowwam.eval.cli import expand_init_states, init_state_ranges, parse_init_states
 from nowwam.eval.protocol import EVAL_PROTOCOLS
 
 sys.path.insert(0, str(Path(__file__).parent))
@@ -56,3 +56,28 @@ def test_protocol_long_sets_settle_steps_and_step_limits(tmp_path, capsys):
     with pytest.raises(SystemExit):
         main(["--results", str(plain), *BASE, "--protocol", "fast"])
     assert "invalid choice" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("flags, message", [
+    (["--init-states", "0-999999999"],
+     "--init-states 0-999999999: LIBERO stores 50 init states per task (0..49)"),
+    (["--init-states", "3", "40-999999999", "7"],
+     "--init-states 40-999999999: LIBERO stores 50 init states per task (0..49)"),
+    (["--benchmark", "liberoplus", "--init-states", "0-999999999"],
+     "--init-states does not apply to --benchmark liberoplus"),
+    (["--benchmark", "robocasa", "--init-states", "0-999999999"],
+     "--init-states 0-999999999: 1000000000 RoboCasa episodes per task, more than 10000"),
+    (["--benchmark", "robocasa", "--init-states", "5-10", "99999999999999"],
+     "--init-states 99999999999999: RoboCasa episode seeds are 0..2147483647"),
+])
+def test_a_range_beyond_the_benchmarks_count_is_refused_before_it_is_listed(tmp_path, capsys, flags, message):
+    """Issue "Policies and runs as users keep and share them", item 5: 0-999999999 ended in a MemoryError."""
+    with pytest.raises(SystemExit) as exit_info:
+        main(["--results", str(tmp_path / "r.jsonl"), *BASE, *flags])
+    assert exit_info.value.code == 2 and message in capsys.readouterr().err
+
+
+def test_robocasa_counts_distinct_episodes_and_allows_seeds_past_the_protocols_50():
+    ranges = [init_state_ranges("0-9999"), init_state_ranges("0-9999,60")]  # 10 000 distinct: allowed
+    assert len(expand_init_states(ranges, "robocasa")) == 10_000
+    assert parse_init_states("70-71", "robocasa") == [70, 71]

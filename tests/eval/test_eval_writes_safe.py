@@ -108,18 +108,19 @@ def test_cli_refuses_a_linked_results_file_by_name(tmp_path, capsys):
     assert "r.jsonl" in capsys.readouterr().err and victim.read_text() == "precious\n"
 
 
-_PLAIN_WRITE = re.compile(r"\.write_text\(|\.write_bytes\(|(?<![\w.])open\([^)]*['\"][wa]b?['\"]|\.savefig\(\s*path|imageio\.mimsave")
+# savefig to anything but an in-memory buffer follows a link at the file's name
+_PLAIN_WRITE = re.compile(r"\.write_text\(|\.write_bytes\(|(?<![\w.])open\([^)]*['\"][wa]b?['\"]|"
+                          r"\.savefig\((?!\s*buffer\b)|imageio\.mimsave")
 
 
 @pytest.mark.parametrize("root", ["nowwam/eval", "nowwam/viz", "tutorials/eval_libero_plus.py", "nowwam/data/video.py"])
 def test_no_plain_writes_left(root):
-    # every writer of these files goes through nowwam.safe_write (train_plots.py is the training helper's)
+    # every writer of these files goes through nowwam.safe_write: every file is scanned, none exempt
+    # (train_plots.py was, and `viz training` overwrote a file through a planted training_curves.png)
     base = ROOT / root
     files = [base] if base.is_file() else sorted(base.rglob("*.py"))
     offenders = []
     for file in files:
-        if file.name == "train_plots.py":
-            continue
         for number, line in enumerate(file.read_text().splitlines(), 1):
             if _PLAIN_WRITE.search(line) and ">>>" not in line:
                 offenders.append(f"{file.relative_to(ROOT)}:{number}: {line.strip()}")

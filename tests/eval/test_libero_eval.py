@@ -38,5 +38,6 @@ def test_table_from_short_real_run(tmp_path):
     table = json.loads(paths["json"].read_text())
     assert table["libero_spatial"]["Camera"]["n"] == 1 and table["libero_goal"]["Clean"]["n"] == 2
     # resuming finds everything done and runs nothing
-    again = evaluate(tasks, tmp_path / "r.jsonl", policy=RandomChunkPolicy(), env_options=env_options)
+    # (the same policy: one that differs in a setting, here its scale, is another policy to the digest)
+    again = evaluate(tasks, tmp_path / "r.jsonl", policy=RandomChunkPolicy(scale=0.5), env_options=env_options)
     assert again == records

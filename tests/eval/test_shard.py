@@ -90,3 +90,26 @@ def test_cli_shards_and_merge(tmp_path, capsys):
     table = json.loads((tmp_path / "success_table.json").read_text())
     assert table["All"]["Overall"]["n"] == 6
     assert len(read_records(results)) == 6
+
+
+def test_a_merge_removes_the_temp_files_of_a_killed_merge_with_a_warning(tmp_path, caplog):
+    # issue "policies and runs as users keep and share them", item 6: a killed merge (or shard) leaves
+    # `.<name>.<random>.tmp` beside the file it was writing; they piled up, unnamed
+    kwargs = dict(policy=ConstantChunkPolicy(), env_fn=cli_env_fn, env_options={"max_steps": 12}, progress=False)
+    results = tmp_path / "r[1].jsonl"  # glob characters in the name
+    for k in (1, 2):
+        evaluate(libero_tasks(["libero_goal"], task_ids=[0, 1], episodes=1), results, shard=(k, 2), **kwargs)
+    stale = [tmp_path / ".r[1].jsonl.k1ll3d_m.tmp", tmp_path / ".r[1].shard-2-of-2.manifest.json.ab12cd34.tmp"]
+    for path in stale:
+        path.write_text('{"half": ')
+    victim = tmp_path / "victim.txt"
+    victim.write_text("precious\n")
+    (tmp_path / ".r[1].jsonl.linked00.tmp").symlink_to(victim)  # a link: removed itself, never its target
+    kept = [tmp_path / ".other.jsonl.ab12cd34.tmp", tmp_path / "r[1].jsonl.notes.tmp"]  # not the merge's
+    for path in kept:
+        path.write_text("mine")
+    with caplog.at_level("WARNING", logger="nowwam.eval.shard"):
+        assert len(merge_shards(results)) == 2
+    assert not any(p.exists() for p in stale) and not (tmp_path / ".r[1].jsonl.linked00.tmp").is_symlink()
+    assert all(p.read_text() == "mine" for p in kept) and victim.read_text() == "precious\n"
+    assert "removed 3 temporary file(s)" in caplog.text and ".r[1].jsonl.k1ll3d_m.tmp" in caplog.text

@@ -143,6 +143,10 @@ def test_a_run_folder_and_a_policy_folder_hold_one_document(tmp_path):
     policy.save_pretrained(tmp_path / "exported")
     run_doc = read_document(tmp_path / "run" / "policy.json")
     folder_doc = read_document(tmp_path / "exported" / "config.json")
+    # the run folder stays on its machine; what is shared holds the run's name, not its path
+    assert run_doc["config"]["train"]["out_dir"] == str(tmp_path / "run")
+    assert folder_doc["config"]["train"]["out_dir"] == "run"
+    run_doc["config"]["train"]["out_dir"] = "run"
     assert {k: run_doc[k] for k in ("format", "version", "config", "encoders", "gripper", "recipe")} == \
         {k: folder_doc[k] for k in ("format", "version", "config", "encoders", "gripper", "recipe")}
     obs = _obs()

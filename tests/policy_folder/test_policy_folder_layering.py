@@ -9,7 +9,7 @@ from pathlib import Path
 import nowwam.policy_folder
 
 ALLOWED = ("nowwam.modules", "nowwam.data", "nowwam.policy_folder", "nowwam.keys", "nowwam.safe_write",
-           "nowwam.safe_load", "nowwam.folder_lock", "nowwam._hints", "nowwam.batch_slice")
+           "nowwam.safe_load", "nowwam.folder_lock", "nowwam._hints", "nowwam.batch_slice", "nowwam.hub_cache")
 
 
 def test_the_policy_format_imports_only_the_method_data_and_floor_0():
