@@ -53,6 +53,40 @@ def robocasa_python() -> str:
     return python
 
 
+def pytest_configure(config):
+    """The whole suite on several workers: start building the RoboCasa venv now, in the background.
+
+    On a fresh machine (CI) the venv takes a minute or two to build; the first RoboCasa test
+    would otherwise build it while the other workers wait on its lock. The build holds the same
+    lock (:func:`nowwam.envs.robocasa.venv.build_robocasa_venv`), so a test that needs the venv
+    before it is ready waits for it; on a built venv the process only checks its stamp. Only
+    for a run of the whole suite (no paths given): a single test file never pays for it.
+    """
+    import subprocess
+    import sys
+    import tempfile
+
+    from nowwam.envs.robocasa.settings import PYTHON_ENV_VAR
+
+    whole_suite = getattr(config, "args_source", None) == pytest.Config.ArgsSource.TESTPATHS
+    if (os.environ.get("PYTEST_XDIST_WORKER") or not getattr(config.option, "numprocesses", None)
+            or not whole_suite or os.environ.get(PYTHON_ENV_VAR)):
+        return
+    log = tempfile.NamedTemporaryFile("w", prefix="nowwam-robocasa-venv-", suffix=".log", delete=False)
+    config._robocasa_venv_build = (subprocess.Popen([sys.executable, "-m", "nowwam.envs.robocasa.venv"],
+                                                    stdout=log, stderr=subprocess.STDOUT), log)
+
+
+def pytest_unconfigure(config):
+    build = getattr(config, "_robocasa_venv_build", None)
+    if build is not None:
+        proc, log = build
+        proc.wait()  # never outlive the session; the tests that needed it waited already
+        log.close()
+        if proc.returncode:
+            print(f"\nthe background RoboCasa venv build failed (exit {proc.returncode}); its log: {log.name}")
+
+
 def pytest_collection_modifyitems(config, items):
     """Order and group the suite for ``pytest -n auto --dist loadgroup`` (the README's test command).
 
