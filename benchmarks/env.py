@@ -15,9 +15,16 @@ Tables:
 2. 1 vs 2 worker processes (aggregate steps/s, each worker its own env);
 3. the projected wall time of the full LIBERO-Plus protocol per worker
    (every episode run to its step limit: an upper bound; env time only, the
-   policy's time comes on top).
+   policy's time comes on top);
+4. the step against its physics floor (:func:`floor_table`): CPU time per step of
+   ``make_libero_env("libero_object", 0, image_size=64, render_size=64, read_every=12)`` over 96
+   zero-action steps, against the bare LIBERO ``ControlEnv`` with no renderer (physics only), the
+   two stepped side by side in one process (alternating blocks of ``read_every`` steps, so that load
+   from other processes hits both alike), and the library's step split into its camera renders
+   (measured inside the frame gate) and the rest.
 
-Run: ``python benchmarks/env.py --sizes 64 128 224 256 --blocks 3``.
+Run: ``python benchmarks/env.py --sizes 64 128 224 256 --blocks 3``; the floor table alone:
+``python benchmarks/env.py --floor-only --floor-repeats 5``.
 """
 from __future__ import annotations
 
@@ -173,15 +180,103 @@ def protocol_table(steps_per_s: dict[str, float]) -> str:
                         "projected LIBERO-Plus protocol wall time per worker (env only; upper bound)")
 
 
+def _bare_control_env(suite: str, task_id: int):
+    """LIBERO's own ``ControlEnv`` of the task with no renderer and no camera observations: the physics floor."""
+    from libero.libero import benchmark, get_libero_path
+    from libero.libero.envs.env_wrapper import ControlEnv
+
+    task = benchmark.get_benchmark_dict()[suite]().get_task(task_id)
+    bddl = os.path.join(get_libero_path("bddl_files"), task.problem_folder, task.bddl_file)
+    return ControlEnv(bddl_file_name=bddl, use_camera_obs=False, has_offscreen_renderer=False, horizon=10_000)
+
+
+def _bare_reset(bare, init_state) -> None:
+    """The library's reset sequence on the bare env: reset, init state, settle steps (gripper open)."""
+    import numpy as np
+
+    bare.reset()
+    bare.set_init_state(init_state)
+    settle = np.zeros(7)
+    settle[-1] = -1.0
+    for _ in range(SETTLE_STEPS):
+        bare.step(settle)
+
+
+def floor_table(repeats: int = 3, steps: int = 96, read_every: int = 12, image_size: int = 64,
+                suite: str = "libero_object", task_id: int = 0) -> tuple[str, list[dict[str, float]]]:
+    """CPU ms per step of the library's env against the bare ``ControlEnv`` with no renderer, side by side.
+
+    Each repeat resets both envs to init state 0 (10 settle steps), then steps them ``steps``
+    zero-action steps in alternating blocks of ``read_every`` steps; the library env renders its two
+    cameras once per block (at the read, :mod:`nowwam.envs.frame_gate`). CPU time is the process's
+    (``time.process_time``: the GL driver's threads count too).
+
+    Returns:
+        The table and, per repeat, ``{"library", "renders", "bare"}`` in ms per step.
+    """
+    import numpy as np
+    import torch
+
+    from nowwam.envs import make_libero_env
+
+    if steps % read_every:
+        raise ValueError(f"steps ({steps}) must be a multiple of read_every ({read_every})")
+    library = make_libero_env(suite, task_id, image_size=image_size, render_size=image_size,
+                              settle_steps=SETTLE_STEPS, max_steps=steps + 1, init_state_mode="fixed",
+                              seed=0, read_every=read_every)
+    bare = _bare_control_env(suite, task_id)
+    init_state = library.base_env.init_states[0]
+    gate = library.base_env.sim_env.frames
+    zero, zero_np = torch.zeros(library.action_spec.shape), np.zeros(7)
+    results = []
+    try:
+        for _ in range(repeats):
+            td = library.reset()
+            _bare_reset(bare, init_state)
+            cpu = {"library": 0.0, "bare": 0.0}
+            render_before = gate.render_cpu_s
+            for _ in range(steps // read_every):
+                start = time.process_time()
+                for _ in range(read_every):
+                    td["action"] = zero
+                    td = library.step(td)["next"]
+                cpu["library"] += time.process_time() - start
+                start = time.process_time()
+                for _ in range(read_every):
+                    bare.step(zero_np)
+                cpu["bare"] += time.process_time() - start
+            results.append({"library": cpu["library"] / steps * 1e3, "bare": cpu["bare"] / steps * 1e3,
+                            "renders": (gate.render_cpu_s - render_before) / steps * 1e3})
+    finally:
+        library.close()
+        bare.close()
+    rows = []
+    for i, r in enumerate(results):
+        rest = r["library"] - r["renders"]
+        rows.append([i + 1, f"{r['library']:.2f}", f"{r['renders']:.2f}", f"{rest:.2f}", f"{r['bare']:.2f}",
+                     f"{r['library'] / r['bare']:.2f}x", f"{rest / r['bare']:.2f}x"])
+    ratios = [r["library"] / r["bare"] for r in results]
+    rests = [(r["library"] - r["renders"]) / r["bare"] for r in results]
+    title = (f"env step vs physics floor, CPU ms per step: {suite} task {task_id}, {image_size} px (rendered at "
+             f"{image_size}), two cameras read every {read_every} steps, {steps} zero-action steps per repeat; "
+             f"bare = LIBERO ControlEnv, no renderer. Ratio median {statistics.median(ratios):.2f}x "
+             f"(range {min(ratios):.2f}-{max(ratios):.2f}), without the renders {statistics.median(rests):.2f}x "
+             f"(range {min(rests):.2f}-{max(rests):.2f})")
+    return format_table(["repeat", "library ms/step", "of which renders", "library without renders", "bare ms/step",
+                         "ratio", "ratio without renders"], rows, title), results
+
+
 def run(sizes=(64, 224), execute=12, blocks=2, workers=True, protocol=True, render_options=(False, True),
-        episode_sizes=(), episode_steps=280) -> str:
-    table, rates = size_table(sizes, execute, blocks, render_options)
-    out = [f"env benchmark; machine: {machine()}", table]
+        episode_sizes=(), episode_steps=280, floor_repeats=0) -> str:
+    table, rates = size_table(sizes, execute, blocks, render_options) if sizes else ("", {})
+    out = [f"env benchmark; machine: {machine()}", *([table] if table else [])]
+    if floor_repeats:
+        out.append(floor_table(floor_repeats, read_every=execute)[0])
     if episode_sizes:
         out.append(episode_table(episode_sizes, episode_steps, execute))
-    if workers:
+    if workers and sizes:
         out.append(workers_table(min(sizes), execute, blocks))
-    if protocol:
+    if protocol and rates:
         out.append(protocol_table(rates))
     return "\n\n".join(out)
 
@@ -196,10 +291,17 @@ def main(argv=None) -> None:
     p.add_argument("--default-render-only", action="store_true", help="skip the reflections/shadows-off rows")
     p.add_argument("--episode-sizes", type=int, nargs="*", default=[], help="also time whole episodes at these px")
     p.add_argument("--episode-steps", type=int, default=280)
+    p.add_argument("--floor-repeats", type=int, default=3,
+                   help="repeats of the step-vs-physics-floor table (96 steps each; 0: skip it)")
+    p.add_argument("--floor-only", action="store_true", help="print only the step-vs-physics-floor table")
     args = p.parse_args(argv)
-    print(run(args.sizes, args.execute, args.blocks, workers=not args.no_workers, protocol=not args.no_protocol,
+    if args.floor_repeats < 0 or (args.floor_only and args.floor_repeats == 0):
+        p.error(f"--floor-repeats must be >= 1 with --floor-only and >= 0 otherwise, got {args.floor_repeats}")
+    sizes = [] if args.floor_only else args.sizes
+    print(run(sizes, args.execute, args.blocks, workers=not args.no_workers, protocol=not args.no_protocol,
               render_options=(False,) if args.default_render_only else (False, True),
-              episode_sizes=args.episode_sizes, episode_steps=args.episode_steps))
+              episode_sizes=[] if args.floor_only else args.episode_sizes, episode_steps=args.episode_steps,
+              floor_repeats=args.floor_repeats))
 
 
 if __name__ == "__main__":

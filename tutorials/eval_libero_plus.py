@@ -33,11 +33,12 @@ from pathlib import Path
 from nowwam.envs.liberoplus import CATEGORIES, LIBEROPLUS_SUITES, ROLLOUTS, TASK_STRINGS
 from nowwam.eval.cli import int_at_least, parse_max_steps, shard_arg
 from nowwam.eval.identity import weights_digest
-from nowwam.envs.protocol import EVAL_PROTOCOLS, RENAMED_PROTOCOLS, protocol_env_options
+from nowwam.envs.protocol import EVAL_PROTOCOLS, RENAMED_PROTOCOLS
+from nowwam.eval.benchmarks import LIBERO_PLUS, EvalChoices
 from nowwam.eval.runner import evaluate
 from nowwam.eval.table import save_table
 from nowwam.eval.task_table import skipped_summary
-from nowwam.eval.tasks import liberoplus_eval_tasks, liberoplus_rollout
+from nowwam.eval.tasks import liberoplus_eval_tasks
 from nowwam.renamed import renamed_value
 from nowwam.safe_write import atomic_write
 from nowwam.training.bundle import load_policy_bundle
@@ -94,12 +95,16 @@ def main() -> int:
     reflections = cfg.data.render_reflections if args.full_render is None else args.full_render
     protocol = args.protocol or cfg.eval.protocol
     task_string = args.task_string or cfg.eval.liberoplus_task_string
-    options = protocol_env_options(protocol, render_reflections=reflections, max_steps=max_steps)
-    rollout = args.rollout or liberoplus_rollout(protocol)
+    # the benchmark's own rules (nowwam.eval.benchmarks): the same env options as python -m nowwam.eval
+    env_options = LIBERO_PLUS.env_options(EvalChoices(image_size=image_size, render_size=args.render_size,
+                                                      protocol=protocol, max_steps=max_steps, reflections=reflections,
+                                                      rollout=args.rollout, task_string=task_string))
+    rollout = env_options["rollout"]
+    options = env_options
     report = {"protocol": protocol, "rollout": rollout, "rollout_means": ROLLOUTS[rollout],
               "settle_steps": options["settle_steps"], "max_steps": options["max_steps"],
               "task_string": task_string, "render_reflections": reflections, "image_size": image_size,
-              "render_size": args.render_size, "episodes": len(tasks), "skipped": skipped_summary(skipped),
+              "render_size": env_options["render_size"], "episodes": len(tasks), "skipped": skipped_summary(skipped),
               "stand_in_assets": args.stand_in_assets}
     out.mkdir(parents=True, exist_ok=True)
     atomic_write(out / "liberoplus_protocol.json", json.dumps(report, indent=2))  # never through a planted link
@@ -114,8 +119,7 @@ def main() -> int:
         out / "liberoplus_records.jsonl",
         **({"policy_fn": policy_fn} if args.workers else {"policy": policy}),
         policy_digest=digest,
-        env_options={"image_size": image_size, "render_size": args.render_size, "task_string": task_string,
-                     "rollout": rollout, **({"stand_in_assets": True} if args.stand_in_assets else {}), **options},
+        env_options={**env_options, **({"stand_in_assets": True} if args.stand_in_assets else {})},
         num_workers=args.workers,
         chunk_size=info["config"].model.chunk_size,
         execute=cfg.eval.chunk_execute,

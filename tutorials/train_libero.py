@@ -39,6 +39,7 @@ Any ``section.field=value`` argument overrides the config (see
 from __future__ import annotations
 
 import argparse
+import copy
 import json
 import os
 import shutil
@@ -79,6 +80,7 @@ from nowwam.keys import (
 )
 from nowwam.envs.protocol import EVAL_PROTOCOLS, RENAMED_PROTOCOLS
 from nowwam.eval.cli import int_at_least
+from nowwam.eval.metric import success_rate
 from nowwam.modules.backbones import BACKBONES
 from nowwam.modules.encoders import LatentEncoderModule, TextEncoderModule
 from nowwam.modules.policy import NowWAMActor, make_nowwam_policy
@@ -87,7 +89,7 @@ from nowwam.pocket.shipped import SHIPPED_DIR, shipped_stack
 from nowwam.renamed import renamed_value
 from nowwam.training import PRESETS, EpochShuffleSampler, Trainer, apply_overrides, build_loss, build_model
 from nowwam.training.bundle import EncoderSpec, write_policy_bundle
-from nowwam.training.config import field_options
+from nowwam.training.config import EvalConfig, field_options
 from nowwam.training.export import export_policy
 from nowwam.training.run_dir import LOCK_NAME, prepare_run_dir
 
@@ -402,7 +404,8 @@ def run(args, cfg, pocket, spec, image_enc, text_enc, out: Path, t_start: float)
         def eval_fn(ema_model, step):
             records = evaluate_policy(args, ema_model, image_enc, text_enc, normalizer, out / f"eval_step{step:08d}",
                                       episodes=2, gripper=ds.info.get("gripper"), cfg=cfg)
-            return {"success_rate": sum(bool(r.get("success")) for r in records) / max(len(records), 1)}
+            rate = success_rate(records)  # the harness's one counter: an errored episode is no success
+            return {"success_rate": rate["success"] / max(len(records), 1)}
     data_identity = {"dataset": ds.fingerprint, "encoders": spec.to_dict()}  # resume refuses other data or encoders
     trainer = Trainer(loss, rb, cfg, logger=logger, eval_fn=eval_fn, extra_state={"normalizer": normalizer, **rng_state},
                       batch_transform=batch_transform, data_identity=data_identity)
@@ -530,15 +533,17 @@ def plot_losses(history, path: Path) -> None:
 LIBERO_RENDER_SIZE = 256
 
 
-def eval_render_size(image_size: int) -> int:
-    """The side the evaluation renders at: 256 for 224-px policies (then resized, as ``eval_libero_plus.py``
-    and the authors' rollout do), the image size itself otherwise (the small CPU recipes render what they read)."""
-    return LIBERO_RENDER_SIZE if int(image_size) == 224 else int(image_size)
+def eval_render_size(image_size: int, render_size: int | None = None) -> int:
+    """The side the evaluation renders at: ``render_size`` (``eval.render_size``) when set, else 256 for 224-px
+    policies (then resized, as ``eval_libero_plus.py`` and the authors' rollout do), the image size itself
+    otherwise (the small CPU recipes render what they read)."""
+    from nowwam.eval.benchmarks import LIBERO  # the LIBERO benchmark's rule, the one python -m nowwam.eval applies
+
+    return LIBERO.render_size(image_size, render_size)
 
 
 def evaluate_policy(args, model, image_enc, text_enc, normalizer, out: Path, episodes: int | None = None,
                     gripper: dict | None = None, attention: bool = False, cfg=None) -> list:
-    from nowwam.envs.protocol import protocol_env_options
     from nowwam.eval.runner import evaluate
     from nowwam.viz import save_report
     from nowwam.eval.policies import with_gripper_convention
@@ -546,7 +551,11 @@ def evaluate_policy(args, model, image_enc, text_enc, normalizer, out: Path, epi
 
     out.mkdir(parents=True, exist_ok=True)
     model.eval()
-    actor = NowWAMActor(model, normalizer=normalizer, generator=torch.Generator().manual_seed(0))
+    # how to evaluate: the run's eval section, the one its config.json and policy folder record
+    ev = cfg.eval if cfg is not None else EvalConfig()
+    if ev.precision != "fp32":  # the actor casts its model in place: a copy, never the training run's EMA weights
+        model = copy.deepcopy(model)
+    actor = NowWAMActor(model, normalizer=normalizer, generator=torch.Generator().manual_seed(0), precision=ev.precision)
     policy = make_nowwam_policy(actor, LatentEncoderModule(image_enc, size=args.image_size), TextEncoderModule(text_enc))
     if gripper and gripper.get("convention"):  # map + binarise to the simulator's -1 / +1 before env.step
         policy = with_gripper_convention(policy, gripper["convention"], gripper["index"])
@@ -554,8 +563,7 @@ def evaluate_policy(args, model, image_enc, text_enc, normalizer, out: Path, epi
     if attention:  # one attention map per replanning step, actions bit-identical (nowwam.viz)
         from nowwam.viz import AttentionRolloutRecorder
 
-        policy = recorder = AttentionRolloutRecorder(policy, model, args.image_size,
-                                                     execute=cfg.eval.chunk_execute if cfg is not None else 12)
+        policy = recorder = AttentionRolloutRecorder(policy, model, args.image_size, execute=ev.chunk_execute)
     tasks = libero_tasks([args.suite], task_ids=args.tasks, episodes=episodes or args.eval_episodes, seed=1000)
     train_states = getattr(args, "train_init_states", None)
     (out / "init_states.json").write_text(json.dumps({
@@ -564,20 +572,25 @@ def evaluate_policy(args, model, image_enc, text_enc, normalizer, out: Path, epi
                        for t in tasks},
     }, indent=1))
     max_steps = int(args.max_steps) if str(args.max_steps).isdigit() else args.max_steps
-    protocol = cfg.eval.protocol if cfg is not None else "standard"
+    protocol, render_size = ev.protocol, eval_render_size(args.image_size, ev.render_size)
+    # the LIBERO object builds the env options, as python -m nowwam.eval does: both score the same pixels;
     # render flags: what the training frames were rendered with
-    options = protocol_env_options(protocol, render_reflections=args.full_render, max_steps=max_steps)
+    from nowwam.eval.benchmarks import LIBERO, EvalChoices
+
+    options = LIBERO.env_options(EvalChoices(image_size=args.image_size, render_size=render_size, protocol=protocol,
+                                             max_steps=max_steps, reflections=bool(args.full_render)))
     print(f"[eval] {len(tasks)} episodes of {args.suite} {args.tasks} in the simulator "
           f"(protocol {protocol}: {options['settle_steps']} settle steps, max_steps={options['max_steps']}, "
-          f"reflections={'on' if args.full_render else 'off'}, rendered at {eval_render_size(args.image_size)} px "
-          f"for {args.image_size} px images)")
+          f"reflections={'on' if args.full_render else 'off'}, rendered at {render_size} px "
+          f"for {args.image_size} px images, precision {ev.precision})")
     records = evaluate(
         tasks,
         out / "eval_records.jsonl",
         policy=policy,
-        env_options={"image_size": args.image_size, "render_size": eval_render_size(args.image_size), **options},
+        env_options=options,
+        setup={"precision": ev.precision},  # the table's header names it
         chunk_size=model.chunk_size,
-        execute=cfg.eval.chunk_execute if cfg is not None else 12,
+        execute=ev.chunk_execute,
         video_dir=out / "videos",
         videos_per_task=1,  # one video per task; the other episodes render only the frames the policy reads
         verbose=True,
@@ -586,11 +599,13 @@ def evaluate_policy(args, model, image_enc, text_enc, normalizer, out: Path, epi
     print(save_report(records, out)["txt"].read_text(), end="")  # the success table, the plots beside it
     if recorder is not None:
         recorder.save(out / "attention")
-    ok = sum(bool(r.get("success")) for r in records)
+    ok = success_rate(records)["success"]  # the harness's one counter (errored episodes are no success)
     summary = {"episodes": len(records), "successes": ok, "protocol": protocol,
                "settle_steps": options["settle_steps"], "max_steps": options["max_steps"],
                "render_reflections": bool(args.full_render), "image_size": args.image_size,
-               "render_size": eval_render_size(args.image_size)}
+               "render_size": render_size, "precision": ev.precision, "chunk_execute": ev.chunk_execute,
+               # LIBERO's instructions carry no file-name suffix: recorded for a LIBERO-Plus evaluation of the folder
+               "liberoplus_task_string": ev.liberoplus_task_string}
     (out / "eval_summary.json").write_text(json.dumps(summary, indent=2))
     print(f"[eval] success {ok}/{len(records)} = {ok / max(len(records), 1):.0%}")
     return records

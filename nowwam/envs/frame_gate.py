@@ -31,6 +31,7 @@ call that it never reads a black frame (see :mod:`nowwam.eval.runner`).
 from __future__ import annotations
 
 import contextlib
+import time
 from collections.abc import Iterator
 
 import numpy as np
@@ -46,7 +47,11 @@ class _GatedRender:
     def __call__(self, width=None, height=None, *, depth=False, segmentation=False, **kwargs):
         if self.gate.open:
             self.gate.rendered += 1
-            return self.render(width, height, depth=depth, segmentation=segmentation, **kwargs)
+            start = time.process_time()  # CPU time, GL driver threads included (benchmarks/env.py splits a step with it)
+            try:
+                return self.render(width, height, depth=depth, segmentation=segmentation, **kwargs)
+            finally:
+                self.gate.render_cpu_s += time.process_time() - start
         self.gate.skipped += 1
         rgb = np.zeros((height, width, 2), np.int32) if segmentation else np.zeros((height, width, 3), np.uint8)
         return (rgb, np.zeros((height, width), np.float32)) if depth else rgb
@@ -75,6 +80,7 @@ class FrameGate:
         self.last_rendered = True
         self.skipped = 0  # camera renders skipped (for benchmarks and tests)
         self.rendered = 0  # camera renders done
+        self.render_cpu_s = 0.0  # process CPU seconds spent in those renders
         #: skip the renders of a reset that nobody reads (``False``: render them, the old behaviour)
         self.skip_reset_renders = True
 

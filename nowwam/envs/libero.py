@@ -20,20 +20,16 @@ from __future__ import annotations
 import os
 from collections.abc import Sequence
 
-from tensordict import TensorDictBase
-from torchrl.envs import Compose, TransformedEnv
+from torchrl.envs import TransformedEnv
 from torchrl.envs.libs.libero import LiberoEnv
 from torchrl.envs.transforms import Transform
 
+from nowwam.envs._libero_build import CheckedActionShape, SimSource, build_libero_schema_env
+from nowwam.envs._libero_build import wrap_observation_pipeline  # noqa: F401  (its old home; callers import it from here)
 from nowwam.envs._mujoco_gl import ensure_headless_gl
-from nowwam.envs.chunked import for_chunked_policy
-from nowwam.envs.frame_gate import schedule_frame_reads
-from nowwam.envs.image import ResizeImages, SideBySideImages
-from nowwam.envs.paths import ASSETS_ENV_VAR, MissingAssetsError, configure_libero_paths, missing_file_from_error
+from nowwam.envs.paths import ASSETS_ENV_VAR, configure_libero_paths
 from nowwam.envs.sim_hooks import HookedSimEnv, RenderOptions, SimHook
-from nowwam.envs.state import EEFQuatToAxisAngle
 from nowwam.envs.step_limits import RENAMED_STEP_LIMITS, STEP_LIMIT_NAMES, STEP_LIMITS, step_limit
-from nowwam.keys import IMAGE_KEY, WRIST_IMAGE_KEY
 
 __all__ = [
     "LIBERO_SUITES",
@@ -73,8 +69,11 @@ def libero_task_count(suite: str) -> int:
     return suites[suite]().n_tasks
 
 
-class HookedLiberoEnv(LiberoEnv):
+class HookedLiberoEnv(CheckedActionShape, LiberoEnv):
     """:class:`~torchrl.envs.LiberoEnv` whose simulator runs through :class:`HookedSimEnv`.
+
+    :func:`make_libero_env` builds the same env through the shared LIBERO-schema path
+    (:mod:`nowwam.envs._libero_build`); this class is for building one by suite and task id directly.
 
     Keyword Args:
         sim_hooks (sequence of SimHook): render options / simulator perturbations.
@@ -114,18 +113,6 @@ class HookedLiberoEnv(LiberoEnv):
                 self.instruction = str(task.language)
             self.task_suite, self.task_id = task_suite, task_id
         return HookedSimEnv(env, self._sim_hooks, seed=self._hook_seed)
-
-    def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
-        action = tensordict.get("action")
-        expected = tuple(self.full_action_spec["action"].shape)
-        if tuple(action.shape) != expected:
-            # typically MultiStepActorWrapper on this unbatched env: robosuite would only say "expected 7, got 1"
-            raise ValueError(
-                f"LIBERO action of shape {tuple(action.shape)}, expected {expected}. A chunk-executing policy "
-                "(torchrl's MultiStepActorWrapper) needs the env wrapped by nowwam.envs.for_chunked_policy(env), "
-                "or make_libero_env(..., chunked=True); see docs/torchrl_patterns.md"
-            )
-        return super()._step(tensordict)
 
     @property
     def sim_env(self) -> HookedSimEnv:
@@ -204,25 +191,29 @@ def make_libero_env(
             per step.
 
     Returns:
-        The transformed env. ``env.base_env.sim_env`` is the hooked LIBERO env.
+        The transformed env. ``env.base_env`` is a :class:`~nowwam.envs._libero_build.HookedLiberoWrapper`
+        (TorchRL's ``LiberoWrapper``; ``task_suite`` / ``task_id`` set), ``env.base_env.sim_env`` the
+        hooked LIBERO env.
 
     Examples:
         >>> env = make_libero_env("libero_spatial", 0, image_size=64, render_size=64)  # doctest: +SKIP
         >>> env.reset()["observation", "state"].shape  # doctest: +SKIP
         torch.Size([8])
     """
-    ensure_headless_gl()
+    ensure_headless_gl()  # before anything imports robosuite (it picks its GL backend on import)
     _apply_asset_setting(assets)
     if suite not in LIBERO_SUITES:
         raise ValueError(f"unknown LIBERO suite {suite!r}; use one of {LIBERO_SUITES}")
-    if settle_steps < 0:
-        raise ValueError(f"settle_steps must be >= 0, got {settle_steps}")
-    limit = step_limit(suite, max_steps)
-    from libero.libero import benchmark
+    step_limit(suite, max_steps)  # a bad suite / limit is named before the benchmark is read
+    from torchrl.envs.libs.libero import _ensure_libero_config
+
+    _ensure_libero_config()
+    from libero.libero import benchmark, get_libero_path
 
     bench = benchmark.get_benchmark_dict()[suite]()
     if not 0 <= int(task_id) < bench.n_tasks:
         raise ValueError(f"task_id {task_id} out of range for {suite!r} ({bench.n_tasks} tasks)")
+    task = bench.get_task(int(task_id))
     # this distribution ships .npz init states; LiberoEnv's own loader expects
     # torch-pickled .pruned_init files, so load them through the benchmark
     init_states = bench.get_task_init_states(int(task_id))
@@ -230,82 +221,26 @@ def make_libero_env(
         raise ValueError(f"init_state_id {init_state_id} out of range ({len(init_states)} init states)")
     if init_state_mode == "cycle" and init_state_id:
         init_states = init_states[init_state_id:]
-    bddl_file = None
+    bddl_file = os.path.join(get_libero_path("bddl_files"), task.problem_folder, task.bddl_file)
     if distractors is not None:
+        # a rewritten task: same task metadata, another BDDL file; stored init states no longer fit
         bddl_file = distractors.write(bench.get_task_bddl_file_path(int(task_id)))
         init_states, init_state_mode = None, "random"
-    env_kwargs = dict(env_kwargs or {})
-    # robosuite's own horizon would truncate before ours otherwise
-    env_kwargs.setdefault("horizon", max(1000, limit + settle_steps + 1))
-    hooks = list(sim_hooks)
-    if render is not None and not render.is_default():
-        hooks.insert(0, render)
-    try:
-        base = HookedLiberoEnv(
-            suite,
-            int(task_id),
-            camera_height=render_size,
-            camera_width=render_size,
-            wrist_camera="robot0_eye_in_hand" if wrist else None,
-            init_states=init_states,
-            init_state_mode=init_state_mode,
-            init_state_id=init_state_id if init_state_mode == "fixed" else 0,
-            bddl_file=bddl_file,
-            max_episode_steps=limit,
-            settle_steps=settle_steps,
-            flip_image=True,
-            sim_hooks=hooks,
-            hook_seed=seed,
-            env_kwargs=env_kwargs,
-            device=device,
-        )
-    except (FileNotFoundError, ValueError) as err:
-        missing = missing_file_from_error(err)
-        if missing is None:
-            raise
-        from libero.libero import get_libero_path
 
-        raise MissingAssetsError(
-            [missing], get_libero_path("assets"), f"make_libero_env(assets=...) / ${ASSETS_ENV_VAR}"
-        ) from err
-    # a reset renders only the observation the policy reads (nowwam.envs.frame_gate)
-    base.sim_env.expects_init_state = init_states is not None
-    base.sim_env.frames.settle_steps = int(settle_steps)
-    env = wrap_observation_pipeline(
-        base,
-        image_size=image_size,
-        wrist=wrist,
-        side_by_side=side_by_side,
-        pixel_transforms=pixel_transforms,
-        transforms=transforms,
-        seed=seed,
+    def make_raw(size: int, kwargs: dict):
+        from libero.libero.envs import OffScreenRenderEnv
+
+        return OffScreenRenderEnv(bddl_file_name=str(bddl_file), camera_heights=size, camera_widths=size, **kwargs)
+
+    source = SimSource(
+        make_raw=make_raw, instruction=str(task.language), init_states=init_states, init_state_mode=init_state_mode,
+        init_state_id=init_state_id, assets_root=lambda: get_libero_path("assets"),
+        assets_setting=f"make_libero_env(assets=...) / ${ASSETS_ENV_VAR}",
+        attributes={"task_suite": suite, "task_id": int(task_id)},
     )
-    if read_every is not None:
-        schedule_frame_reads(env, read_every)
-    return for_chunked_policy(env) if chunked else env
-
-
-def wrap_observation_pipeline(
-    base,
-    *,
-    image_size: int | None,
-    wrist: bool,
-    side_by_side: bool,
-    pixel_transforms: Sequence[Transform] = (),
-    transforms: Sequence[Transform] = (),
-    seed: int | None = None,
-) -> TransformedEnv:
-    """Add the NowWAM observation transforms to a LIBERO-schema env."""
-    image_keys = [IMAGE_KEY, WRIST_IMAGE_KEY] if wrist else [IMAGE_KEY]
-    chain: list[Transform] = [EEFQuatToAxisAngle(), *pixel_transforms]
-    if image_size is not None:
-        chain.append(ResizeImages(image_size, in_keys=image_keys))
-    if side_by_side:
-        if not wrist:
-            raise ValueError("side_by_side=True needs wrist=True")
-        chain.append(SideBySideImages())
-    chain.extend(transforms)
-    env = TransformedEnv(base, Compose(*chain))
-    if seed is not None:
-        env.set_seed(seed)
-    return env
+    return build_libero_schema_env(
+        source, suite=suite, image_size=image_size, render_size=render_size, wrist=wrist, side_by_side=side_by_side,
+        settle_steps=settle_steps, max_steps=max_steps, seed=seed, render=render, sim_hooks=sim_hooks,
+        pixel_transforms=pixel_transforms, transforms=transforms, env_kwargs=env_kwargs, device=device,
+        read_every=read_every, chunked=chunked,
+    )

@@ -8,10 +8,13 @@ protocol (24 tasks x 50 seeded episodes; needs the RoboCasa interpreter,
 ``module:factory`` (a zero-argument callable returning a TensorDict policy), a policy folder
 (an existing directory written by ``NowWAMPolicy.save_pretrained`` / ``export_policy``) or a hub id
 holding one (``org/name`` or ``org/name@revision``, downloaded once, then loaded by every worker from
-the local snapshot). A folder's recipe applies: ``--image-size``, ``--chunk-size``, ``--execute`` and
-the reflections default to what it was trained with (``eval.chunk_execute`` for ``--execute``), a
-different explicit value is refused, and its gripper convention maps the actions to the simulator's
--1 / +1. ``--env-fn`` takes ``module:function``.
+the local snapshot). A folder's recipe and evaluation setup apply: ``--image-size``, ``--chunk-size``,
+the reflections (from its training recipe) and ``--execute``, ``--protocol``, ``--precision``,
+``--render-size``, ``--liberoplus-task-string``, ``--liberoplus-rollout`` (from its ``config.json``
+``eval`` section) default to what it states; an explicit different value is refused by name (exit 2),
+and its gripper convention maps the actions to the simulator's -1 / +1. Each benchmark's suites,
+categories, task list and env options come from its object (:mod:`nowwam.eval.benchmarks`).
+``--env-fn`` takes ``module:function``.
 Every argument is checked before anything runs. ``--shard K/N`` runs one block
 of the task list; ``python -m nowwam.eval merge --results out/r.jsonl`` then
 checks that the shards cover every episode exactly once and writes the table.
@@ -27,32 +30,25 @@ import importlib
 import os
 import sys
 from pathlib import Path
+from typing import Any
 
+from nowwam.envs.liberoplus import ROLLOUTS, TASK_STRINGS
+from nowwam.envs.protocol import EVAL_PROTOCOLS, RENAMED_PROTOCOLS
+from nowwam.eval.benchmarks import BENCHMARKS, EvalChoices
 from nowwam.eval.cli import (expand_init_states, init_state_ranges, int_at_least, parse_max_steps, positive_float,
                              shard_arg)
 from nowwam.eval.policies import ConstantChunkPolicy, HoldStatePolicy, RandomChunkPolicy, policy_folder_factory
-from nowwam.envs.protocol import EVAL_PROTOCOLS, RENAMED_PROTOCOLS
-from nowwam.eval.runner import WorkerStartupError, evaluate
+from nowwam.eval.runner import WorkerStartupError, check_chunking, evaluate
 from nowwam.eval.setup import SetupMismatchError
 from nowwam.eval.shard import IncompleteEvaluationError, merge_shards, shard_results_path
 from nowwam.eval.table import save_table
-from nowwam.eval.tasks import (
-    LIBERO_INIT_STATES,
-    LIBERO_SUITES,
-    libero_tasks,
-    liberoplus_eval_tasks,
-    make_task_env,
-    robocasa_tasks,
-)
+from nowwam.eval.tasks import LIBERO_INIT_STATES, make_task_env
 from nowwam.folder_lock import FolderBusyError
 from nowwam.modules.precision import PRECISIONS
 from nowwam.renamed import renamed_value
 from nowwam.safe_write import UnsafePathError
 
 __all__ = ["build_parser", "main", "merge_main"]
-
-_LIBEROPLUS_SUITES = ("libero_spatial", "libero_object", "libero_goal", "libero_10")  # nowwam.envs.liberoplus, no import
-_LIBEROPLUS_CATEGORIES = ("camera", "robot", "language", "light", "background", "noise", "layout")
 
 
 def _load(spec: str, flag: str):
@@ -66,8 +62,12 @@ def _load(spec: str, flag: str):
 
 
 _BUILTIN_POLICIES = {"zero": ConstantChunkPolicy, "random": RandomChunkPolicy, "hold": HoldStatePolicy}
-#: the chunking and image size of a policy that states none (the NowWAM paper's 16 / 12, 224 px)
-_DEFAULTS = {"chunk_size": 16, "execute": 12, "image_size": 224}
+#: the chunking, image size and precision of a policy that states none (the NowWAM paper's 16 / 12, 224 px)
+_DEFAULTS = {"chunk_size": 16, "execute": 12, "image_size": 224, "precision": "fp32"}
+#: the flags a policy folder's ``config.json`` ``eval`` section fills: (attribute, eval field)
+_FOLDER_EVAL = (("execute", "chunk_execute"), ("protocol", "protocol"), ("precision", "precision"),
+                ("render_size", "render_size"), ("task_string", "liberoplus_task_string"),
+                ("rollout", "liberoplus_rollout"))
 
 
 def _is_policy_folder(spec: str) -> bool:
@@ -84,17 +84,37 @@ def _policy_fn(spec: str):
     return _load(spec, "--policy")
 
 
+def _flag(attribute: str) -> str:
+    return {"task_string": "--liberoplus-task-string", "rollout": "--liberoplus-rollout"}.get(
+        attribute, "--" + attribute.replace("_", "-"))
+
+
+def _folder_eval(parser: argparse.ArgumentParser, args: argparse.Namespace, stated: dict[str, Any], folder) -> None:
+    """Fill the unset flags from the folder's ``eval`` section; refuse an explicit value it contradicts, by name."""
+    for attribute, name in _FOLDER_EVAL:
+        if name not in stated:  # a folder from before the field: nothing to agree with
+            continue
+        value, mine = stated[name], getattr(args, attribute)
+        if attribute == "protocol" and value is not None:
+            value = renamed_value(str(value), RENAMED_PROTOCOLS, "eval.protocol")
+        if mine is not None and value is not None and mine != value:
+            parser.error(f"{_flag(attribute)} {mine}: the policy in {folder} is evaluated with eval.{name}={value!r} "
+                         f"(its config.json); leave {_flag(attribute)} out, or pass {value}")
+        if mine is None:
+            setattr(args, attribute, value)
+
+
 def _folder_policy(parser: argparse.ArgumentParser, args: argparse.Namespace):
-    """The folder's picklable factory; fills the CLI's unset recipe values from it, refuses differing ones."""
+    """The folder's picklable factory; fills the CLI's unset recipe and eval values from it, refuses differing ones."""
     from nowwam.policy_folder import RecipeMismatchError, check_recipe, derive_recipe
 
     try:
         _, folder, doc = policy_folder_factory(args.policy)
     except (FileNotFoundError, ValueError) as err:
         parser.error(f"--policy {args.policy!r}: {err}")
-    grip = doc["gripper"]
+    grip, bench = doc["gripper"], BENCHMARKS[args.benchmark]
     recipe = derive_recipe(doc["config"], doc["encoders"], grip and grip["convention"])
-    if grip is None and args.benchmark != "robocasa":  # checked here too: with --workers the policy is built there
+    if grip is None and bench.libero_gripper:  # checked here too: with --workers the policy is built there
         parser.error(f"--policy {args.policy!r}: the policy records no gripper convention (its training data's "
                      "gripper fit neither 'pm1' nor 'unit'), so its gripper dim cannot be mapped to the LIBERO "
                      "simulator's -1 / +1")
@@ -106,20 +126,19 @@ def _folder_policy(parser: argparse.ArgumentParser, args: argparse.Namespace):
         parser.error(f"--policy: {err}")
     args.image_size = recipe["data.image_size"]
     args.chunk_size = recipe["model.chunk_size"]
-    if args.execute is None:
-        stated = doc["config"].get("eval", {}).get("chunk_execute", _DEFAULTS["execute"])
-        args.execute = min(int(stated), args.chunk_size)
+    _folder_eval(parser, args, dict(doc["config"].get("eval") or {}), folder)
     reflections = None
-    if args.benchmark != "robocasa":  # RoboCasa renders its own way (--no-reflections is LIBERO's)
+    if bench.render_flags:  # RoboCasa renders its own way (--no-reflections is LIBERO's)
         args.no_reflections = not recipe["data.render_reflections"]
         reflections = recipe["data.render_reflections"]
     # the loader re-derives the recipe from the parts it builds and checks it again, in every worker
     expect = {"data.image_size": args.image_size, "model.chunk_size": args.chunk_size,
               "data.render_reflections": reflections}
-    factory, _, _ = policy_folder_factory(folder, expect=expect, precision=args.precision)
+    precision = args.precision or _DEFAULTS["precision"]
+    factory, _, _ = policy_folder_factory(folder, expect=expect, precision=precision)
     # the weights digest names the weights; the recipe (gripper convention included) completes the identity,
     # and neither depends on where the folder sits, so a moved folder resumes its run
-    return factory, {"policy": "policy-folder", "policy_recipe": recipe, "precision": args.precision}
+    return factory, {"policy": "policy-folder", "policy_recipe": recipe, "precision": precision}
 
 
 def _protocol(value: str) -> str:
@@ -131,10 +150,10 @@ def build_parser() -> argparse.ArgumentParser:
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--results", required=True, help="episode log (.jsonl); resumed if it exists")
     parser.add_argument("--table-dir", default=None, help="where to save the success table (default: next to --results)")
-    parser.add_argument("--benchmark", choices=["libero", "liberoplus", "robocasa"], default="libero")
+    parser.add_argument("--benchmark", choices=sorted(BENCHMARKS), default="libero")
     parser.add_argument("--tasks", nargs="+", default=None,
                         help="RoboCasa: task names or gr1_unified/... ids (default: the 24 protocol tasks)")
-    parser.add_argument("--suites", nargs="+", default=["libero_spatial", "libero_object", "libero_goal", "libero_10"])
+    parser.add_argument("--suites", nargs="+", default=None, help="default: the benchmark's four LIBERO suites")
     parser.add_argument("--task-ids", nargs="*", type=int_at_least(0), default=None, help="LIBERO task ids")
     parser.add_argument("--episodes", type=int_at_least(1, LIBERO_INIT_STATES), default=None,
                         help="LIBERO init states per task: the first N of 50 (default: 50); "
@@ -157,16 +176,24 @@ def build_parser() -> argparse.ArgumentParser:
                         help="actions executed before replanning (default: a policy folder's, else 12)")
     parser.add_argument("--protocol", type=_protocol, choices=sorted(EVAL_PROTOCOLS), default=None,
                         help="LIBERO / LIBERO-Plus episode protocol: settle steps and step limits "
-                             "(see nowwam.eval.protocol; default: standard)")
+                             "(see nowwam.eval.protocol; default: a policy folder's eval.protocol, else standard)")
     parser.add_argument("--max-steps", type=parse_max_steps, default=None,
                         help="standard | long | an int (default: the protocol's)")
     parser.add_argument("--settle-steps", type=int_at_least(0), default=None,
                         help="no-op steps after reset (default: the protocol's on LIBERO, 0 on RoboCasa)")
-    parser.add_argument("--precision", choices=PRECISIONS, default="fp32",
-                        help="inference precision of a policy folder's actor (bf16_fp32_residual: the authors')")
+    parser.add_argument("--precision", choices=PRECISIONS, default=None,
+                        help="inference precision of a policy folder's actor (default: its eval.precision, else "
+                             "fp32; bf16_fp32_residual: the authors')")
+    parser.add_argument("--liberoplus-task-string", dest="task_string", choices=TASK_STRINGS, default=None,
+                        help="LIBERO-Plus instruction mode (default: a policy folder's eval.liberoplus_task_string, "
+                             "else stripped; verbatim: the authors')")
+    parser.add_argument("--liberoplus-rollout", dest="rollout", choices=ROLLOUTS, default=None,
+                        help="LIBERO-Plus: how an episode starts (default: a policy folder's, else the protocol's)")
     parser.add_argument("--image-size", type=int_at_least(8), default=None,
                         help="side of the images the policy reads (default: a policy folder's, else 224)")
-    parser.add_argument("--render-size", type=int_at_least(8), default=256)
+    parser.add_argument("--render-size", type=int_at_least(8), default=None,
+                        help="side the simulator renders at (default: a policy folder's eval.render_size, else the "
+                             "benchmark's rule: LIBERO 256 for 224-px images, else the image size; RoboCasa 256)")
     parser.add_argument("--crop-size", type=int_at_least(8), default=None,
                         help="RoboCasa: centre crop of the render (default: 224, or none when --render-size < 224)")
     parser.add_argument("--no-reflections", action="store_true")
@@ -184,10 +211,16 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+def _selection(args: argparse.Namespace) -> dict[str, Any]:
+    return {"suites": args.suites, "task_ids": args.task_ids, "tasks": args.tasks, "categories": args.categories,
+            "limit": args.limit, "runnable_only": args.runnable_only, "episodes": args.episodes,
+            "init_states": args.init_states, "seed": args.seed}
+
+
 def _check(parser: argparse.ArgumentParser, args: argparse.Namespace) -> None:
     # values argparse cannot check alone; everything is refused before any episode runs
-    if args.execute is not None and args.chunk_size is not None and args.execute > args.chunk_size:
-        parser.error(f"--execute {args.execute} must be <= --chunk-size {args.chunk_size}")
+    bench = BENCHMARKS[args.benchmark]
+    args.suites = list(bench.default_suites) if args.suites is None else args.suites
     if args.init_states is not None:
         if args.episodes is not None:
             parser.error("pass --episodes or --init-states, not both")
@@ -195,41 +228,15 @@ def _check(parser: argparse.ArgumentParser, args: argparse.Namespace) -> None:
             args.init_states = expand_init_states(args.init_states, args.benchmark)
         except ValueError as err:
             parser.error(str(err))
-    if args.benchmark == "robocasa":
-        if args.protocol is not None:
-            parser.error("--protocol applies to LIBERO / LIBERO-Plus only")
-        for flag in ("categories", "limit", "task_ids"):
-            if getattr(args, flag) is not None:
-                parser.error(f"--{flag.replace('_', '-')} does not apply to --benchmark robocasa (use --tasks)")
-        from nowwam.envs.robocasa.tasks import resolve_task
-
-        for name in args.tasks or ():
-            try:
-                resolve_task(name, strict=not name.startswith("gr1_unified/"))
-            except ValueError as err:
-                parser.error(f"--tasks: {err}")
-        return
-    if args.tasks is not None:
-        parser.error("--tasks applies to --benchmark robocasa only")
-    known = LIBERO_SUITES if args.benchmark == "libero" else _LIBEROPLUS_SUITES
-    bad = [s for s in args.suites if s not in known]
-    if bad:
-        parser.error(f"--suites: unknown {args.benchmark} suite(s) {bad}; choose from {', '.join(known)}")
-    if args.benchmark == "libero":
-        for flag in ("categories", "limit"):
-            if getattr(args, flag) is not None:
-                parser.error(f"--{flag} applies to --benchmark liberoplus only")
-        if args.task_ids is not None:
-            for suite in args.suites:
-                out = [t for t in args.task_ids if t >= LIBERO_SUITES[suite]]
-                if out:
-                    parser.error(f"--task-ids {out} out of range for {suite} (0..{LIBERO_SUITES[suite] - 1})")
-    else:
-        if args.task_ids is not None:
-            parser.error("--task-ids applies to --benchmark libero; use --categories / --limit for liberoplus")
-        bad = [c for c in args.categories or () if c.lower() not in _LIBEROPLUS_CATEGORIES]
-        if bad:
-            parser.error(f"--categories: unknown {bad}; choose from {', '.join(_LIBEROPLUS_CATEGORIES)}")
+    if not bench.task_strings and args.task_string is not None:
+        parser.error("--liberoplus-task-string applies to --benchmark liberoplus only")
+    if args.rollout is not None and not bench.rollouts:
+        parser.error("--liberoplus-rollout applies to --benchmark liberoplus only")
+    try:
+        bench.protocol(args.protocol)
+        bench.check_selection(**_selection(args))
+    except ValueError as err:
+        parser.error(str(err))
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -239,84 +246,39 @@ def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
     _check(parser, args)
-    folder_policy = None
-    if _is_policy_folder(args.policy):
-        folder_policy = _folder_policy(parser, args)  # before the env options: the folder's recipe fills them
+    bench = BENCHMARKS[args.benchmark]
+    folder_policy = _folder_policy(parser, args) if _is_policy_folder(args.policy) else None
     for name, value in _DEFAULTS.items():
         if getattr(args, name) is None:
             setattr(args, name, value)
-    if args.execute > args.chunk_size:
-        parser.error(f"--execute {args.execute} must be <= --chunk-size {args.chunk_size}")
-    protocol = EVAL_PROTOCOLS[args.protocol or "standard"]
-    settle = 0 if args.benchmark == "robocasa" else protocol["settle_steps"]
-    episodes = args.init_states if args.init_states is not None else (args.episodes or 50)
-    env_options = {
-        "max_steps": protocol["max_steps"] if args.max_steps is None else args.max_steps,
-        "settle_steps": settle if args.settle_steps is None else args.settle_steps,
-        "image_size": args.image_size,
-        "render_size": args.render_size,
-    }
-    if args.benchmark == "liberoplus":  # how an episode starts: the protocol's rollout (long: the authors')
-        from nowwam.eval.tasks import liberoplus_rollout
-
-        env_options["rollout"] = liberoplus_rollout(args.protocol or "standard")
-    if args.benchmark == "robocasa":
-        if args.no_reflections:
-            parser.error("--no-reflections applies to LIBERO / LIBERO-Plus only")
-        crop = args.crop_size if args.crop_size is not None else (224 if args.render_size >= 224 else None)
-        if crop is not None and crop > args.render_size:
-            parser.error(f"--crop-size {crop} must be <= --render-size {args.render_size}")
-        env_options["crop_size"] = crop
-    elif args.crop_size is not None:
-        parser.error("--crop-size applies to --benchmark robocasa only")
-    if args.no_reflections:
-        from nowwam.envs.sim_hooks import RenderOptions
-
-        env_options["render"] = RenderOptions(reflections=False)
-    if folder_policy is not None:
-        policy_fn, policy_setup = folder_policy
-    else:
-        policy_fn, policy_setup = _policy_fn(args.policy), {"policy": args.policy}
-    env_fn = _load(args.env_fn, "--env-fn") if args.env_fn else make_task_env
-    skipped: list = []  # --runnable-only: a record per LIBERO-Plus task left out, for the table
-    if args.benchmark == "libero":
-        tasks = libero_tasks(args.suites, task_ids=args.task_ids, episodes=episodes, seed=args.seed)
-    elif args.benchmark == "robocasa":
-        tasks = robocasa_tasks(args.tasks, episodes=episodes, seed=args.seed)
-    else:
-        tasks = liberoplus_eval_tasks(suites=args.suites, categories=args.categories, runnable_only=args.runnable_only,
-                                      limit=args.limit, seed=args.seed, skipped=skipped)
+    try:  # the one check of the chunking: the flags, or what a policy folder states
+        check_chunking(args.chunk_size, args.execute, names=("--chunk-size", "--execute"))
+        choices = EvalChoices(image_size=args.image_size, render_size=args.render_size, protocol=args.protocol,
+                              max_steps=args.max_steps, settle_steps=args.settle_steps,
+                              reflections=not args.no_reflections, rollout=args.rollout,
+                              task_string=args.task_string, crop_size=args.crop_size)
+        env_options = bench.env_options(choices)
+    except ValueError as err:
+        parser.error(str(err))
+    policy_fn, policy_setup = folder_policy or (_policy_fn(args.policy), {"policy": args.policy})
+    tasks, skipped = bench.list_tasks(**_selection(args))  # skipped: LIBERO-Plus tasks left out, for the table
     if not tasks:
         parser.error("the arguments select no episode")
     try:
         records = evaluate(
-            tasks,
-            args.results,
-            policy_fn=policy_fn,
-            env_fn=env_fn,
-            env_options=env_options,
-            num_workers=args.workers,
-            chunk_size=args.chunk_size,
-            execute=args.execute,
-            video_dir=args.video_dir,
-            videos_per_task=args.videos_per_task,
-            retry_errors=args.retry_errors,
-            episode_timeout=args.episode_timeout,
-            verbose=True,
-            progress=not args.no_progress,
-            setup={**policy_setup, "env_fn": args.env_fn or "default"},
-            rerun_changed=args.rerun_changed,
-            shard=args.shard,
-        )
-    except SetupMismatchError as err:
+            tasks, args.results, policy_fn=policy_fn,
+            env_fn=_load(args.env_fn, "--env-fn") if args.env_fn else make_task_env,
+            env_options=env_options, num_workers=args.workers, chunk_size=args.chunk_size, execute=args.execute,
+            video_dir=args.video_dir, videos_per_task=args.videos_per_task, retry_errors=args.retry_errors,
+            episode_timeout=args.episode_timeout, verbose=True, progress=not args.no_progress,
+            setup={**policy_setup, "env_fn": args.env_fn or "default"}, rerun_changed=args.rerun_changed,
+            shard=args.shard)
+    except (SetupMismatchError, UnsafePathError, FolderBusyError) as err:
         print(f"error: {err}", file=sys.stderr)
         return 2
     except WorkerStartupError as err:
         print(f"error: {err}", file=sys.stderr)
         return 3
-    except (UnsafePathError, FolderBusyError) as err:
-        print(f"error: {err}", file=sys.stderr)
-        return 2
     table_dir = args.table_dir or Path(args.results).parent
     name = "success_table" if args.shard is None else f"success_table.shard-{args.shard[0]}-of-{args.shard[1]}"
     log_path = args.results if args.shard is None else shard_results_path(args.results, *args.shard)

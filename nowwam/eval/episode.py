@@ -20,6 +20,7 @@ from tensordict.nn import TensorDictModuleBase
 from torchrl.envs import BatchSizeTransform, InitTracker, TransformedEnv
 from torchrl.modules import MultiStepActorWrapper
 
+from nowwam.eval.records import episode_record
 from nowwam.eval.tasks import EvalTask, episode_file_name, make_task_env
 from nowwam.keys import IMAGE_KEY, INSTRUCTION_KEY, WRIST_IMAGE_KEY
 
@@ -180,21 +181,7 @@ class EpisodeRunner:
 
     def run(self, task: EvalTask) -> dict[str, Any]:
         start = time.perf_counter()
-        record: dict[str, Any] = {
-            "key": task.key,
-            "benchmark": task.benchmark,
-            "suite": task.suite,
-            "task": task.name or str(task.task_id),
-            "task_id": task.task_id,
-            "category": task.category,
-            "episode": task.episode,
-            "seed": task.seed,
-            "success": False,
-            "steps": 0,
-            "time_s": 0.0,
-            "error": None,
-            "instruction": None,
-        }
+        record = episode_record(task)
         try:
             env = self._get_env(task)
             video = self._wants_video(task)

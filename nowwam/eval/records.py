@@ -19,9 +19,30 @@ from typing import Any
 
 from nowwam.safe_write import UnsafePathError, open_append
 
-__all__ = ["EpisodeLog", "latest_per_key", "read_records", "skip_record"]
+__all__ = ["EpisodeLog", "episode_record", "latest_per_key", "read_records", "skip_record"]
 
 REQUIRED_FIELDS = ("key", "suite", "task", "category", "seed", "success", "steps", "time_s", "error")
+
+
+def episode_record(task, **fields: Any) -> dict[str, Any]:
+    """The one builder of an episode's record: what defines the episode, its outcome fields, then ``fields``.
+
+    A run episode, a lost one (its worker died) and a skipped task all start here, so every record has
+    the same fields in the same order.
+
+    Args:
+        task: the :class:`~nowwam.eval.tasks.EvalTask`.
+        **fields: outcome fields to set (``success``, ``steps``, ``time_s``, ``error``, ...) or to add.
+
+    Examples:
+        >>> from nowwam.eval.tasks import EvalTask
+        >>> r = episode_record(EvalTask("libero_goal", 3, episode=7), error="boom")
+        >>> r["key"], r["success"], r["error"]
+        ('libero/libero_goal/3/-/7/0', False, 'boom')
+    """
+    return {"key": task.key, "benchmark": task.benchmark, "suite": task.suite, "task": task.name or str(task.task_id),
+            "task_id": task.task_id, "category": task.category, "episode": task.episode, "seed": task.seed,
+            "success": False, "steps": 0, "time_s": 0.0, "error": None, "instruction": None, **fields}
 
 
 def skip_record(task, reason: str, missing_files=()) -> dict[str, Any]:
@@ -42,10 +63,7 @@ def skip_record(task, reason: str, missing_files=()) -> dict[str, Any]:
         >>> r["skipped"], r["error"], r["success"]
         ('missing assets', None, False)
     """
-    return {"key": task.key, "benchmark": task.benchmark, "suite": task.suite, "task": task.name or str(task.task_id),
-            "task_id": task.task_id, "category": task.category, "episode": task.episode, "seed": task.seed,
-            "success": False, "steps": 0, "time_s": 0.0, "error": None, "instruction": None,
-            "skipped": str(reason), "missing_files": [str(f) for f in missing_files]}
+    return episode_record(task, skipped=str(reason), missing_files=[str(f) for f in missing_files])
 
 
 def read_records(path: str | os.PathLike, *, latest: bool = True) -> list[dict[str, Any]]:

@@ -35,7 +35,10 @@ import os
 import sys
 import warnings
 from collections.abc import Callable, Iterable, Mapping, Sequence
+from dataclasses import dataclass, fields
 from typing import Any
+
+import torch
 
 from tensordict.nn import TensorDictModuleBase
 
@@ -49,13 +52,11 @@ from nowwam.eval.workers import WorkerPool, WorkerStartupError
 from nowwam.folder_lock import FolderLock, lock_path_beside
 from nowwam.progress_bar import progress_bar
 
-__all__ = ["EpisodeRunner", "WorkerStartupError", "chunked", "evaluate", "video_keys"]
+__all__ = ["EpisodeRunner", "RunOptions", "WorkerStartupError", "check_chunking", "chunked", "evaluate", "video_keys"]
 
 log = logging.getLogger(__name__)
 
 
-#: benchmarks whose simulator takes the LIBERO gripper command (exactly -1 open / +1 close)
-_LIBERO_GRIPPER_BENCHMARKS = ("libero", "liberoplus")
 
 
 def _check_gripper_convention(policy: Any, tasks: Sequence[EvalTask]) -> None:
@@ -68,7 +69,9 @@ def _check_gripper_convention(policy: Any, tasks: Sequence[EvalTask]) -> None:
     recipe = getattr(policy, "recipe", None)
     if not isinstance(recipe, Mapping) or "data.gripper" not in recipe or recipe["data.gripper"] is not None:
         return
-    benchmarks = sorted({t.benchmark for t in tasks if t.benchmark in _LIBERO_GRIPPER_BENCHMARKS})
+    from nowwam.eval.benchmarks import BENCHMARKS  # whose simulator takes LIBERO's -1 open / +1 close
+
+    benchmarks = sorted({t.benchmark for t in tasks if t.benchmark in BENCHMARKS and BENCHMARKS[t.benchmark].libero_gripper})
     if benchmarks:
         raise ValueError(
             f"evaluate: the policy records no gripper convention (policy.json 'gripper': null; its training data's "
@@ -76,15 +79,107 @@ def _check_gripper_convention(policy: Any, tasks: Sequence[EvalTask]) -> None:
             "simulator's -1 / +1; train on data with a LIBERO gripper, or declare it (--gripper pm1 | unit).")
 
 
-def _check_run_args(num_workers, chunk_size, execute, episode_timeout) -> None:
+def check_chunking(chunk_size: int | None, execute: int | None,
+                   names: tuple[str, str] = ("chunk_size", "execute")) -> None:
+    """The one check of chunked execution: ``1 <= execute <= chunk_size`` (``names``: how the caller spells them).
+
+    Examples:
+        >>> check_chunking(16, 12)
+        >>> check_chunking(8, 12, names=("--chunk-size", "--execute"))
+        Traceback (most recent call last):
+        ...
+        ValueError: --execute 12 must be in 1..--chunk-size 8
+    """
+    if chunk_size is not None and (not isinstance(chunk_size, int) or chunk_size < 1):
+        raise ValueError(f"{names[0]} must be an int >= 1 or None, got {chunk_size!r}")
+    if chunk_size is not None and execute is not None and not 1 <= execute <= chunk_size:
+        raise ValueError(f"{names[1]} {execute!r} must be in 1..{names[0]} {chunk_size}")
+
+
+def _check_run_args(policy, policy_fn, num_workers, chunk_size, execute, episode_timeout) -> None:
+    if (policy is None) == (policy_fn is None):
+        raise ValueError("pass exactly one of policy= (in-process) or policy_fn= (picklable factory)")
+    if num_workers and policy_fn is None:
+        raise ValueError("num_workers > 0 needs policy_fn=, a picklable factory building the policy in each worker")
     if not isinstance(num_workers, int) or num_workers < 0:
         raise ValueError(f"num_workers must be an int >= 0 (0: run in this process), got {num_workers!r}")
-    if chunk_size is not None and (not isinstance(chunk_size, int) or chunk_size < 1):
-        raise ValueError(f"chunk_size must be an int >= 1 or None, got {chunk_size!r}")
-    if chunk_size is not None and execute is not None and not 1 <= execute <= chunk_size:
-        raise ValueError(f"execute must be in 1..chunk_size={chunk_size}, got {execute!r}")
+    check_chunking(chunk_size, execute)
     if episode_timeout is not None and not episode_timeout > 0:
         raise ValueError(f"episode_timeout must be > 0 seconds, got {episode_timeout!r}")
+
+
+def _policy_image_size(policy: Any) -> int | None:
+    """The side of the images ``policy`` reads: its recipe's, else its image encoder module's (``None``: unknown)."""
+    recipe = getattr(policy, "recipe", None)
+    if isinstance(recipe, Mapping) and recipe.get("data.image_size") is not None:
+        return int(recipe["data.image_size"])
+    from nowwam.modules.encoders.image import LatentEncoderModule
+
+    sizes = {int(m.size) for m in policy.modules() if isinstance(m, LatentEncoderModule)} \
+        if isinstance(policy, torch.nn.Module) else set()
+    return sizes.pop() if len(sizes) == 1 else None
+
+
+def _check_image_size(policy: Any, tasks: Sequence[EvalTask], env_fn, env_options: Mapping[str, Any] | None) -> None:
+    """Refuse a policy reading images of one size on envs built at another (its encoder would resize silently).
+
+    The env's size is ``env_options["image_size"]``, else the benchmark's default when the default
+    ``env_fn`` builds it (LIBERO: 224); a custom ``env_fn`` without the option is the caller's business.
+    """
+    from nowwam.eval.benchmarks import BENCHMARKS
+
+    wanted = _policy_image_size(policy)
+    options = dict(env_options or {})
+    for bench in sorted({t.benchmark for t in tasks if t.benchmark in BENCHMARKS}):
+        built = options.get("image_size", BENCHMARKS[bench].default_image_size if env_fn is make_task_env else None)
+        if wanted is not None and built is not None and int(built) != wanted:
+            raise ValueError(f"evaluate: the policy reads {wanted}-px images but the {bench} envs are built at "
+                             f"{built} px (env_options image_size={options.get('image_size')}); pass "
+                             f"env_options image_size={wanted} (and a render size) instead of letting it resize")
+
+
+@dataclass(frozen=True)
+class RunOptions:
+    """How an evaluation runs, beside what it evaluates (the keywords of :func:`evaluate` after ``setup``).
+
+    Args:
+        video_dir: save one video per episode (a failed write is a warning on the record).
+        videos_per_task: with ``video_dir``, only the first ``n`` episodes (by init state) of each task and
+            perturbation get a video (``None``: all); the others render only what the policy reads.
+        retry_errors: re-run episodes recorded with an error.
+        episode_timeout: seconds after which a worker's episode is killed and recorded as an error (workers only).
+        verbose: log one INFO line per episode (shown above the progress bar when the caller configured no logging).
+        render_every_step: render the cameras at every step, not only at the replanning steps the policy reads
+            (results are the same; slower).
+        progress: show a progress bar (count, ETA, successes / failures / errors).
+        rerun_changed: re-run recorded episodes whose setup differs instead of refusing.
+        shard: ``"K/N"`` or ``(K, N)``: run only the K-th of N blocks of the tasks into
+            ``<results stem>.shard-K-of-N.jsonl`` (merge with :func:`~nowwam.eval.shard.merge_shards`).
+        train_init_states: ``{"suite/task_id": init states used for training}``; a ``UserWarning`` lists
+            evaluation episodes that reuse one.
+    """
+
+    video_dir: str | os.PathLike | None = None
+    videos_per_task: int | None = None
+    retry_errors: bool = False
+    episode_timeout: float | None = None
+    verbose: bool = False
+    render_every_step: bool = False
+    progress: bool = True
+    rerun_changed: bool = False
+    shard: str | tuple[int, int] | None = None
+    train_init_states: Mapping[str, Iterable[int]] | None = None
+
+
+def _run_options(options: RunOptions | None, keywords: Mapping[str, Any]) -> RunOptions:
+    names = {f.name for f in fields(RunOptions)}
+    unknown = sorted(set(keywords) - names)
+    if unknown:
+        raise TypeError(f"evaluate() got unexpected keyword argument(s) {unknown}; run options are {sorted(names)}")
+    if options is not None and keywords:
+        raise TypeError(f"evaluate(): pass run options as options=RunOptions(...) or as keywords, not both "
+                        f"({sorted(keywords)})")
+    return options if options is not None else RunOptions(**keywords)
 
 
 class _EpisodeLines(logging.Handler):
@@ -143,148 +238,138 @@ def evaluate(
     num_workers: int = 0,
     chunk_size: int | None = 16,
     execute: int | None = 12,
-    video_dir: str | os.PathLike | None = None,
-    videos_per_task: int | None = None,
-    retry_errors: bool = False,
-    episode_timeout: float | None = None,
-    verbose: bool = False,
-    render_every_step: bool = False,
-    progress: bool = True,
     setup: Mapping[str, Any] | None = None,
-    rerun_changed: bool = False,
-    shard: str | tuple[int, int] | None = None,
-    train_init_states: Mapping[str, Iterable[int]] | None = None,
     policy_digest: str | None = None,
+    options: RunOptions | None = None,
+    **run_options: Any,
 ) -> list[dict[str, Any]]:
-    """Evaluate a policy on ``tasks``, appending one record per episode to ``results``.
+    """Evaluate a policy on ``tasks``, appending one record per episode to ``results`` (a killed run resumes).
 
-    Episodes already in ``results`` are skipped (``retry_errors=True`` re-runs
-    the ones that failed with an error). Each record stores the run's setup
-    (``env_options``, ``chunk_size``, ``execute`` and ``setup``); if recorded
-    episodes of ``tasks`` were run with another setup, the call refuses with
-    :class:`~nowwam.eval.setup.SetupMismatchError` naming what changed, or
-    re-runs them with ``rerun_changed=True`` (the new records supersede the old).
+    Each record stores the run's setup (``env_options``, ``chunk_size``, ``execute``, ``setup`` and the
+    policy's weights digest); recorded episodes run with another setup are refused
+    (:class:`~nowwam.eval.setup.SetupMismatchError`, naming what changed) or re-run with ``rerun_changed``.
 
     Args:
-        tasks: the episodes.
+        tasks: the episodes (duplicates by key run once).
         results: the ``.jsonl`` log (with ``shard``: the name the shards derive theirs from).
-        policy: the policy, for ``num_workers=0`` (in-process).
-        policy_fn: a picklable zero-argument factory of the policy; required
-            for ``num_workers > 0`` (each worker builds its own).
-        env_fn: picklable ``env_fn(task, **env_options)``.
-        env_options: extra env kwargs (e.g. ``{"image_size": 224, "max_steps": "long"}``).
+        policy / policy_fn: the policy (in-process), or a picklable zero-argument factory of it
+            (required for ``num_workers > 0``: each worker builds its own); exactly one.
+        env_fn / env_options: picklable ``env_fn(task, **env_options)``; e.g. ``{"image_size": 224,
+            "max_steps": "long"}`` (:meth:`nowwam.eval.benchmarks.Benchmark.env_options` builds them).
         num_workers: worker processes (0: run here).
         chunk_size / execute: chunk execution (16 / 12 for NowWAM).
-        video_dir: save one video per episode (a failed write is a warning on the record).
-        videos_per_task: with ``video_dir``, only the first ``n`` episodes (by
-            init state) of each task and perturbation get a video (``None``:
-            all); the others render only what the policy reads.
-        retry_errors: re-run episodes recorded with an error.
-        episode_timeout: seconds after which a worker's episode is killed and
-            recorded as an error (workers only).
-        verbose: log one INFO line per episode (shown above the progress bar when the
-            caller configured no logging).
-        render_every_step: render the cameras at every step, not only at the
-            replanning steps the policy reads (results are the same; slower).
-        progress: show a progress bar (count, ETA, successes / failures / errors).
-        setup: anything else the results depend on (policy name, checkpoint...);
-            stored in the records and compared on resume.
-        rerun_changed: re-run recorded episodes whose setup differs instead of refusing.
-        shard: ``"K/N"`` or ``(K, N)``: run only the K-th of N blocks of ``tasks``
-            into ``<results stem>.shard-K-of-N.jsonl`` (merge with
-            :func:`~nowwam.eval.shard.merge_shards`).
-        train_init_states: ``{"suite/task_id": init states used for training}``;
-            a ``UserWarning`` lists evaluation episodes that reuse one.
-        policy_digest: :func:`~nowwam.eval.identity.weights_digest` of the policy, stored in
-            every record's setup and in shard manifests; each worker's own copy is checked
-            against it. Default: computed from ``policy``, or from one ``policy_fn()`` built
-            here when running workers (pass it to skip that build).
+        setup: anything else the results depend on (policy name, checkpoint...), compared on resume.
+        policy_digest: :func:`~nowwam.eval.identity.weights_digest` of the policy (default: computed here,
+            or reported by the workers, each checked against it).
+        options / **run_options: a :class:`RunOptions`, or its fields as keywords (``video_dir=``,
+            ``progress=``, ``shard=``, ...).
 
     Returns:
         The records of ``tasks`` (of this shard, with ``shard``), old and new, in task order.
 
     Raises:
-        SetupMismatchError: see above.
-        WorkerStartupError: a worker could not start (the cause is in the message).
-        FolderBusyError: another live process evaluates into ``results`` (its pid is in the message);
-            the run holds ``.<results name>.lock`` beside it until it returns.
-        UnsafePathError: ``results`` is a symlink (a folder someone sent you).
+        ValueError: bad arguments; a policy reading another image size than the envs are built at; a
+            policy folder's policy without a gripper convention on LIBERO.
+        SetupMismatchError: see above. WorkerStartupError: a worker could not start (the cause is named).
+        FolderBusyError: another process evaluates into ``results``. UnsafePathError: ``results`` is a link.
     """
-    if (policy is None) == (policy_fn is None):
-        raise ValueError("pass exactly one of policy= (in-process) or policy_fn= (picklable factory)")
-    if num_workers and policy_fn is None:
-        raise ValueError("num_workers > 0 needs policy_fn=, a picklable factory building the policy in each worker")
-    _check_run_args(num_workers, chunk_size, execute, episode_timeout)
-    unique: dict[str, EvalTask] = {}
-    for task in tasks:
-        unique.setdefault(task.key, task)
-    tasks = list(unique.values())
-    log_path = results if shard is None else shard_results_path(results, *parse_shard(shard))
+    run = _run_options(options, run_options)
+    _check_run_args(policy, policy_fn, num_workers, chunk_size, execute, run.episode_timeout)
+    tasks = _unique(tasks)
+    shard = None if run.shard is None else parse_shard(run.shard)
+    log_path = results if shard is None else shard_results_path(results, *shard)
     # one evaluation at a time on a results file (a shard's own file, so shards may run side by side):
-    # a second process is refused naming the holder; the lock of a killed run is taken over. Workers are
-    # spawned (they inherit no descriptor) and write nothing, so they never need it.
+    # a second process is refused naming the holder; workers are spawned and write nothing, so never need it
     with FolderLock(lock_path_beside(log_path), f"results file {log_path}").acquire(wait=False):
         protocol_keys = [t.key for t in tasks]
-        if shard is not None:
-            tasks = shard_tasks(tasks, *parse_shard(shard))
-        if train_init_states:
-            _warn_reused(tasks, train_init_states)
-        filmed = None if video_dir is None or videos_per_task is None else video_keys(tasks, videos_per_task)
+        tasks = tasks if shard is None else shard_tasks(tasks, *shard)
+        if run.train_init_states:
+            _warn_reused(tasks, run.train_init_states)
+        filmed = None if run.video_dir is None or run.videos_per_task is None else video_keys(tasks, run.videos_per_task)
         runner_kwargs = dict(env_fn=env_fn, env_options=env_options, chunk_size=chunk_size, execute=execute,
-                             video_dir=video_dir, render_every_step=render_every_step, video_keys=filmed)
+                             video_dir=run.video_dir, render_every_step=run.render_every_step, video_keys=filmed)
         pool = None
-        try:
-            # the weights that run are part of the run's identity: built once, here or in each worker
-            if num_workers == 0:
-                policy = policy if policy is not None else policy_fn()
-                _check_gripper_convention(policy, tasks)
-                policy_digest = weights_digest(policy) if policy_digest is None else policy_digest
-            else:
-                pool = WorkerPool(policy_fn, runner_kwargs, min(num_workers, max(len(tasks), 1)))
-                policy_digest = pool.wait_ready() if policy_digest is None else policy_digest
+        try:  # the weights that run are part of the run's identity: built once, here or in each worker
+            policy, pool, policy_digest = _start_policy(policy, policy_fn, num_workers, tasks, runner_kwargs,
+                                                        policy_digest)
             this_setup = run_setup(env_options, chunk_size=chunk_size, execute=execute,
                                    extra={**(setup or {}), "policy_digest": policy_digest})
             this_run = run_id(protocol_digest(protocol_keys), this_setup)  # the whole list: every shard agrees
             log = EpisodeLog(log_path)
-            recorded = log.records()
-            changed = changed_episodes(recorded, [t.key for t in tasks], this_setup)
-            if changed and not rerun_changed:
-                example = next(iter(changed.values()))
-                raise SetupMismatchError(
-                    f"{log_path} holds {len(changed)} of these episodes run with another setup ({'; '.join(example)}). "
-                    "Use another results file, or re-run them with rerun_changed=True (CLI: --rerun-changed); "
-                    "the new records then supersede the old ones in tables."
-                )
+            todo = _episodes_to_run(log, log_path, tasks, this_setup, run)
             if shard is not None:  # after the setup check: a refused resume leaves the manifest as it was
-                write_shard_manifest(results, protocol_keys, *parse_shard(shard), policy_digest=policy_digest,
-                                     run_id=this_run)
-            done = {r["key"] for r in recorded
-                    if (not retry_errors or r.get("error") is None) and r["key"] not in changed}
-            todo = [task for task in tasks if task.key not in done]
-            bar = _Progress(len(todo), len(tasks) - len(todo), progress, verbose)
-
-            def report(record):
-                record["setup"], record["run_id"] = this_setup, this_run
-                log.append(record)
-                bar.update(record)
-
-            try:
-                if pool is None:
-                    runner = EpisodeRunner(policy, **runner_kwargs)
-                    try:
-                        for task in todo:
-                            report(runner.run(task))
-                    finally:
-                        runner.close()
-                else:
-                    pool.run(todo, episode_timeout, report, expected_digest=policy_digest)
-            finally:
-                bar.close()
+                write_shard_manifest(results, protocol_keys, *shard, policy_digest=policy_digest, run_id=this_run)
+            bar = _Progress(len(todo), len(tasks) - len(todo), run.progress, run.verbose)
+            _run_episodes(todo, _Report(log, bar, this_setup, this_run), policy, pool, runner_kwargs, run, policy_digest)
         finally:
             if pool is not None:
                 pool.close()
         by_key = {r["key"]: r for r in log.records()}
         return [by_key[t.key] for t in tasks if t.key in by_key]
+
+
+def _start_policy(policy, policy_fn, num_workers: int, tasks: Sequence[EvalTask], runner_kwargs: dict[str, Any],
+                  policy_digest: str | None):
+    """``(policy, pool, digest)``: the policy built and checked here, or a started worker pool reporting its digest."""
+    if num_workers == 0:
+        policy = policy if policy is not None else policy_fn()
+        _check_gripper_convention(policy, tasks)
+        _check_image_size(policy, tasks, runner_kwargs["env_fn"], runner_kwargs["env_options"])
+        return policy, None, weights_digest(policy) if policy_digest is None else policy_digest
+    pool = WorkerPool(policy_fn, runner_kwargs, min(num_workers, max(len(tasks), 1)))
+    return policy, pool, pool.wait_ready() if policy_digest is None else policy_digest
+
+
+def _episodes_to_run(log: EpisodeLog, log_path, tasks: Sequence[EvalTask], this_setup: dict[str, Any],
+                     run: RunOptions) -> list[EvalTask]:
+    """The tasks not yet recorded under this setup; a recorded episode of another setup is refused or re-run."""
+    recorded = log.records()
+    changed = changed_episodes(recorded, [t.key for t in tasks], this_setup)
+    if changed and not run.rerun_changed:
+        example = next(iter(changed.values()))
+        raise SetupMismatchError(
+            f"{log_path} holds {len(changed)} of these episodes run with another setup ({'; '.join(example)}). "
+            "Use another results file, or re-run them with rerun_changed=True (CLI: --rerun-changed); "
+            "the new records then supersede the old ones in tables."
+        )
+    done = {r["key"] for r in recorded if (not run.retry_errors or r.get("error") is None) and r["key"] not in changed}
+    return [task for task in tasks if task.key not in done]
+
+
+def _unique(tasks: Iterable[EvalTask]) -> list[EvalTask]:
+    """The tasks with duplicate keys dropped (the first kept, in order)."""
+    unique: dict[str, EvalTask] = {}
+    for task in tasks:
+        unique.setdefault(task.key, task)
+    return list(unique.values())
+
+
+class _Report:
+    """Stamps each finished record with the run's setup and id, appends it to the log, advances the bar."""
+
+    def __init__(self, log: EpisodeLog, bar: _Progress, setup: dict[str, Any], run_id: str):
+        self.log, self.bar, self.setup, self.run_id = log, bar, setup, run_id
+
+    def __call__(self, record: dict[str, Any]) -> None:
+        record["setup"], record["run_id"] = self.setup, self.run_id
+        self.log.append(record)
+        self.bar.update(record)
+
+
+def _run_episodes(todo, report: _Report, policy, pool, runner_kwargs, run: RunOptions, policy_digest) -> None:
+    """Run ``todo`` here (one :class:`EpisodeRunner`) or on the worker pool, reporting each record."""
+    try:
+        if pool is not None:
+            pool.run(todo, run.episode_timeout, report, expected_digest=policy_digest)
+            return
+        runner = EpisodeRunner(policy, **runner_kwargs)
+        try:
+            for task in todo:
+                report(runner.run(task))
+        finally:
+            runner.close()
+    finally:
+        report.bar.close()
 
 
 def _warn_reused(tasks: Sequence[EvalTask], train_init_states: Mapping[str, Iterable[int]]) -> None:

@@ -7,21 +7,15 @@ from collections.abc import Iterable
 from pathlib import Path
 from typing import Any
 
+from nowwam.eval.benchmarks import LIBERO_PLUS
+from nowwam.eval.metric import count_episode, finish_cell, new_cell
 from nowwam.safe_write import atomic_write
 
 __all__ = ["CATEGORY_COLUMNS", "SUITE_ROWS", "cell_text", "format_table", "row_order", "save_table", "success_table",
            "table_columns", "table_rows"]
 
-#: (category label in records, column header) in the paper's order.
-CATEGORY_COLUMNS = (
-    ("camera", "Camera"),
-    ("robot", "Robot"),
-    ("language", "Lang."),
-    ("light", "Light"),
-    ("background", "Bkg."),
-    ("noise", "Noise"),
-    ("layout", "Layout"),
-)
+#: (category label in records, column header) in the paper's order: LIBERO-Plus's, defined once
+CATEGORY_COLUMNS = LIBERO_PLUS.categories
 SUITE_ROWS = ("libero_spatial", "libero_object", "libero_goal", "libero_10", "libero_90")
 _CLEAN = "clean"
 
@@ -50,35 +44,18 @@ def success_table(records: Iterable[dict[str, Any]]) -> dict[str, dict[str, Any]
     known = {label for label, _ in CATEGORY_COLUMNS}
     headers = dict(CATEGORY_COLUMNS)
     table: dict[str, dict[str, Any]] = {}
-
-    def add(row: str, column: str, success: bool, error: bool, skipped: bool = False, stand_in: bool = False) -> None:
-        cell = table.setdefault(row, {}).setdefault(column, {"n": 0, "success": 0, "errors": 0})
-        if skipped:
-            cell["skipped"] = cell.get("skipped", 0) + 1
-            return
-        if stand_in:
-            cell["stand_in"] = cell.get("stand_in", 0) + 1
-        if error:
-            cell["errors"] += 1
-        else:
-            cell["n"] += 1
-            cell["success"] += int(success)
-
     for record in records:
         category = record.get("category") or _CLEAN
         category = category.lower()
         if category not in known and category != _CLEAN:
             raise ValueError(f"unknown category {record.get('category')!r} in record {record.get('key')}; known: {sorted(known)}")
         column = headers.get(category, "Clean")
-        error = bool(record.get("error"))
-        success = bool(record.get("success")) and not error
-        marks = {"skipped": bool(record.get("skipped")), "stand_in": bool(record.get("stand_in_assets"))}
         for row in (record["suite"], "All"):
-            add(row, column, success, error, **marks)
-            add(row, "Overall", success, error, **marks)
+            for col in (column, "Overall"):
+                count_episode(table.setdefault(row, {}).setdefault(col, new_cell()), record)
     for cells in table.values():
         for cell in cells.values():
-            cell["sr"] = round(100.0 * cell["success"] / cell["n"], 1) if cell["n"] else None
+            finish_cell(cell)
         cells["errors"] = cells["Overall"]["errors"]
         if cells["Overall"].get("skipped"):
             cells["skipped"] = cells["Overall"]["skipped"]
@@ -166,14 +143,17 @@ def save_table(records: Iterable[dict[str, Any]], out_dir: str | os.PathLike, *,
 
     With RoboCasa records a per-task table is saved beside it
     (``<name>.by_task.{txt,md,json}``, the protocol's per-task rates); when any
-    episode ran on stand-in assets, both tables say so in their first line and
+    episode ran on stand-in assets, both tables say so and
     the per-task JSON has ``"stand_in_assets": true``. The text and markdown
-    tables start with every caveat of :func:`nowwam.eval.task_table.result_notes`
+    tables start with a ``Setup:`` line naming the protocol, precision and
+    instruction mode of the episodes (:func:`nowwam.eval.task_table.setup_line`),
+    then every caveat of :func:`nowwam.eval.task_table.result_notes`
     (stand-in episodes, a run that mixes LIBERO-Plus rollouts, per category the
     tasks skipped and the files they lack); ``<name>.notes.json`` has them, with the
     skipped files per category.
     """
-    from nowwam.eval.task_table import format_task_table, result_notes, skipped_summary, stand_in_note, task_success_table
+    from nowwam.eval.task_table import (format_task_table, result_notes, setup_line, skipped_summary, stand_in_note,
+                                        task_success_table)
 
     records = list(records)
     table = success_table(records)
@@ -181,7 +161,8 @@ def save_table(records: Iterable[dict[str, Any]], out_dir: str | os.PathLike, *,
     out_dir.mkdir(parents=True, exist_ok=True)
     note = stand_in_note(records)
     notes = result_notes(records)  # stand-in assets, mixed LIBERO-Plus rollouts, skipped tasks and their files
-    head = "".join(line + "\n" for line in notes)
+    # the header names protocol, precision and instruction mode; then every caveat
+    head = "".join(line + "\n" for line in [*filter(None, [setup_line(records)]), *notes])
     text = format_table(table)
     paths = {"txt": out_dir / f"{name}.txt", "md": out_dir / f"{name}.md", "json": out_dir / f"{name}.json"}
     # atomic, and never through a link planted in a results folder someone sent you

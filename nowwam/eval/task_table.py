@@ -6,8 +6,11 @@ from collections import Counter
 from collections.abc import Iterable
 from typing import Any
 
-__all__ = ["STAND_IN_NOTE", "format_task_table", "result_notes", "rollout_note", "skipped_notes", "skipped_summary",
-           "stand_in_note", "task_success_table"]
+from nowwam.eval.benchmarks import BENCHMARKS
+from nowwam.eval.metric import count_episode, finish_cell, new_cell
+
+__all__ = ["STAND_IN_NOTE", "format_task_table", "result_notes", "rollout_note", "setup_line", "skipped_notes",
+           "skipped_summary", "stand_in_note", "task_success_table"]
 
 STAND_IN_NOTE = ("NOTE: {n} of {total} episodes ran on nowwam STAND-IN RoboCasa assets (primitive objects, flat "
                  "textures, box fixtures); these scores are NOT comparable with published RoboCasa results.")
@@ -28,16 +31,10 @@ def task_success_table(records: Iterable[dict[str, Any]]) -> dict[str, dict[str,
     """
     table: dict[str, dict[str, Any]] = {}
     for record in records:
-        error = bool(record.get("error"))
         for row in (str(record["task"]), "All"):
-            cell = table.setdefault(row, {"n": 0, "success": 0, "errors": 0})
-            if error:
-                cell["errors"] += 1
-            else:
-                cell["n"] += 1
-                cell["success"] += int(bool(record.get("success")))
+            count_episode(table.setdefault(row, new_cell()), record, marks=False)
     for cell in table.values():
-        cell["sr"] = round(100.0 * cell["success"] / cell["n"], 1) if cell["n"] else None
+        finish_cell(cell)
     if "All" in table:
         table["All"] = table.pop("All")  # last row
     return table
@@ -153,6 +150,45 @@ def skipped_notes(records: Iterable[dict[str, Any]], *, show: int = 3) -> list[s
         why = f"missing files: {shown}{more}" if files else "no file named"
         lines.append(f"SKIPPED {category}: {entry['skipped']} of {entry['total']} tasks not run ({why})")
     return lines
+
+
+def _protocol_name(options: dict[str, Any]) -> str:
+    from nowwam.envs.protocol import EVAL_PROTOCOLS
+
+    for name, protocol in EVAL_PROTOCOLS.items():
+        if options.get("settle_steps") == protocol["settle_steps"] and options.get("max_steps") == protocol["max_steps"]:
+            return name
+    return f"custom (settle {options.get('settle_steps')}, max_steps {options.get('max_steps')})"
+
+
+def setup_line(records: Iterable[dict[str, Any]]) -> str | None:
+    """The table's header line: the protocol, precision and instruction mode its episodes ran under.
+
+    Read from each record's ``setup`` (protocol: ``own`` for a benchmark with its own episode, RoboCasa;
+    ``precision``: a policy folder's actor; ``n/a`` for other policies; instructions: LIBERO-Plus's ``task_string``, ``task`` for the benchmarks without a
+    choice). A table mixing values says ``MIXED``, so two tables are never compared blind.
+
+    Examples:
+        >>> rec = {"setup": {"env_options": {"settle_steps": 30, "max_steps": "long", "task_string": "verbatim"},
+        ...                  "precision": "bf16_fp32_residual"}}
+        >>> setup_line([rec])
+        'Setup: protocol long | precision bf16_fp32_residual | instructions verbatim'
+    """
+    seen: dict[str, Counter] = {"protocol": Counter(), "precision": Counter(), "instructions": Counter()}
+    for record in records:
+        setup = record.get("setup")
+        if not isinstance(setup, dict) or record.get("skipped"):
+            continue
+        options = setup.get("env_options") or {}
+        own = record.get("benchmark") in BENCHMARKS and not BENCHMARKS[record["benchmark"]].protocols
+        seen["protocol"]["own" if own else _protocol_name(options)] += 1  # RoboCasa: its own episode
+        seen["precision"][str(setup.get("precision") or "n/a")] += 1
+        seen["instructions"][str(options.get("task_string") or "task")] += 1
+    if not seen["protocol"]:
+        return None
+    shown = [f"{name} {next(iter(c))}" if len(c) == 1 else
+             f"{name} MIXED ({', '.join(f'{v} {n}' for v, n in sorted(c.items()))})" for name, c in seen.items()]
+    return "Setup: " + " | ".join(shown)
 
 
 def result_notes(records: Iterable[dict[str, Any]]) -> list[str]:

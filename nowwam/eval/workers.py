@@ -20,6 +20,7 @@ import torch
 
 from nowwam.eval.episode import EpisodeRunner
 from nowwam.eval.identity import weights_digest
+from nowwam.eval.records import episode_record
 from nowwam.eval.tasks import EvalTask
 
 __all__ = ["WorkerPool", "WorkerStartupError"]
@@ -121,11 +122,7 @@ class _Worker:
 
 
 def _lost_record(task: EvalTask, reason: str, elapsed: float) -> dict[str, Any]:
-    return {
-        "key": task.key, "benchmark": task.benchmark, "suite": task.suite, "task": task.name or str(task.task_id),
-        "task_id": task.task_id, "category": task.category, "episode": task.episode, "seed": task.seed,
-        "success": False, "steps": 0, "time_s": round(elapsed, 3), "error": reason, "instruction": None,
-    }
+    return episode_record(task, time_s=round(elapsed, 3), error=reason)
 
 
 class WorkerPool:

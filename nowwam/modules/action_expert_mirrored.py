@@ -20,7 +20,9 @@ rows), then a matrix whose last (input) dimension changed is multiplied by
 1.5 for the double blocks' MLP output (9216 -> 4096), about 1.309 for the
 single blocks' output projection (12288 -> 7168). The action encoder and the
 whole head (adaLN included) take the authors' seeded uniform draw
-(``training/initialization.py``, :meth:`MirroredActionExpert.init_action_io`).
+(``training/initialization.py``, :meth:`MirroredActionExpert.init_action_io`);
+the same draw goes on into the backbone's proprio (state) projection when it is
+passed (``state_proj``), as their proprio encoder is drawn right after the head.
 
 At the authors' shape (klein-4B pruned to 5 + 10 blocks, width 1024, MLP
 4096) this is about 390 M parameters. The attention width (heads x head dim)
@@ -218,7 +220,7 @@ class MirroredActionExpert(nn.Module):
         """All blocks in backbone-layer order (double first)."""
         return [*self.double_blocks, *self.single_blocks]
 
-    def init_action_io(self, seed: int = 0) -> None:
+    def init_action_io(self, seed: int = 0, state_proj: nn.Linear | None = None) -> None:
         """The authors' seeded init of the action encoder and the whole head (``training/initialization.py``).
 
         ``numpy.random.default_rng(seed)`` draws ``U(-1/sqrt(fan_in), 1/sqrt(fan_in))``
@@ -226,7 +228,16 @@ class MirroredActionExpert(nn.Module):
         bias, head linear (drawn ``[W, A]``, transposed), head adaLN (drawn
         ``[W, 2W]``, transposed, rows in their (shift, scale) order, stored
         here as (scale, shift)). Their head linear has no bias: ours is zero.
+
+        Args:
+            seed: the draw's seed (the authors': 1234, ``model.expert_init_seed``).
+            state_proj: the backbone's proprio projection ``Linear(S, D)``; when
+                given, the same draw goes on into it, as their proprio encoder:
+                weight drawn ``[S, D]`` and transposed, then the bias ``[D]``,
+                both with fan-in ``S``. None leaves it untouched.
         """
+        if isinstance(seed, bool) or not isinstance(seed, int) or seed < 0:  # e.g. a config.json's expert_init_seed
+            raise ValueError(f"MirroredActionExpert: the init seed must be an int >= 0, got {seed!r}")
         a, w = self.cfg.action_dim, self.cfg.width
         rng = np.random.default_rng(seed)
 
@@ -242,6 +253,12 @@ class MirroredActionExpert(nn.Module):
                          (self.out_modulation.weight, torch.cat([scale, shift]))):
                 p.copy_(v)
             self.action_out.bias.zero_()
+            if state_proj is not None:  # drawn after the head: their dict's order is the draw order
+                s, d = state_proj.in_features, state_proj.out_features
+                state_w, state_b = uniform((s, d), s).T, uniform((d,), s)
+                state_proj.weight.copy_(state_w.to(state_proj.weight.dtype))
+                if state_proj.bias is not None:
+                    state_proj.bias.copy_(state_b.to(state_proj.bias.dtype))
 
     def backbone_sources(self, transformer) -> dict[str, torch.Tensor]:
         """Our parameter name -> the :class:`~diffusers.Flux2Transformer2DModel` tensor it starts from.
@@ -271,8 +288,12 @@ class MirroredActionExpert(nn.Module):
         return src
 
     @torch.no_grad()
-    def init_from_backbone(self, transformer, *, seed: int = 0) -> None:
-        """Initialise from a :class:`~diffusers.Flux2Transformer2DModel` (the authors' rule, module docstring)."""
+    def init_from_backbone(self, transformer, *, seed: int = 0, state_proj: nn.Linear | None = None) -> None:
+        """Initialise from a :class:`~diffusers.Flux2Transformer2DModel` (the authors' rule, module docstring).
+
+        ``seed`` and ``state_proj`` (the backbone's proprio projection, drawn
+        from the same seeded draw) as in :meth:`init_action_io`.
+        """
         cfg = self.cfg
         tc = transformer.config
         if (len(transformer.transformer_blocks), len(transformer.single_transformer_blocks)) != (cfg.num_double, cfg.num_single):
@@ -286,7 +307,7 @@ class MirroredActionExpert(nn.Module):
         for name, src in self.backbone_sources(transformer).items():
             dst = params[name]
             dst.copy_(resize_like(src, tuple(dst.shape)).to(dst.dtype))
-        self.init_action_io(seed)
+        self.init_action_io(seed, state_proj=state_proj)
 
     def embed_time(self, t: torch.Tensor) -> torch.Tensor:
         """Action-time embedding; ``t`` in ``[0, 1]`` scaled like the backbone's (x1000)."""

@@ -12,7 +12,7 @@ from nowwam.modules.action_expert import ActionExpert, ActionExpertConfig
 from nowwam.modules.action_expert_mirrored import EXPERT_INITS, EXPERT_STYLES, MirroredActionExpert, MirroredExpertConfig
 from nowwam.modules.action_expert_zimage import ZImageActionExpert, ZImageExpertConfig
 from nowwam.modules.action_heads import ActionHead, make_action_head
-from nowwam.modules.backbones import BackboneOutput, GenerativeBackbone, make_backbone
+from nowwam.modules.backbones import BackboneOutput, GenerativeBackbone, backbone_class, make_backbone
 
 __all__ = ["NowWAM", "NowWAMOutput", "MODEL_BOUNDS", "ARCHITECTURE_BOUNDS", "check_model_sizes",
            "backbone_architecture"]
@@ -54,7 +54,8 @@ class NowWAM(nn.Module):
         expert_init: ``"random"`` or ``"backbone"`` (mirrored only: every
             expert tensor but the action input/head resized from the
             backbone's, the authors' rule).
-        expert_seed: seed of the action input/head init of the mirrored expert.
+        expert_seed: seed of the action input/head init of the mirrored expert (``model.expert_init_seed``;
+            with ``expert_init="backbone"`` the proprio projection is drawn from it too).
 
     Examples:
         >>> model = NowWAM.tiny()
@@ -103,7 +104,9 @@ class NowWAM(nn.Module):
             cfg = MirroredExpertConfig.for_backbone(backbone, width=width, action_dim=action_dim, chunk_size=chunk_size)
             self.expert = MirroredActionExpert(cfg, seed=expert_seed)
             if expert_init == "backbone":
-                self.expert.init_from_backbone(backbone.transformer, seed=expert_seed)
+                # the proprio projection is drawn from the same seeded draw, after the head (the authors' rule)
+                self.expert.init_from_backbone(backbone.transformer, seed=expert_seed,
+                                               state_proj=getattr(backbone, "state_proj", None))
         self.expert_style = expert_style
         self.head = make_action_head(head, **(head_kwargs or {}))
 
@@ -134,6 +137,7 @@ class NowWAM(nn.Module):
         """
         get = cfg.get
         name = get("backbone", "flux2")
+        family = backbone_class(name)  # what differs per family lives on its class (an unknown one is named)
         kwargs: dict = {"state_dim": get("state_dim", 8)}
         pretrained = None if backbone_config is not None else get("pretrained")
         if backbone_config is not None:
@@ -141,24 +145,15 @@ class NowWAM(nn.Module):
         elif pretrained is None:
             kwargs.update(get("tiny_kwargs") or {})
             if text_dim is not None:
-                kwargs[{"flux2": "joint_attention_dim", "zimage": "cap_feat_dim"}.get(name, "text_dim")] = text_dim
-        elif name == "flux2":
-            kwargs.update(keep_double=get("keep_double"), keep_single=get("keep_single"))
-        elif get("keep_layers") is not None:
-            kwargs["keep_layers"] = get("keep_layers")
+                kwargs[family.tiny_text_dim_kwarg] = text_dim
+        else:
+            kwargs.update(family.pruning_kwargs(cfg))
         rope_slots = get("rope_slots", "sequence")
-        if rope_slots != "sequence" and name == "flux2":
-            kwargs["rope_slots"] = rope_slots
-        elif rope_slots not in ("sequence", "table_end") and name == "zimage":
-            raise ValueError(f"model.rope_slots={rope_slots!r} is not a Z-Image layout; it takes 'sequence' or "
-                             "'table_end' (the authors').")
-        elif rope_slots != "sequence" and name != "zimage":
-            raise ValueError(f"model.rope_slots={rope_slots!r} is not defined for {name!r}; it uses 'sequence'.")
+        kwargs.update(family.rope_slot_kwargs(rope_slots))
         if pretrained is not None and torch_dtype is not None:
             kwargs["torch_dtype"] = torch_dtype  # loaded in it, never as a full float32 copy first
         backbone = make_backbone(name, pretrained, **kwargs)
-        if name == "zimage":  # set after loading: the loader's keywords belong to diffusers
-            backbone.set_rope_slots(rope_slots)
+        backbone.apply_rope_slots(rope_slots)
         if get("gradient_checkpointing", False):
             inner = getattr(backbone, "transformer", None)
             if inner is None or not hasattr(inner, "enable_gradient_checkpointing"):
@@ -169,7 +164,8 @@ class NowWAM(nn.Module):
                         "loss_weighting": get("flow_loss_weighting", "none")} if head == "flow" else None)
         model = cls(backbone, head=head, expert_width=get("expert_width", 32), action_dim=get("action_dim", 7),
                     chunk_size=get("chunk_size", 16), head_kwargs=head_kwargs,
-                    expert_style=get("expert_style", "generic"), expert_init=get("expert_init", "random"))
+                    expert_style=get("expert_style", "generic"), expert_init=get("expert_init", "random"),
+                    expert_seed=get("expert_init_seed", 0))
         return model if torch_dtype is None else model.to(torch_dtype)
 
     @property

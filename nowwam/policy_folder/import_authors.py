@@ -39,6 +39,13 @@ field), and the model is first built on the ``meta`` device and every
 tensor of ``model.pth`` compared with it, so the real model is never larger
 than the checkpoint it is filled from.
 
+The folder is scored the authors' way by default: its encoders load in bf16
+(their VAE and Qwen ran in bf16; ``encoder_dtype``) and the ``eval`` section
+of its ``config.json`` (what ``python -m nowwam.eval --policy`` reads) holds
+their evaluation, :data:`AUTHORS_EVAL`: the ``long`` protocol with the
+stored-state rollout, ``bf16_fp32_residual`` precision and the LIBERO-Plus
+instruction verbatim, with their ``replan_steps`` as the actions executed.
+
 The encoders must be the ones the checkpoint was trained with: encoders
 whose feature sizes do not fit its transformer are refused before anything
 is written, and a folder with random (tiny) encoders says so in its card
@@ -47,6 +54,7 @@ and on the console. On the command line, ``--vae`` and a text encoder
 """
 from __future__ import annotations
 
+import dataclasses
 import json
 import logging
 import os
@@ -61,10 +69,11 @@ from nowwam.keys import ACTION_CHUNK_KEY, STATE_KEY
 from nowwam.modules.encoders import LatentEncoderModule, TextEncoderModule
 from nowwam.modules.model import MODEL_BOUNDS, NowWAM, check_model_sizes
 from nowwam.policy_folder.folder import NowWAMPolicy
-from nowwam.policy_folder.spec import EncoderSpec
+from nowwam.policy_folder.spec import ENCODER_DTYPES, EncoderSpec
 
 __all__ = ["import_authors", "read_authors_checkpoint", "authors_state_to_nowwam", "authors_normalizer",
-           "authors_model_config", "random_encoders", "AUTHORS_FILES", "AUTHORS_JSON_MAX_BYTES", "ROBOCASA_STATE_DIMS"]
+           "authors_model_config", "random_encoders", "AUTHORS_EVAL", "AUTHORS_ENCODER_DTYPE", "AUTHORS_FILES",
+           "AUTHORS_JSON_MAX_BYTES", "ROBOCASA_STATE_DIMS"]
 
 logger = logging.getLogger(__name__)
 
@@ -73,6 +82,12 @@ AUTHORS_FILES = ("model.pth", "dataset_stats.json", "config.json")
 #: state dims their RoboCasa z-score touches (``training/robocasa_data.py``, ``STATE_INDICES``)
 ROBOCASA_STATE_DIMS = (0, 1, 2, 9, 10, 11)
 _GROUPS = {"mot", "proprio_encoder"}
+#: how the authors scored their policies (their eval/libero.py and nowwam/policy.py): the ``eval`` section of an
+#: imported folder's config.json, the values of the ``libero_authors`` preset (nowwam.training.config)
+AUTHORS_EVAL = {"protocol": "long", "liberoplus_rollout": "stored_state", "precision": "bf16_fp32_residual",
+                "liberoplus_task_string": "verbatim"}
+#: their VAE and Qwen weights' dtype (``EncoderSpec.dtype``)
+AUTHORS_ENCODER_DTYPE = "bf16"
 #: largest ``config.json`` / ``dataset_stats.json`` read (theirs hold a few settings and per-dim vectors: kilobytes)
 AUTHORS_JSON_MAX_BYTES = 16 << 20
 #: their config's size fields -> ours (bounded by MODEL_BOUNDS before anything is built)
@@ -317,7 +332,7 @@ def authors_state_to_nowwam(state: Mapping[str, Mapping[str, torch.Tensor]], mod
 
 
 def import_authors(source: str | os.PathLike, destination: str | os.PathLike, *, encoders: EncoderSpec,
-                   backbone_config: Mapping[str, Any]) -> NowWAMPolicy:
+                   backbone_config: Mapping[str, Any], encoder_dtype: str | None = AUTHORS_ENCODER_DTYPE) -> NowWAMPolicy:
     """Write a NowWAM policy folder for a checkpoint in the authors' format; returns the loaded policy.
 
     Args:
@@ -330,7 +345,14 @@ def import_authors(source: str | os.PathLike, destination: str | os.PathLike, *,
             video transformer (e.g. FLUX.2-klein-base-4B's
             ``transformer/config.json``); ``num_layers`` / ``num_single_layers``
             are set from their ``double_blocks`` / ``single_blocks``.
+        encoder_dtype: the encoders' weight dtype (:data:`~nowwam.policy_folder.spec.ENCODER_DTYPES`); the
+            default is theirs, bf16; None keeps ``encoders.dtype``.
     """
+    if encoder_dtype is not None:
+        if encoder_dtype not in ENCODER_DTYPES:
+            raise ValueError(f"import_authors: encoder_dtype must be one of {sorted(ENCODER_DTYPES)} or None, "
+                             f"got {encoder_dtype!r}")
+        encoders = dataclasses.replace(encoders, dtype=encoder_dtype)
     state, cfg, stats = read_authors_checkpoint(source)
     where = str(Path(source) / "config.json")
     layers = cfg.get("qwen_hidden_layers")
@@ -347,11 +369,12 @@ def import_authors(source: str | os.PathLike, destination: str | os.PathLike, *,
     model = NowWAM.from_config(build_cfg, backbone_config=arch)  # no larger than the checkpoint: it fits every tensor
     model.load_state_dict(weights)
     norm, rule = authors_normalizer(stats, where=str(Path(source) / "dataset_stats.json"))
-    data = {"normalizer": rule, "image_size": encoders.image_size, "chat_template": encoders.use_chat_template}
+    data = {"normalizer": rule, "image_size": encoders.image_size, "chat_template": encoders.use_chat_template,
+            "encoder_dtype": encoders.dtype}
     if rule == "zscore_clamped":
         data["state_norm_dims"] = list(ROBOCASA_STATE_DIMS)
     config = {"model": model_cfg, "data": data,
-              "eval": {"chunk_execute": int(cfg.get("replan_steps", model_cfg["chunk_size"]))}}
+              "eval": {**AUTHORS_EVAL, "chunk_execute": int(cfg.get("replan_steps", model_cfg["chunk_size"]))}}
     gripper = "unit" if model_cfg["action_dim"] == 7 else None  # their LIBERO eval sends sign(-(2a - 1))
     random_parts = random_encoders(encoders)
     trained_on = {"imported from": f"{Path(source).name} (the authors' format, github xmz111/NowWAM)"}
@@ -419,6 +442,8 @@ def main(argv: list[str] | None = None) -> int:
                    help="Qwen3 text encoder (hub id or folder; default: their config's text_encoder, required when "
                         "it names none)")
     p.add_argument("--image-size", type=int, default=224)
+    p.add_argument("--encoder-dtype", choices=sorted(ENCODER_DTYPES), default=AUTHORS_ENCODER_DTYPE,
+                   help="weight dtype of the VAE and the text encoder (default: theirs, bf16)")
     args = p.parse_args(argv)
     cfg = _read_json(Path(args.source) / "config.json")
     text_encoder = args.text_encoder or cfg.get("text_encoder")
@@ -431,8 +456,9 @@ def main(argv: list[str] | None = None) -> int:
                 f"and the features of the Qwen3 text encoder it was trained with (hub ids or folders){default}")
     spec = EncoderSpec(image_size=args.image_size, vae=args.vae, text_encoder=text_encoder,
                        text_hidden_layers=tuple(cfg.get("qwen_hidden_layers", (9, 18, 27))),
-                       text_max_length=cfg.get("qwen_context_len"), use_chat_template=True)
-    import_authors(args.source, args.destination, encoders=spec, backbone_config=_read_json(Path(args.transformer_config)))
+                       text_max_length=cfg.get("qwen_context_len"), use_chat_template=True, dtype=args.encoder_dtype)
+    import_authors(args.source, args.destination, encoders=spec, backbone_config=_read_json(Path(args.transformer_config)),
+                   encoder_dtype=None)  # the spec's, from --encoder-dtype
     print(f"policy folder written: {args.destination}")
     return 0
 

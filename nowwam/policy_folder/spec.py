@@ -240,9 +240,11 @@ class EncoderSpec:
 
     def build(self, folder: str | os.PathLike | None = None):
         """The ``(image, text)`` encoders; paths are resolved against ``folder`` (see :func:`resolve_part`)."""
-        from nowwam.modules.encoders import Flux2LatentEncoder, Qwen3TextEncoder, ZImageLatentEncoder
+        from nowwam.modules.backbones import backbone_class
+        from nowwam.modules.encoders import Qwen3TextEncoder
 
-        image_cls = Flux2LatentEncoder if self.backbone == "flux2" else ZImageLatentEncoder
+        family = backbone_class(self.backbone)  # an unknown family is refused by name, not given Z-Image's VAE
+        image_cls = family.latent_encoder_class()
         vae, vae_rev = _source(resolve_part(self.vae, folder, "vae"))
         text_src, text_rev = _source(resolve_part(self.text_encoder, folder, "text_encoder"))
         # weights from safetensors only: a folder someone sent may not carry a pickled .bin
@@ -256,7 +258,7 @@ class EncoderSpec:
         # the chat template renders as the backbone's own pipeline: FLUX.2-klein's with enable_thinking=False,
         # diffusers' ZImagePipeline with enable_thinking=True (the authors' Z-Image code shows no other value)
         chat = {"use_chat_template": bool(self.use_chat_template),
-                "chat_template_kwargs": {"enable_thinking": self.backbone == "zimage"}}
+                "chat_template_kwargs": {"enable_thinking": family.chat_template_thinking}}
         if text_src:
             length = {} if self.text_max_length is None else {"max_length": int(self.text_max_length)}
             load = {"revision": text_rev} if text_rev else {}

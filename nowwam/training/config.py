@@ -16,10 +16,11 @@ from typing import Any, Sequence, get_args
 from nowwam.data.augment_robocasa import AUGMENT_RECIPES
 from nowwam.data.normalize import NORMALIZER_RULES, RENAMED_NORMALIZERS
 from nowwam.data.online_augment import AUGMENT_MODES
-from nowwam.envs.liberoplus import TASK_STRINGS
+from nowwam.envs.liberoplus import ROLLOUTS, TASK_STRINGS
 from nowwam.envs.protocol import EVAL_PROTOCOLS, RENAMED_PROTOCOLS
 from nowwam.modules.action_expert_mirrored import EXPERT_INITS, EXPERT_STYLES
 from nowwam.modules.action_heads import ACTION_HEADS, FLOW_LOSS_WEIGHTINGS
+from nowwam.modules.precision import PRECISIONS
 from nowwam.modules.backbones.flux2 import RENAMED_ROPE_SLOTS, ROPE_SLOTS
 from nowwam.objectives.nowwam_loss import SigmaSampling, VisualTarget
 from nowwam.policy_folder.spec import ENCODER_DTYPES
@@ -97,6 +98,9 @@ class ModelConfig(_Checked):
     gradient_checkpointing: bool = False
     expert_style: str = "generic"  #: "generic" | "mirrored" (authors: FLUX.2 block types 1:1)
     expert_init: str = "random"  #: "random" | "backbone" (authors: resized from the backbone's weights)
+    #: seed of the mirrored expert's seeded draw (action encoder and head; with expert_init="backbone" the
+    #: proprio encoder too); the authors' training/initialization.py draws with 1234
+    expert_init_seed: int = 0
     rope_slots: str = "sequence"  #: ROPE_SLOTS: "sequence" | "edit_reference" (FLUX.2: image at T=10, action k at (2, k, 0, 0))
 
 
@@ -172,7 +176,13 @@ class EvalConfig(_Checked):
 
     protocol: str = "standard"  #: EVAL_PROTOCOLS: "standard" (10 settle; 220/280/300/520) | "long" (30 settle; 400, 700 for libero_10)
     liberoplus_task_string: str = "stripped"  #: "stripped" (file-name suffix removed) | "verbatim" (as the authors passed it)
-    chunk_execute: int = 12  #: actions executed per 16-step chunk
+    chunk_execute: int = 12  #: actions executed per chunk (at most model.chunk_size)
+    precision: str = "fp32"  #: PRECISIONS: "fp32" | "bf16" | "bf16_fp32_residual" (the authors' scored path)
+    #: side the benchmark renders at before resizing to data.image_size; None: the benchmark's rule from the
+    #: image size (LIBERO: 256 for a 224-px policy, else the image size itself)
+    render_size: int | None = None
+    #: how a LIBERO-Plus episode starts (ROLLOUTS); None: the protocol's own ("long" -> "stored_state")
+    liberoplus_rollout: str | None = None
 
 
 @dataclass
@@ -197,6 +207,10 @@ class ExperimentConfig(_Checked):
         if lc.visual_target not in ("future", "past") and lc.target_offset is not None:
             raise ConfigError(f"loss.target_offset={lc.target_offset} only applies to loss.visual_target "
                               f"'future' or 'past', not {lc.visual_target!r}")
+        # the one place this is checked: a policy cannot execute actions its chunk does not hold
+        if self.eval.chunk_execute > self.model.chunk_size:
+            raise ConfigError(f"eval.chunk_execute={self.eval.chunk_execute} exceeds model.chunk_size="
+                              f"{self.model.chunk_size}: a chunk holds only {self.model.chunk_size} actions")
         return self
 
     def to_dict(self) -> dict[str, Any]:
@@ -260,6 +274,7 @@ FIELD_RULES: dict[type, dict[str, FieldRule]] = {
         "gradient_checkpointing": harmless(boolean()),
         "expert_style": fatal(choice(*EXPERT_STYLES)),
         "expert_init": fatal(choice(*EXPERT_INITS)),
+        "expert_init_seed": fatal(integer(lo=0)),
         "rope_slots": fatal(choice(*ROPE_SLOTS, renamed=RENAMED_ROPE_SLOTS)),
     },
     LossConfig: {
@@ -322,6 +337,9 @@ FIELD_RULES: dict[type, dict[str, FieldRule]] = {
         "protocol": harmless(choice(*EVAL_PROTOCOLS, renamed=RENAMED_PROTOCOLS)),
         "liberoplus_task_string": harmless(choice(*TASK_STRINGS)),
         "chunk_execute": harmless(integer(lo=1)),
+        "precision": harmless(choice(*PRECISIONS)),
+        "render_size": harmless(optional(integer(lo=8))),
+        "liberoplus_rollout": harmless(optional(choice(*ROLLOUTS))),
     },
     ExperimentConfig: {
         "model": fatal(instance_of(ModelConfig)),
@@ -512,14 +530,17 @@ def _libero_authors() -> ExperimentConfig:
     return ExperimentConfig(
         model=ModelConfig(backbone="flux2", pretrained="black-forest-labs/FLUX.2-klein-base-4B", keep_double=5,
                           keep_single=10, expert_width=1024, head="regression", expert_style="mirrored",
-                          expert_init="backbone", rope_slots="edit_reference"),
+                          expert_init="backbone", expert_init_seed=1234, rope_slots="edit_reference"),
         loss=LossConfig(),
         optim=OptimConfig(lr=1e-4, warmup_steps=2110, schedule="constant", grad_clip=1.0, ema_decay=0.9999,
                           betas=(0.9, 0.95), warmup_offset=0),
         train=TrainConfig(steps=42210, batch_size=64, ckpt_every=2000, out_dir="outputs/libero_authors"),
         data=DataConfig(image_size=224, augment="online", normalizer="minmax_clamped", chat_template=True,
                         render_reflections=True, encoder_dtype="bf16"),
-        eval=EvalConfig(protocol="long", liberoplus_task_string="verbatim"),
+        # scored the authors' way: their rollout (long: 30 settle steps, 400 / 700 steps, the stored init state on
+        # LIBERO-Plus), bf16 with an fp32 residual stream and softmax, the LIBERO-Plus instruction verbatim
+        eval=EvalConfig(protocol="long", liberoplus_rollout="stored_state", liberoplus_task_string="verbatim",
+                        precision="bf16_fp32_residual"),
     )
 
 

@@ -196,8 +196,9 @@ def text(nonempty: bool = True, pattern: str | None = None, describe: str | None
 
 def optional(check: Check) -> Check:
     """``None`` or what ``check`` allows."""
+    # a fixed choice keeps its options (for a CLI's ``choices``; None is the flag left out)
     return Check(f"None or {check.allowed}", lambda v: (True, None) if v is None else check.convert(v),
-                 renamed=check.renamed)
+                 options=check.options, renamed=check.renamed)
 
 
 def mapping() -> Check:

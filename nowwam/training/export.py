@@ -48,8 +48,8 @@ def export_policy(
     Examples:
         >>> import tempfile
         >>> from nowwam.training.builders import build_model
-        >>> from nowwam.training.config import ModelConfig
-        >>> cfg = ExperimentConfig(model=ModelConfig(chunk_size=4))
+        >>> from nowwam.training.config import EvalConfig, ModelConfig
+        >>> cfg = ExperimentConfig(model=ModelConfig(chunk_size=4), eval=EvalConfig(chunk_execute=4))
         >>> spec = EncoderSpec(image_size=32, tiny_text={"hidden_size": 16, "head_dim": 8}, text_hidden_layers=(1, 2, 3))
         >>> path = export_policy(tempfile.mkdtemp(), build_model(cfg.model, text_dim=48), cfg, spec)
         >>> sorted(p.name for p in path.iterdir())

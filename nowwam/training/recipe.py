@@ -63,6 +63,10 @@ RECIPE: tuple[RecipeRow, ...] = (
               "sqrt(orig/new) of the input dim (sqrt 3; 1.5 for 9216->4096; 1.309 for 12288->7168); fused single "
               "linear1 resized over the whole dim; encoder and whole head (adaLN too) seeded uniform "
               "(training/initialization.py)", "tests/modules/test_expert_init_authors.py"),
+    RecipeRow("2 expert", "Seed of the seeded draw", "model.expert_init_seed", 1234,
+              "their training/initialization.py: one numpy draw for the action encoder, the whole head and then the "
+              "proprio encoder (Linear(8, 7680), fan-in 8); with expert_init=backbone ours draws the state "
+              "projection from it too", "tests/modules/test_expert_init_authors.py"),
     RecipeRow("2 expert", "Action-expert width", "model.expert_width", 1024, "Z-Image flavour: 1280 (expert_style=zimage)"),
     RecipeRow("2 expert", "Backbone double blocks kept", "model.keep_double", 5, "klein-4B has 5"),
     RecipeRow("2 expert", "Backbone single blocks kept", "model.keep_single", 10, "klein-4B has 20"),
@@ -86,6 +90,16 @@ RECIPE: tuple[RecipeRow, ...] = (
     RecipeRow("5 evaluation", "Evaluation protocol", "eval.protocol", "long",
               "long: 30 settle, 400 steps (700 libero_10); standard: 10 settle, 220/280/300/520",
               "tests/envs/test_liberoplus_protocol.py"),
+    RecipeRow("5 evaluation", "LIBERO-Plus rollout", "eval.liberoplus_rollout", "stored_state",
+              "their eval/libero.py: reset(), then the stored init state (a robot-init task starts from the base pose); "
+              "None = the protocol's own (long -> stored_state, standard -> perturbed_robot)",
+              "tests/envs/test_liberoplus_rollout.py"),
+    RecipeRow("5 evaluation", "Inference precision", "eval.precision", "bf16_fp32_residual",
+              "bf16 weights, fp32 residual streams, attention scores and softmax in fp32 (their scored path); "
+              "fp32 = everything in fp32 (CPU)", "tests/modules/test_policy_precision.py"),
+    RecipeRow("5 evaluation", "Frozen encoders' weight dtype", "data.encoder_dtype", "bf16",
+              "VAE and Qwen in bf16, as theirs; also for checkpoints imported with import_authors",
+              "tests/policy_folder/test_import_authors_eval.py"),
     RecipeRow("5 evaluation", "LIBERO-Plus task string", "eval.liberoplus_task_string", "verbatim",
               "verbatim = file-name suffix kept, as the authors passed it; recorded in the report",
               "tests/envs/test_liberoplus_task_string.py"),

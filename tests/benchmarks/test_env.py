@@ -16,3 +16,15 @@ def test_env_tables():
     assert all(float(r[3]) > 0 for r in rows)
     protocol = table_rows(text, "| setting")
     assert len(protocol) == 2 and all(r[1] == "10030" for r in protocol)
+
+
+def test_floor_table_measures_the_step_against_the_bare_physics_side_by_side():
+    text, results = env_bench.floor_table(repeats=2, steps=24, read_every=12, image_size=32)
+    rows = table_rows(text, "| repeat")
+    assert [r[0] for r in rows] == ["1", "2"] and len(results) == 2
+    for row, r in zip(rows, results):
+        # the library's step holds its renders (2 cameras, one read per 12 steps), the bare step none
+        assert 0 < r["renders"] < r["library"] and r["bare"] > 0
+        assert row[5] == f"{r['library'] / r['bare']:.2f}x"
+        assert row[6] == f"{(r['library'] - r['renders']) / r['bare']:.2f}x"
+    assert "Ratio median" in text and "without the renders" in text

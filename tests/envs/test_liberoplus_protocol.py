@@ -107,10 +107,14 @@ def test_make_env_rejects_a_bad_suite_before_building_anything():
         make_liberoplus_env("libero_gaol", 0)
 
 
-def test_cli_constants_match_the_protocol():
+def test_the_cli_reads_the_protocols_suites_and_categories_from_the_benchmark_object():
     from nowwam.eval import __main__ as cli
+    from nowwam.eval.benchmarks import LIBERO_PLUS
 
-    assert cli._LIBEROPLUS_SUITES == LIBEROPLUS_SUITES and cli._LIBEROPLUS_CATEGORIES == CATEGORIES
+    assert tuple(LIBERO_PLUS.default_suites) == tuple(LIBEROPLUS_SUITES)
+    assert LIBERO_PLUS.category_labels == tuple(CATEGORIES)
+    # the CLI keeps no copy of its own (the list was written in five places once)
+    assert not hasattr(cli, "_LIBEROPLUS_SUITES") and not hasattr(cli, "_LIBEROPLUS_CATEGORIES")
 
 
 class _Payload:

@@ -31,6 +31,7 @@ def test_table_from_short_real_run(tmp_path):
     assert records[3]["benchmark"] == "liberoplus" and "view" not in records[3]["instruction"]
     paths = save_table(records, tmp_path)
     lines = paths["txt"].read_text().splitlines()
+    assert lines.pop(0).startswith("Setup: protocol custom (settle 1, max_steps 5) | precision n/a | instructions ")
     assert lines[0].split() == ["Suite", "Camera", "Robot", "Lang.", "Light", "Bkg.", "Noise", "Layout", "Clean", "Overall", "n", "errors"]
     rows = {line.split()[0]: line.split() for line in lines[1:]}
     assert set(rows) == {"libero_goal", "libero_spatial", "All"}

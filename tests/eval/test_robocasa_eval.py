@@ -43,5 +43,6 @@ def test_two_tasks_through_the_harness(robocasa_python, tmp_path):
     by_task = json.loads(paths["by_task_json"].read_text())
     assert set(by_task["tasks"]) == {"PnPCanToDrawerClose", gym_id("PosttrainPnPNovelFromTrayToPotSplitA"), "All"}
     assert by_task["stand_in_assets"] is stand_in
-    first_line = paths["txt"].read_text().splitlines()[0]
+    setup_line, first_line = paths["txt"].read_text().splitlines()[:2]  # the setup, then the caveats
+    assert setup_line == "Setup: protocol own | precision n/a | instructions task"
     assert ("STAND-IN" in first_line) is stand_in and ("STAND-IN" in paths["by_task_txt"].read_text()) is stand_in

@@ -19,7 +19,8 @@ def test_224_px_policies_are_evaluated_on_256_px_renders():
     assert tutorial.eval_render_size(64) == 64  # the CPU recipes render what they read
     source = (TUTORIALS / "train_libero.py").read_text()
     evaluation = source[source.index("def evaluate_policy("):]
-    assert re.search(r'"render_size":\s*eval_render_size\(args\.image_size\)', evaluation)
+    assert re.search(r'render_size = .*eval_render_size\(args\.image_size, ev\.render_size\)', evaluation)
+    assert re.search(r'"render_size":\s*render_size', evaluation)
     assert '"render_size": args.image_size' not in evaluation
 
 

@@ -133,3 +133,55 @@ def test_parameter_count_at_the_real_config_stays():
         e = MirroredActionExpert(MirroredExpertConfig(num_double=5, num_single=10, num_heads=24, head_dim=128,
                                                       width=1024, mlp_hidden=4096, time_channels=256))
     assert 390_351_600 <= sum(p.numel() for p in e.parameters()) < 390_351_700
+
+
+def _their_draw_with_proprio(seed: int, width: int, action_dim: int, state_dim: int, text_dim: int):
+    """Their draw goes on after the head: the proprio encoder ``(S, D)`` transposed, then its bias ``(D,)``,
+    both with fan-in ``S`` (the module docstring's rule, one generator for all six arrays)."""
+    rng = np.random.default_rng(seed)
+
+    def uniform(shape, fan_in):
+        b = 1.0 / np.sqrt(fan_in)
+        return torch.from_numpy(np.ascontiguousarray(rng.uniform(-b, b, size=shape).astype(np.float32)))
+
+    expert = (uniform((action_dim, width), action_dim).T, uniform((width,), action_dim),
+              uniform((width, action_dim), width).T, uniform((width, 2 * width), width).T)
+    return expert, (uniform((state_dim, text_dim), state_dim).T, uniform((text_dim,), state_dim))
+
+
+def test_the_proprio_encoder_takes_the_same_seeded_draw_after_the_head():
+    bb = make_backbone("flux2", mlp_ratio=3.0)  # state_dim 8 -> the text width, like their Linear(8, 7680)
+    model = NowWAM(bb, expert_style="mirrored", expert_init="backbone", expert_width=16, expert_seed=1234)
+    proj = model.backbone.state_proj
+    (enc_w, enc_b, head_w, _), (state_w, state_b) = _their_draw_with_proprio(1234, 16, 7, proj.in_features,
+                                                                              proj.out_features)
+    assert torch.equal(model.expert.action_in.weight, enc_w) and torch.equal(model.expert.action_out.weight, head_w)
+    assert torch.equal(proj.weight, state_w) and torch.equal(proj.bias, state_b)  # tensor for tensor, not torch's init
+    # only the authors' init draws it: a random expert leaves torch's default init of the projection alone
+    torch.manual_seed(0)
+    plain = NowWAM(make_backbone("flux2", mlp_ratio=3.0), expert_style="mirrored", expert_width=16, expert_seed=1234)
+    torch.manual_seed(0)
+    reference = make_backbone("flux2", mlp_ratio=3.0)
+    assert torch.equal(plain.backbone.state_proj.weight, reference.state_proj.weight)
+
+
+def test_the_authors_preset_brings_the_seed_1234_to_the_expert_and_the_proprio_encoder():
+    from nowwam.training import build_model
+    from nowwam.training.config import PRESETS
+
+    cfg = PRESETS["libero_authors"]().model
+    assert cfg.expert_init_seed == 1234
+    # the preset's model at a tiny size: only the backbone's size changes, not how the expert is drawn
+    cfg.pretrained, cfg.keep_double, cfg.keep_single, cfg.expert_width = None, None, None, 16
+    cfg.tiny_kwargs = {"mlp_ratio": 3.0}
+    model = build_model(cfg)
+    proj = model.backbone.state_proj
+    (enc_w, enc_b, _, _), (state_w, state_b) = _their_draw_with_proprio(1234, 16, 7, proj.in_features,
+                                                                         proj.out_features)
+    assert torch.equal(model.expert.action_in.weight, enc_w) and torch.equal(model.expert.action_in.bias, enc_b)
+    assert torch.equal(proj.weight, state_w) and torch.equal(proj.bias, state_b)
+
+
+def test_a_bad_init_seed_is_named():
+    with pytest.raises(ValueError, match=r"init seed must be an int >= 0, got -1"):
+        NowWAM(make_backbone("flux2"), expert_style="mirrored", expert_init="backbone", expert_width=16, expert_seed=-1)

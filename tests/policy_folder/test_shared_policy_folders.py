@@ -126,11 +126,12 @@ def test_a_relative_folder_loads_from_another_working_directory(saved, tmp_path)
 def test_what_is_shared_holds_no_path_of_the_saving_machine(saved, tmp_path):
     """Not ``train.out_dir``, not the VAE's ``_name_or_path``: no file of the folder names the saving machine's disk."""
     from nowwam.modules.model import NowWAM
-    from nowwam.training.config import ExperimentConfig, ModelConfig, TrainConfig
+    from nowwam.training.config import EvalConfig, ExperimentConfig, ModelConfig, TrainConfig
     from nowwam.training.export import export_policy
 
     tmp, _ = saved
-    cfg = ExperimentConfig(model=ModelConfig(chunk_size=4), train=TrainConfig(out_dir=str(tmp_path / "runs" / "mine")))
+    cfg = ExperimentConfig(model=ModelConfig(chunk_size=4), eval=EvalConfig(chunk_execute=4),
+                           train=TrainConfig(out_dir=str(tmp_path / "runs" / "mine")))
     spec = EncoderSpec(**{**SPEC.__dict__, "vae": str(tmp / "stack")})
     out = export_policy(tmp_path / "exported", NowWAM.from_config({"chunk_size": 4}, text_dim=48), cfg, spec)
     files = sorted(p for p in out.rglob("*") if p.is_file())

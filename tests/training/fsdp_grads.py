@@ -35,7 +35,7 @@ def main() -> None:
     rank, world = dist.get_rank(), dist.get_world_size()
     for name, overrides in SETTINGS.items():
         cfg = ExperimentConfig()
-        cfg.model.chunk_size = 4
+        cfg.model.chunk_size, cfg.eval.chunk_execute = 4, 4  # execute <= chunk (ExperimentConfig.check)
         apply_overrides(cfg, overrides)
         torch.manual_seed(0)
         ref = build_model(cfg.model)

@@ -175,3 +175,46 @@ def test_docs_and_tutorials_use_the_current_names():
     hits = [f"{p.relative_to(root)}:{i}" for p in files for i, line in enumerate(p.read_text().splitlines(), 1)
             if old.search(line)]
     assert not hits, f"old option names in {hits}"
+
+
+# --- how a policy is evaluated travels in its config (issue "One benchmark, one score", items 2, 3 and 5) -----------
+
+def test_the_evaluation_fields_and_their_defaults():
+    from nowwam.envs.liberoplus import ROLLOUTS
+    from nowwam.modules.precision import PRECISIONS
+    from nowwam.training.config import EvalConfig, field_options
+
+    ev = EvalConfig()
+    assert (ev.precision, ev.render_size, ev.liberoplus_rollout) == ("fp32", None, None)
+    assert field_options("eval.precision") == PRECISIONS
+    assert field_options("eval.liberoplus_rollout") == tuple(ROLLOUTS)
+    for override, allowed in (("eval.precision=fp16", "'fp32', 'bf16', 'bf16_fp32_residual'"),
+                              ("eval.render_size=4", "None or an int >= 8"),
+                              ("eval.liberoplus_rollout=perturbed", "None or one of 'stored_state', 'perturbed_robot'")):
+        with pytest.raises(ConfigError) as err:
+            apply_overrides(ExperimentConfig(), [override])
+        assert override.split("=")[0] + "=" in str(err.value) and allowed in str(err.value), str(err.value)
+    cfg = apply_overrides(ExperimentConfig(), ["eval.render_size=256", "eval.liberoplus_rollout=stored_state",
+                                               "eval.precision=bf16", "model.expert_init_seed=1234"])
+    assert (cfg.eval.render_size, cfg.eval.liberoplus_rollout, cfg.eval.precision) == (256, "stored_state", "bf16")
+    assert cfg.model.expert_init_seed == 1234
+    assert apply_overrides(cfg, ["eval.render_size=none"]).eval.render_size is None
+    # saved with the config (a run's config.json, a policy folder's "eval" section) and read back
+    assert ExperimentConfig.from_dict(cfg.to_dict()).eval == cfg.eval
+    # how a policy is evaluated, not what it is: a resumed run may change it; the init seed changes the model
+    assert resume_class("eval.precision") == resume_class("eval.render_size") == "harmless"
+    assert resume_class("model.expert_init_seed") == "fatal"
+
+
+def test_executing_more_actions_than_a_chunk_holds_is_refused_naming_both():
+    from nowwam.training.config import EvalConfig, ModelConfig
+
+    with pytest.raises(ConfigError, match=r"eval.chunk_execute=12 exceeds model.chunk_size=8"):
+        apply_overrides(ExperimentConfig(), ["model.chunk_size=8"])  # the default execute 12 with chunk 8
+    with pytest.raises(ConfigError, match=r"eval.chunk_execute=17 exceeds model.chunk_size=16"):
+        ExperimentConfig(eval=EvalConfig(chunk_execute=17))
+    with pytest.raises(ConfigError, match=r"eval.chunk_execute=12 exceeds model.chunk_size=4"):
+        ExperimentConfig.from_dict({"model": {"chunk_size": 4}})
+    # the whole chunk is allowed (robocasa_authors executes all 16)
+    assert ExperimentConfig(model=ModelConfig(chunk_size=8), eval=EvalConfig(chunk_execute=8)).eval.chunk_execute == 8
+    assert apply_overrides(ExperimentConfig(), ["model.chunk_size=8", "eval.chunk_execute=8"]).model.chunk_size == 8

@@ -21,7 +21,8 @@ from nowwam.training.recipe import RecipeMismatchError
 
 
 def _setup(overrides=()):
-    cfg = apply_overrides(ExperimentConfig(), ["model.chunk_size=4", "data.normalizer=minmax_clamped", *overrides])
+    cfg = apply_overrides(ExperimentConfig(), ["model.chunk_size=4", "eval.chunk_execute=4", "data.normalizer=minmax_clamped",
+                                                  *overrides])
     spec = EncoderSpec(image_size=32, tiny_text={"hidden_size": 16, "head_dim": 8}, text_hidden_layers=(1, 2, 3),
                        use_chat_template=True)
     image, text = spec.build()
@@ -197,7 +198,7 @@ def test_a_policy_from_local_pretrained_parts_loads_after_moving_it_to_another_m
     planted ``vae/`` in the working directory is never read.
     """
     stack = _local_stack(tmp_path / "stack")
-    cfg = apply_overrides(ExperimentConfig(), ["model.chunk_size=4", f"model.pretrained={stack}"])
+    cfg = apply_overrides(ExperimentConfig(), ["model.chunk_size=4", "eval.chunk_execute=4", f"model.pretrained={stack}"])
     spec = EncoderSpec(image_size=32, vae=str(stack), text_encoder=str(stack), text_hidden_layers=(1, 2, 3))
     image, text = spec.build()
     torch.manual_seed(0)

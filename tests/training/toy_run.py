@@ -46,7 +46,7 @@ def make_trainer(out_dir: str, steps: int, ckpt_every: int = 0, overrides: tuple
                  batch_transform=None) -> Trainer:
     """The toy trainer; ``overrides`` are ``section.field=value`` strings applied last."""
     cfg = ExperimentConfig()
-    cfg.model.chunk_size = 4
+    cfg.model.chunk_size, cfg.eval.chunk_execute = 4, 4  # execute <= chunk (ExperimentConfig.check)
     cfg.optim.lr, cfg.optim.warmup_steps, cfg.optim.ema_decay = 3e-3, 2, 0.9
     cfg.train.steps, cfg.train.batch_size, cfg.train.ckpt_every = steps, 4, ckpt_every
     cfg.train.out_dir, cfg.train.device, cfg.train.keep_last = out_dir, "cpu", 2

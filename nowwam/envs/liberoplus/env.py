@@ -7,11 +7,12 @@ from pathlib import Path
 
 import numpy as np
 
+from nowwam.envs._libero_build import SimSource, build_libero_schema_env
 from nowwam.envs._mujoco_gl import ensure_headless_gl
 from nowwam.envs.liberoplus.assets import ASSETS_ENV_VAR, configure_liberoplus_assets, missing_assets
 from nowwam.envs.liberoplus.tasks import TASK_STRINGS, LiberoPlusTask, _package_root, _resolve, task_instruction, verbatim_instruction
 from nowwam.envs.paths import MissingAssetsError
-from nowwam.envs.sim_hooks import HookedSimEnv, RenderOptions, SimHook
+from nowwam.envs.sim_hooks import RenderOptions, SimHook
 from nowwam.safe_load import load_with_numpy_arrays
 
 __all__ = ["ROLLOUTS", "KeepRobotInitQpos", "load_init_states", "make_liberoplus_env", "task_init_state"]
@@ -51,6 +52,10 @@ def _noise_postprocess(raw_env):
 
     LIBERO-Plus applies it in ``reset``/``step`` but not in ``set_init_state``,
     so the first frame after the init state would be clean without this.
+
+    Args:
+        raw_env: the LIBERO-Plus ``OffScreenRenderEnv``, or a ``() -> env`` returning it (the env is
+            built after the post-processing is chosen).
     """
     from liberoplus.liberoplus.envs import env_wrapper as ew
     from PIL import Image
@@ -58,7 +63,7 @@ def _noise_postprocess(raw_env):
     functions = (ew.motion_blur, ew.gaussian_blur, ew.zoom_blur, ew.fog, ew.glass_blur)
 
     def apply(obs):
-        noise = int(getattr(raw_env, "noise", 0))
+        noise = int(getattr(raw_env() if callable(raw_env) else raw_env, "noise", 0))
         if noise == 0 or "agentview_image" not in obs:
             return obs
         image = obs["agentview_image"]
@@ -131,6 +136,8 @@ def make_liberoplus_env(
     rollout: str = "stored_state",
     stand_in_assets: bool = False,
     stand_in_cache: str | os.PathLike | None = None,
+    read_every: int | None = None,
+    chunked: bool = False,
 ):
     """Build one LIBERO-Plus task with the same observation pipeline as :func:`~nowwam.envs.make_libero_env`.
 
@@ -154,13 +161,12 @@ def make_liberoplus_env(
             (:func:`~nowwam.envs.liberoplus.stand_ins.stand_in_asset_root`, in
             ``stand_in_cache``); the episode records ``stand_in_assets: true``
             and the files, and reports mark it NOT comparable. Real files win.
-        Other args: as in :func:`~nowwam.envs.make_libero_env`.
+        read_every: render only the observations read every ``read_every`` policy steps (off for
+            noise tasks, whose sensor noise needs every frame); see :func:`~nowwam.envs.make_libero_env`.
+        chunked: ready for a chunk-executing policy, as in :func:`~nowwam.envs.make_libero_env`.
+        Other args: as in :func:`~nowwam.envs.make_libero_env`; both build through one path
+        (:func:`nowwam.envs._libero_build.build_libero_schema_env`).
     """
-    from torchrl.envs.libs.libero import LiberoWrapper
-
-    from nowwam.envs.libero import step_limit, wrap_observation_pipeline
-    from nowwam.envs.paths import missing_file_from_error
-
     if rollout not in ROLLOUTS:
         raise ValueError(f"rollout must be one of {sorted(ROLLOUTS)}, got {rollout!r}")
     if task_string not in TASK_STRINGS:
@@ -185,47 +191,32 @@ def make_liberoplus_env(
         missing = missing_assets(task, root)
         if missing:
             raise MissingAssetsError(missing, str(root), setting)
-    from liberoplus.liberoplus.envs import OffScreenRenderEnv
-
-    env_kwargs = dict(env_kwargs or {})
-    limit = step_limit(suite, max_steps)
-    env_kwargs.setdefault("horizon", max(1000, limit + settle_steps + 1))
-    try:
-        raw = OffScreenRenderEnv(
-            bddl_file_name=str(task.bddl_file), camera_heights=render_size, camera_widths=render_size, **env_kwargs
-        )
-    except (FileNotFoundError, ValueError) as err:
-        missing = missing_file_from_error(err)
-        if missing is None:
-            raise
-        raise MissingAssetsError([missing], str(root), setting) from err
-    hooks = list(sim_hooks)
-    if render is not None and not render.is_default():
-        hooks.insert(0, render)
     init_states, init_file = task_init_state(task, init_state_id)
-    if task.category == "robot" and rollout == "perturbed_robot":
-        hooks.append(KeepRobotInitQpos())
-    sim_env = HookedSimEnv(raw, hooks, seed=seed, obs_postprocess=_noise_postprocess(raw) if task.category == "noise" else None)
-    base = LiberoWrapper(
-        env=sim_env,
-        instruction=task_instruction(task) if task_string == "stripped" else verbatim_instruction(task),
-        init_states=init_states,
-        init_state_mode="fixed",
-        camera="agentview",
-        wrist_camera="robot0_eye_in_hand" if wrist else None,
-        max_episode_steps=limit,
-        settle_steps=settle_steps,
-        flip_image=True,
-        device=device,
-    )
-    base.liberoplus_task = task
-    base.sim_env = sim_env
-    sim_env.expects_init_state = True  # a reset renders only the observation the policy reads
-    sim_env.frames.settle_steps = int(settle_steps)
+
+    raw_holder: list = []  # the noise post-processing reads the raw env's noise level
+
+    def make_raw(size: int, kwargs: dict):
+        from liberoplus.liberoplus.envs import OffScreenRenderEnv
+
+        raw_holder.append(OffScreenRenderEnv(bddl_file_name=str(task.bddl_file), camera_heights=size,
+                                             camera_widths=size, **kwargs))
+        return raw_holder[-1]
+
     fields = {"liberoplus_rollout": rollout, "init_state_file": str(init_file.relative_to(_package_root())),
               "stand_in_assets": bool(stand_ins), **({"stand_in_files": stand_ins} if stand_ins else {})}
-    base.episode_record_fields = lambda: dict(fields)  # copied into every episode record by the runner
-    return wrap_observation_pipeline(
-        base, image_size=image_size, wrist=wrist, side_by_side=side_by_side,
-        pixel_transforms=pixel_transforms, transforms=transforms, seed=seed,
+    source = SimSource(
+        make_raw=make_raw,
+        instruction=task_instruction(task) if task_string == "stripped" else verbatim_instruction(task),
+        init_states=init_states, init_state_mode="fixed", init_state_id=0,
+        assets_root=lambda: str(root), assets_setting=setting,
+        hooks=[KeepRobotInitQpos()] if task.category == "robot" and rollout == "perturbed_robot" else [],
+        obs_postprocess=_noise_postprocess(lambda: raw_holder[-1]) if task.category == "noise" else None,
+        # copied into every episode record by the runner
+        attributes={"liberoplus_task": task, "episode_record_fields": lambda: dict(fields)},
+    )
+    return build_libero_schema_env(
+        source, suite=suite, image_size=image_size, render_size=render_size, wrist=wrist, side_by_side=side_by_side,
+        settle_steps=settle_steps, max_steps=max_steps, seed=seed, render=render, sim_hooks=sim_hooks,
+        pixel_transforms=pixel_transforms, transforms=transforms, env_kwargs=env_kwargs, device=device,
+        read_every=read_every, chunked=chunked,
     )

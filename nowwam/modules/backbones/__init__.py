@@ -13,6 +13,7 @@ __all__ = [
     "KVRecorder",
     "LayerRecord",
     "BACKBONES",
+    "backbone_class",
     "make_backbone",
     "insert_state_token",
     "prune_flux2",
@@ -24,6 +25,21 @@ __all__ = [
 BACKBONES: dict[str, type[GenerativeBackbone]] = {"flux2": Flux2Backbone, "zimage": ZImageBackbone}
 
 
+def backbone_class(name: str) -> type[GenerativeBackbone]:
+    """The registered backbone class of family ``name``; an unknown family is refused by name.
+
+    Everything that differs per family (tiny config keyword, pruning keywords, RoPE layouts, VAE class,
+    chat template) is read from this class, so a new family is its class plus its entry in :data:`BACKBONES`.
+
+    Examples:
+        >>> backbone_class("zimage").tiny_text_dim_kwarg
+        'cap_feat_dim'
+    """
+    if name not in BACKBONES:
+        raise ValueError(f"unknown backbone {name!r}; available: {sorted(BACKBONES)}.")
+    return BACKBONES[name]
+
+
 def make_backbone(name: str, pretrained: str | None = None, **kwargs) -> GenerativeBackbone:
     """Build a backbone by family name: tiny random when ``pretrained`` is None.
 
@@ -31,9 +47,7 @@ def make_backbone(name: str, pretrained: str | None = None, **kwargs) -> Generat
         >>> make_backbone("flux2").family, make_backbone("zimage").family
         ('flux2', 'zimage')
     """
-    if name not in BACKBONES:
-        raise ValueError(f"unknown backbone {name!r}; available: {sorted(BACKBONES)}.")
-    cls = BACKBONES[name]
+    cls = backbone_class(name)
     if pretrained is None:
         return cls.tiny(**kwargs)
     return cls.from_pretrained(pretrained, **kwargs)

@@ -22,7 +22,9 @@ masks and validating inputs are shared here.
 from __future__ import annotations
 
 from abc import ABC, abstractmethod
+from collections.abc import Mapping
 from dataclasses import dataclass
+from typing import Any
 
 import torch
 from torch import nn
@@ -120,6 +122,37 @@ class GenerativeBackbone(nn.Module, ABC):
     family: str = "generic"
     #: the authors' action-expert width for this family (FLUX.2-klein: 1024, Z-Image: 1280)
     default_expert_width: int = 1024
+
+    # -- what differs per family (read by NowWAM.from_config and the policy folder's EncoderSpec through
+    # BACKBONES, so that a new family is its class plus its registry entry, never a branch elsewhere) --------
+    #: the ``tiny()`` keyword that sets the text-feature width (a tiny text encoder must fit it)
+    tiny_text_dim_kwarg: str = "text_dim"
+    #: RoPE slot layouts this family knows (``model.rope_slots``)
+    rope_slot_layouts: tuple[str, ...] = ("sequence",)
+    #: ``enable_thinking`` of the chat template the family's own pipeline renders around a prompt
+    chat_template_thinking: bool = False
+
+    @classmethod
+    def pruning_kwargs(cls, cfg: Mapping[str, Any]) -> dict[str, Any]:
+        """The keywords of :meth:`from_pretrained` that keep a subset of blocks, from a model config."""
+        return {} if cfg.get("keep_layers") is None else {"keep_layers": cfg.get("keep_layers")}
+
+    @classmethod
+    def rope_slot_kwargs(cls, rope_slots: str) -> dict[str, Any]:
+        """Build keywords for ``rope_slots`` (a layout this family lacks is refused, naming it and the family)."""
+        if rope_slots not in cls.rope_slot_layouts:
+            raise ValueError(f"model.rope_slots={rope_slots!r} is not defined for {cls.family!r}; it takes "
+                             f"{' or '.join(map(repr, cls.rope_slot_layouts))}.")
+        return {}
+
+    def apply_rope_slots(self, rope_slots: str) -> None:
+        """Set ``rope_slots`` after building, for a family whose loader takes no such keyword (default: nothing)."""
+
+    @classmethod
+    def latent_encoder_class(cls) -> type:
+        """The image (VAE) encoder class of this family's latent space."""
+        raise NotImplementedError(f"backbone family {cls.family!r} names no latent (VAE) encoder class; "
+                                  "set latent_encoder_class() on its backbone class")
 
     def _init_state_projection(self, state_dim: int | None) -> None:
         self.state_dim = state_dim

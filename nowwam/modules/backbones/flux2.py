@@ -107,6 +107,23 @@ class Flux2Backbone(GenerativeBackbone):
     """
 
     family = "flux2"
+    tiny_text_dim_kwarg = "joint_attention_dim"
+    rope_slot_layouts = FLUX2_ROPE_SLOTS
+
+    @classmethod
+    def pruning_kwargs(cls, cfg) -> dict:
+        return {"keep_double": cfg.get("keep_double"), "keep_single": cfg.get("keep_single")}
+
+    @classmethod
+    def rope_slot_kwargs(cls, rope_slots: str) -> dict:
+        # FLUX.2's own loader checks the layout (its names have moved, see nowwam.renamed)
+        return {} if rope_slots == "sequence" else {"rope_slots": rope_slots}
+
+    @classmethod
+    def latent_encoder_class(cls) -> type:
+        from nowwam.modules.encoders import Flux2LatentEncoder
+
+        return Flux2LatentEncoder
 
     def __init__(self, transformer: Flux2Transformer2DModel, state_dim: int | None = 8,
                  rope_slots: str = "sequence") -> None:

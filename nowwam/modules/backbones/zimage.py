@@ -158,6 +158,26 @@ class ZImageBackbone(GenerativeBackbone):
     default_expert_width = 1280
     #: spatial patch size applied inside the wrapper: latents need even H and W
     patch_size = _PATCH
+    tiny_text_dim_kwarg = "cap_feat_dim"
+    rope_slot_layouts = ZIMAGE_ROPE_SLOTS
+    #: diffusers' ZImagePipeline renders its chat template with enable_thinking=True
+    chat_template_thinking = True
+
+    @classmethod
+    def rope_slot_kwargs(cls, rope_slots: str) -> dict:
+        if rope_slots not in ZIMAGE_ROPE_SLOTS:
+            raise ValueError(f"model.rope_slots={rope_slots!r} is not a Z-Image layout; it takes 'sequence' or "
+                             "'table_end' (the authors').")
+        return {}  # set after loading (apply_rope_slots): the loader's keywords belong to diffusers
+
+    def apply_rope_slots(self, rope_slots: str) -> None:
+        self.set_rope_slots(rope_slots)
+
+    @classmethod
+    def latent_encoder_class(cls) -> type:
+        from nowwam.modules.encoders import ZImageLatentEncoder
+
+        return ZImageLatentEncoder
 
     def __init__(self, transformer: ZImageTransformer2DModel, state_dim: int | None = 8,
                  rope_slots: str = "sequence") -> None:
