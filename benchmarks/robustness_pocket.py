@@ -44,10 +44,11 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from ablation_pocket import PAPER as ABLATION_PAPER, wilson  # noqa: E402  (one Wilson interval for both studies)
 
+from nowwam.envs.liberoplus.tasks import CATEGORIES  # noqa: E402  (the one list of LIBERO-Plus categories)
+
 ROOT = Path(__file__).resolve().parents[1]
 SUITE = "libero_object"
 NUM_INIT_STATES = 50  # LIBERO's stored init states per task (nowwam.demos.generate.NUM_INIT_STATES)
-CATEGORIES = ("camera", "robot", "language", "light", "background", "noise", "layout")  # nowwam.envs.liberoplus
 #: cell -> train_libero.py arguments
 CELLS = {
     "pocket-current": [],
