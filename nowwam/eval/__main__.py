@@ -110,7 +110,7 @@ def _folder_policy(parser: argparse.ArgumentParser, args: argparse.Namespace):
 
     try:
         _, folder, doc = policy_folder_factory(args.policy)
-    except (FileNotFoundError, ValueError) as err:
+    except (FileNotFoundError, ValueError, UnsafePathError) as err:  # a planted link: refused by name, exit 2
         parser.error(f"--policy {args.policy!r}: {err}")
     grip, bench = doc["gripper"], BENCHMARKS[args.benchmark]
     recipe = derive_recipe(doc["config"], doc["encoders"], grip and grip["convention"])

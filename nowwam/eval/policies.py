@@ -130,6 +130,7 @@ def policy_folder_factory(source: str | os.PathLike, *, revision: str | None = N
         >>> type(factory()).__name__, doc["recipe"]["model.chunk_size"]
         ('NowWAMPolicy', 4)
     """
+    from nowwam.hub_cache import check_links
     from nowwam.policy_folder import read_document
     from nowwam.policy_folder.spec import is_hub_id, split_revision
 
@@ -149,6 +150,7 @@ def policy_folder_factory(source: str | os.PathLike, *, revision: str | None = N
     path = folder / "config.json"
     if not path.is_file():
         raise FileNotFoundError(f"{path} not found: is {folder} a policy folder (NowWAMPolicy.save_pretrained)?")
+    check_links(folder, "policy file")  # the one link rule, before config.json is read (as from_pretrained does)
     document = read_document(path)
     factory = functools.partial(load_policy_folder, folder.resolve(), expect=dict(expect or {}), seed=seed,
                                 precision=precision)

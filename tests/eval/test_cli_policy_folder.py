@@ -137,3 +137,22 @@ def test_a_folder_without_gripper_convention_is_refused_before_any_worker_starts
         main(["--results", str(tmp_path / "r.jsonl"), "--policy", str(path), "--workers", "1", *BASE])
     assert "records no gripper convention" in capsys.readouterr().err
     assert not (tmp_path / "r.jsonl").exists()
+
+
+def test_a_config_linked_out_of_the_folder_is_refused_before_it_is_read(folder, tmp_path, capsys):
+    """The harness's loader takes the policy folder's one link rule (nowwam.hub_cache) before reading config.json."""
+    from nowwam.eval.policies import policy_folder_factory
+    from nowwam.safe_write import UnsafePathError
+
+    planted = tmp_path / "p"
+    shutil.copytree(folder, planted)
+    elsewhere = tmp_path / "elsewhere.json"
+    elsewhere.write_text((planted / "config.json").read_text())  # a readable, valid file: only the rule stops it
+    (planted / "config.json").unlink()
+    (planted / "config.json").symlink_to(elsewhere)
+    with pytest.raises(UnsafePathError, match="config.json resolves outside"):
+        policy_folder_factory(planted)
+    with pytest.raises(SystemExit) as stop:
+        main(["--policy", str(planted), "--results", str(tmp_path / "r.jsonl"), *BASE])
+    assert stop.value.code == 2 and "config.json resolves outside" in capsys.readouterr().err
+    assert not (tmp_path / "r.jsonl").exists()
