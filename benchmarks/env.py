@@ -182,11 +182,10 @@ def protocol_table(steps_per_s: dict[str, float]) -> str:
 
 def _bare_control_env(suite: str, task_id: int):
     """LIBERO's own ``ControlEnv`` of the task with no renderer and no camera observations: the physics floor."""
-    from libero.libero import benchmark, get_libero_path
+    from libero.libero import benchmark
     from libero.libero.envs.env_wrapper import ControlEnv
 
-    task = benchmark.get_benchmark_dict()[suite]().get_task(task_id)
-    bddl = os.path.join(get_libero_path("bddl_files"), task.problem_folder, task.bddl_file)
+    bddl = benchmark.get_benchmark_dict()[suite]().get_task_bddl_file_path(task_id)
     return ControlEnv(bddl_file_name=bddl, use_camera_obs=False, has_offscreen_renderer=False, horizon=10_000)
 
 

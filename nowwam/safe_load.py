@@ -30,7 +30,7 @@ from typing import Any
 import numpy as np
 import torch
 
-__all__ = ["load_with_numpy_arrays", "NUMPY_ARRAY_GLOBALS", "MAX_ARRAY_BYTES", "UnsafeArrayError"]
+__all__ = ["load_with_numpy_arrays", "read_json_bounded", "NUMPY_ARRAY_GLOBALS", "MAX_ARRAY_BYTES", "UnsafeArrayError"]
 
 #: Bytes one array may declare when the size of the file being read is not known.
 MAX_ARRAY_BYTES = 1 << 32
@@ -148,3 +148,43 @@ def load_with_numpy_arrays(path: str | os.PathLike | io.BytesIO, map_location: s
     finally:
         _budget.reset(token)
     return loaded
+
+
+def read_json_bounded(path: str | os.PathLike, max_bytes: int, what: str = "the file") -> Any:
+    """The JSON content of ``path``, its size checked before it is read and the read itself capped.
+
+    For JSON a user may have been sent (a policy folder's ``normalizer.json``, an authors'
+    checkpoint's ``config.json``): ``stat`` first, so a huge file is refused before any of it is
+    read, then at most ``max_bytes + 1`` bytes, so a file that grows in between is refused too.
+
+    Raises:
+        ValueError: larger than ``max_bytes`` (the message says ``what`` may hold no more),
+            unreadable, or not UTF-8 JSON; each names ``path``.
+
+    Examples:
+        >>> import tempfile
+        >>> from pathlib import Path
+        >>> path = Path(tempfile.mkdtemp()) / "x.json"
+        >>> _ = path.write_text('{"a": 1}')
+        >>> read_json_bounded(path, 64)
+        {'a': 1}
+        >>> read_json_bounded(path, 4, "a tiny file")  # doctest: +ELLIPSIS
+        Traceback (most recent call last):
+        ...
+        ValueError: .../x.json is 8 bytes, more than the 4 a tiny file may hold
+    """
+    import json
+
+    try:
+        size = os.stat(path).st_size
+        if size > max_bytes:
+            raise ValueError(f"{path} is {size} bytes, more than the {max_bytes} {what} may hold")
+        with open(path, "rb") as f:
+            raw = f.read(max_bytes + 1)
+        if len(raw) > max_bytes:
+            raise ValueError(f"{path} grew past the {max_bytes} bytes {what} may hold while being read")
+        return json.loads(raw.decode("utf-8"))
+    except OSError as err:
+        raise ValueError(f"{path} cannot be read: {err}") from None
+    except (UnicodeDecodeError, json.JSONDecodeError) as err:
+        raise ValueError(f"{path} is not JSON: {err}") from None

@@ -210,9 +210,9 @@ def open_append(path: str | os.PathLike, encoding: str = "utf-8") -> IO[str]:
     return os.fdopen(fd, "a", encoding=encoding)
 
 
-def _temp_name(path: Path) -> Path:
+def _temp_name(path: Path, suffix: str = ".tmp") -> Path:
     # ``.<name>.<random>.tmp``: hidden, and the shape ``clean_stale_temp_files`` and merges look for
-    return path.with_name(f".{path.name}.{secrets.token_hex(4)}.tmp")
+    return path.with_name(f".{path.name}.{secrets.token_hex(4)}{suffix}")
 
 
 def _no_free_name(path: Path) -> FileExistsError:
@@ -245,8 +245,8 @@ def create_temp_beside(path: str | os.PathLike) -> tuple[int, Path]:
     raise _no_free_name(path)
 
 
-def make_temp_dir_beside(path: str | os.PathLike) -> Path:
-    """Create a new, unique, hidden ``.<name>.<random>.tmp`` folder beside ``path``.
+def make_temp_dir_beside(path: str | os.PathLike, suffix: str = ".tmp") -> Path:
+    """Create a new, unique, hidden ``.<name>.<random><suffix>`` folder beside ``path``.
 
     For a folder written whole and renamed into place (a sharded checkpoint):
     created with the mode ``mkdir()`` gives (``0o777`` less the umask), not
@@ -260,7 +260,7 @@ def make_temp_dir_beside(path: str | os.PathLike) -> Path:
     """
     path = Path(path)
     for _ in range(_TRIES):
-        tmp = _temp_name(path)
+        tmp = _temp_name(path, suffix)
         try:
             os.mkdir(tmp, _DIR_MODE)  # never follows a link at its name (an existing name fails); umask applies
             return tmp

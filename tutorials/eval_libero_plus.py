@@ -68,7 +68,9 @@ def main() -> int:
     p.add_argument("--task-string", choices=TASK_STRINGS, default=None,
                    help="LIBERO-Plus instruction: file-name suffix stripped, or verbatim as the authors passed it "
                         "(default: the run's eval.liberoplus_task_string)")
-    p.add_argument("--render-size", type=int_at_least(8), default=256, help="LIBERO-Plus noise (fog, glass blur) is defined at 256")
+    p.add_argument("--render-size", type=int_at_least(8), default=None,
+                   help="render size (default: the run's eval.render_size, else the benchmark's rule from the image size, "
+                        "as python -m nowwam.eval does)")
     p.add_argument("--full-render", action=argparse.BooleanOptionalAction, default=None,
                    help="reflections on/off (default: what the policy's training frames were rendered with)")
     p.add_argument("--allow-recipe-mismatch", action="store_true",
@@ -96,13 +98,14 @@ def main() -> int:
     protocol = args.protocol or cfg.eval.protocol
     task_string = args.task_string or cfg.eval.liberoplus_task_string
     # the benchmark's own rules (nowwam.eval.benchmarks): the same env options as python -m nowwam.eval
-    env_options = LIBERO_PLUS.env_options(EvalChoices(image_size=image_size, render_size=args.render_size,
+    render_size = args.render_size if args.render_size is not None else cfg.eval.render_size
+    env_options = LIBERO_PLUS.env_options(EvalChoices(image_size=image_size, render_size=render_size,
                                                       protocol=protocol, max_steps=max_steps, reflections=reflections,
-                                                      rollout=args.rollout, task_string=task_string))
+                                                      rollout=args.rollout or cfg.eval.liberoplus_rollout,
+                                                      task_string=task_string))
     rollout = env_options["rollout"]
-    options = env_options
     report = {"protocol": protocol, "rollout": rollout, "rollout_means": ROLLOUTS[rollout],
-              "settle_steps": options["settle_steps"], "max_steps": options["max_steps"],
+              "settle_steps": env_options["settle_steps"], "max_steps": env_options["max_steps"],
               "task_string": task_string, "render_reflections": reflections, "image_size": image_size,
               "render_size": env_options["render_size"], "episodes": len(tasks), "skipped": skipped_summary(skipped),
               "stand_in_assets": args.stand_in_assets}

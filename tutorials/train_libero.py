@@ -530,13 +530,9 @@ def plot_losses(history, path: Path) -> None:
 
 
 #: the size LIBERO (and the LeRobot datasets, and the authors' rollout) renders at before downsampling to 224
-LIBERO_RENDER_SIZE = 256
-
-
 def eval_render_size(image_size: int, render_size: int | None = None) -> int:
-    """The side the evaluation renders at: ``render_size`` (``eval.render_size``) when set, else 256 for 224-px
-    policies (then resized, as ``eval_libero_plus.py`` and the authors' rollout do), the image size itself
-    otherwise (the small CPU recipes render what they read)."""
+    """The side the evaluation renders at: ``render_size`` (``eval.render_size``) when set, else the LIBERO
+    benchmark's rule (:meth:`nowwam.eval.benchmarks.LIBERO.render_size`)."""
     from nowwam.eval.benchmarks import LIBERO  # the LIBERO benchmark's rule, the one python -m nowwam.eval applies
 
     return LIBERO.render_size(image_size, render_size)

@@ -85,25 +85,25 @@ class CacheKey:
 
     def folder_name(self) -> str:
         """Readable, collision-safe folder name."""
-        digest = hashlib.sha256(json.dumps(self.to_json(), sort_keys=True).encode()).hexdigest()[:16]
-        slug = re.sub(r"[^A-Za-z0-9._-]+", "_", self.cache_id)[:48]
-        res = "x".join(map(str, self.resolution)) or "na"
-        return f"{slug}-{res}-{digest}"
+        return self._name(self.cache_id)
 
     def display_name(self) -> str:
         """The folder name with any absolute path in ``cache_id`` cut to its last component, for logs.
 
         ``cache_id`` often holds where the encoder's weights live; a log line shared with a
         colleague (a CI log, a cluster job's output) should not carry this machine's paths.
-        The digest still tells two caches apart.
+        The digest (of the whole key) still tells two caches apart.
 
         Examples:
             >>> CacheKey("fp", "Vae:/home/me/stack/vae:K4", (64, 128), 10).display_name()[:-17]
             'Vae_vae_K4-64x128'
         """
-        short = re.sub(r"(?<![A-Za-z0-9])(?:[A-Za-z]:)?[\\/][^:\s]*[\\/]", "", self.cache_id)
-        digest = self.folder_name().rsplit("-", 1)[-1]
-        slug = re.sub(r"[^A-Za-z0-9._-]+", "_", short)[:48]
+        return self._name(re.sub(r"(?<![A-Za-z0-9])(?:[A-Za-z]:)?[\\/][^:\s]*[\\/]", "", self.cache_id))
+
+    def _name(self, label: str) -> str:
+        """``<label as a slug>-<resolution>-<digest of the whole key>``."""
+        digest = hashlib.sha256(json.dumps(self.to_json(), sort_keys=True).encode()).hexdigest()[:16]
+        slug = re.sub(r"[^A-Za-z0-9._-]+", "_", label)[:48]
         res = "x".join(map(str, self.resolution)) or "na"
         return f"{slug}-{res}-{digest}"
 

@@ -132,6 +132,7 @@ class DecodeOnRead(torch.utils.data.Dataset):
             (as the converting readers do); ``None``: the mp4's size.
         cache_frames: decoded frames kept per worker (LRU).
         keys: the dataset keys each row carries (default: all).
+        meta: the dataset's :class:`~nowwam.data.lerobot_meta.LeRobotMeta`, when the caller read it already.
 
     Examples:
         >>> import tempfile, torch
@@ -148,12 +149,12 @@ class DecodeOnRead(torch.utils.data.Dataset):
 
     def __init__(self, dataset: FrameDataset, root: str | os.PathLike, cameras: Mapping[str, NestedKey], *,
                  image_size: int | Sequence[int] | None = None, cache_frames: int = 64,
-                 keys: Sequence[NestedKey] | None = None) -> None:
+                 keys: Sequence[NestedKey] | None = None, meta: LeRobotMeta | None = None) -> None:
         self.dataset, self.root, self.cameras = dataset, Path(root), dict(cameras)
         self.size = frame_size_pair(image_size)
         self.cache_frames = int(cache_frames)
         self.keys = list(keys) if keys is not None else None
-        meta = LeRobotMeta(self.root)
+        meta = meta if meta is not None else LeRobotMeta(self.root)
         not_video = [f for f in self.cameras if meta.features.get(f, {}).get("dtype") != "video"]
         if not_video:
             raise ValueError(f"DecodeOnRead: {not_video} are not video features of {self.root / 'meta' / 'info.json'}.")
@@ -191,7 +192,7 @@ class DecodeOnRead(torch.utils.data.Dataset):
         ts = self._timestamps.get(i)
         if ts is None:
             if self._meta is None:
-                self._meta = LeRobotMeta(self.root)
+                self._meta = LeRobotMeta(self.root, link_check=False)  # checked when the reader was built
             e = self.refs[i][0]
             ref = self._meta.episodes[e]
             table = _episode_rows(self._meta, ref, ref.describe(self.root))
@@ -255,4 +256,4 @@ def load_lerobot_decode_on_read(
                          "its frames are in the parquet: use load_lerobot.")
     rest = {f: k for f, k in km.items() if f not in cameras}
     ds = load_lerobot(root, out_dir, key_map=rest, **kwargs)
-    return DecodeOnRead(ds, root, cameras, image_size=image_size, cache_frames=cache_frames)
+    return DecodeOnRead(ds, root, cameras, image_size=image_size, cache_frames=cache_frames, meta=meta)

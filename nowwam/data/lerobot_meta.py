@@ -132,12 +132,14 @@ class LeRobotMeta:
         meta_files: the ``meta/`` files (for the fingerprint).
     """
 
-    def __init__(self, root: str | Path) -> None:
+    def __init__(self, root: str | Path, *, link_check: bool = True) -> None:
         self.root = Path(root)
         meta = self.root / "meta"
         if not self.root.is_dir():
             raise FileNotFoundError(f"LeRobot dataset: folder {self.root} not found.")
-        if hub_repository(self.root) is not None:  # a snapshot in the hub's cache: its links stay in its repository
+        # a snapshot in the hub's cache: its links stay in the cache root (link_check=False: already checked here,
+        # e.g. a reader's DataLoader worker re-reading what its parent checked; the walk visits every file)
+        if link_check and hub_repository(self.root) is not None:
             check_links(self.root, "LeRobot dataset file")
         self.info = _read_json(meta / "info.json")
         self.version = str(self.info.get("codebase_version", ""))

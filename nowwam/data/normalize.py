@@ -19,7 +19,6 @@ values clamped to ``[-5, 5]`` and a dimension with range ``< 1e-4`` mapped to ``
 """
 from __future__ import annotations
 
-import json
 import os
 from collections.abc import Mapping, Sequence
 from pathlib import Path
@@ -31,6 +30,7 @@ from tensordict.utils import NestedKey
 from torchrl.envs.transforms import Transform
 
 from nowwam.keys import ACTION_CHUNK_KEY, ACTION_KEY, STATE_KEY
+from nowwam.safe_load import read_json_bounded
 
 __all__ = ["BoundsNormalize", "MinMaxNormalize", "compute_min_max", "NORMALIZER_RULES", "NORMALIZER_STATISTIC",
            "RENAMED_NORMALIZERS", "NORMALIZER_JSON_MAX_BYTES", "read_normalizer_json"]
@@ -75,20 +75,7 @@ def read_normalizer_json(path: str | os.PathLike, *, max_bytes: int = NORMALIZER
         ...
         ValueError: .../normalizer.json is 4 bytes, more than the 2 a normalizer.json may hold
     """
-    path = Path(path)
-    try:
-        size = path.stat().st_size
-        if size > max_bytes:
-            raise ValueError(f"{path} is {size} bytes, more than the {max_bytes} a normalizer.json may hold")
-        with open(path, "rb") as f:
-            raw = f.read(max_bytes + 1)  # bounded even if the file grew after stat
-        if len(raw) > max_bytes:
-            raise ValueError(f"{path} grew past the {max_bytes} bytes a normalizer.json may hold while being read")
-        return json.loads(raw.decode("utf-8"))
-    except OSError as err:
-        raise ValueError(f"{path} cannot be read: {err}") from None
-    except (UnicodeDecodeError, json.JSONDecodeError) as err:
-        raise ValueError(f"{path} is not JSON: {err}") from None
+    return read_json_bounded(path, max_bytes, "a normalizer.json")
 
 
 def _count(value: Any) -> Any:

@@ -44,7 +44,9 @@ class SimSource:
         assets_root: ``() -> str``, the asset root a missing file is reported under.
         assets_setting: the setting that points at the assets (named in the error).
         hooks: hooks appended after the caller's ``sim_hooks`` (e.g. LIBERO-Plus's robot pose).
-        obs_postprocess: ``f(obs) -> obs`` of :class:`~nowwam.envs.HookedSimEnv`.
+        obs_postprocess: ``f(raw_env) -> (f(obs) -> obs)``: the per-frame post-processing of
+            :class:`~nowwam.envs.HookedSimEnv`, made for the raw env once it is built (e.g. LIBERO-Plus's
+            noise reads the raw env's noise level).
         attributes: set on the TorchRL base env (task metadata read by the harness).
     """
 
@@ -56,7 +58,7 @@ class SimSource:
     assets_root: Callable[[], str]
     assets_setting: str
     hooks: Sequence[SimHook] = ()
-    obs_postprocess: Callable | None = None
+    obs_postprocess: Callable[[Any], Callable] | None = None
     attributes: dict[str, Any] = field(default_factory=dict)
 
 
@@ -123,7 +125,8 @@ def build_libero_schema_env(
     hooks.extend(source.hooks)
     try:
         raw = source.make_raw(render_size, env_kwargs)
-        sim_env = HookedSimEnv(raw, hooks, seed=seed, obs_postprocess=source.obs_postprocess)
+        post = None if source.obs_postprocess is None else source.obs_postprocess(raw)
+        sim_env = HookedSimEnv(raw, hooks, seed=seed, obs_postprocess=post)
         base = HookedLiberoWrapper(
             env=sim_env,
             instruction=source.instruction,

@@ -221,10 +221,10 @@ def make_libero_env(
         raise ValueError(f"init_state_id {init_state_id} out of range ({len(init_states)} init states)")
     if init_state_mode == "cycle" and init_state_id:
         init_states = init_states[init_state_id:]
-    bddl_file = os.path.join(get_libero_path("bddl_files"), task.problem_folder, task.bddl_file)
+    bddl_file = bench.get_task_bddl_file_path(int(task_id))
     if distractors is not None:
         # a rewritten task: same task metadata, another BDDL file; stored init states no longer fit
-        bddl_file = distractors.write(bench.get_task_bddl_file_path(int(task_id)))
+        bddl_file = distractors.write(bddl_file)
         init_states, init_state_mode = None, "random"
 
     def make_raw(size: int, kwargs: dict):

@@ -248,6 +248,8 @@ def main(argv: list[str] | None = None) -> int:
     _check(parser, args)
     bench = BENCHMARKS[args.benchmark]
     folder_policy = _folder_policy(parser, args) if _is_policy_folder(args.policy) else None
+    if args.execute is None:  # neither the flag nor the folder says: the paper's 12, at most the chunk
+        args.execute = min(_DEFAULTS["execute"], args.chunk_size or _DEFAULTS["chunk_size"])
     for name, value in _DEFAULTS.items():
         if getattr(args, name) is None:
             setattr(args, name, value)
@@ -273,7 +275,8 @@ def main(argv: list[str] | None = None) -> int:
             episode_timeout=args.episode_timeout, verbose=True, progress=not args.no_progress,
             setup={**policy_setup, "env_fn": args.env_fn or "default"}, rerun_changed=args.rerun_changed,
             shard=args.shard)
-    except (SetupMismatchError, UnsafePathError, FolderBusyError) as err:
+    except (SetupMismatchError, UnsafePathError, FolderBusyError, ValueError) as err:
+        # ValueError: evaluate()'s own checks (e.g. a policy reading another image size than the envs')
         print(f"error: {err}", file=sys.stderr)
         return 2
     except WorkerStartupError as err:

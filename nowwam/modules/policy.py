@@ -113,10 +113,24 @@ class NowWAMActor(TensorDictModuleBase):
         self.out_keys = [chunk_key] + ([action_key] if action_key is not None else [])
         self.normalizer = normalizer
         self.generator = generator
-        self.noise_seed = noise_seed
+        self._compiled = False
+        self.noise_seed = noise_seed  # checked by its setter
         self.no_grad = no_grad
         self._act = model.act
-        self._compiled = False
+
+    @property
+    def noise_seed(self) -> int | None:
+        """The deterministic mode's seed (``None``: the head's noise is drawn afresh at each call)."""
+        return self._noise_seed
+
+    @noise_seed.setter
+    def noise_seed(self, seed: int | None) -> None:
+        if seed is not None and (not isinstance(seed, int) or isinstance(seed, bool)):
+            raise TypeError(f"NowWAMActor: noise_seed must be an int or None, got {seed!r}")
+        if seed is not None and self._compiled:
+            raise ValueError("NowWAMActor: noise_seed cannot be used on a compiled actor (torch.compile cannot trace "
+                             "a torch.Generator)")
+        self._noise_seed = seed
 
     def compile(self, **compile_kwargs) -> "NowWAMActor":
         """Compile the model's :meth:`~NowWAM.act` (default ``fullgraph=True``); returns ``self``.
@@ -145,11 +159,6 @@ class NowWAMActor(TensorDictModuleBase):
         """This call's noise generator: ``generator`` as it stands, or one re-seeded with ``noise_seed``."""
         if self.noise_seed is None:
             return self.generator
-        if not isinstance(self.noise_seed, int) or isinstance(self.noise_seed, bool):
-            raise TypeError(f"NowWAMActor: noise_seed must be an int or None, got {self.noise_seed!r}")
-        if self._compiled:
-            raise ValueError("NowWAMActor: noise_seed cannot be used on a compiled actor (torch.compile cannot trace "
-                             "a torch.Generator)")
         generator = self.generator if self.generator is not None else torch.Generator()
         return generator.manual_seed(self.noise_seed)
 
@@ -192,9 +201,7 @@ class NowWAMActor(TensorDictModuleBase):
             latent, text = latent.bfloat16(), text.bfloat16()
             state = None if state is None else state.bfloat16()
         with run_precision(self.model, self.precision, latent.device.type):
-            if self._compiled:
-                if self.noise_seed is not None:
-                    self._call_generator()  # refuses, by name
+            if self._compiled:  # (noise_seed refuses to be set on a compiled actor)
                 if value_checks_enabled():  # once per call, outside the compiled graph
                     self.model.backbone.check_values(latent, text, mask, state=state)
                 chunk = self._act(latent, text, mask, state)

@@ -55,7 +55,6 @@ and on the console. On the command line, ``--vae`` and a text encoder
 from __future__ import annotations
 
 import dataclasses
-import json
 import logging
 import os
 from collections.abc import Callable, Mapping
@@ -70,6 +69,7 @@ from nowwam.modules.encoders import LatentEncoderModule, TextEncoderModule
 from nowwam.modules.model import MODEL_BOUNDS, NowWAM, check_model_sizes
 from nowwam.policy_folder.folder import NowWAMPolicy
 from nowwam.policy_folder.spec import ENCODER_DTYPES, EncoderSpec
+from nowwam.safe_load import read_json_bounded
 
 __all__ = ["import_authors", "read_authors_checkpoint", "authors_state_to_nowwam", "authors_normalizer",
            "authors_model_config", "random_encoders", "AUTHORS_EVAL", "AUTHORS_ENCODER_DTYPE", "AUTHORS_FILES",
@@ -178,14 +178,7 @@ def _action_map(n_double: int, n_single: int) -> dict[str, tuple[str, Fn]]:
 def _read_json(path: Path) -> dict[str, Any]:
     if not path.is_file():
         raise FileNotFoundError(f"{path} not found: an authors' checkpoint folder holds {', '.join(AUTHORS_FILES)}")
-    size = path.stat().st_size  # before reading: a JSON file is read whole
-    if size > AUTHORS_JSON_MAX_BYTES:
-        raise ValueError(f"{path} is {size} bytes, more than the {AUTHORS_JSON_MAX_BYTES} read from an authors' "
-                         "checkpoint's JSON file")
-    try:
-        data = json.loads(path.read_text(encoding="utf-8"))
-    except (UnicodeDecodeError, json.JSONDecodeError) as err:
-        raise ValueError(f"{path} is not JSON: {err}") from None
+    data = read_json_bounded(path, AUTHORS_JSON_MAX_BYTES, "an authors' checkpoint's JSON file")  # size first
     if not isinstance(data, dict):
         raise ValueError(f"{path}: expected a JSON object, got {type(data).__name__}")
     return data

@@ -83,4 +83,4 @@ def shareable_part_file(name: str, data: bytes) -> bytes:
 
 def _is_relative_local(value: Any) -> bool:
     """A relative path that exists here (``./stack/vae``): local too, though not absolute."""
-    return isinstance(value, str) and bool(value) and (value.startswith((".", "..")) or os.path.exists(value))
+    return isinstance(value, str) and bool(value) and (value.startswith(".") or os.path.exists(value))

@@ -24,10 +24,12 @@ import ctypes.util
 import errno
 import os
 import shutil
-import tempfile
 from collections.abc import Collection, Iterator
 from contextlib import contextmanager
 from pathlib import Path
+
+from nowwam.folder_lock import exclusive
+from nowwam.safe_write import make_temp_dir_beside
 
 __all__ = ["swapped_in_folder"]
 
@@ -52,16 +54,10 @@ def _exchange(a: Path, b: Path) -> bool:
 
 
 def _is_staging_of(name: str, target: str) -> bool:
-    """Whether ``name`` is what :func:`tempfile.mkdtemp` makes for ``target`` here (8 random characters between)."""
+    """Whether ``name`` is a staging folder :func:`~nowwam.safe_write.make_temp_dir_beside` made for ``target`` here."""
     prefix, suffix = f".{target}.", ".saving"
     middle = name[len(prefix):-len(suffix)]
     return name.startswith(prefix) and name.endswith(suffix) and len(middle) == 8 and "." not in middle
-
-
-def _default_mode() -> int:
-    mask = os.umask(0)
-    os.umask(mask)
-    return 0o777 & ~mask
 
 
 @contextmanager
@@ -83,8 +79,8 @@ def swapped_in_folder(target: str | os.PathLike, owned: Collection[str]) -> Iter
         >>> for text in ("old", "new"):
         ...     with swapped_in_folder(out, owned={"a.txt"}) as stage:
         ...         _ = (stage / "a.txt").write_text(text)
-        >>> (out / "a.txt").read_text(), [p.name for p in out.parent.iterdir()]
-        ('new', ['policy'])
+        >>> (out / "a.txt").read_text(), sorted(p.name for p in out.parent.iterdir())  # the lock of the saves
+        ('new', ['.policy.lock', 'policy'])
     """
     target = Path(os.path.abspath(target))
     if target.is_symlink():
@@ -92,32 +88,39 @@ def swapped_in_folder(target: str | os.PathLike, owned: Collection[str]) -> Iter
     if target.exists() and not target.is_dir():
         raise NotADirectoryError(f"{target} exists and is not a folder; a policy folder cannot be saved there")
     target.parent.mkdir(parents=True, exist_ok=True)
-    for stale in target.parent.iterdir():  # left by a save killed before its swap (names compared, no glob)
-        if _is_staging_of(stale.name, target.name) and stale.is_dir() and not stale.is_symlink():
-            shutil.rmtree(stale, ignore_errors=True)
-    stage = Path(tempfile.mkdtemp(dir=target.parent, prefix=f".{target.name}.", suffix=".saving"))
-    trash = stage  # the folder the old policy ends in (after an exchange: the staging folder itself)
-    try:
-        os.chmod(stage, _default_mode())  # mkdtemp makes it private; a policy folder is meant to be shared
-        yield stage
-        if not target.exists():
-            os.rename(stage, target)
-            return
-        if _exchange(stage, target):
-            old = stage
-        else:
-            trash = Path(tempfile.mkdtemp(dir=target.parent, prefix=f".{target.name}.", suffix=".saving"))
-            old = trash / "old"
-            os.rename(target, old)
-            try:
+    # one save of this folder at a time: the sweep below would otherwise delete another save's staging folder
+    with exclusive(target, "policy folder save"):
+        for stale in target.parent.iterdir():  # left by a save killed before its swap (names compared, no glob)
+            if _is_staging_of(stale.name, target.name) and stale.is_dir() and not stale.is_symlink():
+                shutil.rmtree(stale, ignore_errors=True)
+        # the mode mkdir() gives (the umask applies), not mkdtemp's private 0700: a policy folder is shared
+        stage = make_temp_dir_beside(target, suffix=".saving")
+        trash = stage  # the folder the old policy ends in (after an exchange: the staging folder itself)
+        old_is_lost = False  # the old folder could not be put back: its copy in `trash` is all there is
+        try:
+            yield stage
+            if not target.exists():
                 os.rename(stage, target)
-            except BaseException:
-                os.rename(old, target)  # put the old folder back rather than leave the name empty
-                raise
-        # `old` holds the previous folder: keep the entries the save does not own, drop the rest
-        for entry in old.iterdir():
-            if entry.name not in owned and not (target / entry.name).exists() and not entry.name.endswith(".tmp"):
-                os.rename(entry, target / entry.name)
-    finally:  # `stage` is gone once renamed into place; what is left at these names is not needed
-        for leftover in {stage, trash}:
-            shutil.rmtree(leftover, ignore_errors=True)
+                return
+            if _exchange(stage, target):
+                old = stage
+            else:
+                trash = make_temp_dir_beside(target, suffix=".saving")
+                old = trash / "old"
+                os.rename(target, old)
+                try:
+                    os.rename(stage, target)
+                except BaseException:
+                    try:
+                        os.rename(old, target)  # put the old folder back rather than leave the name empty
+                    except OSError:
+                        old_is_lost = True
+                    raise
+            # `old` holds the previous folder: keep the entries the save does not own, drop the rest
+            for entry in old.iterdir():
+                if entry.name not in owned and not (target / entry.name).exists() and not entry.name.endswith(".tmp"):
+                    os.rename(entry, target / entry.name)
+        finally:  # `stage` is gone once renamed into place; what is left at these names is not needed
+            shutil.rmtree(stage, ignore_errors=True)
+            if trash != stage and not old_is_lost:
+                shutil.rmtree(trash, ignore_errors=True)

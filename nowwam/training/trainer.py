@@ -154,6 +154,7 @@ class Trainer(RunStateMixin):
         self.skipped_steps = 0  # non-finite steps skipped (train.nonfinite="skip"), over the whole run
         self._skips_in_a_row = 0
         self._stop = StopRequest()  # a SIGTERM / SIGINT received while train() runs (stop_signals.py)
+        self._stop_agreed = False  # every rank saw a stop request in this step's all-reduce
         self._started = False
         self._lock = None  # the run folder's lock (held by rank 0), taken by start()
         self._locked = False  # start() has taken it (on every rank: the taking is a collective)
@@ -224,9 +225,11 @@ class Trainer(RunStateMixin):
         # so that all of them save the same step and stop together
         totals["stop_signal"] = float(self._stop.signum)
         self.strategy.average(totals)
-        stop_signal = totals.pop("stop_signal")
-        if stop_signal and not self._stop.requested:
-            self._stop.signum = int(signal.SIGTERM)  # another rank's signal (the mean of the numbers is no signal)
+        # the ranks stop on what they agreed here, never on a flag one of them set after it: a signal
+        # that lands during a save or an evaluation is agreed at the next step, so no rank saves alone
+        self._stop_agreed = bool(totals.pop("stop_signal"))
+        if self._stop_agreed and not self._stop.requested:
+            self._stop.signum = int(signal.SIGTERM)  # another rank's signal (a mean of signal numbers names none)
         grad_norm = self.strategy.clip_gradients(self.cfg.optim.grad_clip)
         totals["loss"] = sum(v for k, v in totals.items() if k.startswith("loss_"))
         totals["grad_norm"] = grad_norm
@@ -280,7 +283,7 @@ class Trainer(RunStateMixin):
             with stop_on_signals() as self._stop:
                 return self._train()
         finally:
-            self._stop = StopRequest()
+            self._stop, self._stop_agreed = StopRequest(), False
             self.close()
 
     def _train(self) -> list[dict[str, float]]:
@@ -305,7 +308,7 @@ class Trainer(RunStateMixin):
                 saved = self.save()
             if self.eval_fn is not None and tc.eval_every and self.step % tc.eval_every == 0:
                 self._evaluate()
-            if self._stop.requested and self.step < tc.steps:
+            if self._stop_agreed and self.step < tc.steps:
                 bar.close()
                 self._stop_at_boundary(saved if saved is not None else self.save())
         bar.close()

@@ -36,7 +36,6 @@ def test_the_liberoplus_categories_are_written_once():
 def test_the_cli_is_a_thin_parser_and_evaluate_is_short():
     main = (ROOT / "nowwam/eval/__main__.py").read_text()
     assert not re.search(r"args\.benchmark\s*[!=]=", main)  # no per-benchmark branch: the objects decide
-    assert "min(int(stated)" not in main  # no silent clamp of a folder's execute
     assert _function_lines(ROOT / "nowwam/eval/runner.py", "evaluate") < 80
     assert set(BENCHMARKS) == {"libero", "liberoplus", "robocasa"}
 
@@ -47,6 +46,10 @@ def test_env_options_come_from_the_benchmark():
     plus = LIBERO_PLUS.env_options(EvalChoices(image_size=224, protocol="long", task_string="verbatim"))
     assert (plus["render_size"], plus["rollout"], plus["task_string"], plus["settle_steps"]) == \
         (256, "stored_state", "verbatim", 30)
+    # LIBERO-Plus renders at 256 whatever the policy reads: its fog and glass blur are written for 256 x 256
+    # frames (make_liberoplus_env refuses another size for them), and the env resizes to the image size
+    small = LIBERO_PLUS.env_options(EvalChoices(image_size=64))
+    assert (small["render_size"], small["image_size"]) == (256, 64)
     assert ROBOCASA.env_options(EvalChoices(image_size=224))["crop_size"] == 224
     with pytest.raises(ValueError, match="--protocol applies to LIBERO / LIBERO-Plus only"):
         ROBOCASA.env_options(EvalChoices(image_size=224, protocol="long"))

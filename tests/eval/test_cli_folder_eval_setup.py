@@ -92,3 +92,11 @@ def test_a_policy_on_envs_of_another_image_size_is_refused_by_name(tmp_path, fol
     # a policy of no stated size (the harness's built-ins) is the caller's business
     evaluate(tasks, tmp_path / "ok.jsonl", policy=ConstantChunkPolicy(), env_options={"image_size": 224},
              env_fn=fake_env.policy_env_fn, progress=False)
+
+
+def test_a_folder_that_states_no_execute_runs_the_papers_12_at_most_its_chunk(tmp_path):
+    """A folder saved without ``eval.chunk_execute`` (older ones): 12 steps per chunk, never more than the chunk."""
+    folder = _folder(tmp_path, {}, chunk_size=4)
+    results = tmp_path / "r.jsonl"
+    assert main(["--results", str(results), "--policy", str(folder), *BASE]) == 0
+    assert read_records(results)[0]["setup"]["execute"] == 4

@@ -45,3 +45,15 @@ def test_the_digest_does_not_depend_on_where_the_folder_is_or_on_its_model_card(
     assert weights_digest(NowWAMPolicy.from_pretrained(tmp_path / "a")) == digest
     on_gpu_or_not = NowWAMPolicy.from_pretrained(tmp_path / "a").to(torch.device("cpu"))
     assert weights_digest(on_gpu_or_not) == digest
+
+
+def test_acting_does_not_change_a_policys_digest(tmp_path):
+    """The digest names the policy, not its state: a resumed evaluation of the same object is the same run."""
+    from tests.policy_folder.test_policy_folder_hub import _obs
+
+    _policy().save_pretrained(tmp_path / "p")
+    policy = NowWAMPolicy.from_pretrained(tmp_path / "p")
+    before = weights_digest(policy)
+    for _ in range(2):  # the head's seeded generator advances at each call
+        policy(_obs())
+    assert weights_digest(policy) == before

@@ -25,5 +25,11 @@ def test_224_px_policies_are_evaluated_on_256_px_renders():
 
 
 def test_eval_libero_plus_renders_at_256_by_default():
+    """By default (no --render-size, no eval.render_size) the tutorial takes LIBERO-Plus's rule: 256 whatever the size."""
+    from nowwam.eval.benchmarks import LIBERO_PLUS, EvalChoices
+
     source = (TUTORIALS / "eval_libero_plus.py").read_text()
-    assert re.search(r'"--render-size".*default=256', source)
+    assert re.search(r'"--render-size".*default=None', source)
+    assert re.search(r"render_size = args\.render_size if args\.render_size is not None else cfg\.eval\.render_size", source)
+    for image_size in (64, 224):
+        assert LIBERO_PLUS.env_options(EvalChoices(image_size=image_size))["render_size"] == 256

@@ -48,8 +48,10 @@ def test_set_noise_seed_switches_a_whole_policy_and_back(model):
 
 
 def test_a_bad_seed_and_compile_are_refused_by_name(model):
-    actor = NowWAMActor(model, noise_seed="0")
-    with pytest.raises(TypeError, match="noise_seed must be an int"):
-        actor(_obs())
+    with pytest.raises(TypeError, match="noise_seed must be an int"):  # when set, before any call
+        NowWAMActor(model, noise_seed="0")
     with pytest.raises(ValueError, match="noise_seed"):
         NowWAMActor(model, noise_seed=0).compile()
+    compiled = NowWAMActor(model).compile()
+    with pytest.raises(ValueError, match="noise_seed cannot be used on a compiled actor"):
+        compiled.noise_seed = 0

@@ -68,7 +68,7 @@ def test_a_save_killed_after_some_files_leaves_the_old_policy_or_the_new_one(tmp
     assert torch.equal(got, actions[0])  # killed before the swap: the old one, untouched
     # the next save replaces it whole, and clears what the killed one left beside it
     make_policy(1).save_pretrained(tmp_path / "policy")
-    assert [p.name for p in tmp_path.iterdir()] == ["policy"]
+    assert sorted(p.name for p in tmp_path.iterdir()) == [".policy.lock", "policy"]  # no staging folder left
     assert torch.equal(NowWAMPolicy.from_pretrained(tmp_path / "policy")(_obs())[ACTION_CHUNK_KEY], actions[1])
 
 
@@ -98,6 +98,6 @@ def test_without_an_atomic_exchange_the_old_folder_is_renamed_aside_then_replace
     make_policy(0).save_pretrained(tmp_path / "policy")
     (tmp_path / "policy" / "NOTES.md").write_text("mine")
     make_policy(1).save_pretrained(tmp_path / "policy")
-    assert sorted(p.name for p in tmp_path.iterdir()) == ["policy"]
+    assert sorted(p.name for p in tmp_path.iterdir()) == [".policy.lock", "policy"]  # no staging folder left
     assert (tmp_path / "policy" / "NOTES.md").read_text() == "mine"
     assert torch.equal(NowWAMPolicy.from_pretrained(tmp_path / "policy")(_obs())[ACTION_CHUNK_KEY], actions[1])

@@ -91,3 +91,14 @@ def test_a_failed_demo_generation_leaves_no_empty_dataset_folder(tutorial, monke
         tutorial.scripted_dataset(args)
     demos = tmp_path / "cache" / "demos"
     assert demos.is_dir() and not [p for p in demos.iterdir() if not p.name.startswith(".")], list(demos.iterdir())
+
+
+def test_a_failed_run_removes_only_a_folder_it_left_empty(tutorial, tmp_path):
+    empty, used = tmp_path / "empty", tmp_path / "used"
+    for folder in (empty, used):
+        (folder / "logs").mkdir(parents=True)
+        (folder / tutorial.LOCK_NAME).write_text("{}")
+    (used / "logs" / "notes.txt").write_text("a file the run did not make")
+    tutorial.remove_if_left_empty(empty)
+    tutorial.remove_if_left_empty(used)
+    assert not empty.exists() and (used / "logs" / "notes.txt").read_text() == "a file the run did not make"

@@ -54,8 +54,7 @@ def _noise_postprocess(raw_env):
     so the first frame after the init state would be clean without this.
 
     Args:
-        raw_env: the LIBERO-Plus ``OffScreenRenderEnv``, or a ``() -> env`` returning it (the env is
-            built after the post-processing is chosen).
+        raw_env: the LIBERO-Plus ``OffScreenRenderEnv`` (its ``noise`` level is read at every frame).
     """
     from liberoplus.liberoplus.envs import env_wrapper as ew
     from PIL import Image
@@ -63,7 +62,7 @@ def _noise_postprocess(raw_env):
     functions = (ew.motion_blur, ew.gaussian_blur, ew.zoom_blur, ew.fog, ew.glass_blur)
 
     def apply(obs):
-        noise = int(getattr(raw_env() if callable(raw_env) else raw_env, "noise", 0))
+        noise = int(getattr(raw_env, "noise", 0))
         if noise == 0 or "agentview_image" not in obs:
             return obs
         image = obs["agentview_image"]
@@ -193,14 +192,11 @@ def make_liberoplus_env(
             raise MissingAssetsError(missing, str(root), setting)
     init_states, init_file = task_init_state(task, init_state_id)
 
-    raw_holder: list = []  # the noise post-processing reads the raw env's noise level
-
     def make_raw(size: int, kwargs: dict):
         from liberoplus.liberoplus.envs import OffScreenRenderEnv
 
-        raw_holder.append(OffScreenRenderEnv(bddl_file_name=str(task.bddl_file), camera_heights=size,
-                                             camera_widths=size, **kwargs))
-        return raw_holder[-1]
+        return OffScreenRenderEnv(bddl_file_name=str(task.bddl_file), camera_heights=size, camera_widths=size,
+                                  **kwargs)
 
     fields = {"liberoplus_rollout": rollout, "init_state_file": str(init_file.relative_to(_package_root())),
               "stand_in_assets": bool(stand_ins), **({"stand_in_files": stand_ins} if stand_ins else {})}
@@ -210,7 +206,7 @@ def make_liberoplus_env(
         init_states=init_states, init_state_mode="fixed", init_state_id=0,
         assets_root=lambda: str(root), assets_setting=setting,
         hooks=[KeepRobotInitQpos()] if task.category == "robot" and rollout == "perturbed_robot" else [],
-        obs_postprocess=_noise_postprocess(lambda: raw_holder[-1]) if task.category == "noise" else None,
+        obs_postprocess=_noise_postprocess if task.category == "noise" else None,  # made for the built raw env
         # copied into every episode record by the runner
         attributes={"liberoplus_task": task, "episode_record_fields": lambda: dict(fields)},
     )

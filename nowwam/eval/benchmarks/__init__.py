@@ -10,22 +10,7 @@ from nowwam.eval.benchmarks.liberoplus import LIBERO_PLUS
 from nowwam.eval.benchmarks.robocasa import ROBOCASA
 
 __all__ = ["BENCHMARKS", "LIBERO", "LIBERO_PLUS", "LIBERO_RENDER_SIZE", "METRICS", "ROBOCASA", "Benchmark",
-           "EvalChoices", "get_benchmark", "libero_render_size"]
+           "EvalChoices", "libero_render_size"]
 
 #: ``--benchmark`` value -> its object
 BENCHMARKS: dict[str, Benchmark] = {b.name: b for b in (LIBERO, LIBERO_PLUS, ROBOCASA)}
-
-
-def get_benchmark(name: str) -> Benchmark:
-    """The benchmark called ``name``.
-
-    Raises:
-        ValueError: an unknown name, with the known ones.
-
-    Examples:
-        >>> get_benchmark("liberoplus").category_labels[:2]
-        ('camera', 'robot')
-    """
-    if name not in BENCHMARKS:
-        raise ValueError(f"unknown benchmark {name!r}; expected one of {', '.join(BENCHMARKS)}")
-    return BENCHMARKS[name]

@@ -129,13 +129,3 @@ class Benchmark:
     def env_options(self, choices: EvalChoices) -> dict[str, Any]:
         """The env options of its episodes (what :func:`~nowwam.eval.tasks.make_task_env` gets) under ``choices``."""
         return self.env_options_fn(self, choices)
-
-    def tasks(self, **selection: Any) -> tuple[list, list]:
-        """``(tasks, skipped)``: its :class:`~nowwam.eval.EvalTask` episodes for ``selection`` and the skip records."""
-        self.check_selection(**selection)
-        return self.list_tasks(**selection)
-
-    def setup_names(self, choices: EvalChoices, precision: str | None) -> dict[str, Any]:
-        """What a table's header names: protocol, precision and instruction mode of a run."""
-        return {"protocol": self.protocol(choices.protocol) or "own", "precision": precision or "n/a",
-                "instructions": self.task_string(choices.task_string) or "task"}

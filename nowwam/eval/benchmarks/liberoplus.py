@@ -6,13 +6,23 @@ from typing import Any
 from nowwam.envs.liberoplus import ROLLOUTS
 from nowwam.envs.liberoplus.tasks import CATEGORIES, LIBEROPLUS_SUITES
 from nowwam.eval.benchmarks.base import Benchmark, EvalChoices
-from nowwam.eval.benchmarks.libero import libero_env_options, libero_render_size
+from nowwam.eval.benchmarks.libero import LIBERO_RENDER_SIZE, libero_env_options
 
 __all__ = ["CATEGORY_HEADERS", "LIBERO_PLUS"]
 
 #: the column header of each category (the canonical list is :data:`nowwam.envs.liberoplus.CATEGORIES`)
 CATEGORY_HEADERS = {"camera": "Camera", "robot": "Robot", "language": "Lang.", "light": "Light",
                     "background": "Bkg.", "noise": "Noise", "layout": "Layout"}
+
+
+def liberoplus_render_size(image_size: int) -> int:
+    """Always 256: LIBERO-Plus's noise (fog, glass blur) is written for 256 x 256 frames; the env resizes after.
+
+    Examples:
+        >>> liberoplus_render_size(64), liberoplus_render_size(224)
+        (256, 256)
+    """
+    return LIBERO_RENDER_SIZE
 
 
 def _env_options(bench: Benchmark, choices: EvalChoices) -> dict[str, Any]:
@@ -60,7 +70,7 @@ LIBERO_PLUS = Benchmark(
     default_task_string="stripped",
     list_tasks=_list,
     check_selection=_check,
-    render_rule=libero_render_size,
+    render_rule=liberoplus_render_size,
     env_options_fn=_env_options,
     rollouts=ROLLOUTS,
 )
