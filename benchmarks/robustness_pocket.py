@@ -59,6 +59,9 @@ CELLS = {
 PAPER = {"overall": 87.7, "pocket-current": ABLATION_PAPER["pocket-current"],
          "pocket-novisual": ABLATION_PAPER["pocket-novisual"], "random-current": 58.14, "pretrained-edit": 83.05}
 BAR_POOLED, BAR_TASK = 0.70, 0.40  # the clean-suite bar, per seed
+#: the study's training scale for one policy over 10 tasks x 12 demonstrations (~18k frames): 10,000 steps of
+#: batch 32, ~18 passes over the frames as the single-task default's 5,000 x 16 over 24 demonstrations
+STUDY_TRAIN = ["train.steps=10000", "train.batch_size=32", "train.ckpt_every=1000"]
 QUICK = {"tasks": [0, 1], "demos": 1, "init_states": [0], "per_category": 1, "seeds": [0], "steps": 20}
 
 
@@ -379,7 +382,7 @@ def parse(argv=None):
     args.demos = args.demos if args.demos is not None else q.get("demos", 12)
     args.init_states = args.init_states if args.init_states is not None else q.get("init_states", list(range(20)))
     args.per_category = args.per_category if args.per_category is not None else q.get("per_category", 40)
-    args.overrides = [*extra, *([f"train.steps={QUICK['steps']}"] if args.quick else [])]
+    args.overrides = [*extra, f"train.steps={QUICK['steps']}"] if args.quick else [*STUDY_TRAIN, *extra]
     if bad := [t for t in args.tasks if not 0 <= t <= 9]:
         p.error(f"--tasks {bad}: libero_object has tasks 0-9")
     if args.demos < 1:
@@ -412,11 +415,14 @@ def main(argv=None) -> int:
               f"evaluation init states {args.init_states}", flush=True)
         t0 = time.perf_counter()
         entries = plan(args)
+        # clean scores of every cell first (train, then the 200 held-out episodes), LIBERO-Plus after: a
+        # partial study then already compares the cells on the clean suite
         for i, entry in enumerate(entries, 1):
             print(f"[robustness] run {i}/{len(entries)}: {entry['cell']} seed {entry['seed']} "
                   f"({time.perf_counter() - t0:.0f} s so far)", flush=True)
             train(entry, args)
             eval_clean(entry, args)
+        for entry in entries:
             eval_liberoplus(entry, sample, args)
         if args.dry_run:
             return 0

@@ -31,6 +31,21 @@ def test_dry_run_plans_cells_by_seeds_with_held_out_init_states(tmp_path, capsys
     demos = study.demo_attempt_states(12)
     assert demos[0] == 49 and not set(demos) & set(range(20))
     assert not (tmp_path / "study.json").exists() and not (tmp_path / "liberoplus_sample.json").exists()
+    # clean scores of every run come before any LIBERO-Plus evaluation (a partial study compares the cells)
+    first_plus = next(i for i, x in enumerate(lines) if "LIBERO-Plus, 280 tasks" in x)
+    assert max(i for i, x in enumerate(lines) if "-m nowwam.eval" in x) < first_plus
+
+
+def test_the_study_trains_at_its_scale_and_an_override_after_it_wins(tmp_path, capsys, no_assets_check):
+    study.main(["--dry-run", "--out", str(tmp_path), "--cells", "pocket-current", "--seeds", "0"])
+    (train,) = [x for x in capsys.readouterr().out.splitlines() if "train_libero.py" in x]
+    assert all(o in train for o in study.STUDY_TRAIN)
+    study.main(["train.steps=7", "--dry-run", "--out", str(tmp_path), "--cells", "pocket-current", "--seeds", "0"])
+    (train,) = [x for x in capsys.readouterr().out.splitlines() if "train_libero.py" in x]
+    assert train.index("train.steps=7") > train.index("train.steps=10000")  # applied later, so it wins
+    study.main(["--dry-run", "--quick", "--out", str(tmp_path / "q")])
+    assert all("train.steps=20" in x and "train.steps=10000" not in x
+               for x in capsys.readouterr().out.splitlines() if "train_libero.py" in x)
 
 
 def test_held_out_check_refuses_a_demo_on_an_eval_state():
