@@ -4,17 +4,12 @@ from __future__ import annotations
 import argparse
 from collections.abc import Iterable
 
+from nowwam.eval.benchmarks.robocasa import ROBOCASA_MAX_EPISODES, ROBOCASA_MAX_SEED  # noqa: F401  (re-exported)
 from nowwam.eval.shard import parse_shard
-from nowwam.eval.tasks import LIBERO_INIT_STATES
 from nowwam.renamed import renamed_value
 
 __all__ = ["int_at_least", "init_state_ranges", "expand_init_states", "parse_init_states", "parse_max_steps",
            "positive_float", "shard_arg", "ROBOCASA_MAX_EPISODES", "ROBOCASA_MAX_SEED"]
-
-#: RoboCasa: any seed is an episode, so what is bounded is how many per task (24 tasks x 720 steps each)
-ROBOCASA_MAX_EPISODES = 10_000
-#: RoboCasa: the largest episode index (its reset seed, also the policy's), within every RNG's seed range
-ROBOCASA_MAX_SEED = 2**31 - 1
 
 
 def int_at_least(minimum: int, maximum: int | None = None):
@@ -102,17 +97,12 @@ def init_state_ranges(text: str) -> list[range]:
     return out
 
 
-def _spelled(r: range) -> str:
-    return str(r.start) if len(r) == 1 else f"{r.start}-{r.stop - 1}"
-
-
 def expand_init_states(specs: Iterable[Iterable[range]], benchmark: str = "libero") -> list[int]:
     """The sorted distinct indices of ``--init-states`` values, checked against ``benchmark`` before listing them.
 
-    LIBERO stores :data:`~nowwam.eval.tasks.LIBERO_INIT_STATES` init states
-    per task; RoboCasa's episode ``k`` resets with seed ``k`` (any seed is an
-    episode), so at most :data:`ROBOCASA_MAX_EPISODES` per task, each at most
-    :data:`ROBOCASA_MAX_SEED`; LIBERO-Plus has one trial per task and takes none.
+    The rule is the benchmark's own (:meth:`~nowwam.eval.benchmarks.Benchmark.check_init_states`):
+    LIBERO stores 50 init states per task; RoboCasa's episode ``k`` resets with seed ``k``, so what
+    is bounded is the seed and the count per task; LIBERO-Plus has one trial per task and takes none.
 
     Raises:
         ValueError: naming the flag, the range and the count, before anything is allocated.
@@ -125,28 +115,12 @@ def expand_init_states(specs: Iterable[Iterable[range]], benchmark: str = "liber
         ...
         ValueError: --init-states 0-999999999: LIBERO stores 50 init states per task (0..49)
     """
-    ranges = sorted((r for spec in specs for r in spec), key=lambda r: r.start)
-    if benchmark == "liberoplus":
-        raise ValueError("--init-states does not apply to --benchmark liberoplus (one trial per task)")
-    if benchmark == "libero":
-        bad = [r for r in ranges if r.stop > LIBERO_INIT_STATES]
-        if bad:
-            raise ValueError(f"--init-states {' '.join(map(_spelled, bad))}: LIBERO stores {LIBERO_INIT_STATES} "
-                             f"init states per task (0..{LIBERO_INIT_STATES - 1})")
-    elif benchmark == "robocasa":
-        bad = [r for r in ranges if r.stop - 1 > ROBOCASA_MAX_SEED]
-        if bad:
-            raise ValueError(f"--init-states {' '.join(map(_spelled, bad))}: RoboCasa episode seeds are "
-                             f"0..{ROBOCASA_MAX_SEED}")
-        covered, end = 0, 0  # the distinct indices, counted over the merged ranges
-        for r in ranges:
-            covered += max(0, r.stop - max(r.start, end))
-            end = max(end, r.stop)
-        if covered > ROBOCASA_MAX_EPISODES:
-            raise ValueError(f"--init-states {' '.join(map(_spelled, ranges))}: {covered} RoboCasa episodes per task, "
-                             f"more than {ROBOCASA_MAX_EPISODES} (the protocol runs 50)")
-    else:
+    from nowwam.eval.benchmarks import BENCHMARKS
+
+    if benchmark not in BENCHMARKS:
         raise ValueError(f"--init-states: unknown benchmark {benchmark!r}")
+    ranges = sorted((r for spec in specs for r in spec), key=lambda r: r.start)
+    BENCHMARKS[benchmark].check_init_states(ranges)  # each benchmark's own rule (nowwam/eval/benchmarks/)
     return sorted({i for r in ranges for i in r})
 
 

@@ -38,12 +38,11 @@ from collections.abc import Callable, Iterable, Mapping, Sequence
 from dataclasses import dataclass, fields
 from typing import Any
 
-import torch
-
 from tensordict.nn import TensorDictModuleBase
 
 from nowwam.eval.episode import EpisodeRunner, chunked
 from nowwam.eval.identity import run_id, weights_digest
+from nowwam.eval.policy_checks import PolicyCheck
 from nowwam.eval.records import EpisodeLog
 from nowwam.eval.setup import SetupMismatchError, changed_episodes, run_setup
 from nowwam.eval.shard import parse_shard, protocol_digest, shard_results_path, shard_tasks, write_shard_manifest
@@ -57,26 +56,6 @@ __all__ = ["EpisodeRunner", "RunOptions", "WorkerStartupError", "check_chunking"
 log = logging.getLogger(__name__)
 
 
-
-
-def _check_gripper_convention(policy: Any, tasks: Sequence[EvalTask]) -> None:
-    """Refuse a policy folder's policy that records no gripper convention on a LIBERO benchmark.
-
-    A policy trained on data whose gripper fits neither convention (``gripper="auto"`` on, e.g., an
-    SO-101 set in degrees) would send unmapped values to the simulator's gripper. Policies that do not
-    come from a policy folder (no ``recipe``) are the caller's business and pass.
-    """
-    recipe = getattr(policy, "recipe", None)
-    if not isinstance(recipe, Mapping) or "data.gripper" not in recipe or recipe["data.gripper"] is not None:
-        return
-    from nowwam.eval.benchmarks import BENCHMARKS  # whose simulator takes LIBERO's -1 open / +1 close
-
-    benchmarks = sorted({t.benchmark for t in tasks if t.benchmark in BENCHMARKS and BENCHMARKS[t.benchmark].libero_gripper})
-    if benchmarks:
-        raise ValueError(
-            f"evaluate: the policy records no gripper convention (policy.json 'gripper': null; its training data's "
-            f"gripper fit neither 'pm1' nor 'unit'), so its gripper dim cannot be mapped to the {'/'.join(benchmarks)} "
-            "simulator's -1 / +1; train on data with a LIBERO gripper, or declare it (--gripper pm1 | unit).")
 
 
 def check_chunking(chunk_size: int | None, execute: int | None,
@@ -106,36 +85,6 @@ def _check_run_args(policy, policy_fn, num_workers, chunk_size, execute, episode
     check_chunking(chunk_size, execute)
     if episode_timeout is not None and not episode_timeout > 0:
         raise ValueError(f"episode_timeout must be > 0 seconds, got {episode_timeout!r}")
-
-
-def _policy_image_size(policy: Any) -> int | None:
-    """The side of the images ``policy`` reads: its recipe's, else its image encoder module's (``None``: unknown)."""
-    recipe = getattr(policy, "recipe", None)
-    if isinstance(recipe, Mapping) and recipe.get("data.image_size") is not None:
-        return int(recipe["data.image_size"])
-    from nowwam.modules.encoders.image import LatentEncoderModule
-
-    sizes = {int(m.size) for m in policy.modules() if isinstance(m, LatentEncoderModule)} \
-        if isinstance(policy, torch.nn.Module) else set()
-    return sizes.pop() if len(sizes) == 1 else None
-
-
-def _check_image_size(policy: Any, tasks: Sequence[EvalTask], env_fn, env_options: Mapping[str, Any] | None) -> None:
-    """Refuse a policy reading images of one size on envs built at another (its encoder would resize silently).
-
-    The env's size is ``env_options["image_size"]``, else the benchmark's default when the default
-    ``env_fn`` builds it (LIBERO: 224); a custom ``env_fn`` without the option is the caller's business.
-    """
-    from nowwam.eval.benchmarks import BENCHMARKS
-
-    wanted = _policy_image_size(policy)
-    options = dict(env_options or {})
-    for bench in sorted({t.benchmark for t in tasks if t.benchmark in BENCHMARKS}):
-        built = options.get("image_size", BENCHMARKS[bench].default_image_size if env_fn is make_task_env else None)
-        if wanted is not None and built is not None and int(built) != wanted:
-            raise ValueError(f"evaluate: the policy reads {wanted}-px images but the {bench} envs are built at "
-                             f"{built} px (env_options image_size={options.get('image_size')}); pass "
-                             f"env_options image_size={wanted} (and a render size) instead of letting it resize")
 
 
 @dataclass(frozen=True)
@@ -311,13 +260,19 @@ def evaluate(
 def _start_policy(policy, policy_fn, num_workers: int, tasks: Sequence[EvalTask], runner_kwargs: dict[str, Any],
                   policy_digest: str | None):
     """``(policy, pool, digest)``: the policy built and checked here, or a started worker pool reporting its digest."""
+    check = PolicyCheck.of(tasks, runner_kwargs["env_fn"], runner_kwargs["env_options"])
     if num_workers == 0:
         policy = policy if policy is not None else policy_fn()
-        _check_gripper_convention(policy, tasks)
-        _check_image_size(policy, tasks, runner_kwargs["env_fn"], runner_kwargs["env_options"])
+        check(policy)
         return policy, None, weights_digest(policy) if policy_digest is None else policy_digest
-    pool = WorkerPool(policy_fn, runner_kwargs, min(num_workers, max(len(tasks), 1)))
-    return policy, pool, pool.wait_ready() if policy_digest is None else policy_digest
+    # each worker runs the same check right after building its policy (a refusal comes back as ValueError)
+    pool = WorkerPool(policy_fn, runner_kwargs, min(num_workers, max(len(tasks), 1)), policy_check=check)
+    try:
+        digest = pool.wait_ready(policy_digest)
+    except BaseException:
+        pool.close()  # no worker outlives a refused or failed start
+        raise
+    return policy, pool, digest
 
 
 def _episodes_to_run(log: EpisodeLog, log_path, tasks: Sequence[EvalTask], this_setup: dict[str, Any],

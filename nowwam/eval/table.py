@@ -7,7 +7,7 @@ from collections.abc import Iterable
 from pathlib import Path
 from typing import Any
 
-from nowwam.eval.benchmarks import LIBERO_PLUS
+from nowwam.eval.benchmarks import BENCHMARKS, LIBERO, LIBERO_PLUS
 from nowwam.eval.metric import count_episode, finish_cell, new_cell
 from nowwam.safe_write import atomic_write
 
@@ -16,7 +16,8 @@ __all__ = ["CATEGORY_COLUMNS", "SUITE_ROWS", "cell_text", "format_table", "row_o
 
 #: (category label in records, column header) in the paper's order: LIBERO-Plus's, defined once
 CATEGORY_COLUMNS = LIBERO_PLUS.categories
-SUITE_ROWS = ("libero_spatial", "libero_object", "libero_goal", "libero_10", "libero_90")
+#: the rows in the paper's order: LIBERO's suites, as its benchmark object lists them
+SUITE_ROWS = tuple(LIBERO.suites)
 _CLEAN = "clean"
 
 
@@ -141,8 +142,8 @@ def format_table(table: dict[str, dict[str, Any]], *, markdown: bool = False) ->
 def save_table(records: Iterable[dict[str, Any]], out_dir: str | os.PathLike, *, name: str = "success_table") -> dict[str, Path]:
     """Compute and save the table as ``.txt``, ``.md`` and ``.json``; returns the paths written.
 
-    With RoboCasa records a per-task table is saved beside it
-    (``<name>.by_task.{txt,md,json}``, the protocol's per-task rates); when any
+    With records of a benchmark whose ``metric`` is ``"per_task"`` (RoboCasa) a per-task table is saved
+    beside it (``<name>.by_task.{txt,md,json}``, the protocol's per-task rates); when any
     episode ran on stand-in assets, both tables say so and
     the per-task JSON has ``"stand_in_assets": true``. The text and markdown
     tables start with a ``Setup:`` line naming the protocol, precision and
@@ -172,9 +173,10 @@ def save_table(records: Iterable[dict[str, Any]], out_dir: str | os.PathLike, *,
     if notes:
         paths["notes"] = out_dir / f"{name}.notes.json"
         atomic_write(paths["notes"], json.dumps({"notes": notes, "skipped": skipped_summary(records)}, indent=2, sort_keys=True) + "\n")
-    robocasa = [r for r in records if r.get("benchmark") == "robocasa"]
-    if robocasa:
-        by_task = task_success_table(robocasa)
+    # a benchmark whose metric is one rate per task (RoboCasa) gets its per-task table beside this one
+    per_task = [r for r in records if r.get("benchmark") in BENCHMARKS and BENCHMARKS[r["benchmark"]].metric == "per_task"]
+    if per_task:
+        by_task = task_success_table(per_task)
         task_text = format_task_table(by_task)
         for kind, body in (("txt", task_text), ("md", format_task_table(by_task, markdown=True))):
             paths[f"by_task_{kind}"] = out_dir / f"{name}.by_task.{kind}"

@@ -13,6 +13,7 @@ from __future__ import annotations
 import multiprocessing as mp
 import time
 import traceback
+from collections.abc import Callable
 from multiprocessing.connection import wait
 from typing import Any
 
@@ -30,11 +31,18 @@ class WorkerStartupError(RuntimeError):
     """A worker process failed before running any episode (policy factory, import, env setup)."""
 
 
-def _worker(conn, policy_fn, runner_kwargs) -> None:
+def _worker(conn, policy_fn, runner_kwargs, policy_check=None) -> None:
     # each worker owns one MuJoCo/EGL context and one policy instance
     torch.set_num_threads(1)
     try:
         policy = policy_fn()
+        if policy_check is not None:
+            try:
+                policy_check(policy)
+            except ValueError as err:  # a refusal, not a crash: the parent raises it as the in-process run would
+                conn.send(("refused", str(err)))
+                conn.close()
+                return
         digest = weights_digest(policy)  # the parent checks that every worker runs the same weights
         runner = EpisodeRunner(policy, **runner_kwargs)
     except BaseException as err:  # noqa: BLE001 - reported to the parent, which stops the run
@@ -52,9 +60,9 @@ def _worker(conn, policy_fn, runner_kwargs) -> None:
 
 
 class _Worker:
-    def __init__(self, ctx, policy_fn, runner_kwargs):
+    def __init__(self, ctx, policy_fn, runner_kwargs, policy_check=None):
         self.conn, child = ctx.Pipe()
-        self.process = ctx.Process(target=_worker, args=(child, policy_fn, runner_kwargs), daemon=True)
+        self.process = ctx.Process(target=_worker, args=(child, policy_fn, runner_kwargs, policy_check), daemon=True)
         self.process.start()
         child.close()
         self.task: EvalTask | None = None
@@ -78,6 +86,7 @@ class _Worker:
         Raises:
             WorkerStartupError: the worker failed to build its policy, or built other
                 weights than ``expected_digest``.
+            ValueError: the pool's ``policy_check`` refused the policy the worker built.
         """
         while self.conn.poll():
             try:
@@ -91,6 +100,8 @@ class _Worker:
                         f"an evaluation worker built a policy with other weights (digest {str(payload)[:12]}) than "
                         f"the run's ({expected_digest[:12]}): policy_fn must build the same weights at every call "
                         "(seed it, or load a checkpoint)")
+            elif kind == "refused":  # the policy check refused the policy the worker built
+                raise ValueError(payload)
             elif kind == "startup_error":
                 raise WorkerStartupError(f"an evaluation worker failed to start; no episode was run by it:\n{payload}")
             elif kind == "start":
@@ -136,28 +147,37 @@ class WorkerPool:
         policy_fn: a picklable zero-argument policy factory.
         runner_kwargs: the :class:`~nowwam.eval.episode.EpisodeRunner` arguments.
         num_workers: processes to start.
+        policy_check: ``policy_check(policy)``, run in each worker on the policy it built (e.g. a
+            :class:`~nowwam.eval.policy_checks.PolicyCheck`); its ``ValueError`` is raised again here by
+            :meth:`wait_ready`, with its message, before any episode runs.
     """
 
-    def __init__(self, policy_fn, runner_kwargs: dict[str, Any], num_workers: int) -> None:
+    def __init__(self, policy_fn, runner_kwargs: dict[str, Any], num_workers: int,
+                 policy_check: Callable[[Any], None] | None = None) -> None:
         self._ctx = mp.get_context("spawn")  # fork + EGL/MuJoCo contexts do not mix
-        self._policy_fn, self._runner_kwargs = policy_fn, runner_kwargs
+        self._policy_fn, self._runner_kwargs, self._policy_check = policy_fn, runner_kwargs, policy_check
         self.digest: str | None = None
         self.workers = [self._spawn() for _ in range(max(num_workers, 1))]
 
     def _spawn(self) -> _Worker:
-        return _Worker(self._ctx, self._policy_fn, self._runner_kwargs)
+        return _Worker(self._ctx, self._policy_fn, self._runner_kwargs, self._policy_check)
 
-    def wait_ready(self) -> str | None:
+    def wait_ready(self, expected_digest: str | None = None) -> str | None:
         """Wait until every worker has built its policy; the weights digest they all hold.
 
+        Args:
+            expected_digest: the digest every worker must hold (``None``: they must only agree).
+
         Raises:
-            WorkerStartupError: a worker could not start, or two built different weights.
+            WorkerStartupError: a worker could not start, two built different weights, or one
+                built other weights than ``expected_digest``.
+            ValueError: the pool's ``policy_check`` refused a worker's policy.
         """
         while not all(w.ready for w in self.workers):
             pending = [w for w in self.workers if not w.ready]
             wait([w.conn for w in pending] + [w.process.sentinel for w in pending], timeout=1.0)
             for worker in pending:
-                worker.receive(None)
+                worker.receive(expected_digest)
                 worker.check_alive()
         digests = sorted({str(w.digest) for w in self.workers})
         if len(digests) > 1:

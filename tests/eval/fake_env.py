@@ -115,6 +115,22 @@ def unseeded_policy_factory():
     return ConstantChunkPolicy(torch.rand(7) * 2 - 1)
 
 
+def folder_policy_64px_factory():
+    """A policy as a 64-px policy folder loads it: a recipe with its image size and gripper convention."""
+    from nowwam.eval import ConstantChunkPolicy
+
+    policy = ConstantChunkPolicy()
+    policy.recipe = {"data.image_size": 64, "data.gripper": "pm1"}
+    return policy
+
+
+def folder_policy_no_gripper_factory():
+    """A policy folder's policy whose training data fit no gripper convention."""
+    policy = folder_policy_64px_factory()
+    policy.recipe = {**policy.recipe, "data.gripper": None}
+    return policy
+
+
 def policy_env_fn(task, **env_options):
     """For policy-folder CLI tests: both cameras at the ``image_size`` the harness asks for, 6-step episodes.
 

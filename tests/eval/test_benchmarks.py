@@ -83,3 +83,31 @@ def test_old_keyword_calls_and_run_options_both_work(tmp_path):
         evaluate(tasks, tmp_path / "c.jsonl", policy=ConstantChunkPolicy(), env_fn=fake_env.fake_env_fn, progres=False)
     with pytest.raises(ValueError, match="execute 12 must be in 1..chunk_size 8"):
         evaluate(tasks, tmp_path / "d.jsonl", policy=ConstantChunkPolicy(), chunk_size=8, execute=12)
+
+
+def test_the_init_state_rule_and_the_table_layout_are_the_benchmarks():
+    """``--init-states`` is checked by each benchmark's own rule; the per-task table follows its ``metric``."""
+    from nowwam.eval.cli import expand_init_states, init_state_ranges
+    from nowwam.eval.table import SUITE_ROWS
+
+    assert expand_init_states([init_state_ranges("48-49")], "libero") == [48, 49]
+    with pytest.raises(ValueError, match="LIBERO stores 50 init states"):
+        LIBERO.check_init_states(init_state_ranges("45-50"))
+    with pytest.raises(ValueError, match="does not apply to --benchmark liberoplus"):
+        expand_init_states([init_state_ranges("0")], "liberoplus")
+    assert expand_init_states([init_state_ranges("0-3,100")], "robocasa") == [0, 1, 2, 3, 100]  # seeds, not states
+    with pytest.raises(ValueError, match="unknown benchmark 'nope'"):
+        expand_init_states([init_state_ranges("0")], "nope")
+    assert SUITE_ROWS == tuple(LIBERO.suites)
+    assert {name: b.metric for name, b in BENCHMARKS.items()} == {"libero": "per_category", "liberoplus": "per_category",
+                                                                  "robocasa": "per_task"}
+
+
+@pytest.mark.parametrize("benchmark", sorted(BENCHMARKS))
+def test_a_per_task_table_exactly_for_a_per_task_metric(tmp_path, benchmark):
+    from nowwam.eval.table import save_table
+
+    record = episode_record(EvalTask("gr1" if benchmark == "robocasa" else "libero_goal", 0, benchmark=benchmark,
+                                     name="t0", category="light" if benchmark == "liberoplus" else None), success=True)
+    paths = save_table([record], tmp_path)
+    assert ("by_task_txt" in paths) == (BENCHMARKS[benchmark].metric == "per_task")

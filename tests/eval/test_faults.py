@@ -16,7 +16,8 @@ from nowwam.eval.__main__ import main
 
 HERE = Path(__file__).parent
 sys.path.insert(0, str(HERE))
-from fake_env import failing_policy_factory, fake_env_fn  # noqa: E402
+from fake_env import (failing_policy_factory, fake_env_fn, folder_policy_64px_factory,  # noqa: E402
+                      folder_policy_no_gripper_factory)
 
 ROOT = HERE.parents[1]
 ENV = {**os.environ, "PYTHONPATH": f"{ROOT}{os.pathsep}{HERE}", "OMP_NUM_THREADS": "1"}
@@ -64,6 +65,24 @@ def test_worker_startup_failure_stops_early_with_the_cause(tmp_path):
         evaluate(tasks, tmp_path / "r.jsonl", policy_fn=failing_policy_factory, env_fn=fake_env_fn, num_workers=1)
     # nothing was burnt: no episode recorded as "worker died", a fixed rerun runs them all
     assert read_records(tmp_path / "r.jsonl") == []
+
+
+@pytest.mark.parametrize("factory, env_options, message", [
+    (folder_policy_64px_factory, {"image_size": 224}, "the policy reads 64-px images but the libero envs are built at 224"),
+    (folder_policy_no_gripper_factory, {"image_size": 64}, "records no gripper convention"),
+])
+def test_workers_refuse_the_policies_an_in_process_run_refuses(tmp_path, factory, env_options, message):
+    """The checks run in each worker on the policy it built: the same ValueError, before any episode."""
+    tasks = _tasks(*[{"succeed_at": 1}] * 3)
+    for workers in (0, 2):
+        with pytest.raises(ValueError, match=message):
+            evaluate(tasks, tmp_path / f"r{workers}.jsonl", policy_fn=factory, env_fn=fake_env_fn,
+                     env_options=env_options, num_workers=workers, progress=False)
+        assert read_records(tmp_path / f"r{workers}.jsonl") == []
+    # the same folder on envs of its own size runs on the workers
+    ok = evaluate(tasks, tmp_path / "ok.jsonl", policy_fn=folder_policy_64px_factory, env_fn=fake_env_fn,
+                  env_options={"image_size": 64}, num_workers=2, progress=False)
+    assert [r["error"] for r in ok] == [None] * 3
 
 
 def test_worker_that_dies_before_ready_is_a_startup_failure(tmp_path):

@@ -8,14 +8,29 @@ episodes are built with are written once.
 """
 from __future__ import annotations
 
-from collections.abc import Callable, Mapping
+from collections.abc import Callable, Iterable, Mapping, Sequence
 from dataclasses import dataclass, field
 from typing import Any
 
-__all__ = ["Benchmark", "EvalChoices", "METRICS"]
+__all__ = ["Benchmark", "EvalChoices", "METRICS", "no_init_states", "spell_ranges"]
 
 #: how a benchmark's success is reported: one rate per suite x category (the paper's Table 2), or per task
 METRICS = ("per_category", "per_task")
+
+
+def spell_ranges(ranges: Iterable[range]) -> str:
+    """``--init-states`` ranges as the user wrote them: ``"3 10-12"``.
+
+    Examples:
+        >>> spell_ranges([range(3, 4), range(10, 13)])
+        '3 10-12'
+    """
+    return " ".join(str(r.start) if len(r) == 1 else f"{r.start}-{r.stop - 1}" for r in ranges)
+
+
+def no_init_states(ranges: Sequence[range], name: str = "this benchmark") -> None:
+    """The rule of a benchmark whose protocol fixes its episodes (LIBERO-Plus: one trial per task)."""
+    raise ValueError(f"--init-states does not apply to --benchmark {name} (its protocol fixes the episodes)")
 
 
 @dataclass(frozen=True)
@@ -70,6 +85,9 @@ class Benchmark:
         render_flags: it renders with MuJoCo's flags a policy's training frames were rendered with
             (reflections); RoboCasa renders its own way.
         rollouts: how an episode may start (LIBERO-Plus's :data:`~nowwam.envs.liberoplus.ROLLOUTS`; empty: one way).
+        init_state_rule: ``init_state_rule(ranges)`` raises ``ValueError`` naming the ``--init-states``
+            ranges it cannot run (LIBERO: past its stored states; RoboCasa: seeds out of range, too many
+            episodes), before any index is listed. Default: it takes none (:func:`no_init_states`).
     """
 
     name: str
@@ -90,6 +108,7 @@ class Benchmark:
     libero_gripper: bool = True
     render_flags: bool = True
     rollouts: tuple[str, ...] = ()
+    init_state_rule: Callable[[Sequence[range]], None] | None = field(default=None, repr=False)
 
     def __post_init__(self) -> None:
         if self.metric not in METRICS:
@@ -99,6 +118,13 @@ class Benchmark:
     def category_labels(self) -> tuple[str, ...]:
         """The categories' labels as records carry them (``("camera", "robot", ...)``)."""
         return tuple(label for label, _ in self.categories)
+
+    def check_init_states(self, ranges: Sequence[range]) -> None:
+        """Refuse ``--init-states`` ranges this benchmark cannot run (its :attr:`init_state_rule`)."""
+        if self.init_state_rule is None:
+            no_init_states(ranges, self.name)
+        else:
+            self.init_state_rule(ranges)
 
     def render_size(self, image_size: int, stated: int | None = None) -> int:
         """The render size: ``stated`` (a policy's ``eval.render_size`` or ``--render-size``), else the rule's."""

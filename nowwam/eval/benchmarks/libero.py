@@ -3,7 +3,7 @@ from __future__ import annotations
 
 from typing import Any
 
-from nowwam.eval.benchmarks.base import Benchmark, EvalChoices
+from nowwam.eval.benchmarks.base import Benchmark, EvalChoices, spell_ranges
 from nowwam.eval.tasks import LIBERO_INIT_STATES, LIBERO_SUITES, libero_tasks
 
 __all__ = ["LIBERO", "LIBERO_RENDER_SIZE", "libero_env_options", "libero_render_size"]
@@ -57,6 +57,13 @@ def _check(*, suites=(), task_ids=None, tasks=None, categories=None, limit=None,
             raise ValueError(f"--task-ids {out} out of range for {suite} (0..{LIBERO_SUITES[suite] - 1})")
 
 
+def _check_init_states(ranges) -> None:
+    bad = [r for r in ranges if r.stop > LIBERO_INIT_STATES]
+    if bad:
+        raise ValueError(f"--init-states {spell_ranges(bad)}: LIBERO stores {LIBERO_INIT_STATES} init states per task "
+                         f"(0..{LIBERO_INIT_STATES - 1})")
+
+
 def _list(*, suites, task_ids=None, episodes=None, init_states=None, seed=0, **_: Any) -> tuple[list, list]:
     chosen = init_states if init_states is not None else (episodes or LIBERO_INIT_STATES)
     return libero_tasks(suites, task_ids=task_ids, episodes=chosen, seed=seed), []
@@ -77,4 +84,5 @@ LIBERO = Benchmark(
     check_selection=_check,
     render_rule=libero_render_size,
     env_options_fn=libero_env_options,
+    init_state_rule=_check_init_states,
 )

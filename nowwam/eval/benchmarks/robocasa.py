@@ -3,9 +3,14 @@ from __future__ import annotations
 
 from typing import Any
 
-from nowwam.eval.benchmarks.base import Benchmark, EvalChoices
+from nowwam.eval.benchmarks.base import Benchmark, EvalChoices, spell_ranges
 
-__all__ = ["ROBOCASA", "ROBOCASA_RENDER_SIZE"]
+__all__ = ["ROBOCASA", "ROBOCASA_MAX_EPISODES", "ROBOCASA_MAX_SEED", "ROBOCASA_RENDER_SIZE"]
+
+#: any seed is an episode, so what is bounded is how many per task (24 tasks x 720 steps each)
+ROBOCASA_MAX_EPISODES = 10_000
+#: the largest episode index (its reset seed, also the policy's), within every RNG's seed range
+ROBOCASA_MAX_SEED = 2**31 - 1
 
 #: RoboCasa renders at 256 and centre-crops 224 whatever the policy reads
 ROBOCASA_RENDER_SIZE = 256
@@ -35,6 +40,20 @@ def _check(*, tasks=None, categories=None, limit=None, task_ids=None, **_: Any) 
             resolve_task(name, strict=not name.startswith("gr1_unified/"))
         except ValueError as err:
             raise ValueError(f"--tasks: {err}") from None
+
+
+def _check_init_states(ranges) -> None:
+    """Episode ``k`` resets with seed ``k``: seeds in range, at most :data:`ROBOCASA_MAX_EPISODES` distinct per task."""
+    bad = [r for r in ranges if r.stop - 1 > ROBOCASA_MAX_SEED]
+    if bad:
+        raise ValueError(f"--init-states {spell_ranges(bad)}: RoboCasa episode seeds are 0..{ROBOCASA_MAX_SEED}")
+    covered, end = 0, 0  # the distinct indices, counted over the merged ranges (sorted by start)
+    for r in sorted(ranges, key=lambda r: r.start):
+        covered += max(0, r.stop - max(r.start, end))
+        end = max(end, r.stop)
+    if covered > ROBOCASA_MAX_EPISODES:
+        raise ValueError(f"--init-states {spell_ranges(sorted(ranges, key=lambda r: r.start))}: {covered} RoboCasa "
+                         f"episodes per task, more than {ROBOCASA_MAX_EPISODES} (the protocol runs 50)")
 
 
 def _list(*, tasks=None, episodes=None, init_states=None, seed=0, **_: Any) -> tuple[list, list]:
@@ -67,4 +86,5 @@ ROBOCASA = Benchmark(
     env_options_fn=_env_options,
     libero_gripper=False,
     render_flags=False,
+    init_state_rule=_check_init_states,
 )
