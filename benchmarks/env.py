@@ -180,13 +180,29 @@ def protocol_table(steps_per_s: dict[str, float]) -> str:
                         "projected LIBERO-Plus protocol wall time per worker (env only; upper bound)")
 
 
-def _bare_control_env(suite: str, task_id: int):
-    """LIBERO's own ``ControlEnv`` of the task with no renderer and no camera observations: the physics floor."""
+#: the two cameras every LIBERO policy reads (agent view and wrist), as robosuite names them
+CAMERAS = ("agentview", "robot0_eye_in_hand")
+
+
+def _bare_control_env(suite: str, task_id: int, renderer: bool = False):
+    """LIBERO's own ``ControlEnv`` of the task with no camera observations: the physics floor.
+
+    With ``renderer`` it has an offscreen renderer (never used by its steps), so that the same camera
+    renders as the library's can be timed on it alone: :func:`_bare_renders`.
+    """
     from libero.libero import benchmark
     from libero.libero.envs.env_wrapper import ControlEnv
 
     bddl = benchmark.get_benchmark_dict()[suite]().get_task_bddl_file_path(task_id)
-    return ControlEnv(bddl_file_name=bddl, use_camera_obs=False, has_offscreen_renderer=False, horizon=10_000)
+    return ControlEnv(bddl_file_name=bddl, use_camera_obs=False, has_offscreen_renderer=renderer, horizon=10_000)
+
+
+def _bare_renders(bare, size: int) -> float:
+    """CPU seconds of one read's renders straight from the simulator: both cameras at ``size`` px."""
+    start = time.process_time()
+    for camera in CAMERAS:
+        bare.env.sim.render(width=size, height=size, camera_name=camera)
+    return time.process_time() - start
 
 
 def _bare_reset(bare, init_state) -> None:
@@ -203,15 +219,17 @@ def _bare_reset(bare, init_state) -> None:
 
 def floor_table(repeats: int = 3, steps: int = 96, read_every: int = 12, image_size: int = 64,
                 suite: str = "libero_object", task_id: int = 0) -> tuple[str, list[dict[str, float]]]:
-    """CPU ms per step of the library's env against the bare ``ControlEnv`` with no renderer, side by side.
+    """CPU ms per step of the library's env against the bare ``ControlEnv``, side by side.
 
     Each repeat resets both envs to init state 0 (10 settle steps), then steps them ``steps``
     zero-action steps in alternating blocks of ``read_every`` steps; the library env renders its two
-    cameras once per block (at the read, :mod:`nowwam.envs.frame_gate`). CPU time is the process's
-    (``time.process_time``: the GL driver's threads count too).
+    cameras once per block (at the read, :mod:`nowwam.envs.frame_gate`). The bare env's steps render
+    nothing (the physics floor); after each of its blocks the same two cameras are rendered at the
+    same size straight from its ``MjSim`` (the renders' floor), timed apart. CPU time is the
+    process's (``time.process_time``: the GL driver's threads count too).
 
     Returns:
-        The table and, per repeat, ``{"library", "renders", "bare"}`` in ms per step.
+        The table and, per repeat, ``{"library", "renders", "bare", "bare_renders"}`` in ms per step.
     """
     import numpy as np
     import torch
@@ -223,7 +241,7 @@ def floor_table(repeats: int = 3, steps: int = 96, read_every: int = 12, image_s
     library = make_libero_env(suite, task_id, image_size=image_size, render_size=image_size,
                               settle_steps=SETTLE_STEPS, max_steps=steps + 1, init_state_mode="fixed",
                               seed=0, read_every=read_every)
-    bare = _bare_control_env(suite, task_id)
+    bare = _bare_control_env(suite, task_id, renderer=True)
     init_state = library.base_env.init_states[0]
     gate = library.base_env.sim_env.frames
     zero, zero_np = torch.zeros(library.action_spec.shape), np.zeros(7)
@@ -232,7 +250,7 @@ def floor_table(repeats: int = 3, steps: int = 96, read_every: int = 12, image_s
         for _ in range(repeats):
             td = library.reset()
             _bare_reset(bare, init_state)
-            cpu = {"library": 0.0, "bare": 0.0}
+            cpu = {"library": 0.0, "bare": 0.0, "bare_renders": 0.0}
             render_before = gate.render_cpu_s
             for _ in range(steps // read_every):
                 start = time.process_time()
@@ -244,25 +262,34 @@ def floor_table(repeats: int = 3, steps: int = 96, read_every: int = 12, image_s
                 for _ in range(read_every):
                     bare.step(zero_np)
                 cpu["bare"] += time.process_time() - start
+                cpu["bare_renders"] += _bare_renders(bare, image_size)
             results.append({"library": cpu["library"] / steps * 1e3, "bare": cpu["bare"] / steps * 1e3,
-                            "renders": (gate.render_cpu_s - render_before) / steps * 1e3})
+                            "renders": (gate.render_cpu_s - render_before) / steps * 1e3,
+                            "bare_renders": cpu["bare_renders"] / steps * 1e3})
     finally:
         library.close()
         bare.close()
     rows = []
     for i, r in enumerate(results):
         rest = r["library"] - r["renders"]
+        floor = r["bare"] + r["bare_renders"]
         rows.append([i + 1, f"{r['library']:.2f}", f"{r['renders']:.2f}", f"{rest:.2f}", f"{r['bare']:.2f}",
-                     f"{r['library'] / r['bare']:.2f}x", f"{rest / r['bare']:.2f}x"])
-    ratios = [r["library"] / r["bare"] for r in results]
-    rests = [(r["library"] - r["renders"]) / r["bare"] for r in results]
+                     f"{r['bare_renders']:.2f}", f"{r['library'] / r['bare']:.2f}x", f"{rest / r['bare']:.2f}x",
+                     f"{r['library'] / floor:.2f}x"])
+
+    def spread(values):
+        return f"{statistics.median(values):.2f}x (range {min(values):.2f}-{max(values):.2f})"
+
     title = (f"env step vs physics floor, CPU ms per step: {suite} task {task_id}, {image_size} px (rendered at "
              f"{image_size}), two cameras read every {read_every} steps, {steps} zero-action steps per repeat; "
-             f"bare = LIBERO ControlEnv, no renderer. Ratio median {statistics.median(ratios):.2f}x "
-             f"(range {min(ratios):.2f}-{max(ratios):.2f}), without the renders {statistics.median(rests):.2f}x "
-             f"(range {min(rests):.2f}-{max(rests):.2f})")
+             f"bare = LIBERO ControlEnv stepping with no camera, bare renders = the same two cameras rendered "
+             f"straight from its MjSim once per {read_every} steps. Ratio to physics "
+             f"{spread([r['library'] / r['bare'] for r in results])}, without the renders "
+             f"{spread([(r['library'] - r['renders']) / r['bare'] for r in results])}; to physics + bare renders "
+             f"{spread([r['library'] / (r['bare'] + r['bare_renders']) for r in results])}")
     return format_table(["repeat", "library ms/step", "of which renders", "library without renders", "bare ms/step",
-                         "ratio", "ratio without renders"], rows, title), results
+                         "bare renders ms/step", "ratio", "ratio without renders", "ratio to physics + renders"],
+                        rows, title), results
 
 
 def run(sizes=(64, 224), execute=12, blocks=2, workers=True, protocol=True, render_options=(False, True),

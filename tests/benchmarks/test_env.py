@@ -24,7 +24,8 @@ def test_floor_table_measures_the_step_against_the_bare_physics_side_by_side():
     assert [r[0] for r in rows] == ["1", "2"] and len(results) == 2
     for row, r in zip(rows, results):
         # the library's step holds its renders (2 cameras, one read per 12 steps), the bare step none
-        assert 0 < r["renders"] < r["library"] and r["bare"] > 0
-        assert row[5] == f"{r['library'] / r['bare']:.2f}x"
-        assert row[6] == f"{(r['library'] - r['renders']) / r['bare']:.2f}x"
-    assert "Ratio median" in text and "without the renders" in text
+        assert 0 < r["renders"] < r["library"] and r["bare"] > 0 and r["bare_renders"] > 0
+        assert row[6] == f"{r['library'] / r['bare']:.2f}x"
+        assert row[7] == f"{(r['library'] - r['renders']) / r['bare']:.2f}x"
+        assert row[8] == f"{r['library'] / (r['bare'] + r['bare_renders']):.2f}x"
+    assert "Ratio to physics" in text and "without the renders" in text and "to physics + bare renders" in text
