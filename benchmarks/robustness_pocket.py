@@ -36,6 +36,7 @@ import argparse
 import json
 import os
 import random
+import shutil
 import subprocess
 import sys
 import time
@@ -317,6 +318,56 @@ def plot(settings: dict, out: Path, path: str) -> None:
     plt.close(fig)
 
 
+# ----------------------------------------------------------------------------------------------------- snapshot
+#: what a later sitting needs to resume a run without retraining it, relative to ``<out>/<cell>/seed<k>/``
+SNAPSHOT_FILES = ("train_done.json", "train/run_info.json", "train/loss_curve.csv", "train/policy",
+                  "clean/eval_records.jsonl", "clean/summary.json", "liberoplus/eval_records.jsonl",
+                  "liberoplus/summary.json")
+
+
+def snapshot(out: Path, dest: Path) -> list[Path]:
+    """Copy what resumes the study into ``dest``, in ``out``'s own layout: a later ``--out`` copy of it resumes.
+
+    The settings, the LIBERO-Plus sample and, per run, its marker, run info, loss curve, trained policy
+    folder and every episode record; not the checkpoints, caches or demonstrations (rebuilt when needed).
+    The new snapshot is written beside ``dest`` and swapped in whole, so a kill leaves the old one.
+
+    Returns:
+        The files copied, relative to ``dest``.
+    """
+    from nowwam.safe_write import make_temp_dir_beside, refuse_folder_link
+
+    if not (out / "study.json").exists():
+        raise SystemExit(f"{out / 'study.json'} is missing: nothing to snapshot in {out}")
+    dest = refuse_folder_link(dest, "snapshot folder")
+    dest.parent.mkdir(parents=True, exist_ok=True)
+    staging = make_temp_dir_beside(dest, suffix=".snapshot")
+    try:
+        for name in ("study.json", "liberoplus_sample.json"):
+            if (out / name).exists():
+                shutil.copy2(out / name, staging / name)
+        for run in sorted(p.parent for p in out.glob("*/seed*/train_done.json")):
+            rel = run.relative_to(out)
+            for name in SNAPSHOT_FILES:
+                src, dst = run / name, staging / rel / name
+                if src.is_symlink():
+                    raise SystemExit(f"{src} is a link; a snapshot copies files only")
+                if src.is_dir():
+                    shutil.copytree(src, dst, symlinks=True)
+                elif src.is_file():
+                    dst.parent.mkdir(parents=True, exist_ok=True)
+                    shutil.copy2(src, dst)
+        old = dest.with_name(dest.name + ".old")
+        if dest.exists():
+            dest.rename(old)
+        staging.rename(dest)
+        shutil.rmtree(old, ignore_errors=True)
+    except BaseException:
+        shutil.rmtree(staging, ignore_errors=True)
+        raise
+    return sorted(p.relative_to(dest) for p in dest.rglob("*") if p.is_file())
+
+
 # ----------------------------------------------------------------------------------------------------- main
 def settings_of(args) -> dict:
     return {"cells": list(args.cells), "seeds": list(args.seeds), "tasks": list(args.tasks), "demos": args.demos,
@@ -367,6 +418,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--table", action="store_true", help="only print the tables of what is recorded")
     p.add_argument("--markdown", help="also write the tables as Markdown to this file")
     p.add_argument("--plot", help="also draw the LIBERO-Plus bars to this .png")
+    p.add_argument("--snapshot", help="copy what resumes the study (settings, sample, trained policies, every "
+                   "episode record; no checkpoints or caches) to this folder, in --out's layout; copying it "
+                   "back to an --out resumes there")
     return p
 
 
@@ -436,6 +490,9 @@ def main(argv=None) -> int:
                                        + "\n")
     if args.plot:
         plot(settings, out, args.plot)
+    if args.snapshot:
+        files = snapshot(out, Path(args.snapshot))
+        print(f"[robustness] snapshot of {out}: {len(files)} files -> {args.snapshot}")
     return 0
 
 

@@ -150,3 +150,34 @@ def test_init_state_list():
     assert study.init_state_list("0-19") == list(range(20)) and study.init_state_list("3") == [3]
     with pytest.raises(argparse.ArgumentTypeError):
         study.init_state_list("5-2")
+
+
+def test_a_snapshot_resumes_in_the_same_layout_and_a_failed_one_keeps_the_last(tmp_path):
+    out = tmp_path / "out"
+    settings = {"cells": ["pocket-current"], "seeds": [0], "tasks": [0], "demos": 1, "init_states": [0, 1],
+                "per_category": 1, "sample_seed": 0, "overrides": [], "quick": False}
+    (out).mkdir()
+    (out / "study.json").write_text(json.dumps(settings))
+    (out / "liberoplus_sample.json").write_text("{}")
+    run = out / "pocket-current" / "seed0"
+    _write(run / "clean" / "eval_records.jsonl", [_rec("0/0", True, task_id=0, episode=0)])
+    for name, text in (("train_done.json", "{}"), ("train/run_info.json", "{}"), ("train/policy/model.safetensors", "w"),
+                       ("train/policy/config.json", "{}"), ("train/checkpoints/step_1.pt", "big")):
+        (run / name).parent.mkdir(parents=True, exist_ok=True)
+        (run / name).write_text(text)
+    _write(out / "random-current" / "seed0" / "clean" / "eval_records.jsonl", [])  # not trained: not copied
+    snap = tmp_path / "snap"
+    assert study.main(["--table", "--out", str(out), "--snapshot", str(snap)]) == 0
+    files = {str(p.relative_to(snap)) for p in snap.rglob("*") if p.is_file()}
+    assert files == {"study.json", "liberoplus_sample.json", "pocket-current/seed0/train_done.json",
+                     "pocket-current/seed0/train/run_info.json", "pocket-current/seed0/train/policy/model.safetensors",
+                     "pocket-current/seed0/train/policy/config.json", "pocket-current/seed0/clean/eval_records.jsonl"}
+    # the snapshot is an --out: its tables read the same records
+    assert study.clean_table(settings, snap) == study.clean_table(settings, out)
+    # a run holding a planted link: refused by name, the last snapshot kept whole, no staging folder left
+    (run / "liberoplus").mkdir()
+    (run / "liberoplus" / "eval_records.jsonl").symlink_to("/etc/passwd")
+    with pytest.raises(SystemExit, match="is a link"):
+        study.snapshot(out, snap)
+    assert {str(p.relative_to(snap)) for p in snap.rglob("*") if p.is_file()} == files
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["out", "snap"]
