@@ -22,7 +22,7 @@ from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 
 from nowwam.keys import IMAGE_KEY, INSTRUCTION_KEY, WRIST_IMAGE_KEY
-from nowwam.safe_write import atomic_write
+from nowwam.safe_write import atomic_write, refuse_folder_link
 from nowwam.viz.attention import AttentionMaps, AttentionRecorder
 from nowwam.viz.overlay import save_attention_strip, save_attention_video, to_uint8_frame
 
@@ -169,12 +169,14 @@ def record_attention(
     from nowwam.modules.policy import NowWAMActor
     from nowwam.training.bundle import load_policy_bundle
 
+    # the default folder too: a run someone sent you may hold RUN/attention_maps planted as a link elsewhere
+    out_dir = refuse_folder_link(Path(run_dir) / "attention_maps" if out_dir is None else Path(out_dir),
+                                 "attention output folder")
     policy, info = load_policy_bundle(run_dir)
     actor = next((m for m in policy.modules() if isinstance(m, NowWAMActor)), None)
     if actor is None:
         raise RuntimeError(f"the policy rebuilt from {run_dir} holds no NowWAMActor")
     size = info["encoders"].image_size
-    out_dir = Path(run_dir) / "attention_maps" if out_dir is None else Path(out_dir)
     recorder = AttentionRolloutRecorder(policy, actor.model, size, execute=execute)
     options = {"image_size": size, "render_size": size} if env_fn is None else {}
     records_path = out_dir / "attention_records.jsonl"

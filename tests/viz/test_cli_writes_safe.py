@@ -50,3 +50,12 @@ def test_plots_out_at_a_folder_linked_elsewhere_is_refused(tmp_path, capsys):
     assert sorted(os.listdir(victim.parent)) == before
     assert main(["plots", "--records", str(run / "eval_records.jsonl"), "--out", str(run / "real")]) == 0
     assert (run / "real" / "eval_success.png").is_file()
+
+
+def test_attention_default_folder_planted_as_a_link_is_refused_before_anything_loads(tmp_path, capsys):
+    run, victim = _run(tmp_path)  # no policy in it: the refusal must come first, by name
+    (run / "attention_maps").symlink_to(victim.parent, target_is_directory=True)
+    before = sorted(os.listdir(victim.parent))
+    assert main(["attention", str(run)]) == 2
+    assert "attention output folder" in capsys.readouterr().err
+    assert sorted(os.listdir(victim.parent)) == before
