@@ -50,12 +50,17 @@ from nowwam.envs.liberoplus.tasks import CATEGORIES  # noqa: E402  (the one list
 ROOT = Path(__file__).resolve().parents[1]
 SUITE = "libero_object"
 NUM_INIT_STATES = 50  # LIBERO's stored init states per task (nowwam.demos.generate.NUM_INIT_STATES)
-#: cell -> train_libero.py arguments
+#: cell -> train_libero.py arguments. ``random-current`` is the paper's random-initialisation ablation: the
+#: backbone drawn at random (the pocket DiT's architecture; seed 0 draws the very init its pretraining started
+#: from), the pretrained VAE and text encoder kept. ``scratch-current`` (not a default cell) has nothing
+#: pretrained at all (``--no-pocket``: VAE and text encoder random too).
 CELLS = {
     "pocket-current": [],
     "pocket-novisual": ["loss.visual_loss=false"],
-    "random-current": ["--no-pocket"],
+    "random-current": ["--random-backbone"],
+    "scratch-current": ["--no-pocket"],
 }
+DEFAULT_CELLS = ("pocket-current", "pocket-novisual", "random-current")
 #: the paper's numbers (LIBERO-Plus success, %): its headline and the ablation rows matching the cells
 PAPER = {"overall": 87.7, "pocket-current": ABLATION_PAPER["pocket-current"],
          "pocket-novisual": ABLATION_PAPER["pocket-novisual"], "random-current": 58.14, "pretrained-edit": 83.05}
@@ -273,7 +278,8 @@ def liberoplus_table(settings: dict, out: Path, markdown: bool = False) -> str:
     """Per category and overall LIBERO-Plus success per cell (seeds pooled) with Wilson intervals and the paper's."""
     cells = liberoplus_cells(settings, out)
     head = ["cell", *CATEGORIES, "overall", "paper (LIBERO-Plus)"]
-    rows = [[cell, *[fmt(*v[c]) for c in CATEGORIES], fmt(*v["overall"]), f"{PAPER[cell]:.2f}"]
+    rows = [[cell, *[fmt(*v[c]) for c in CATEGORIES], fmt(*v["overall"]),
+             f"{PAPER[cell]:.2f}" if cell in PAPER else "-"]
             for cell, v in cells.items()]
     done = sum(v["overall"][1] for v in cells.values())
     planned = len(settings["cells"]) * len(settings["seeds"]) * 7 * settings["per_category"]
@@ -403,7 +409,8 @@ def init_state_list(text: str) -> list[int]:
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--out", required=True)
-    p.add_argument("--cells", nargs="+", default=list(CELLS), choices=list(CELLS))
+    p.add_argument("--cells", nargs="+", default=list(DEFAULT_CELLS), choices=list(CELLS),
+                   help=f"default: {' '.join(DEFAULT_CELLS)}")
     p.add_argument("--seeds", type=int, nargs="+", default=None, help="training seeds (default: 0 1)")
     p.add_argument("--tasks", type=int, nargs="+", default=None, help="libero_object task ids (default: all 10)")
     p.add_argument("--demos", type=int, default=None, help="scripted demonstrations per task (default 12; at most "

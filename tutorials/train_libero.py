@@ -138,6 +138,10 @@ def parse_args() -> tuple[argparse.Namespace, list[str]]:
                           "tutorials/pretrain_pocket.py builds others)")
     mdl.add_argument("--no-pocket", action="store_true",
                      help="random tiny weights instead of the pocket-pretrained stack")
+    mdl.add_argument("--random-backbone", action="store_true",
+                     help="adapt the pocket stack's pretrained VAE and text encoder, but draw its backbone (the "
+                          "same architecture) at random: the paper's random-initialisation ablation (--no-pocket "
+                          "makes all three random)")
     ev = p.add_argument_group("evaluation")
     ev.add_argument("--eval-episodes", type=int, default=20, help="episodes per task (0 skips evaluation)")
     ev.add_argument("--eval-workers", type=int, default=0)
@@ -292,6 +296,11 @@ def use_pocket_stack(args) -> dict | None:
     ``pocket.json``; ``--no-pocket`` (or another backbone, preset or weights) trains
     from random weights instead, and says so.
     """
+    if args.random_backbone and (args.no_pocket or args.pretrained or args.vae or args.text_encoder):
+        raise SystemExit("--random-backbone keeps the pocket stack's VAE and text encoder: it does not combine with "
+                         "--no-pocket, --pretrained, --vae or --text-encoder")
+    if args.random_backbone and (args.backbone == "zimage" or args.preset != "cpu_default"):
+        raise SystemExit("--random-backbone applies to the pocket stack (--preset cpu_default, FLUX.2 backbone)")
     if args.pretrained or args.vae or args.text_encoder or args.backbone == "zimage" or args.preset != "cpu_default":
         return None
     if args.no_pocket:
@@ -307,7 +316,7 @@ def use_pocket_stack(args) -> dict | None:
               f"Rebuild it with: {BUILD_COMMAND} --ship")
         return None
     folder, meta = found
-    if meta.get("image_size") != args.image_size and not args.pocket:
+    if meta.get("image_size") != args.image_size and not args.pocket and not args.random_backbone:
         # the shipped default does not fit this run's images (a user's own dataset, another --image-size):
         # training still works, from random weights, and the user is told why and how to get a prior
         print(f"[model] the shipped pocket stack is for {meta.get('image_size')} px images, this run's are "
@@ -318,10 +327,24 @@ def use_pocket_stack(args) -> dict | None:
         raise SystemExit(f"--image-size {args.image_size}: the pocket stack in {folder} is for {meta.get('image_size')} "
                          "px images; pass --no-pocket, or build a stack for this size with "
                          f"{BUILD_COMMAND} --image-size {args.image_size}")
-    args.pretrained = args.vae = args.text_encoder = str(folder)
+    args.vae = args.text_encoder = str(folder)
+    if args.random_backbone:  # the architecture travels, the weights do not
+        meta = {**meta, "random_backbone": pocket_backbone_architecture(folder)}
+        print(f"[model] --random-backbone: the pocket stack's pretrained VAE and text encoder from {folder}, a "
+              "RANDOM backbone of its architecture")
+        return meta
+    args.pretrained = str(folder)
     print(f"[model] adapting the pocket-pretrained FLUX.2 stack in {folder} (VAE held-out PSNR "
           f"{meta['vae']['psnr_held_out']:.1f} dB); --no-pocket trains from random weights")
     return meta
+
+
+def pocket_backbone_architecture(folder: Path) -> dict:
+    """The pocket transformer's config (``transformer/config.json``) without diffusers' bookkeeping keys."""
+    from diffusers import Flux2Transformer2DModel
+
+    config = Flux2Transformer2DModel.load_config(str(Path(folder) / "transformer"))
+    return {k: v for k, v in config.items() if not k.startswith("_")}
 
 
 def encoder_spec(args, backbone: str, chat_template: bool = False, pocket: dict | None = None,
@@ -345,7 +368,9 @@ def main() -> None:
     t_start = time.perf_counter()
     cfg = make_config(args, overrides)  # resolves --image-size from the preset, which the pocket check needs
     pocket = use_pocket_stack(args)
-    if pocket is not None:
+    if pocket is not None and "random_backbone" in pocket:
+        cfg.model.tiny_kwargs = pocket["random_backbone"]  # the pocket DiT's architecture, drawn at random
+    elif pocket is not None:
         cfg.model.pretrained = args.pretrained
     # the encoders first: their image-size rule is checked with the other flags, before any data work
     spec = encoder_spec(args, cfg.model.backbone, cfg.data.chat_template, pocket, cfg.data.encoder_dtype)

@@ -23,7 +23,8 @@ def test_dry_run_plans_cells_by_seeds_with_held_out_init_states(tmp_path, capsys
     lines = capsys.readouterr().out.splitlines()
     train = [x for x in lines if "train_libero.py" in x]
     assert len(train) == 6  # 3 cells x seeds 0 1
-    assert sum("--no-pocket" in x for x in train) == 2 and sum("loss.visual_loss=false" in x for x in train) == 2
+    assert sum("--random-backbone" in x for x in train) == 2 and sum("loss.visual_loss=false" in x for x in train) == 2
+    assert not any("--no-pocket" in x for x in train)  # scratch-current is not a default cell
     assert all("--tasks 0 1 2 3 4 5 6 7 8 9" in x and "--eval-episodes 0" in x and "train.resume=true" in x
                for x in train)
     clean = [x for x in lines if "-m nowwam.eval" in x]

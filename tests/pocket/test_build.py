@@ -175,3 +175,29 @@ def test_measure_stack_refuses_frames_it_cannot_use(tmp_path):
         measure_stack(folder)
     with pytest.raises(ValueError, match="task indices"):
         measure_stack(folder, torch.zeros(2, 3, 32, 64, dtype=torch.uint8), torch.tensor([0, 3]), ["a", "b"])
+
+
+def test_random_backbone_keeps_the_pocket_encoders_and_draws_its_architecture_at_random(monkeypatch, capsys):
+    """``--random-backbone``: the paper's random-initialisation ablation on the pocket stack."""
+    import pytest
+    import torch
+
+    from nowwam.modules import NowWAM
+    from nowwam.modules.backbones import Flux2Backbone
+    from nowwam.pocket.shipped import SHIPPED_DIR
+
+    module = load_tutorial("train_libero")
+    args = _args(module, monkeypatch, "--random-backbone")
+    meta = module.use_pocket_stack(args)
+    assert args.pretrained is None and args.vae == args.text_encoder == str(SHIPPED_DIR)
+    assert "RANDOM backbone" in capsys.readouterr().out
+    pretrained = Flux2Backbone.from_pretrained(SHIPPED_DIR, state_dim=None).transformer
+    assert meta["random_backbone"] == {k: v for k, v in pretrained.config.items() if not k.startswith("_")}
+    torch.manual_seed(1)
+    drawn = NowWAM.from_config({"tiny_kwargs": meta["random_backbone"]}).backbone.transformer
+    theirs, ours = pretrained.state_dict(), drawn.state_dict()
+    assert {k: v.shape for k, v in theirs.items()} == {k: v.shape for k, v in ours.items()}  # the same architecture
+    assert not any(torch.equal(theirs[k], ours[k]) for k in theirs if theirs[k].numel() > 1 and theirs[k].std() > 0)
+    for bad in (["--no-pocket"], ["--pretrained", str(SHIPPED_DIR)], ["--preset", "libero_authors"]):
+        with pytest.raises(SystemExit, match="--random-backbone"):
+            module.use_pocket_stack(_args(module, monkeypatch, "--random-backbone", *bad))
