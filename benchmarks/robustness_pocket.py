@@ -40,6 +40,7 @@ import shutil
 import subprocess
 import sys
 import time
+from dataclasses import replace
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
@@ -331,11 +332,67 @@ SNAPSHOT_FILES = ("train_done.json", "train/run_info.json", "train/loss_curve.cs
                   "liberoplus/summary.json")
 
 
+FROZEN_MARKER = "frozen_parts.json"  # beside train/: the policy's frozen parts left out of a snapshot
+
+
+def _frozen_part_files(policy: Path) -> dict[str, str]:
+    """``{path in the policy folder: sha256}`` of its stored frozen parts (VAE, text encoder, tokenizer)."""
+    import hashlib
+
+    from nowwam.policy_folder.folder import PART_FOLDERS
+
+    return {str(p.relative_to(policy)): hashlib.sha256(p.read_bytes()).hexdigest()
+            for part in PART_FOLDERS for p in sorted((policy / part).rglob("*")) if p.is_file()}
+
+
+def _store_shipped_parts(policy: Path, into: Path) -> None:
+    """Store the policy's frozen parts into ``into`` as its save did, built from the shipped pocket stack."""
+    from nowwam.pocket.shipped import SHIPPED_DIR
+    from nowwam.policy_folder import read_document
+    from nowwam.policy_folder.folder import store_frozen_parts
+
+    spec = read_document(policy / "config.json")["encoders"]
+    spec = replace(spec, **{part: str(SHIPPED_DIR) for part in ("vae", "text_encoder") if getattr(spec, part) == "."})
+    image_encoder, text_encoder = spec.build()
+    store_frozen_parts(image_encoder, text_encoder, spec, into)
+
+
+def shipped_frozen_parts(policy: Path) -> dict[str, str] | None:
+    """The policy's frozen-part files when they are exactly what the shipped pocket stack stores, else ``None``."""
+    import tempfile
+
+    stored = _frozen_part_files(policy)
+    if not stored:
+        return None
+    with tempfile.TemporaryDirectory() as tmp:
+        _store_shipped_parts(policy, Path(tmp))
+        return stored if _frozen_part_files(Path(tmp)) == stored else None
+
+
+def restore_frozen_parts(run: Path) -> None:
+    """Put back the frozen parts a snapshot left out (``<run>/frozen_parts.json``), checked file by file."""
+    marker, policy = run / FROZEN_MARKER, run / "train" / "policy"
+    if not marker.exists() or not policy.is_dir():
+        return
+    want = json.loads(marker.read_text())["files"]
+    if _frozen_part_files(policy) == want:
+        return
+    print(f"[robustness] {policy}: restoring its frozen parts from the shipped pocket stack", flush=True)
+    _store_shipped_parts(policy, policy)
+    got = _frozen_part_files(policy)
+    if got != want:
+        bad = sorted(k for k in {*want, *got} if want.get(k) != got.get(k))
+        raise SystemExit(f"{policy}: the shipped pocket stack no longer stores this policy's frozen parts ({bad}); "
+                         f"remove {run / 'train_done.json'} to retrain the run")
+
+
 def snapshot(out: Path, dest: Path) -> list[Path]:
     """Copy what resumes the study into ``dest``, in ``out``'s own layout: a later ``--out`` copy of it resumes.
 
     The settings, the LIBERO-Plus sample and, per run, its marker, run info, loss curve, trained policy
     folder and every episode record; not the checkpoints, caches or demonstrations (rebuilt when needed).
+    A policy's frozen parts that the shipped pocket stack stores byte for byte are left out and listed in
+    ``<run>/frozen_parts.json``; :func:`restore_frozen_parts` puts them back and checks every file.
     The new snapshot is written beside ``dest`` and swapped in whole, so a kill leaves the old one.
 
     Returns:
@@ -358,7 +415,16 @@ def snapshot(out: Path, dest: Path) -> list[Path]:
                 src, dst = run / name, staging / rel / name
                 if src.is_symlink():
                     raise SystemExit(f"{src} is a link; a snapshot copies files only")
-                if src.is_dir():
+                if src.is_dir() and name == "train/policy":
+                    shipped = shipped_frozen_parts(src)
+                    if shipped:  # reproducible from the repository: listed, not copied
+                        (staging / rel).mkdir(parents=True, exist_ok=True)
+                        (staging / rel / FROZEN_MARKER).write_text(json.dumps(
+                            {"source": "nowwam/pocket/shipped", "files": shipped}, indent=1))
+                    skip = {Path(k).parts[0] for k in shipped} if shipped else set()
+                    shutil.copytree(src, dst, symlinks=True, ignore=lambda d, names: [
+                        n for n in names if Path(d) == src and n in skip])
+                elif src.is_dir():
                     shutil.copytree(src, dst, symlinks=True)
                 elif src.is_file():
                     dst.parent.mkdir(parents=True, exist_ok=True)
@@ -482,8 +548,12 @@ def main(argv=None) -> int:
             print(f"[robustness] run {i}/{len(entries)}: {entry['cell']} seed {entry['seed']} "
                   f"({time.perf_counter() - t0:.0f} s so far)", flush=True)
             train(entry, args)
+            if not args.dry_run:
+                restore_frozen_parts(entry["run"])  # a run copied from a snapshot
             eval_clean(entry, args)
         for entry in entries:
+            if not args.dry_run:
+                restore_frozen_parts(entry["run"])
             eval_liberoplus(entry, sample, args)
         if args.dry_run:
             return 0

@@ -32,7 +32,7 @@ import logging
 import os
 import tempfile
 from collections.abc import Mapping
-from dataclasses import asdict, replace
+from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
@@ -51,7 +51,7 @@ from nowwam.policy_folder.spec import EncoderSpec, is_hub_id, split_revision
 from nowwam.policy_folder.swap import swapped_in_folder
 from nowwam.safe_write import atomic_write
 
-__all__ = ["NowWAMPolicy", "FOLDER_FILES", "PART_FOLDERS", "model_card", "update_model_card"]
+__all__ = ["NowWAMPolicy", "FOLDER_FILES", "PART_FOLDERS", "model_card", "store_frozen_parts", "update_model_card"]
 
 logger = logging.getLogger(__name__)
 
@@ -141,17 +141,7 @@ class NowWAMPolicy(TensorDictSequential, ModelHubMixin, library_name="nowwam", t
         out = Path(save_directory)
         actor = self.actor
         spec = self.encoders
-        # a frozen part from a local folder is stored in the policy folder, a hub id is kept with its revision
-        if spec.vae is not None and _is_local(spec.vae):
-            with tempfile.TemporaryDirectory() as tmp:
-                self.module[0].encoder.save_pretrained(tmp, subfolder="vae")
-                _copy_tree(Path(tmp), out)
-            spec = replace(spec, vae=".")
-        if spec.text_encoder is not None and _is_local(spec.text_encoder):
-            with tempfile.TemporaryDirectory() as tmp:
-                self.module[1].encoder.save_pretrained(tmp)
-                _copy_tree(Path(tmp), out)
-            spec = replace(spec, text_encoder=".")
+        spec = store_frozen_parts(self.module[0].encoder, self.module[1].encoder, spec, out)
         config = json.loads(json.dumps(self.config))
         pretrained = config.get("model", {}).get("pretrained")
         if pretrained is not None and _is_local(str(pretrained)):
@@ -273,6 +263,32 @@ def _is_local(value: str) -> bool:
     """Whether a part's name points at local files (on the saving machine) rather than a hub repository."""
     return (value == "." or value.startswith(("./", "../", "/", "~")) or os.path.exists(value)
             or not is_hub_id(value))
+
+
+def store_frozen_parts(image_encoder, text_encoder, spec: EncoderSpec, out: str | os.PathLike) -> EncoderSpec:
+    """Write the frozen parts that came from a local folder into the policy folder ``out``; the spec naming them.
+
+    A part from a local folder is stored (``vae/``; ``text_encoder/`` and ``tokenizer/``) without the
+    saving machine's paths and named ``"."``; a hub id is kept with its revision. The same encoders
+    always write the same files, so a folder's parts can be re-stored from their source.
+
+    Args:
+        image_encoder / text_encoder: the built encoders (``EncoderSpec.build()``), with ``save_pretrained``.
+        spec: how they were built.
+        out: the policy folder.
+    """
+    out = Path(out)
+    if spec.vae is not None and _is_local(spec.vae):
+        with tempfile.TemporaryDirectory() as tmp:
+            image_encoder.save_pretrained(tmp, subfolder="vae")
+            _copy_tree(Path(tmp), out)
+        spec = replace(spec, vae=".")
+    if spec.text_encoder is not None and _is_local(spec.text_encoder):
+        with tempfile.TemporaryDirectory() as tmp:
+            text_encoder.save_pretrained(tmp)
+            _copy_tree(Path(tmp), out)
+        spec = replace(spec, text_encoder=".")
+    return spec
 
 
 def _copy_tree(src: Path, dst: Path) -> None:

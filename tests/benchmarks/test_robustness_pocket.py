@@ -182,3 +182,45 @@ def test_a_snapshot_resumes_in_the_same_layout_and_a_failed_one_keeps_the_last(t
         study.snapshot(out, snap)
     assert {str(p.relative_to(snap)) for p in snap.rglob("*") if p.is_file()} == files
     assert sorted(p.name for p in tmp_path.iterdir()) == ["out", "snap"]
+
+
+def test_a_snapshot_leaves_out_the_shipped_frozen_parts_and_a_resume_restores_them(tmp_path):
+    """The policy's VAE / text encoder / tokenizer, byte for byte what the shipped stack stores: listed, not copied."""
+    import torch
+
+    from nowwam.data import BoundsNormalize
+    from nowwam.keys import ACTION_CHUNK_KEY, STATE_KEY
+    from nowwam.modules.model import NowWAM
+    from nowwam.pocket.shipped import SHIPPED_DIR
+    from nowwam.policy_folder import EncoderSpec, NowWAMPolicy
+
+    out = tmp_path / "out"
+    run = out / "random-current" / "seed0"
+    (run / "train").mkdir(parents=True)
+    (out / "study.json").write_text("{}")
+    (run / "train_done.json").write_text("{}")
+    spec = EncoderSpec(image_size=64, vae=str(SHIPPED_DIR), text_encoder=str(SHIPPED_DIR), text_hidden_layers=(1, 2, 3),
+                       text_max_length=48)
+    torch.manual_seed(0)
+    model = NowWAM.from_config({"chunk_size": 4}, text_dim=16)
+    norm = BoundsNormalize({ACTION_CHUNK_KEY: (-torch.ones(7), torch.ones(7)), STATE_KEY: (torch.zeros(8), torch.ones(8))})
+    NowWAMPolicy.from_parts(model, {"model": {"chunk_size": 4}}, spec, norm,
+                            gripper={"convention": "pm1", "index": 6}).save_pretrained(run / "train" / "policy")
+    before = study._frozen_part_files(run / "train" / "policy")
+    assert {k.split("/")[0] for k in before} == {"vae", "text_encoder", "tokenizer"}
+
+    snap = tmp_path / "snap"
+    study.snapshot(out, snap)
+    kept = snap / "random-current" / "seed0"
+    assert not (kept / "train" / "policy" / "vae").exists() and (kept / "train" / "policy" / "model.safetensors").exists()
+    assert json.loads((kept / study.FROZEN_MARKER).read_text())["files"] == before
+    study.restore_frozen_parts(kept)  # as the next sitting does before it evaluates
+    assert study._frozen_part_files(kept / "train" / "policy") == before
+    NowWAMPolicy.from_pretrained(kept / "train" / "policy")  # a whole policy folder again
+    # a tampered part is not silently replaced by the shipped one: the run is named and retraining offered
+    (kept / "train" / "policy" / "vae" / "config.json").write_text("{}")
+    marker = json.loads((kept / study.FROZEN_MARKER).read_text())
+    marker["files"]["vae/config.json"] = "0" * 64
+    (kept / study.FROZEN_MARKER).write_text(json.dumps(marker))
+    with pytest.raises(SystemExit, match="remove .*train_done.json"):
+        study.restore_frozen_parts(kept)
