@@ -224,3 +224,22 @@ def test_a_snapshot_leaves_out_the_shipped_frozen_parts_and_a_resume_restores_th
     (kept / study.FROZEN_MARKER).write_text(json.dumps(marker))
     with pytest.raises(SystemExit, match="remove .*train_done.json"):
         study.restore_frozen_parts(kept)
+
+
+def test_the_committed_snapshot_resumes(tmp_path):
+    """benchmarks/results/robustness: its tables read, and each policy's frozen parts restore from the shipped stack."""
+    import shutil
+    from pathlib import Path
+
+    from nowwam.policy_folder import NowWAMPolicy
+
+    committed = Path(study.ROOT) / "benchmarks" / "results" / "robustness"
+    settings = json.loads((committed / "study.json").read_text())
+    assert "PARTIAL" in study.clean_table(settings, committed) or "complete" in study.clean_table(settings, committed)
+    out = tmp_path / "out"
+    shutil.copytree(committed, out)
+    runs = sorted(p.parent for p in out.glob("*/seed*/train_done.json"))
+    assert runs
+    for run in runs:
+        study.restore_frozen_parts(run)
+        NowWAMPolicy.from_pretrained(run / "train" / "policy")
