@@ -327,7 +327,7 @@ def plot(settings: dict, out: Path, path: str) -> None:
 
 # ----------------------------------------------------------------------------------------------------- snapshot
 #: what a later sitting needs to resume a run without retraining it, relative to ``<out>/<cell>/seed<k>/``
-SNAPSHOT_FILES = ("train_done.json", "train/run_info.json", "train/loss_curve.csv", "train/policy",
+SNAPSHOT_FILES = ("train_done.json", "train/loss_curve.csv", "train/policy",  # not run_info.json: local paths
                   "clean/eval_records.jsonl", "clean/summary.json", "liberoplus/eval_records.jsonl",
                   "liberoplus/summary.json")
 
@@ -389,7 +389,7 @@ def restore_frozen_parts(run: Path) -> None:
 def snapshot(out: Path, dest: Path) -> list[Path]:
     """Copy what resumes the study into ``dest``, in ``out``'s own layout: a later ``--out`` copy of it resumes.
 
-    The settings, the LIBERO-Plus sample and, per run, its marker, run info, loss curve, trained policy
+    The settings, the LIBERO-Plus sample and, per run, its marker, loss curve, trained policy
     folder and every episode record; not the checkpoints, caches or demonstrations (rebuilt when needed).
     A policy's frozen parts that the shipped pocket stack stores byte for byte are left out and listed in
     ``<run>/frozen_parts.json``; :func:`restore_frozen_parts` puts them back and checks every file.

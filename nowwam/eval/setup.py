@@ -32,6 +32,11 @@ def _canonical(value: Any) -> Any:
     return repr(value)
 
 
+#: env options that say where this machine keeps files, not what an episode is: left out of the setup, so
+#: that records name no local path and a run resumes from another folder
+MACHINE_LOCAL_OPTIONS = ("stand_in_cache",)
+
+
 def run_setup(
     env_options: Mapping[str, Any] | None = None,
     *,
@@ -50,7 +55,8 @@ def run_setup(
         >>> run_setup({"image_size": 64, "max_steps": "standard"}, chunk_size=16, execute=12)
         {'chunk_size': 16, 'env_options': {'image_size': 64, 'max_steps': 'standard'}, 'execute': 12}
     """
-    setup = {"env_options": _canonical(dict(env_options or {})), "chunk_size": chunk_size, "execute": execute}
+    options = {k: v for k, v in (env_options or {}).items() if k not in MACHINE_LOCAL_OPTIONS}
+    setup = {"env_options": _canonical(options), "chunk_size": chunk_size, "execute": execute}
     for key, value in (extra or {}).items():
         setup[str(key)] = _canonical(value)
     return json.loads(json.dumps(setup, sort_keys=True))

@@ -171,7 +171,7 @@ def test_a_snapshot_resumes_in_the_same_layout_and_a_failed_one_keeps_the_last(t
     assert study.main(["--table", "--out", str(out), "--snapshot", str(snap)]) == 0
     files = {str(p.relative_to(snap)) for p in snap.rglob("*") if p.is_file()}
     assert files == {"study.json", "liberoplus_sample.json", "pocket-current/seed0/train_done.json",
-                     "pocket-current/seed0/train/run_info.json", "pocket-current/seed0/train/policy/model.safetensors",
+                     "pocket-current/seed0/train/policy/model.safetensors",
                      "pocket-current/seed0/train/policy/config.json", "pocket-current/seed0/clean/eval_records.jsonl"}
     # the snapshot is an --out: its tables read the same records
     assert study.clean_table(settings, snap) == study.clean_table(settings, out)
